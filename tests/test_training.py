@@ -1,0 +1,124 @@
+import pytest
+import torch
+from torchrl.modules import set_recurrent_mode
+from torchrl.objectives import A2CLoss
+
+from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
+from torchrl_a2.evaluation import evaluate, make_policy_env
+from torchrl_a2.modules import DOBNet, DOBNetConfig, load_dobnet
+from torchrl_a2.presets import load_preset
+from torchrl_a2.training import (ActorCriticConfig, BackpropConfig, DistillConfig, RecedingHorizonTeacher,
+                                 backprop_finetune, distill, train_actor_critic)
+from torchrl_a2.training.recipes import train_dobnet
+
+TINY = DOBNetConfig(hidden_size=8, head_cells=(8,), critic_cells=(8,), aux_horizons=(0, 5))
+TINY_DISTILL = DistillConfig(rounds=2, episodes_per_round=4, updates_per_round=2, batch_size=2, eval_every=1,
+                             eval_episodes=4, teacher_horizon=20, checkpoint_every=1)
+
+
+def test_actor_never_reads_disturbance():
+    net = DOBNet(TINY)
+    assert "disturbance" not in net.policy.in_keys and "disturbance" not in net.actor.in_keys
+    assert "disturbance" in net.critic.in_keys
+
+
+def test_sequential_equals_recurrent_and_tensor_api():
+    net = DOBNet(TINY)
+    env = make_policy_env(DisturbedPlatformEnv(3, seed=0), net.policy)
+    td = env.rollout(20, net.policy)
+    features, _ = net.observe_sequence(td["observation"], td["prev_action"])
+    torch.testing.assert_close(net.act(features), td["action"])
+    with set_recurrent_mode(True):
+        again = net.policy(td.exclude("action", "action_mean", "features").clone())
+    torch.testing.assert_close(again["action"], td["action"])
+
+
+def test_a2c_loss_takes_the_dobnet():
+    net = DOBNet(TINY)
+    env = make_policy_env(DisturbedPlatformEnv(2, seed=0), net.actor)
+    with torch.no_grad():
+        td = env.rollout(10, net.actor)
+    loss = A2CLoss(net.actor, net.critic)
+    with set_recurrent_mode(True):
+        out = loss(td)
+    (out["loss_objective"] + out["loss_critic"]).backward()
+    assert net.observer.gru.weight_ih_l0.grad.abs().sum() > 0
+
+
+def test_teacher_near_optimal_on_short_horizon():
+    env = DisturbedPlatformEnv(8, seed=0)
+    td = env.reset()
+    teacher = RecedingHorizonTeacher(env.config, horizon=30, first_iterations=400)
+    u = teacher(td["observation"], td["step_count"], env.disturbance_params)
+    assert u.abs().max() <= 2.0 + 1e-6
+    with pytest.raises(ValueError, match="scalar mass"):
+        RecedingHorizonTeacher(PlatformConfig(mass=((1, 0, 0), (0, 2, 0), (0, 0, 1))))
+
+
+def test_distill_is_deterministic_and_resumes(tmp_path, monkeypatch):
+    a = DOBNet(TINY)
+    torch.manual_seed(0)
+    b = DOBNet(TINY)
+    b.load_state_dict(a.state_dict())
+    distill(a, tmp_path / "a", TINY_DISTILL, logger=None, progress=False)
+    # interrupted after one round, then resumed: the same weights as the straight run
+    one = DistillConfig(**{**TINY_DISTILL.__dict__, "rounds": 2})
+    from torchrl_a2.training import DAggerPolicy
+    calls = {"n": 0}
+    original = DAggerPolicy.forward
+
+    def interrupt(self, td):
+        if self.beta < 1.0 and calls["n"] == 0:
+            calls["n"] += 1
+            raise KeyboardInterrupt
+        return original(self, td)
+
+    monkeypatch.setattr(DAggerPolicy, "forward", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        distill(b, tmp_path / "b", one, logger=None, progress=False)
+    monkeypatch.setattr(DAggerPolicy, "forward", original)
+    assert (tmp_path / "b" / "distill_state.pt").exists()
+    c = DOBNet(TINY)
+    distill(c, tmp_path / "b", one, logger=None, progress=False)
+    for p, q in zip(a.parameters(), c.parameters()):
+        torch.testing.assert_close(p, q)
+
+
+def test_resume_refuses_other_config(tmp_path):
+    distill(DOBNet(TINY), tmp_path, TINY_DISTILL, logger=None, progress=False)
+    other = DistillConfig(**{**TINY_DISTILL.__dict__, "lr": 0.5})
+    with pytest.raises(ValueError, match="lr"):
+        distill(DOBNet(TINY), tmp_path, other, logger=None, progress=False)
+
+
+def test_backprop_lowers_the_loss(tmp_path):
+    net = DOBNet(TINY)
+    cfg = BackpropConfig(iterations=30, episodes=16, lr=3e-3, eval_every=30, eval_episodes=16, checkpoint_every=30)
+    before = evaluate(net.policy, episodes=16, seed=cfg.eval_seed).summary()["reward"]["mean"]
+    out = backprop_finetune(net, tmp_path, cfg, logger="csv", progress=False)
+    assert out["eval_reward"] > before
+    assert list((tmp_path / "logs").rglob("*.csv"))
+
+
+def test_a2c_and_ppo_run(tmp_path):
+    for algo in ("a2c", "ppo"):
+        net = DOBNet(TINY)
+        cfg = ActorCriticConfig(algorithm=algo, total_frames=80, envs=2, rollout_steps=20, eval_every=2,
+                                eval_episodes=2, ppo_epochs=2)
+        out = train_actor_critic(net.actor, net.critic, tmp_path / algo, cfg, eval_policy=net.policy, model=net,
+                                 logger=None, progress=False)
+        assert out["frames"] == 80 and "eval_R" in out
+    with pytest.raises(ValueError, match="divide"):
+        train_actor_critic(net.actor, net.critic, tmp_path / "x", ActorCriticConfig(rollout_steps=30), model=net)
+
+
+def test_train_recipe_writes_checkpoint(tmp_path):
+    preset = load_preset("quick")
+    preset["net"] = {"hidden_size": 8, "head_cells": [8], "critic_cells": [8], "aux_horizons": [0]}
+    preset["train"]["distill"] = {**TINY_DISTILL.__dict__}
+    preset["train"]["backprop"] = {"iterations": 2, "episodes": 4, "eval_every": 2, "eval_episodes": 4}
+    preset["evaluate"] = {"episodes": 8, "seed": 0}
+    net, metrics = train_dobnet(preset, tmp_path, logger=None, progress=False)
+    loaded, payload = load_dobnet(tmp_path / "dobnet.pt")
+    assert payload["metrics"]["evaluation"]["episodes"] == 8
+    assert payload["recipe"]["stages"] == ["distill", "backprop"]

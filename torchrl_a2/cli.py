@@ -1,0 +1,172 @@
+"""``torchrl-a2``: train, quantize, extract, evaluate, report and the whole pipeline."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+__all__ = ["main", "build_parser", "resolve_policy", "format_table"]
+
+REFERENCES = ("zero", "pd", "dob-pd", "teacher")
+
+
+def resolve_policy(name: str, env=None):
+    """A policy by name (``zero``, ``pd``, ``dob-pd``, ``teacher``, ``dobnet``, ``quantized``) or checkpoint path.
+
+    ``teacher`` needs ``env`` (it reads the env's true disturbance).
+    """
+    from torchrl_a2.controllers import make_reference
+
+    if name in ("zero", "pd", "dob-pd"):
+        return make_reference(name)
+    if name == "teacher":
+        from torchrl_a2.training.teacher import TeacherPolicy
+        return TeacherPolicy(env)
+    from torchrl_a2.pretrained import load_pretrained
+    if name in ("dobnet", "quantized"):
+        return load_pretrained(name)[0].policy
+    path = Path(name)
+    if not path.exists():
+        raise SystemExit(f"error: policy {name!r} is neither a known name ({', '.join(REFERENCES)}, dobnet, "
+                         f"quantized) nor an existing checkpoint file")
+    from torchrl_a2.checkpoint import load_checkpoint
+    kind = load_checkpoint(path)["kind"]
+    if kind == "dobnet":
+        from torchrl_a2.modules import load_dobnet
+        return load_dobnet(path)[0].policy
+    if kind == "quantized_dobnet":
+        from torchrl_a2.quantized import load_quantized
+        return load_quantized(path)[0].policy
+    raise SystemExit(f"error: {path} holds a {kind!r} checkpoint, not a policy")
+
+
+def format_table(rows: dict[str, dict]) -> str:
+    """Markdown table of evaluation summaries keyed by policy name."""
+    head = "| policy | episodes | mean R | median R | R q10-q90 | mean reward | median reward |\n"
+    head += "| --- | ---: | ---: | ---: | ---: | ---: | ---: |\n"
+    for name, s in rows.items():
+        r, w = s["regulation_error"], s["reward"]
+        head += (f"| {name} | {s['episodes']} | {r['mean']:.3f} | {r['median']:.3f} | {r['q10']:.2f}-{r['q90']:.2f} "
+                 f"| {w['mean']:.1f} | {w['median']:.1f} |\n")
+    return head
+
+
+def _cmd_evaluate(args) -> int:
+    import torch
+    from torchrl_a2.evaluation import evaluate
+
+    torch.set_num_threads(1)
+    rows = {}
+    for name in args.policy:
+        policy = (lambda env: resolve_policy("teacher", env)) if name == "teacher" else resolve_policy(name)
+        rows[name] = evaluate(policy, episodes=args.episodes, seed=args.seed).summary()
+    print(format_table(rows), end="")
+    if args.json:
+        from torchrl_a2.checkpoint import atomic_write_json
+        atomic_write_json(args.json, rows)
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _load_config(args) -> dict:
+    from torchrl_a2.presets import load_preset
+    if getattr(args, "config", None):
+        path = Path(args.config)
+        if not path.is_file():
+            raise SystemExit(f"error: config file not found: {path}")
+        try:
+            return json.loads(path.read_text())
+        except json.JSONDecodeError as err:
+            raise SystemExit(f"error: config file {path} is not valid JSON: {err}") from err
+    return load_preset(args.preset)
+
+
+def _cmd_train(args) -> int:
+    import torch
+    from torchrl_a2.training.recipes import train_dobnet
+
+    torch.set_num_threads(1)
+    preset = _load_config(args)
+    _, metrics = train_dobnet(preset, args.out, logger=args.logger, progress=not args.no_progress)
+    ev = metrics["evaluation"]
+    print(f"wrote {Path(args.out) / 'dobnet.pt'}: mean R {ev['regulation_error']['mean']:.3f}, "
+          f"mean reward {ev['reward']['mean']:.1f} on {ev['episodes']} episodes")
+    return 0
+
+
+def _cmd_stage(stage: str):
+    def run(args) -> int:
+        import torch
+        from torchrl_a2 import pipeline
+
+        torch.set_num_threads(1)
+        preset = _load_config(args) if hasattr(args, "preset") else None
+        return pipeline.run_cli_stage(stage, args, preset)
+    return run
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="torchrl-a2", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("evaluate", help="evaluate policies on fixed-seed episodes")
+    p.add_argument("--policy", nargs="+", default=["pd", "dob-pd"],
+                   help="zero, pd, dob-pd, teacher, dobnet, quantized, or a checkpoint path (several allowed)")
+    p.add_argument("--episodes", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", help="also write the summaries to this JSON file")
+    p.set_defaults(func=_cmd_evaluate)
+
+    def common(p, preset_default="paper"):
+        p.add_argument("--preset", default=preset_default, help="embedded preset: quick, paper, a2c")
+        p.add_argument("--config", help="a JSON config file (replaces --preset)")
+        p.add_argument("--logger", default="csv", choices=["csv", "tensorboard", "none"])
+        p.add_argument("--no-progress", action="store_true")
+
+    p = sub.add_parser("train", help="train a DOB-net (step one)")
+    p.add_argument("--out", required=True, help="run directory")
+    common(p, "quick")
+    p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser("quantize", help="steps two to four: OQ/AQ, finetuning, HQ")
+    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--checkpoint", help="DOB-net checkpoint (default: the shipped one)")
+    p.add_argument("--force", action="store_true")
+    common(p)
+    p.set_defaults(func=_cmd_stage("quantize"))
+
+    p = sub.add_parser("extract", help="Moore machine, minimization, key machine, cycles")
+    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--checkpoint", help="quantized DOB-net checkpoint (default: the shipped one)")
+    p.add_argument("--force", action="store_true")
+    common(p)
+    p.set_defaults(func=_cmd_stage("extract"))
+
+    p = sub.add_parser("report", help="rebuild report.md of a run directory from its artifacts")
+    p.add_argument("run_dir")
+    p.set_defaults(func=_cmd_stage("report"))
+
+    p = sub.add_parser("pipeline", help="the whole method over a run directory")
+    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--preset", default=None,
+                   help="retrain from scratch with this preset (quick or paper); default: start from the shipped nets")
+    p.add_argument("--config", help="a JSON config file")
+    p.add_argument("--logger", default="csv", choices=["csv", "tensorboard", "none"])
+    p.add_argument("--force", action="store_true", help="redo stages whose artifacts exist")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_cmd_stage("pipeline"))
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,118 @@
+"""The same platform as a gymnasium env (numpy observations), stepping with :func:`platform_step`."""
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from torchrl_a2.envs.platform import PlatformConfig, platform_step
+
+__all__ = ["DisturbedPlatformGymEnv", "register_gymnasium", "GYM_ID"]
+
+GYM_ID = "torchrl_a2/DisturbedPlatform-v0"
+
+
+class DisturbedPlatformGymEnv(gym.Env):
+    """Single-platform gymnasium env sharing the TorchRL env's step function and samplers.
+
+    Observations are a ``Dict`` with ``observation`` (6,) and ``prev_action`` (3,), the names the
+    TorchRL env uses, so ``torchrl.envs.GymWrapper`` yields the same keys. ``info`` carries the true
+    ``disturbance`` and the episode's ``disturbance_params``. ``reset(seed=s)`` draws the same episode
+    as ``DisturbedPlatformEnv(batch_size=1, seed=s)``'s first reset; ``options`` may fix
+    ``initial_state`` (6,) and ``disturbance_params`` (dict of [3, l] arrays).
+
+    Examples:
+        >>> env = gym.make("torchrl_a2/DisturbedPlatform-v0")
+        >>> obs, info = env.reset(seed=0)
+        >>> obs["observation"].shape, info["disturbance"].shape
+        ((6,), (3,))
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, config: PlatformConfig | None = None):
+        self.config = config if config is not None else PlatformConfig()
+        bound = self.config.bound_tensor().numpy()
+        self.action_space = gym.spaces.Box(-bound, bound, dtype=np.float32)
+        self.observation_space = gym.spaces.Dict(
+            observation=gym.spaces.Box(-np.inf, np.inf, (6,), np.float32),
+            prev_action=gym.spaces.Box(-bound, bound, dtype=np.float32),
+        )
+        self._bound = self.config.bound_tensor()
+        self._inverse_mass = self.config.inverse_mass()
+        self._gravity = torch.as_tensor(self.config.gravity, dtype=torch.float32)
+        self._generator = torch.Generator().manual_seed(0)
+        self._step_index = 0
+        self._position = self._velocity = self._prev_action = None
+        self.disturbance_params = None
+
+    def _disturbance(self) -> torch.Tensor:
+        t = torch.tensor([float(self._step_index)]) * self.config.dt  # float32, as the TorchRL env
+        return self.config.disturbance.value(self.disturbance_params, t)
+
+    def _obs(self) -> dict:
+        return {
+            "observation": torch.cat([self._position, self._velocity], -1)[0].numpy().copy(),
+            "prev_action": self._prev_action[0].numpy().copy(),
+        }
+
+    def _info(self) -> dict:
+        return {
+            "disturbance": self._disturbance()[0].numpy().copy(),
+            "disturbance_params": {k: v[0].numpy().copy() for k, v in self.disturbance_params.items()},
+            "step_count": self._step_index,
+        }
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self._generator.manual_seed(int(seed) % (2**63))
+        cfg = self.config
+        # Same draw order as DisturbedPlatformEnv._reset: initial state, then the pattern.
+        u = torch.rand(2, 1, 3, generator=self._generator)
+        (p_lo, p_hi), (v_lo, v_hi) = cfg.initial_position, cfg.initial_velocity
+        self._position = p_lo + (p_hi - p_lo) * u[0]
+        self._velocity = v_lo + (v_hi - v_lo) * u[1]
+        self.disturbance_params = cfg.disturbance.sample(1, self._generator)
+        options = options or {}
+        if "initial_state" in options:
+            x0 = torch.as_tensor(np.asarray(options["initial_state"], dtype=np.float32)).reshape(1, 6)
+            self._position, self._velocity = x0[:, :3].clone(), x0[:, 3:].clone()
+        if "disturbance_params" in options:
+            given = options["disturbance_params"]
+            missing = {"amplitude", "period", "phase"} - set(given)
+            if missing:
+                raise ValueError(f"options['disturbance_params'] lacks keys {sorted(missing)}")
+            self.disturbance_params = TensorDict(
+                {k: torch.as_tensor(np.asarray(given[k], dtype=np.float32)).reshape(1, 3, -1)
+                 for k in ("amplitude", "period", "phase")}, batch_size=[1])
+        self._prev_action = torch.zeros(1, 3)
+        self._step_index = 0
+        return self._obs(), self._info()
+
+    def step(self, action):
+        if self._position is None:
+            raise RuntimeError("call reset() before step()")
+        a = np.asarray(action, dtype=np.float32)
+        if a.shape != (3,):
+            raise ValueError(f"action must have shape (3,), got {a.shape}")
+        if not np.isfinite(a).all():
+            raise ValueError("action contains NaN or inf values; refusing to propagate them into the dynamics")
+        u = torch.maximum(torch.minimum(torch.from_numpy(a).view(1, 3), self._bound), -self._bound)
+        force = u + self._disturbance()
+        self._position, self._velocity = platform_step(
+            self._position, self._velocity, force, self.config.dt, self._inverse_mass, self._gravity
+        )
+        self._prev_action = u
+        self._step_index += 1
+        obs = self._obs()
+        reward = -float(np.linalg.norm(obs["observation"]))
+        truncated = self._step_index >= self.config.max_steps
+        return obs, reward, False, truncated, self._info()
+
+
+def register_gymnasium() -> None:
+    """Registers ``torchrl_a2/DisturbedPlatform-v0`` (idempotent)."""
+    if GYM_ID not in gym.registry:
+        gym.register(id=GYM_ID, entry_point="torchrl_a2.envs.gym_env:DisturbedPlatformGymEnv")

@@ -1,0 +1,135 @@
+"""Episodes -> metrics: per-episode reward and regulation error on fixed-seed episodes."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import Compose, EnvBase, InitTracker, TransformedEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules.utils import get_primers_from_module
+
+from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
+
+__all__ = ["EvaluationResult", "evaluate", "regulation_error", "make_policy_env", "state_trajectory"]
+
+
+def make_policy_env(env: EnvBase, policy) -> TransformedEnv:
+    """Wraps ``env`` with ``InitTracker`` and the policy's tensordict primers (recurrent states)."""
+    primers = get_primers_from_module(policy, warn=False) if isinstance(policy, torch.nn.Module) else None
+    transforms = [InitTracker()] + ([primers] if primers is not None else [])
+    return TransformedEnv(env, Compose(*transforms))
+
+
+def state_trajectory(rollout: TensorDictBase) -> torch.Tensor:
+    """``x(t)`` for ``t = 0..T`` as [E, T + 1, 6] from a rollout [E, T]."""
+    return torch.cat([rollout["observation"][:, :1], rollout["next", "observation"]], 1)
+
+
+def regulation_error(states: torch.Tensor, start: int = 150, stop: int = 200) -> torch.Tensor:
+    """``R = max ||x(t)||`` over ``start <= t <= stop`` from states [E, T + 1, 6] (PAPER.md)."""
+    if states.dim() != 3 or states.shape[-1] != 6:
+        raise ValueError(f"states must have shape [episodes, steps + 1, 6], got {tuple(states.shape)}")
+    if states.shape[1] <= stop:
+        raise ValueError(f"states cover t = 0..{states.shape[1] - 1}, need t up to {stop}")
+    return states[:, start:stop + 1].norm(dim=-1).max(1).values
+
+
+@dataclass
+class EvaluationResult:
+    """Per-episode metrics of one policy on fixed-seed episodes.
+
+    Attributes:
+        reward: [E] summed reward per episode.
+        regulation_error: [E] R per episode.
+        rollout: the full rollout TensorDict [E, T] when trajectories were requested, else None.
+    """
+
+    reward: torch.Tensor
+    regulation_error: torch.Tensor
+    action_saturation: torch.Tensor
+    rollout: TensorDictBase | None = None
+    seed: int = 0
+    meta: dict = field(default_factory=dict)
+
+    def summary(self) -> dict:
+        def stats(x: torch.Tensor) -> dict:
+            x = x.double()
+            return {
+                "mean": x.mean().item(),
+                "median": x.median().item(),
+                "std": x.std().item() if x.numel() > 1 else 0.0,
+                "q10": x.quantile(0.1).item(),
+                "q90": x.quantile(0.9).item(),
+            }
+
+        return {
+            "episodes": int(self.reward.numel()),
+            "seed": self.seed,
+            "reward": stats(self.reward),
+            "regulation_error": stats(self.regulation_error),
+            "saturated_fraction": self.action_saturation.double().mean().item(),
+            **self.meta,
+        }
+
+
+def evaluate(
+    policy,
+    env_or_config: EnvBase | PlatformConfig | None = None,
+    episodes: int = 1000,
+    seed: int = 0,
+    batch_size: int = 1000,
+    return_trajectories: bool = False,
+    deterministic: bool = True,
+) -> EvaluationResult:
+    """Runs ``episodes`` full episodes of ``policy`` and measures reward and regulation error.
+
+    With a config (or ``None`` for the defaults) the episodes are drawn from ``seed`` in chunks of
+    ``batch_size``: the same seed gives the same initial states and disturbance patterns whatever
+    the policy, so policies compare on identical episodes. With an env, its own batch is used
+    (``episodes`` must then be a multiple of it) after ``env.set_seed(seed)``.
+    ``policy`` may also be a function ``env -> policy`` for policies bound to their env (the
+    privileged teacher reads the env's true disturbance): it is called once per chunk.
+
+    Examples:
+        >>> from torchrl_a2.controllers import SaturatedPD
+        >>> res = evaluate(SaturatedPD(), episodes=8, seed=0)
+        >>> res.regulation_error.shape
+        torch.Size([8])
+    """
+    if not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be a positive int, got {episodes!r}")
+    if isinstance(env_or_config, EnvBase):
+        base = env_or_config
+        chunk = base.batch_size.numel()
+        if episodes % chunk:
+            raise ValueError(f"episodes ({episodes}) must be a multiple of the env batch size ({chunk})")
+        make = lambda i, n: base  # noqa: E731
+        base.set_seed(seed)
+    else:
+        config = env_or_config if env_or_config is not None else PlatformConfig()
+        if not isinstance(config, PlatformConfig):
+            raise ValueError(f"env_or_config must be an EnvBase or a PlatformConfig, got {type(config).__name__}")
+        chunk = min(batch_size, episodes)
+        # Chunk i gets its own seed so a chunk's episodes do not depend on the chunk size before it.
+        make = lambda i, n: DisturbedPlatformEnv(n, config, seed=seed * 1_000_003 + i)  # noqa: E731
+    rewards, errors, saturation, rollouts = [], [], [], []
+    exploration = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
+    for i in range(math.ceil(episodes / chunk)):
+        n = min(chunk, episodes - i * chunk)
+        base_env = make(i, n)
+        chunk_policy = policy if isinstance(policy, torch.nn.Module) else policy(base_env)
+        env = make_policy_env(base_env, chunk_policy)
+        steps = base_env.config.max_steps if hasattr(base_env, "config") else 200
+        with torch.no_grad(), set_exploration_type(exploration):
+            td = env.rollout(steps, chunk_policy, break_when_any_done=False)
+        states = state_trajectory(td)
+        rewards.append(td["next", "reward"].sum((1, 2)))
+        errors.append(regulation_error(states, 150 * steps // 200, steps))
+        bound = td["next", "prev_action"].abs().amax().clamp_min(1e-6)
+        saturation.append((td["next", "prev_action"].abs() >= 0.999 * bound).float().mean((1, 2)))
+        if return_trajectories:
+            rollouts.append(td)
+    rollout = torch.cat(rollouts, 0) if return_trajectories else None
+    return EvaluationResult(torch.cat(rewards), torch.cat(errors), torch.cat(saturation), rollout, seed)

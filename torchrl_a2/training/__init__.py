@@ -1,0 +1,12 @@
+"""Training recipes: distillation from a privileged teacher, backprop through the dynamics, A2C/PPO."""
+from torchrl_a2.training.a2c import ActorCriticConfig, train_actor_critic
+from torchrl_a2.training.backprop import BackpropConfig, backprop_finetune, closed_loop_norms
+from torchrl_a2.training.distill import DAggerPolicy, DistillConfig, distill
+from torchrl_a2.training.teacher import RecedingHorizonTeacher, TeacherPolicy
+
+__all__ = [
+    "ActorCriticConfig", "train_actor_critic",
+    "BackpropConfig", "backprop_finetune", "closed_loop_norms",
+    "DistillConfig", "DAggerPolicy", "distill",
+    "RecedingHorizonTeacher", "TeacherPolicy",
+]

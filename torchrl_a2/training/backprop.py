@@ -1,0 +1,149 @@
+"""Finetuning by backpropagation through the known dynamics (analytic policy gradient).
+
+The policy still sees only its own inputs; the loss differentiates the closed loop through
+:func:`~torchrl_a2.envs.platform_step`: mean ``||x||`` over the episode plus a soft maximum of
+``||x||`` over the regulation window, i.e. the reward and a smooth regulation error.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+import time
+from typing import Callable
+
+import torch
+from tqdm.auto import tqdm
+
+from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig, platform_step
+from torchrl_a2.evaluation import evaluate
+from torchrl_a2.training.common import ResumableState, cosine_lr, make_logger
+
+__all__ = ["BackpropConfig", "closed_loop_norms", "backprop_finetune"]
+
+
+@dataclass(frozen=True)
+class BackpropConfig:
+    """Recipe of the analytic-policy-gradient finetuning."""
+
+    iterations: int = 1500
+    episodes: int = 256
+    lr: float = 3e-4
+    lr_min: float = 1e-5
+    window: tuple[int, int] = (150, 200)
+    max_weight: float = 1.0
+    temperature: float = 0.05
+    grad_clip: float = 1.0
+    eval_every: int = 100
+    eval_episodes: int = 200
+    eval_seed: int = 10_000
+    checkpoint_every: int = 50
+    seed: int = 1
+
+    def __post_init__(self):
+        for name in ("iterations", "episodes", "eval_every", "checkpoint_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 <= self.window[0] <= self.window[1]:
+            raise ValueError(f"window must satisfy 0 <= start <= stop, got {self.window}")
+        if self.temperature <= 0:
+            raise ValueError(f"temperature must be > 0, got {self.temperature}")
+
+
+def closed_loop_norms(step_fn: Callable, observation: torch.Tensor, params, platform: PlatformConfig) -> torch.Tensor:
+    """Differentiable closed-loop rollout: ``||x(t)||`` for t = 0..T as [E, T + 1].
+
+    ``step_fn(observation, prev_action, state) -> (action, state)`` is the policy step (state None
+    at t = 0); the env's saturation is applied to its action.
+    """
+    bound = platform.bound_tensor(observation.device)
+    inv_m = platform.inverse_mass(observation.device)
+    gravity = torch.as_tensor(platform.gravity, dtype=observation.dtype, device=observation.device)
+    q, v = observation[:, :3], observation[:, 3:]
+    prev = torch.zeros_like(q)
+    state, norms = None, [observation.norm(dim=-1)]
+    for k in range(platform.max_steps):
+        action, state = step_fn(torch.cat([q, v], -1), prev, state)
+        u = torch.maximum(torch.minimum(action, bound), -bound)
+        t = torch.full((q.shape[0],), k * platform.dt, device=q.device)
+        q, v = platform_step(q, v, u + platform.disturbance.value(params, t), platform.dt, inv_m, gravity)
+        prev = u
+        norms.append(torch.cat([q, v], -1).norm(dim=-1))
+    return torch.stack(norms, 1)
+
+
+def _dobnet_step(net):
+    def step(observation, prev_action, state):
+        features, state = net.observe_sequence(observation.unsqueeze(1), prev_action.unsqueeze(1), state)
+        return net.act(features[:, 0]), state
+    return step
+
+
+def backprop_finetune(net, run_dir, config: BackpropConfig | None = None, platform: PlatformConfig | None = None,
+                      step_fn: Callable | None = None, policy=None, logger: str | None = "csv",
+                      progress: bool = True, resume: bool = True, name: str = "backprop") -> dict:
+    """Finetunes ``net`` in place through the dynamics; returns the last evaluation summary.
+
+    ``step_fn`` defaults to the DOB-net's own step (``net.observe_sequence`` + ``net.act``);
+    ``policy`` (the TensorDict policy evaluated periodically) defaults to ``net.policy``.
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_a2.modules import DOBNet, DOBNetConfig
+        >>> net = DOBNet(DOBNetConfig(hidden_size=8, head_cells=(8,)))
+        >>> cfg = BackpropConfig(iterations=1, episodes=2, eval_episodes=2)
+        >>> out = backprop_finetune(net, tempfile.mkdtemp(), cfg, logger=None, progress=False)
+        >>> "eval_R" in out
+        True
+    """
+    config = config if config is not None else BackpropConfig()
+    platform = platform if platform is not None else PlatformConfig()
+    step_fn = step_fn if step_fn is not None else _dobnet_step(net)
+    policy = policy if policy is not None else net.policy
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    net_config = net.config.to_dict() if hasattr(net, "config") and hasattr(net.config, "to_dict") else {}
+    state = ResumableState(run_dir / f"{name}_state.pt", f"{name}_state",
+                           {name: asdict(config), "net": net_config, "platform": platform.to_dict()})
+    optimizer = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=config.lr)
+    torch.manual_seed(config.seed)
+    env = DisturbedPlatformEnv(config.episodes, platform, seed=config.seed)
+    start, history, elapsed, frames = 0, [], 0.0, 0
+    if resume and state.exists():
+        payload = state.load(net, optimizer)
+        start, history, elapsed, frames = payload["iteration"], payload["history"], payload["elapsed"], payload["frames"]
+        env._generator.set_state(payload["env_rng"])
+    log = make_logger(logger, run_dir / "logs", name)
+    lo, hi = config.window
+    summary = history[-1] if history else {}
+    t0 = time.perf_counter() - elapsed
+    bar = tqdm(range(start, config.iterations), desc=name, disable=not progress, initial=start,
+               total=config.iterations)
+    for it in bar:
+        for group in optimizer.param_groups:
+            group["lr"] = cosine_lr(it, config.iterations, config.lr, config.lr_min)
+        td = env.reset()
+        norms = closed_loop_norms(step_fn, td["observation"], env.disturbance_params, platform)
+        frames += norms.shape[0] * platform.max_steps
+        window = norms[:, lo:hi + 1]
+        soft_max = config.temperature * torch.logsumexp(window / config.temperature, dim=1)
+        loss = norms[:, 1:].mean() + config.max_weight * soft_max.mean()
+        optimizer.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), config.grad_clip)
+        optimizer.step()
+        record = {"iteration": it + 1, "frames": frames, "wall_s": time.perf_counter() - t0, "loss": loss.item(),
+                  "train_R": window.max(1).values.mean().item()}
+        if (it + 1) % config.eval_every == 0 or it + 1 == config.iterations:
+            res = evaluate(policy, platform, episodes=config.eval_episodes, seed=config.eval_seed).summary()
+            record.update(eval_R=res["regulation_error"]["mean"], eval_reward=res["reward"]["mean"])
+            history.append(record)
+            summary = record
+        if log is not None:
+            for key, value in record.items():
+                if key != "iteration":
+                    log.log_scalar(f"{name}/{key}", value, step=frames)
+        bar.set_postfix(loss=f"{record['loss']:.3f}", R=f"{summary.get('eval_R', float('nan')):.3f}")
+        if (it + 1) % config.checkpoint_every == 0 or it + 1 == config.iterations:
+            state.save(it + 1, net, optimizer, history=history, elapsed=record["wall_s"], frames=frames,
+                       env_rng=env._generator.get_state())
+    return summary

@@ -1,0 +1,63 @@
+"""Pieces every training recipe shares: loggers, progress, evaluation hooks, resumable state."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import torch
+from torchrl.record.loggers import CSVLogger, Logger
+
+from torchrl_a2.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+
+__all__ = ["make_logger", "cosine_lr", "ResumableState"]
+
+
+def make_logger(kind: str | None, log_dir, name: str) -> Logger | None:
+    """A TorchRL logger under ``log_dir``: ``csv`` (default), ``tensorboard`` or ``none``."""
+    if kind in (None, "none", ""):
+        return None
+    if kind == "csv":
+        return CSVLogger(exp_name=name, log_dir=str(log_dir))
+    if kind == "tensorboard":
+        from torchrl.record.loggers import TensorboardLogger
+        return TensorboardLogger(exp_name=name, log_dir=str(log_dir))
+    raise ValueError(f"unknown logger {kind!r}; choose csv, tensorboard or none")
+
+
+def cosine_lr(step: int, total: int, lr: float, lr_min: float) -> float:
+    """Cosine decay from ``lr`` to ``lr_min`` over ``total`` steps."""
+    frac = min(max(step / max(total, 1), 0.0), 1.0)
+    return lr_min + 0.5 * (lr - lr_min) * (1.0 + math.cos(math.pi * frac))
+
+
+class ResumableState:
+    """The training state of one recipe in one file, saved atomically and resumed if it matches.
+
+    ``state.pt`` holds the model, the optimizer, the iteration reached, every RNG state and the
+    recipe's config; a file written for another config is refused (never silently reused).
+    """
+
+    def __init__(self, path, kind: str, config: dict):
+        self.path, self.kind, self.config = Path(path), kind, config
+
+    def exists(self) -> bool:
+        return self.path.is_file()
+
+    def save(self, iteration: int, model: torch.nn.Module, optimizer: torch.optim.Optimizer, **extra) -> None:
+        save_checkpoint(self.path, self.kind, self.config, {
+            "iteration": iteration,
+            "model": model.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "torch_rng": torch.get_rng_state(),
+            **extra,
+        })
+
+    def load(self, model: torch.nn.Module, optimizer: torch.optim.Optimizer) -> dict:
+        payload = load_checkpoint(self.path, self.kind, self.config)
+        try:
+            model.load_state_dict(payload["model"])
+        except RuntimeError as err:
+            raise CheckpointError(f"{self.path}: model does not match: {err}") from err
+        optimizer.load_state_dict(payload["optimizer"])
+        torch.set_rng_state(payload["torch_rng"])
+        return payload

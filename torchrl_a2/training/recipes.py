@@ -1,0 +1,67 @@
+"""A preset's training stages run in order over one run directory (each stage resumable)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from torchrl_a2.envs import PlatformConfig
+from torchrl_a2.evaluation import evaluate
+from torchrl_a2.modules import DOBNet, DOBNetConfig, save_dobnet
+from torchrl_a2.training.a2c import ActorCriticConfig, train_actor_critic
+from torchrl_a2.training.backprop import BackpropConfig, backprop_finetune
+from torchrl_a2.training.distill import DistillConfig, distill
+
+__all__ = ["build_dobnet", "platform_from_preset", "train_dobnet", "TRAINING_STAGES"]
+
+TRAINING_STAGES = ("distill", "backprop", "a2c", "ppo")
+
+
+def platform_from_preset(preset: dict) -> PlatformConfig:
+    return PlatformConfig.from_dict(preset.get("platform", {}))
+
+
+def build_dobnet(preset: dict) -> DOBNet:
+    """A fresh DOB-net of the preset's sizes."""
+    try:
+        config = DOBNetConfig(**preset.get("net", {}))
+    except TypeError as err:
+        raise ValueError(f"preset 'net' section has an unknown field: {err}") from err
+    return DOBNet(config, max_steps=platform_from_preset(preset).max_steps)
+
+
+def train_dobnet(preset: dict, run_dir, logger: str | None = "csv", progress: bool = True, resume: bool = True,
+                 net: DOBNet | None = None) -> tuple[DOBNet, dict]:
+    """Runs ``preset["train"]["stages"]`` in order and writes ``run_dir/dobnet.pt``.
+
+    Stages: ``distill`` (DAgger from the teacher), ``backprop`` (through the dynamics),
+    ``a2c`` / ``ppo`` (TorchRL actor-critic). Each keeps a resumable state file in ``run_dir``.
+    """
+    run_dir = Path(run_dir)
+    platform = platform_from_preset(preset)
+    net = net if net is not None else build_dobnet(preset)
+    train = preset.get("train", {})
+    stages = train.get("stages", [])
+    unknown = [s for s in stages if s not in TRAINING_STAGES]
+    if unknown:
+        raise ValueError(f"unknown training stage(s) {unknown}; choose from {list(TRAINING_STAGES)}")
+    results = {}
+    for stage in stages:
+        opts = dict(train.get(stage, {}))
+        if stage == "distill":
+            results[stage] = distill(net, run_dir, DistillConfig(**opts), platform, logger, progress, resume)
+        elif stage == "backprop":
+            opts = {k: tuple(v) if k == "window" else v for k, v in opts.items()}
+            results[stage] = backprop_finetune(net, run_dir, BackpropConfig(**opts), platform, logger=logger,
+                                               progress=progress, resume=resume)
+        else:
+            opts.setdefault("algorithm", stage)
+            results[stage] = train_actor_critic(net.actor, net.critic, run_dir, ActorCriticConfig(**opts), platform,
+                                                eval_policy=net.policy, model=net, logger=logger, progress=progress,
+                                                resume=resume, name=stage,
+                                                state_config={"net": net.config.to_dict()})
+    ev = preset.get("evaluate", {})
+    final = evaluate(net.policy, platform, episodes=ev.get("episodes", 1000), seed=ev.get("seed", 0)).summary()
+    metrics = {"stages": results, "evaluation": final}
+    save_dobnet(run_dir / "dobnet.pt", net, platform.to_dict(), recipe=train, metrics=metrics)
+    return net, metrics
