@@ -1,0 +1,95 @@
+"""Step two data (rollout samples in TorchRL storage) and supervised QBN training."""
+import pytest
+import torch
+from torchrl.data import ReplayBuffer
+
+from torchrl_a2.envs import PlatformConfig
+from torchrl_a2.graph import insert_quantizers
+from torchrl_a2.modules import DOBNet, DOBNetConfig, action_quantizer, hidden_quantizer
+from torchrl_a2.training.qbn import collect_rollout_data, load_rollout_data, recursive_loss, train_quantizer
+
+torch.set_num_threads(1)
+CONFIG = PlatformConfig(max_steps=20)
+
+
+@pytest.fixture(scope="module")
+def net():
+    torch.manual_seed(0)
+    return DOBNet(DOBNetConfig(hidden_size=8, head_cells=(8,), aux_horizons=()))
+
+
+@pytest.fixture(scope="module")
+def data(net):
+    return collect_rollout_data(net.policy, episodes=3, seed=0, platform=CONFIG, batch_size=2)
+
+
+def test_collect_shapes_and_seeds(net, data):
+    assert isinstance(data, ReplayBuffer) and len(data) == 60
+    td = data[:]
+    assert td["observation"].shape == (60, 6) and td["action"].shape == (60, 3) and td["hidden"].shape == (60, 8)
+    assert td["episode"].unique().tolist() == [0, 1, 2] and td["step"].max().item() == 19
+    assert td["action"].abs().max() <= 2.0
+    again = collect_rollout_data(net.policy, episodes=3, seed=0, platform=CONFIG, batch_size=2)[:]
+    other = collect_rollout_data(net.policy, episodes=3, seed=1, platform=CONFIG, batch_size=2)[:]
+    assert torch.equal(again["observation"], td["observation"]) and torch.equal(again["hidden"], td["hidden"])
+    assert not torch.equal(other["observation"], td["observation"])
+    # The actor's deterministic action is the policy's action (action_mean).
+    actor = collect_rollout_data(net.actor, episodes=3, seed=0, platform=CONFIG, batch_size=2, keys=["action"])[:]
+    assert torch.allclose(actor["action"], td["action"]) and "hidden" not in actor.keys()
+
+
+def test_collect_memmap_and_extra_keys(net, tmp_path):
+    quantized = insert_quantizers(net.policy, action=action_quantizer(seed=0))
+    rb = collect_rollout_data(quantized, episodes=2, seed=0, platform=CONFIG, path=tmp_path / "data",
+                              keys={"action": "action", "code": "action_code", "hidden": ("next", "recurrent_state")})
+    loaded = load_rollout_data(tmp_path / "data")[:]
+    assert torch.equal(loaded["code"], rb[:]["code"]) and loaded["code"].shape == (40, 4)
+    assert loaded["hidden"].shape == (40, 8)
+    with pytest.raises(ValueError, match="unknown sample names"):
+        collect_rollout_data(net.policy, episodes=1, seed=0, platform=CONFIG, keys=["observations"])
+    with pytest.raises(ValueError, match="'nope'"):
+        collect_rollout_data(net.policy, episodes=1, seed=0, platform=CONFIG, keys={"x": "nope"})
+    with pytest.raises(ValueError, match="no rollout dataset"):
+        load_rollout_data(tmp_path / "missing")
+
+
+def _mse(qbn, x):
+    with torch.no_grad():
+        return (qbn(x)[0] - x).pow(2).mean().item()
+
+
+def test_train_decreases_loss_and_is_deterministic(data):
+    x = data[:]["action"]
+    before = _mse(action_quantizer(seed=0), x)
+    mse = train_quantizer(action_quantizer(seed=0), data, "action", steps=150, lr=3e-3, batch_size=32, seed=0,
+                          progress=False)
+    assert mse < 0.5 * before
+    again = train_quantizer(action_quantizer(seed=0), data, "action", steps=150, lr=3e-3, batch_size=32, seed=0,
+                            progress=False)
+    assert mse == again
+
+
+def test_recursive_loss_and_options(data):
+    hq = hidden_quantizer(8, 6, (16,), (16,), seed=0)
+    h = data[:]["hidden"]
+    before = recursive_loss(hq, h).item()
+    mse = train_quantizer(hq, data, "hidden", epochs=20, lr=3e-3, batch_size=16, loss="recursive", eta=10.0,
+                          progress=False)
+    assert recursive_loss(hq, h).item() < before and mse == pytest.approx(_mse(hq, h), rel=1e-5)
+    sgd = train_quantizer(hidden_quantizer(8, 6, (16,), (16,), seed=0), h, "hidden", steps=5, lr=1e-4,
+                          optimizer="sgd", progress=False)
+    assert sgd > 0
+    with pytest.raises(ValueError, match="in_features=3.*'hidden'"):
+        train_quantizer(action_quantizer(), data, "hidden", steps=1, progress=False)
+    with pytest.raises(ValueError, match="loss"):
+        train_quantizer(hq, data, "hidden", steps=1, loss="l1", progress=False)
+    with pytest.raises(ValueError, match="'nope'"):
+        train_quantizer(hq, data, "nope", steps=1, progress=False)
+
+
+def test_train_logs(data, tmp_path):
+    from torchrl.record.loggers import CSVLogger
+
+    logger = CSVLogger(exp_name="qbn", log_dir=str(tmp_path))
+    train_quantizer(action_quantizer(seed=0), data, "action", steps=3, progress=False, logger=logger)
+    assert any(tmp_path.rglob("*final_mse*"))

@@ -1,0 +1,22 @@
+"""DOB-net modules and the quantized-bottleneck building blocks."""
+from torchrl_a2.modules.dobnet import ActionScale, BoundedHead, DOBNet, DOBNetConfig, load_dobnet, save_dobnet
+
+__all__ = ["DOBNet", "DOBNetConfig", "BoundedHead", "ActionScale", "save_dobnet", "load_dobnet"]
+from torchrl_a2.modules.quantization import (
+    DEFAULT_CODE_KEYS,
+    QBN,
+    QuantizedRNNModule,
+    QuantizerModule,
+    TanhStar,
+    TernaryQuantize,
+    action_quantizer,
+    hidden_quantizer,
+    observation_quantizer,
+    tanh_star,
+    ternary_round,
+)
+
+__all__ += [
+    "tanh_star", "TanhStar", "ternary_round", "TernaryQuantize", "QBN", "QuantizerModule",
+    "QuantizedRNNModule", "observation_quantizer", "action_quantizer", "hidden_quantizer", "DEFAULT_CODE_KEYS",
+]

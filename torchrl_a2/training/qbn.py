@@ -1,0 +1,228 @@
+"""Step two (and four) of A²: record a policy's observations, actions and hidden states, train QBNs on them.
+
+``collect_rollout_data`` runs full episodes of a (continuous or partly quantized) policy in the
+package's env and keeps flat samples ``[episodes * steps]`` in TorchRL storage: a ``ReplayBuffer``
+over ``LazyTensorStorage`` in memory, or over a TensorDict memmap on disk when ``path`` is given
+(reload it with :func:`load_rollout_data`). ``train_quantizer`` fits a QBN to one of those keys,
+with the plain reconstruction loss or the recursive loss of the paper's HQ.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Callable, Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.data.replay_buffers import TensorStorage
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.record.loggers import Logger
+from tqdm.auto import tqdm
+
+from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
+from torchrl_a2.evaluation import make_policy_env
+from torchrl_a2.modules.quantization import QBN, QuantizedRNNModule
+
+__all__ = ["collect_rollout_data", "load_rollout_data", "train_quantizer", "recursive_loss", "rollout_keys"]
+
+#: The sample names ``collect_rollout_data`` understands, and the rollout entries they come from.
+#: ``hidden`` is the RNN state the step produced (what HQ quantizes), flattened to ``[L * H]``.
+_KNOWN_KEYS = ("observation", "action", "hidden")
+
+
+def rollout_keys(policy) -> dict[str, object]:
+    """Where each sample name is read in a rollout of ``policy``: ``{"hidden": ("next", "recurrent_state"), ...}``."""
+    from torchrl.modules import GRUModule, LSTMModule
+
+    keys: dict[str, object] = {"observation": "observation", "action": "action"}
+    for module in policy.modules():
+        if isinstance(module, QuantizedRNNModule):
+            keys["hidden"] = module.rnn.out_keys[1]
+            break
+        if isinstance(module, (GRUModule, LSTMModule)):
+            keys["hidden"] = module.out_keys[1]
+            break
+    return keys
+
+
+def _sample(td: TensorDictBase, name: str, source) -> torch.Tensor:
+    if source not in td.keys(include_nested=True):
+        raise ValueError(f"the rollout has no {source!r} for {name!r}; its keys are "
+                         f"{sorted(map(str, td.keys(include_nested=True, leaves_only=True)))}")
+    value = td.get(source)
+    # [E, T, *shape] -> [E * T, features]: the hidden state [L, H] becomes one L * H vector.
+    return value.reshape(value.shape[0] * value.shape[1], -1)
+
+
+def collect_rollout_data(policy, episodes: int, seed: int, platform: PlatformConfig | None = None,
+                         keys: Sequence[str] | dict = _KNOWN_KEYS, batch_size: int = 256,
+                         path: str | Path | None = None, progress: bool = False) -> ReplayBuffer:
+    """Runs ``episodes`` full episodes of ``policy`` (deterministic) and stores per-step samples.
+
+    Args:
+        policy: a TensorDict policy (``DOBNet.policy``, ``DOBNet.actor``, a quantized one, ...).
+        episodes: number of episodes.
+        seed: seeds the episodes (chunk ``i`` uses ``seed * 1_000_003 + i``, as ``evaluate`` does).
+        platform: the env config (default :class:`PlatformConfig`).
+        keys: sample names among ``observation``, ``action`` (the deterministic action the env
+            receives), ``hidden`` (the RNN state produced at the step, ``[L * H]``), or a mapping
+            ``{name: rollout key}`` for anything else a rollout holds (e.g. ``{"code": "hidden_code"}``).
+        batch_size: episodes simulated at once.
+        path: if given, the samples are written there as a TensorDict memmap.
+        progress: show a tqdm bar over chunks.
+
+    Returns:
+        a ``ReplayBuffer`` holding ``episodes * max_steps`` samples with one ``[N, features]`` entry
+        per name plus ``episode`` and ``step`` (int64) indices.
+
+    Examples:
+        >>> from torchrl_a2.modules import DOBNet, DOBNetConfig
+        >>> net = DOBNet(DOBNetConfig(hidden_size=8, head_cells=(8,)))
+        >>> rb = collect_rollout_data(net.policy, episodes=2, seed=0)
+        >>> data = rb[:]
+        >>> data["observation"].shape, data["hidden"].shape
+        (torch.Size([400, 6]), torch.Size([400, 8]))
+    """
+    if not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be a positive int, got {episodes!r}")
+    platform = platform if platform is not None else PlatformConfig()
+    known = rollout_keys(policy)
+    if isinstance(keys, dict):
+        sources = dict(keys)
+    else:
+        unknown = [k for k in keys if k not in known]
+        if unknown:
+            raise ValueError(f"unknown sample names {unknown}: choose among {list(known)} or pass a "
+                             "{name: rollout key} mapping")
+        sources = {k: known[k] for k in keys}
+    steps = platform.max_steps
+    chunks = []
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for i in tqdm(range(math.ceil(episodes / batch_size)), desc="rollouts", disable=not progress):
+            n = min(batch_size, episodes - i * batch_size)
+            env = make_policy_env(DisturbedPlatformEnv(n, platform, seed=seed * 1_000_003 + i), policy)
+            td = env.rollout(steps, policy, break_when_any_done=False)
+            sample = {name: _sample(td, name, src) for name, src in sources.items()}
+            index = torch.arange(n * steps)
+            sample["episode"] = index // steps + i * batch_size
+            sample["step"] = index % steps
+            chunks.append(TensorDict(sample, batch_size=[n * steps]))
+    data = torch.cat(chunks, 0)
+    if path is not None:
+        data = data.memmap_(str(path))
+        return ReplayBuffer(storage=TensorStorage(data), batch_size=None)
+    buffer = ReplayBuffer(storage=LazyTensorStorage(data.shape[0]))
+    buffer.extend(data)
+    return buffer
+
+
+def load_rollout_data(path: str | Path) -> ReplayBuffer:
+    """The ``ReplayBuffer`` over a memmap written by ``collect_rollout_data(..., path=path)``."""
+    path = Path(path)
+    if not path.is_dir():
+        raise ValueError(f"{path}: no rollout dataset (a TensorDict memmap folder) there")
+    data = TensorDict.load_memmap(str(path))
+    return ReplayBuffer(storage=TensorStorage(data), batch_size=None)
+
+
+def recursive_loss(qbn: QBN, h: torch.Tensor, eta: float = 10.0) -> torch.Tensor:
+    """``mse(h, QBN(h)) + eta * mse(h, QBN(QBN(h)))``: the paper's HQ loss (squared-error means).
+
+    The second term asks the reconstruction to be (nearly) a fixed point, so a quantized hidden
+    state fed back through the recurrence keeps its code.
+    """
+    once, _ = qbn(h)
+    twice, _ = qbn(once)
+    return torch.nn.functional.mse_loss(once, h) + eta * torch.nn.functional.mse_loss(twice, h)
+
+
+def _as_tensor(data, key: str) -> torch.Tensor:
+    if isinstance(data, ReplayBuffer):
+        data = data[:]
+    if isinstance(data, TensorDictBase):
+        if key not in data.keys(include_nested=True):
+            raise ValueError(f"no {key!r} in the data; its keys are {list(data.keys(include_nested=True))}")
+        data = data.get(key)
+    if not isinstance(data, torch.Tensor):
+        raise ValueError(f"data must be a ReplayBuffer, a TensorDict or a tensor, got {type(data).__name__}")
+    return data.reshape(data.shape[0], -1).float() if data.dim() != 2 else data.float()
+
+
+def _make_optimizer(optimizer, params, lr: float) -> torch.optim.Optimizer:
+    if callable(optimizer) and not isinstance(optimizer, str):
+        return optimizer(params, lr=lr)
+    if optimizer == "adam":
+        return torch.optim.Adam(params, lr=lr)
+    if optimizer == "sgd":
+        return torch.optim.SGD(params, lr=lr)
+    raise ValueError(f"optimizer must be 'adam', 'sgd' or a torch.optim class, got {optimizer!r}")
+
+
+def train_quantizer(qbn: QBN, data, key: str, steps: int | None = None, epochs: int | None = None,
+                    lr: float = 1e-3, batch_size: int = 256, seed: int = 0, loss: str = "mse", eta: float = 10.0,
+                    optimizer: str | Callable = "adam", progress: bool = True, logger: Logger | None = None,
+                    log_every: int = 50) -> float:
+    """Trains ``qbn`` to reconstruct ``data[key]``; returns the final train MSE ``mse(x, QBN(x))``.
+
+    Args:
+        qbn: the autoencoder (trained in place).
+        data: a ``ReplayBuffer`` / ``TensorDict`` from :func:`collect_rollout_data`, or a tensor ``[N, F]``.
+        key: the entry trained on (``observation``, ``action``, ``hidden``).
+        steps: gradient steps; or ``epochs`` passes over shuffled data (one of them, default 1000 steps).
+        lr: learning rate.
+        batch_size: minibatch size.
+        seed: seeds the minibatch order (the QBN's init has its own seed).
+        loss: ``"mse"`` (plain reconstruction, OQ / AQ) or ``"recursive"`` (the paper's HQ loss).
+        eta: weight of the second reconstruction in the recursive loss.
+        optimizer: ``"adam"`` (default), ``"sgd"`` (the paper's HQ: SGD, lr 1e-4, slow) or a
+            ``torch.optim`` class.
+        progress: show a tqdm bar.
+        logger: a TorchRL logger; ``qbn/<key>/loss`` is logged every ``log_every`` steps.
+
+    Examples:
+        >>> from torchrl_a2.modules import action_quantizer
+        >>> x = torch.rand(256, 3, generator=torch.Generator().manual_seed(0)) * 4 - 2
+        >>> aq = action_quantizer(seed=0)
+        >>> before = (aq(x)[0] - x).pow(2).mean().item()
+        >>> train_quantizer(aq, x, "action", steps=200, lr=3e-3, progress=False) < before
+        True
+    """
+    if loss not in ("mse", "recursive"):
+        raise ValueError(f"loss must be 'mse' or 'recursive', got {loss!r}")
+    if steps is not None and epochs is not None:
+        raise ValueError("pass steps or epochs, not both")
+    x = _as_tensor(data, key)
+    if x.shape[-1] != qbn.in_features:
+        raise ValueError(f"{qbn.role} quantizer has in_features={qbn.in_features} but {key!r} has width {x.shape[-1]}")
+    n = x.shape[0]
+    batch_size = min(batch_size, n)
+    per_epoch = math.ceil(n / batch_size)
+    total = epochs * per_epoch if epochs is not None else (steps if steps is not None else 1000)
+    opt = _make_optimizer(optimizer, qbn.parameters(), lr)
+    generator = torch.Generator().manual_seed(seed)
+    qbn.train()
+    order = torch.empty(0, dtype=torch.long)
+    bar = tqdm(range(total), desc=f"train {qbn.role} QBN", disable=not progress)
+    for step in bar:
+        pos = step % per_epoch
+        if pos == 0:
+            order = torch.randperm(n, generator=generator)
+        batch = x[order[pos * batch_size:(pos + 1) * batch_size]]
+        if loss == "recursive":
+            value = recursive_loss(qbn, batch, eta)
+        else:
+            value = torch.nn.functional.mse_loss(qbn(batch)[0], batch)
+        opt.zero_grad()
+        value.backward()
+        opt.step()
+        if logger is not None and (step % log_every == 0 or step == total - 1):
+            logger.log_scalar(f"qbn/{key}/loss", value.item(), step=step)
+        if step % log_every == 0:
+            bar.set_postfix(loss=f"{value.item():.3g}")
+    qbn.eval()
+    with torch.no_grad():
+        mse = torch.cat([(qbn(chunk)[0] - chunk).pow(2).flatten(1).mean(1) for chunk in x.split(4096)]).mean().item()
+    if logger is not None:
+        logger.log_scalar(f"qbn/{key}/final_mse", mse, step=total)
+    return mse

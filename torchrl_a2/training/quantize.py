@@ -1,0 +1,145 @@
+"""Steps two to four of A²: train OQ and AQ, finetune the quantized net, train HQ, assemble.
+
+Each sub-step leaves an artifact in the output directory (written atomically) and is skipped when
+that artifact exists, so an interrupted ``quantize`` resumes where it stopped.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+
+from torchrl_a2.checkpoint import atomic_write_json, load_checkpoint, save_checkpoint
+from torchrl_a2.envs import PlatformConfig
+from torchrl_a2.evaluation import evaluate
+from torchrl_a2.modules import load_dobnet
+from torchrl_a2.modules.quantization import QBN, action_quantizer, hidden_quantizer, observation_quantizer
+from torchrl_a2.quantized import QuantizedDOBNet, load_quantized, save_quantized
+from torchrl_a2.training.a2c import ActorCriticConfig, train_actor_critic
+from torchrl_a2.training.backprop import BackpropConfig, backprop_finetune
+from torchrl_a2.training.common import make_logger
+from torchrl_a2.training.qbn import collect_rollout_data, train_quantizer
+
+__all__ = ["QUANTIZE_DEFAULTS", "quantize_dobnet", "train_qbn_on"]
+
+QUANTIZE_DEFAULTS = {
+    "collect_episodes": 400, "collect_seed": 20000,
+    "observation_code": 64, "action_code": 4, "hidden_code": 64,
+    "qbn_steps": 3000, "qbn_lr": 1e-3, "qbn_batch_size": 256,
+    "finetune": {"method": "backprop", "iterations": 300},
+    "hidden_loss": "recursive", "eta": 10.0,
+    "validation_episodes": 200, "validation_seed": 10_000, "seed": 0,
+}
+
+
+def _summary(policy, platform, cfg) -> dict:
+    s = evaluate(policy, platform, episodes=cfg["validation_episodes"], seed=cfg["validation_seed"]).summary()
+    return {"R": s["regulation_error"]["mean"], "reward": s["reward"]["mean"], "episodes": s["episodes"]}
+
+
+def _save_qbn(path: Path, qbn: QBN, **extra) -> None:
+    save_checkpoint(path, "qbn", qbn.to_config(), {"state_dict": qbn.state_dict()}, **extra)
+
+
+def _load_qbn(path: Path) -> QBN:
+    payload = load_checkpoint(path, "qbn")
+    qbn = QBN.from_config(payload["config"])
+    qbn.load_state_dict(payload["state_dict"])
+    return qbn
+
+
+def train_qbn_on(path: Path, make: callable, data, key: str, cfg: dict, loss: str = "mse", seed: int = 0,
+                 progress: bool = True, logger=None) -> tuple[QBN, float]:
+    """Trains (or reloads, when ``path`` exists) one quantizer; returns it and its train MSE."""
+    if path.exists():
+        payload = load_checkpoint(path, "qbn")
+        qbn = QBN.from_config(payload["config"])
+        qbn.load_state_dict(payload["state_dict"])
+        return qbn, payload["train_mse"]
+    qbn = make()
+    mse = train_quantizer(qbn, data, key, steps=cfg["qbn_steps"], lr=cfg["qbn_lr"], batch_size=cfg["qbn_batch_size"],
+                          seed=seed, loss=loss, eta=cfg["eta"], progress=progress, logger=logger)
+    _save_qbn(path, qbn, train_mse=mse)
+    return qbn, mse
+
+
+def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv", progress: bool = True) -> dict:
+    """Runs steps two to four from a DOB-net checkpoint; writes ``quantized_dobnet.pt`` and metrics.
+
+    ``config`` is a run config (its ``quantize`` and ``platform`` sections are used).
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cfg = {**QUANTIZE_DEFAULTS, **config.get("quantize", {})}
+    unknown = set(cfg) - set(QUANTIZE_DEFAULTS)
+    if unknown:
+        raise ValueError(f"unknown quantize option(s) {sorted(unknown)}; known: {sorted(QUANTIZE_DEFAULTS)}")
+    if cfg["hidden_loss"] not in ("recursive", "mse", "best"):
+        raise ValueError(f"quantize.hidden_loss must be 'recursive', 'mse' or 'best', got {cfg['hidden_loss']!r}")
+    platform = PlatformConfig.from_dict(config.get("platform", {}))
+    log = make_logger(logger, out_dir / "logs", "quantize")
+    net, _ = load_dobnet(checkpoint)
+    metrics_path = out_dir / "quantize_metrics.json"
+    metrics = json.loads(metrics_path.read_text()) if metrics_path.exists() else {}
+
+    def note(key, value):
+        metrics[key] = value
+        atomic_write_json(metrics_path, metrics)
+
+    if "continuous" not in metrics:
+        note("continuous", _summary(net.policy, platform, cfg))
+    # Step two: observations and actions of the continuous net, then OQ and AQ.
+    finetuned_path = out_dir / "finetuned_oq_aq.pt"
+    if not finetuned_path.exists():
+        data = collect_rollout_data(net.policy, cfg["collect_episodes"], cfg["collect_seed"], platform,
+                                    keys=("observation", "action"), progress=progress)
+        oq, oq_mse = train_qbn_on(out_dir / "oq.pt", lambda: observation_quantizer(6, cfg["observation_code"],
+                                  seed=cfg["seed"]), data, "observation", cfg, seed=cfg["seed"], progress=progress,
+                                  logger=log)
+        aq, aq_mse = train_qbn_on(out_dir / "aq.pt", lambda: action_quantizer(3, cfg["action_code"], seed=cfg["seed"]),
+                                  data, "action", cfg, seed=cfg["seed"], progress=progress, logger=log)
+        note("train_mse", {"observation": oq_mse, "action": aq_mse})
+        qnet = QuantizedDOBNet(net, oq, aq)
+        if "inserted_oq_aq" not in metrics:
+            note("inserted_oq_aq", _summary(qnet.policy, platform, cfg))
+        # Step three: finetune the whole quantized net (straight-through gradients through rounding).
+        ft = dict(cfg["finetune"])
+        method = ft.pop("method", "backprop")
+        if method == "backprop":
+            ft.setdefault("lr", 1e-4)
+            ft.setdefault("eval_every", max(1, ft.get("iterations", 300) // 3))
+            backprop_finetune(qnet, out_dir, BackpropConfig(**ft), platform, step_fn=qnet.step,
+                              policy=qnet.policy, logger=logger, progress=progress, name="finetune")
+        elif method in ("a2c", "ppo"):
+            ft.setdefault("algorithm", method)
+            train_actor_critic(qnet.actor, qnet.critic, out_dir, ActorCriticConfig(**ft), platform,
+                               eval_policy=qnet.policy, model=qnet, logger=logger, progress=progress,
+                               name="finetune", state_config={"net": net.config.to_dict()})
+        else:
+            raise ValueError(f"quantize.finetune.method must be backprop, a2c or ppo, got {method!r}")
+        save_quantized(finetuned_path, qnet)
+    qnet, _ = load_quantized(finetuned_path)
+    if "finetuned_oq_aq" not in metrics:
+        note("finetuned_oq_aq", _summary(qnet.policy, platform, cfg))
+    # Step four: hidden states of the finetuned quantized net, then HQ (recursive and plain losses).
+    hq_paths = {"recursive": out_dir / "hq_recursive.pt", "mse": out_dir / "hq_mse.pt"}
+    if not all(p.exists() for p in hq_paths.values()):
+        data = collect_rollout_data(qnet.policy, cfg["collect_episodes"], cfg["collect_seed"] + 1, platform,
+                                    keys=("hidden",), progress=progress)
+    hidden = {}
+    for loss, path in hq_paths.items():
+        hq, mse = train_qbn_on(path, lambda: hidden_quantizer(net.config.hidden_size, cfg["hidden_code"],
+                               seed=cfg["seed"]), None if path.exists() else data, "hidden", cfg, loss=loss,
+                               seed=cfg["seed"], progress=progress, logger=log)
+        hidden[loss] = hq
+        if f"full_{loss}" not in metrics:
+            note(f"full_{loss}", {**_summary(qnet.with_hidden(hq).policy, platform, cfg), "train_mse": mse})
+    choice = cfg["hidden_loss"]
+    if choice == "best":
+        choice = min(hidden, key=lambda k: metrics[f"full_{k}"]["R"])
+    note("hidden_loss_used", choice)
+    full = qnet.with_hidden(hidden[choice])
+    save_quantized(out_dir / "quantized_dobnet.pt", full, metrics=metrics, recipe=cfg,
+                   source_checkpoint=str(checkpoint))
+    return metrics
