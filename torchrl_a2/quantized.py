@@ -69,13 +69,19 @@ class QuantizedDOBNet(nn.Module):
     def critic(self):
         return self.net.critic
 
-    def step(self, observation: torch.Tensor, prev_action: torch.Tensor, state: torch.Tensor | None):
-        """One policy step on tensors: ``(action [B, 3], state [B, 1, H])``; ``state`` None at t = 0."""
+    def step(self, observation: torch.Tensor, prev_action: torch.Tensor, state: torch.Tensor | None,
+             record: list | None = None):
+        """One policy step on tensors: ``(action [B, 3], state [B, 1, H])``; ``state`` None at t = 0.
+
+        ``record``, when given, receives the GRU state before HQ (``[B, L * H]``): the data HQ learns.
+        """
         obs = observation if self.oq is None else self.oq(observation)[0]
         x = self.net.input_module.module(obs, prev_action)
         h0 = None if state is None else state.transpose(0, 1).contiguous()
         _, hn = self.net.observer.gru(x.unsqueeze(1), h0)
         h = hn.transpose(0, 1)
+        if record is not None:
+            record.append(h.flatten(-2).detach())
         if self.hq is not None:
             h = self.hq(h.flatten(-2))[0].unflatten(-1, h.shape[-2:])
         action = self.net.act(h[:, -1])

@@ -11,13 +11,13 @@ from pathlib import Path
 import torch
 
 from torchrl_a2.checkpoint import atomic_write_json, load_checkpoint, save_checkpoint
-from torchrl_a2.envs import PlatformConfig
+from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import evaluate
 from torchrl_a2.modules import load_dobnet
 from torchrl_a2.modules.quantization import QBN, action_quantizer, hidden_quantizer, observation_quantizer
 from torchrl_a2.quantized import QuantizedDOBNet, load_quantized, save_quantized
 from torchrl_a2.training.a2c import ActorCriticConfig, train_actor_critic
-from torchrl_a2.training.backprop import BackpropConfig, backprop_finetune
+from torchrl_a2.training.backprop import BackpropConfig, backprop_finetune, closed_loop_norms
 from torchrl_a2.training.common import make_logger
 from torchrl_a2.training.qbn import collect_rollout_data, train_quantizer
 
@@ -26,9 +26,14 @@ __all__ = ["QUANTIZE_DEFAULTS", "quantize_dobnet", "train_qbn_on"]
 QUANTIZE_DEFAULTS = {
     "collect_episodes": 400, "collect_seed": 20000,
     "observation_code": 64, "action_code": 4, "hidden_code": 64,
-    "qbn_steps": 3000, "qbn_lr": 1e-3, "qbn_batch_size": 256,
-    "finetune": {"method": "backprop", "iterations": 300},
+    "qbn_steps": 3000, "hidden_steps": 10000, "qbn_lr": 1e-3, "qbn_batch_size": 256,
+    "finetune": {"method": "backprop", "iterations": 600, "lr": 3e-4},
     "hidden_loss": "recursive", "eta": 10.0,
+    # HQ data: the paper recorded 1000 episodes. Later rounds add the states the loop visits with HQ
+    # inserted (quantization errors move the closed loop off the data HQ was trained on).
+    "hidden_episodes": 1000, "hidden_rounds": 2,
+    # Beyond the paper (which inserts HQ as-is): finetune the fully quantized net through the dynamics.
+    "finetune_full": {"method": "backprop", "iterations": 300, "lr": 1e-4},
     "validation_episodes": 200, "validation_seed": 10_000, "seed": 0,
 }
 
@@ -49,19 +54,62 @@ def _load_qbn(path: Path) -> QBN:
     return qbn
 
 
-def train_qbn_on(path: Path, make: callable, data, key: str, cfg: dict, loss: str = "mse", seed: int = 0,
-                 progress: bool = True, logger=None) -> tuple[QBN, float]:
+def train_qbn_on(path: Path, make: callable, data, key: str, cfg: dict, seed: int = 0, progress: bool = True,
+                 logger=None) -> tuple[QBN, float]:
     """Trains (or reloads, when ``path`` exists) one quantizer; returns it and its train MSE."""
     if path.exists():
-        payload = load_checkpoint(path, "qbn")
-        qbn = QBN.from_config(payload["config"])
-        qbn.load_state_dict(payload["state_dict"])
-        return qbn, payload["train_mse"]
+        return _load_qbn(path), load_checkpoint(path, "qbn")["train_mse"]
     qbn = make()
     mse = train_quantizer(qbn, data, key, steps=cfg["qbn_steps"], lr=cfg["qbn_lr"], batch_size=cfg["qbn_batch_size"],
-                          seed=seed, loss=loss, eta=cfg["eta"], progress=progress, logger=logger)
+                          seed=seed, progress=progress, logger=logger)
     _save_qbn(path, qbn, train_mse=mse)
     return qbn, mse
+
+
+def closed_loop_hidden(qnet: QuantizedDOBNet, episodes: int, seed: int, platform: PlatformConfig) -> torch.Tensor:
+    """GRU states (before HQ) that ``qnet`` visits in closed loop: [episodes * steps, L * H]."""
+    env = DisturbedPlatformEnv(episodes, platform, seed=seed)
+    td = env.reset()
+    states: list = []
+    with torch.no_grad():
+        closed_loop_norms(lambda o, p, s: qnet.step(o, p, s, record=states), td["observation"],
+                          env.disturbance_params, platform)
+    return torch.cat(states)
+
+
+def _train_hidden_quantizer(qnet: QuantizedDOBNet, cfg: dict, loss: str, platform: PlatformConfig, progress: bool,
+                            log) -> tuple[QBN, float]:
+    """HQ on the OQ+AQ net's states, then on those plus the states the loop visits with this HQ inserted."""
+    hq = hidden_quantizer(qnet.net.config.hidden_size, cfg["hidden_code"], seed=cfg["seed"])
+    data = closed_loop_hidden(qnet, cfg["hidden_episodes"], cfg["collect_seed"] + 1, platform)
+    mse = 0.0
+    for r in range(cfg["hidden_rounds"]):
+        if r:
+            data = torch.cat([data, closed_loop_hidden(qnet.with_hidden(hq), cfg["hidden_episodes"],
+                                                       cfg["collect_seed"] + 1 + r, platform)])
+        mse = train_quantizer(hq, data, "hidden", steps=cfg["hidden_steps"], lr=cfg["qbn_lr"],
+                              batch_size=cfg["qbn_batch_size"], seed=cfg["seed"] + r, loss=loss, eta=cfg["eta"],
+                              progress=progress, logger=log)
+    return hq, mse
+
+
+def _finetune(qnet: QuantizedDOBNet, out_dir: Path, options: dict, platform: PlatformConfig, logger, progress: bool,
+              name: str) -> None:
+    """RL finetuning of a quantized net in place: ``backprop`` (through the dynamics) or ``a2c``/``ppo``."""
+    ft = dict(options)
+    method = ft.pop("method", "backprop")
+    if method == "backprop":
+        ft.setdefault("lr", 1e-4)
+        ft.setdefault("eval_every", max(1, ft.get("iterations", 300) // 3))
+        backprop_finetune(qnet, out_dir, BackpropConfig(**ft), platform, step_fn=qnet.step,
+                          policy=qnet.policy, logger=logger, progress=progress, name=name)
+    elif method in ("a2c", "ppo"):
+        ft.setdefault("algorithm", method)
+        train_actor_critic(qnet.actor, qnet.critic, out_dir, ActorCriticConfig(**ft), platform,
+                           eval_policy=qnet.policy, model=qnet, logger=logger, progress=progress,
+                           name=name, state_config={"net": qnet.net.config.to_dict()})
+    else:
+        raise ValueError(f"quantize finetune method must be backprop, a2c or ppo, got {method!r}")
 
 
 def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv", progress: bool = True) -> dict:
@@ -104,34 +152,20 @@ def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv
         if "inserted_oq_aq" not in metrics:
             note("inserted_oq_aq", _summary(qnet.policy, platform, cfg))
         # Step three: finetune the whole quantized net (straight-through gradients through rounding).
-        ft = dict(cfg["finetune"])
-        method = ft.pop("method", "backprop")
-        if method == "backprop":
-            ft.setdefault("lr", 1e-4)
-            ft.setdefault("eval_every", max(1, ft.get("iterations", 300) // 3))
-            backprop_finetune(qnet, out_dir, BackpropConfig(**ft), platform, step_fn=qnet.step,
-                              policy=qnet.policy, logger=logger, progress=progress, name="finetune")
-        elif method in ("a2c", "ppo"):
-            ft.setdefault("algorithm", method)
-            train_actor_critic(qnet.actor, qnet.critic, out_dir, ActorCriticConfig(**ft), platform,
-                               eval_policy=qnet.policy, model=qnet, logger=logger, progress=progress,
-                               name="finetune", state_config={"net": net.config.to_dict()})
-        else:
-            raise ValueError(f"quantize.finetune.method must be backprop, a2c or ppo, got {method!r}")
+        _finetune(qnet, out_dir, cfg["finetune"], platform, logger, progress, "finetune")
         save_quantized(finetuned_path, qnet)
     qnet, _ = load_quantized(finetuned_path)
     if "finetuned_oq_aq" not in metrics:
         note("finetuned_oq_aq", _summary(qnet.policy, platform, cfg))
     # Step four: hidden states of the finetuned quantized net, then HQ (recursive and plain losses).
     hq_paths = {"recursive": out_dir / "hq_recursive.pt", "mse": out_dir / "hq_mse.pt"}
-    if not all(p.exists() for p in hq_paths.values()):
-        data = collect_rollout_data(qnet.policy, cfg["collect_episodes"], cfg["collect_seed"] + 1, platform,
-                                    keys=("hidden",), progress=progress)
     hidden = {}
     for loss, path in hq_paths.items():
-        hq, mse = train_qbn_on(path, lambda: hidden_quantizer(net.config.hidden_size, cfg["hidden_code"],
-                               seed=cfg["seed"]), None if path.exists() else data, "hidden", cfg, loss=loss,
-                               seed=cfg["seed"], progress=progress, logger=log)
+        if path.exists():
+            hq, mse = _load_qbn(path), load_checkpoint(path, "qbn")["train_mse"]
+        else:
+            hq, mse = _train_hidden_quantizer(qnet, cfg, loss, platform, progress, log)
+            _save_qbn(path, hq, train_mse=mse)
         hidden[loss] = hq
         if f"full_{loss}" not in metrics:
             note(f"full_{loss}", {**_summary(qnet.with_hidden(hq).policy, platform, cfg), "train_mse": mse})
@@ -140,6 +174,14 @@ def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv
         choice = min(hidden, key=lambda k: metrics[f"full_{k}"]["R"])
     note("hidden_loss_used", choice)
     full = qnet.with_hidden(hidden[choice])
+    if cfg["finetune_full"]:
+        full_path = out_dir / "finetuned_full.pt"
+        if not full_path.exists():
+            _finetune(full, out_dir, cfg["finetune_full"], platform, logger, progress, "finetune_full")
+            save_quantized(full_path, full)
+        full, _ = load_quantized(full_path)
+        if "full_finetuned" not in metrics:
+            note("full_finetuned", _summary(full.policy, platform, cfg))
     save_quantized(out_dir / "quantized_dobnet.pt", full, metrics=metrics, recipe=cfg,
                    source_checkpoint=str(checkpoint))
     return metrics

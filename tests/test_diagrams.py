@@ -1,0 +1,189 @@
+"""Export: DOT of the KMMN and of an episode's switchings, rendering, networkx graphs."""
+import shutil
+import subprocess
+
+import networkx as nx
+import numpy as np
+import pytest
+import torch
+
+from torchrl_a2.analysis.diagrams import episode_to_dot, kmmn_to_dot, render, to_networkx, write_dot
+from torchrl_a2.analysis.keymachine import KeyMooreMachine, KeyState, KeyTransition
+from torchrl_a2.analysis.minimize import minimize
+from torchrl_a2.analysis.moore import MooreMachine
+from torchrl_a2.analysis.synthetic import synthetic_machine_data
+
+torch.set_num_threads(1)
+
+HAS_DOT = shutil.which("dot") is not None
+
+
+@pytest.fixture(scope="module")
+def kmmn():
+    """Four key states; episode 0 converges to (1, 2, 3), episode 1 never converges."""
+    keys = [KeyState(0, 0, 2, True, (0, 0, 0, 0), (0.0, 0.0, 0.0)),
+            KeyState(1, 5, 2, False, (1, 1, 1, 1), (2.0, 2.0, 2.0)),
+            KeyState(2, 7, 2, False, (-1, -1, -1, -1), (-2.0, -2.0, -1.996)),
+            KeyState(3, 9, 2, False, (1, -1, 1, -1), (2.0, -2.0, 2.0))]
+    visits = [[0, 1, 2, 3, 1, 2, 3, 1, 2, 3], [0, 2, 1, 3, 2]]
+    transitions = [KeyTransition(0, 1, 1, 1, 0), KeyTransition(0, 2, 1, 1, 2), KeyTransition(1, 2, 3, 1, 0),
+                   KeyTransition(2, 3, 3, 1, 1), KeyTransition(3, 1, 2, 1, 0), KeyTransition(2, 1, 1, 1, 0),
+                   KeyTransition(1, 3, 1, 1, 0), KeyTransition(3, 2, 1, 1, 0)]
+    structural = transitions + [KeyTransition(3, 0, 0, 0, 4)]
+    return KeyMooreMachine(keys, attention=[2] * 10, initial_states=[0], episodes=[0, 1], threshold=1.0,
+                           episode_key_visits=visits, episode_key_steps=[list(range(len(v))) for v in visits],
+                           observed_transitions=transitions, structural_transitions=structural)
+
+
+@pytest.fixture(scope="module")
+def machines():
+    synth = synthetic_machine_data(n_states=6, n_actions=4, n_symbols=4, n_episodes=30, n_steps=30,
+                                   hidden_codes_per_state=5, observation_codes_per_symbol=5, seed=0)
+    machine = MooreMachine.from_rollouts(synth.data)
+    return machine, minimize(machine)
+
+
+def edges_of(dot):
+    return {(e.get_source(), e.get_destination()): e for e in dot.get_edges()}
+
+
+def test_kmmn_dot_nodes_and_edges(kmmn):
+    dot = kmmn_to_dot(kmmn, title="KMMN of run 1")
+    nodes = {n.get_name(): n for n in dot.get_nodes()}
+    assert set(nodes) == {"k0", "k1", "k2", "k3"}
+    assert nodes["k0"].get("shape") == "doublecircle"
+    assert all(nodes[k].get("shape") == "circle" for k in ("k1", "k2", "k3"))
+    label = nodes["k2"].get("label")
+    assert "K2" in label and "code [-1, -1, -1, -1]" in label and "a = [-2.00, -2.00, -2.00]" in label
+    assert "(initial)" in nodes["k0"].get("label") and "(initial)" not in label
+    edges = edges_of(dot)
+    assert set(edges) == {(f"k{t.source}", f"k{t.target}") for t in kmmn.structural_transitions}
+    assert edges[("k1", "k2")].get("label") == "3"
+    assert float(edges[("k1", "k2")].get("penwidth")) > float(edges[("k3", "k1")].get("penwidth")) \
+        > float(edges[("k0", "k1")].get("penwidth"))
+    assert edges[("k3", "k0")].get("style") == "dashed"  # structural only
+    assert edges[("k1", "k2")].get("style") is None
+    text = dot.to_string()
+    assert text.startswith("digraph kmmn {") and "KMMN of run 1" in text
+
+
+def test_episode_dot_highlights_converged_cycle(kmmn):
+    dot = episode_to_dot(kmmn, 0)
+    assert "cycle [1, 2, 3]" in dot.get("label")
+    nodes = {n.get_name(): n for n in dot.get_nodes()}
+    assert set(nodes) == {"k0", "k1", "k2", "k3"}
+    assert [k for k, n in nodes.items() if n.get("color") == "red"] == ["k1", "k2", "k3"]
+    edges = edges_of(dot)
+    assert set(edges) == {("k0", "k1"), ("k1", "k2"), ("k2", "k3"), ("k3", "k1")}
+    red = {p for p, e in edges.items() if e.get("color") == "red"}
+    assert red == {("k1", "k2"), ("k2", "k3"), ("k3", "k1")}
+    assert edges[("k1", "k2")].get("label") == "3" and edges[("k3", "k1")].get("label") == "2"
+
+
+def test_episode_dot_without_cycle(kmmn):
+    dot = episode_to_dot(kmmn, 1)
+    assert "no converged cycle" in dot.get("label")
+    assert "red" not in dot.to_string()
+    assert set(edges_of(dot)) == {("k0", "k2"), ("k2", "k1"), ("k1", "k3"), ("k3", "k2")}
+    # An explicit cycle is highlighted even when the episode did not converge to it.
+    forced = episode_to_dot(kmmn, 1, cycle=[2, 1])
+    red = {p for p, e in edges_of(forced).items() if e.get("color") == "red"}
+    assert red == {("k1", "k2"), ("k2", "k1")}
+    assert edges_of(forced)[("k1", "k2")].get("label") == "0"  # part of the cycle, never taken here
+    assert "red" not in episode_to_dot(kmmn, 0, cycle=()).to_string()
+    with pytest.raises(ValueError, match="episode 5 is not among the studied"):
+        episode_to_dot(kmmn, 5)
+    with pytest.raises(ValueError, match=r"outside 0..3"):
+        episode_to_dot(kmmn, 0, cycle=[1, 7])
+
+
+def test_write_dot(kmmn, tmp_path):
+    path = write_dot(kmmn_to_dot(kmmn), tmp_path / "sub" / "kmmn.dot")
+    assert path.read_text() == kmmn_to_dot(kmmn).to_string()
+    assert [p.name for p in path.parent.iterdir()] == ["kmmn.dot"]  # no temporary file left
+    assert path.stat().st_mode & 0o044 == 0o044  # readable by others, unlike a bare mkstemp file
+    if HAS_DOT:  # Graphviz reads the file back with every edge (pydot's parser warns under pytest)
+        canon = subprocess.run(["dot", "-Tcanon", str(path)], capture_output=True, text=True, check=True).stdout
+        assert canon.count("->") == len(kmmn.transitions)
+
+
+@pytest.mark.skipif(not HAS_DOT, reason="Graphviz 'dot' is not installed")
+def test_render_svg_and_png(kmmn, tmp_path):
+    svg = render(kmmn_to_dot(kmmn, title="KMMN"), tmp_path / "kmmn.svg")
+    text = svg.read_text()
+    assert "<svg" in text and "K3" in text and "KMMN" in text
+    png = render(episode_to_dot(kmmn, 0), tmp_path / "episode0.png", format="png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["episode0.png", "kmmn.svg"]
+    with pytest.raises(ValueError, match="format must be one of"):
+        render(kmmn_to_dot(kmmn), tmp_path / "x.gif", format="gif")
+
+
+def dense_kmmn(n_keys):
+    """A KMMN whose key states are all connected: a hard layout for Graphviz 'dot'."""
+    keys = [KeyState(i, i, 1, i == 0, (1, 0), (2.0, 0.0)) for i in range(n_keys)]
+    transitions = [KeyTransition(i, j, 1 + (i * j) % 5, 1, 0) for i in range(n_keys) for j in range(n_keys)]
+    return KeyMooreMachine(keys, [1] * n_keys, [0], [0], 1.0, [[0]], [[0]], transitions)
+
+
+@pytest.mark.skipif(not HAS_DOT or shutil.which("sfdp") is None, reason="Graphviz is not installed")
+def test_render_dense_graph(tmp_path):
+    dense = kmmn_to_dot(dense_kmmn(16))
+    assert len(dense.get_edges()) == 256
+    assert "<svg" in render(dense, tmp_path / "dense.svg").read_text()  # auto: sfdp above 150 edges
+    with pytest.raises(RuntimeError, match=r"Graphviz 'dot' did not lay out the graph \(1600 edges\) within 0.5 s"):
+        render(kmmn_to_dot(dense_kmmn(40)), tmp_path / "slow.svg", prog="dot", timeout=0.5)
+    assert not (tmp_path / "slow.svg").exists()
+    assert len(kmmn_to_dot(dense_kmmn(16), min_count=5).get_edges()) == sum(
+        1 + (i * j) % 5 >= 5 for i in range(16) for j in range(16))
+    with pytest.raises(RuntimeError, match="'nosuchlayout' was not found"):
+        render(dense, tmp_path / "x.svg", prog="nosuchlayout")
+
+
+def test_render_without_graphviz(kmmn, tmp_path, monkeypatch):
+    monkeypatch.setenv("PATH", str(tmp_path / "empty"))
+    with pytest.raises(RuntimeError, match=r"Graphviz 'dot' was not found on PATH; install it \(e.g. apt-get "
+                                           r"install graphviz\) or use the .dot file"):
+        render(kmmn_to_dot(kmmn), tmp_path / "kmmn.svg")
+    assert not (tmp_path / "kmmn.svg").exists()
+    assert write_dot(kmmn_to_dot(kmmn), tmp_path / "kmmn.dot").exists()  # DOT needs no Graphviz
+
+
+def test_networkx_of_moore_machine(machines):
+    machine, _ = machines
+    graph = to_networkx(machine)
+    assert isinstance(graph, nx.MultiDiGraph)
+    assert graph.number_of_nodes() == machine.n_states
+    assert graph.number_of_edges() == machine.n_transitions
+    s, o, d, c = (int(machine.transition_state[0]), int(machine.transition_observation[0]),
+                  int(machine.transition_next[0]), int(machine.transition_count[0]))
+    assert graph.edges[s, d, o] == {"observation": o, "count": c}
+    assert sum(c for _, _, c in graph.edges(data="count")) == int(machine.transition_count.sum())
+    assert graph.nodes[0]["initial"] and graph.nodes[0]["action"] == int(machine.state_action[0])
+
+
+def test_networkx_of_reduced_machine(machines):
+    _, reduced = machines
+    graph = to_networkx(reduced)
+    assert isinstance(graph, nx.MultiDiGraph)
+    assert graph.number_of_nodes() == reduced.n_states
+    assert graph.number_of_edges() == int((reduced.transition >= 0).sum())
+    g, x = map(int, np.argwhere(reduced.transition >= 0)[0])
+    assert graph.edges[g, int(reduced.transition[g, x]), x]["count"] == int(reduced.transition_count[g, x])
+    assert [n for n, init in graph.nodes(data="initial") if init] == reduced.initial_groups.tolist()
+
+
+def test_networkx_of_kmmn(kmmn, machines):
+    graph = to_networkx(kmmn)
+    assert isinstance(graph, nx.DiGraph) and not graph.is_multigraph()
+    assert graph.number_of_nodes() == 4 and graph.number_of_edges() == len(kmmn.structural_transitions)
+    assert graph.edges[1, 2]["count"] == 3 and graph.edges[3, 0]["min_relays"] == 4
+    assert graph.nodes[0]["initial"] and graph.nodes[2]["action_code"] == (-1, -1, -1, -1)
+    _, reduced = machines
+    built = KeyMooreMachine.from_machine(reduced)
+    built_graph = to_networkx(built)
+    assert built_graph.number_of_nodes() == built.n_key_states
+    assert built_graph.number_of_edges() == len(built.observed_transitions)
+    assert set(built_graph.edges) == {(t.source, t.target) for t in built.observed_transitions}
+    with pytest.raises(TypeError, match="to_networkx"):
+        to_networkx("not a machine")

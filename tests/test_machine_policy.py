@@ -1,0 +1,230 @@
+"""The reduced machine as a closed-loop TorchRL policy: replay, fallbacks, primer, rollouts."""
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.envs import Compose, EnvBase, InitTracker, TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+from torchrl_a2.analysis.machine_policy import MachinePolicy, action_agreement
+from torchrl_a2.analysis.minimize import minimize
+from torchrl_a2.analysis.moore import MooreMachine
+from torchrl_a2.analysis.synthetic import synthetic_machine_data
+
+torch.set_num_threads(1)
+
+N_EPISODES, N_STEPS = 30, 30
+
+
+@pytest.fixture(scope="module")
+def setup():
+    synth = synthetic_machine_data(n_states=6, n_actions=4, n_symbols=4, n_episodes=N_EPISODES, n_steps=N_STEPS,
+                                   hidden_codes_per_state=5, observation_codes_per_symbol=5, seed=0)
+    reduced = minimize(MooreMachine.from_rollouts(synth.data))
+    return synth, reduced
+
+
+def identity_encoder(obs):
+    return obs
+
+
+def make_policy(setup):
+    synth, reduced = setup
+    return MachinePolicy(reduced, identity_encoder, synth.decode_action)
+
+
+class ReplayEnv(EnvBase):
+    """A batched env whose observation at step t is a fixed table row: codes[:, t] (the last row repeats).
+
+    Each row is an episode of ``T`` steps, truncated at the end, with partial resets.
+    """
+
+    def __init__(self, codes: torch.Tensor):
+        n, t, d = codes.shape
+        super().__init__(device="cpu", batch_size=torch.Size([n]))
+        self.codes = codes.float()
+        self.n_steps = t
+        self.step_count = torch.zeros(n, dtype=torch.long)
+        self.observation_spec = Composite(observation=Unbounded(shape=(n, d)), shape=(n,))
+        self.action_spec = Unbounded(shape=(n, 3))
+        self.reward_spec = Unbounded(shape=(n, 1))
+        flag = Categorical(2, shape=(n, 1), dtype=torch.bool)
+        self.done_spec = Composite(done=flag, terminated=flag.clone(), truncated=flag.clone(), shape=(n,))
+
+    def _observation(self):
+        rows = torch.arange(self.batch_size[0])
+        return self.codes[rows, self.step_count.clamp(max=self.n_steps - 1)]
+
+    def _reset(self, tensordict=None):
+        reset = None if tensordict is None else tensordict.get("_reset", None)
+        if reset is None:
+            self.step_count.zero_()
+        else:
+            self.step_count[reset.reshape(-1)] = 0
+        false = torch.zeros(*self.batch_size, 1, dtype=torch.bool)
+        return TensorDict(observation=self._observation(), done=false, terminated=false.clone(),
+                          truncated=false.clone(), batch_size=self.batch_size)
+
+    def _step(self, tensordict):
+        self.step_count += 1
+        truncated = (self.step_count >= self.n_steps).unsqueeze(-1)
+        reward = -tensordict["action"].norm(dim=-1, keepdim=True)
+        return TensorDict(observation=self._observation(), reward=reward, done=truncated.clone(),
+                          terminated=torch.zeros_like(truncated), truncated=truncated,
+                          batch_size=self.batch_size)
+
+    def _set_seed(self, seed):
+        return seed
+
+
+def test_replays_recorded_episodes_step_by_step(setup):
+    synth, reduced = setup
+    policy = make_policy(setup)
+    assert policy.in_keys == ["observation", "is_init", "machine_state"]
+    assert policy.out_keys == ["action", ("next", "machine_state")]
+    assert policy.initial_group == 0 == int(reduced.episode_states(0)[0])
+    obs = synth.data["observation_code"].float()
+    state = None
+    for t in range(N_STEPS):
+        td = TensorDict(observation=obs[:, t], is_init=torch.full((N_EPISODES, 1), t == 0), batch_size=[N_EPISODES])
+        if state is not None:
+            td["machine_state"] = state
+        policy(td)
+        assert torch.equal(td["action"], synth.data["action"][:, t])
+        state = td["next", "machine_state"]
+        assert state.dtype == torch.long and state.shape == (N_EPISODES,)
+        expected = torch.as_tensor(np.stack([reduced.episode_states(e)[t + 1] for e in range(N_EPISODES)]))
+        assert torch.equal(state, expected)
+    stats = policy.stats()
+    assert stats["steps"] == N_EPISODES * N_STEPS
+    assert stats["observation_fallbacks"] == stats["transition_fallbacks"] == 0
+    assert stats["observation_fallback_fraction"] == 0.0
+
+
+def test_rollout_in_torchrl_env(setup):
+    synth, reduced = setup
+    policy = make_policy(setup)
+    base = ReplayEnv(synth.data["observation_code"])
+    env = TransformedEnv(base, Compose(InitTracker(), policy.make_tensordict_primer()))
+    check_env_specs(env)
+    spec = env.observation_spec["machine_state"]
+    assert spec.shape == (N_EPISODES,) and spec.dtype == torch.long
+    reset = env.reset()
+    assert (reset["machine_state"] == policy.initial_group).all() and reset["is_init"].all()
+    policy.reset_stats()
+    rollout = env.rollout(N_STEPS, policy)
+    assert rollout.batch_size == (N_EPISODES, N_STEPS)
+    assert action_agreement(rollout["action"], synth.data["action"]) == 1.0
+    groups = np.stack([reduced.episode_states(e)[1:] for e in range(N_EPISODES)])
+    assert torch.equal(rollout["next", "machine_state"], torch.as_tensor(groups))
+    # The state read at step t is the one written at step t - 1 (carried by the env).
+    assert torch.equal(rollout["machine_state"][:, 1:], rollout["next", "machine_state"][:, :-1])
+    assert policy.stats()["steps"] == N_EPISODES * N_STEPS
+    assert policy.stats()["transition_fallbacks"] == 0
+
+
+def test_is_init_and_missing_state_start_in_initial_group(setup):
+    synth, reduced = setup
+    policy = make_policy(setup)
+    obs = synth.data["observation_code"][:4, 0].float()
+    other = torch.full((4,), 3, dtype=torch.long)
+    is_init = torch.tensor([[True], [False], [True], [False]])
+    td = policy(TensorDict(observation=obs, is_init=is_init, machine_state=other, batch_size=[4]))
+    x = reduced.observation_group_of(synth.data["observation_code"][:4, 0])
+    for i in range(4):
+        start = policy.initial_group if is_init[i] else 3
+        expected = int(reduced.transition[start, x[i]])
+        expected = start if expected < 0 else expected
+        assert int(td["next", "machine_state"][i]) == expected
+    no_state = policy(TensorDict(observation=obs, batch_size=[4]))  # neither is_init nor machine_state
+    assert torch.equal(no_state["next", "machine_state"][[0, 2]], td["next", "machine_state"][[0, 2]])
+
+
+def test_unseen_observation_codes_fall_back(setup):
+    synth, reduced = setup
+    policy = make_policy(setup)
+    rng = np.random.default_rng(0)
+    known = {row.tobytes() for row in reduced.observation_codes}
+    unseen = [c for c in rng.integers(-1, 2, size=(20, reduced.observation_codes.shape[1]), dtype=np.int8)
+              if c.tobytes() not in known][:8]
+    obs = torch.as_tensor(np.stack(unseen)).float()
+    td = policy(TensorDict(observation=obs, is_init=torch.ones(len(unseen), 1, dtype=torch.bool),
+                           batch_size=[len(unseen)]))
+    stats = policy.stats()
+    assert stats["observation_fallbacks"] == len(unseen) and stats["steps"] == len(unseen)
+    assert stats["observation_fallback_fraction"] == 1.0
+    # The nearest code is taken among codes with a recorded transition: no transition fallback.
+    assert stats["transition_fallbacks"] == 0
+    assert (reduced.transition[policy.initial_group] >= 0).any()
+    assert td["action"].shape == (len(unseen), 3)
+
+    # One flipped trit of a recorded code maps to that code's group.
+    g0 = policy.initial_group
+    reachable = np.flatnonzero(reduced.transition[g0, reduced.observation_group] >= 0)
+    code = reduced.observation_codes[reachable[0]].copy()
+    code[0] = 1 if code[0] != 1 else 0
+    assert code.tobytes() not in known
+    policy.reset_stats()
+    assert policy.stats()["steps"] == 0
+    td = policy(TensorDict(observation=torch.as_tensor(code[None]).float(), is_init=torch.ones(1, 1, dtype=torch.bool),
+                           batch_size=[1]))
+    assert int(td["next", "machine_state"][0]) == reduced.transition[g0, reduced.observation_group[reachable[0]]]
+    assert policy.stats()["observation_fallbacks"] == 1
+
+
+def test_unrecorded_transition_keeps_the_group(setup):
+    synth, reduced = setup
+    policy = make_policy(setup)
+    groups, obs_groups = np.nonzero(reduced.transition < 0)
+    assert len(groups), "the synthetic machine should be incompletely specified"
+    g, x = int(groups[0]), int(obs_groups[0])
+    raw = np.flatnonzero(reduced.observation_group == x)[0]
+    obs = torch.as_tensor(reduced.observation_codes[raw][None]).float()
+    td = policy(TensorDict(observation=obs, is_init=torch.zeros(1, 1, dtype=torch.bool),
+                           machine_state=torch.tensor([g]), batch_size=[1]))
+    assert int(td["next", "machine_state"][0]) == g
+    assert policy.transition_fallbacks == 1 and policy.observation_fallbacks == 0
+    assert policy.stats()["transition_fallback_fraction"] == 1.0
+    expected = synth.decode_action(torch.as_tensor(reduced.action_codes[reduced.group_action[g]]).float())
+    assert torch.equal(td["action"][0], expected)
+
+
+def test_several_initial_groups_pick_the_most_common():
+    # Recorded without an initial state, episodes start in the group of their h_0.
+    synth = synthetic_machine_data(n_states=6, n_actions=4, n_symbols=4, n_episodes=30, n_steps=10,
+                                   hidden_codes_per_state=5, observation_codes_per_symbol=5, initial_state=False,
+                                   seed=2)
+    reduced = minimize(MooreMachine.from_rollouts(synth.data))
+    first = np.array([reduced.episode_states(e)[0] for e in range(reduced.n_episodes)])
+    assert len(reduced.initial_groups) > 1
+    policy = MachinePolicy(reduced, identity_encoder, synth.decode_action)
+    counts = np.bincount(first)
+    assert policy.initial_group == int(np.argmax(counts)) and counts[policy.initial_group] == counts.max()
+
+
+def test_bad_inputs(setup):
+    synth, reduced = setup
+    policy = make_policy(setup)
+    obs = synth.data["observation_code"][:2, 0].float()
+    with pytest.raises(ValueError, match="outside 0.."):
+        policy(TensorDict(observation=obs, machine_state=torch.tensor([0, 99]), batch_size=[2]))
+    with pytest.raises(ValueError, match="codes of width"):
+        policy(TensorDict(observation=obs[:, :5], batch_size=[2]))
+    with pytest.raises(ValueError, match="ternary"):
+        policy(TensorDict(observation=obs * 3, batch_size=[2]))
+    with pytest.raises(TypeError, match="ReducedMooreMachine"):
+        MachinePolicy(reduced.source, identity_encoder, synth.decode_action)
+
+
+def test_action_agreement():
+    a = torch.tensor([[2.0, 0.0, 0.0], [2.0, -2.0, 0.0], [0.0, 0.0, 0.0], [1.0, 1.0, 1.0]])
+    b = torch.tensor([[2.0, 0.0, 0.0], [2.0, 2.0, 0.0], [0.0, 0.0, 0.01], [1.0, 1.0, 1.0]])
+    assert action_agreement(a, b) == 0.5
+    assert action_agreement(a, b, atol=0.05) == 0.75
+    assert action_agreement(a.numpy(), b.numpy(), mask=torch.tensor([True, False, False, True])) == 1.0
+    assert action_agreement(a[None], b[None]) == 0.5
+    with pytest.raises(ValueError, match="shapes differ"):
+        action_agreement(a, b[:2])
+    with pytest.raises(ValueError, match="no steps"):
+        action_agreement(a, b, mask=torch.zeros(4, dtype=torch.bool))

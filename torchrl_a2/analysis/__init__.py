@@ -1,0 +1,46 @@
+"""Automaton extraction from recorded codes (A² steps 6-9). Imports no training code.
+
+From rollouts of a quantized recurrent policy (a TensorDict ``[E, T]`` of
+``observation_code``, ``hidden_code``, ``action_code``):
+
+- :class:`MooreMachine` — the recorded machine (raw codes indexed, transitions as seen);
+- :func:`minimize` -> :class:`ReducedMooreMachine` — a closed cover with proven bounds,
+  state and observation groups, ``verify(data)``;
+- :class:`KeyMooreMachine` — key states by attention, transitions through relay states;
+- :mod:`~torchrl_a2.analysis.switching` — converged and recurring cycles of key states;
+- :mod:`~torchrl_a2.analysis.diagrams` — DOT / SVG / PNG, networkx;
+- :class:`MachinePolicy` — the reduced machine run as a TorchRL policy;
+- :func:`synthetic_machine_data` — planted machines for tests and benchmarks.
+
+Examples:
+    >>> from torchrl_a2.analysis import MooreMachine, minimize, synthetic_machine_data
+    >>> synth = synthetic_machine_data(n_states=8, n_actions=5, n_episodes=40, n_steps=40, seed=3)
+    >>> reduced = minimize(MooreMachine.from_rollouts(synth.data))
+    >>> reduced.n_states, reduced.proven_minimal, reduced.verify(synth.data).ok
+    (8, True, True)
+"""
+from .moore import Conflict, MooreMachine
+from .reduced import ReducedMooreMachine, VerificationReport
+from .minimize import closed_partition_is_valid, incompatible_pairs, minimize, state_lower_bound
+from .synthetic import SyntheticMachine, synthetic_machine_data
+from .keymachine import DEFAULT_EPISODES, DEFAULT_THRESHOLD, KeyMooreMachine, KeyState, KeyTransition
+from .switching import (
+    CycleReport,
+    analyse_cycles,
+    canonical_cycle,
+    converged_cycle,
+    periodic_tail,
+    simple_cycles_in,
+)
+from .diagrams import episode_to_dot, kmmn_to_dot, render, to_networkx, write_dot
+from .machine_policy import MachinePolicy, action_agreement
+
+__all__ = [
+    "Conflict", "MooreMachine", "ReducedMooreMachine", "VerificationReport",
+    "minimize", "incompatible_pairs", "state_lower_bound", "closed_partition_is_valid",
+    "SyntheticMachine", "synthetic_machine_data",
+    "KeyMooreMachine", "KeyState", "KeyTransition", "DEFAULT_THRESHOLD", "DEFAULT_EPISODES",
+    "CycleReport", "analyse_cycles", "canonical_cycle", "converged_cycle", "periodic_tail", "simple_cycles_in",
+    "kmmn_to_dot", "episode_to_dot", "render", "write_dot", "to_networkx",
+    "MachinePolicy", "action_agreement",
+]

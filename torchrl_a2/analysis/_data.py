@@ -1,0 +1,206 @@
+"""Reading recorded rollouts: key and shape checks, episode structure, flat valid steps."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+
+from ._codes import as_code_array, unique_inverse
+
+__all__ = ["Rollouts", "read_rollouts", "CODE_KEYS", "EXTRA_KEYS"]
+
+CODE_KEYS = ("observation_code", "hidden_code", "action_code")
+EXTRA_KEYS = ("action", "disturbance", "observation")
+_EPISODE_KEYS = (("collector", "traj_ids"), "episode")
+
+
+@dataclass
+class Rollouts:
+    """The valid steps of ``E`` episodes, flattened episode after episode.
+
+    Step ``k`` of episode ``e`` is row ``offsets[e] + k`` of the per-step arrays.
+    """
+
+    observation_code: np.ndarray  # [N, Do] int8
+    hidden_code: np.ndarray  # [N, Dh] int8
+    action_code: np.ndarray  # [N, Da] int8
+    offsets: np.ndarray  # [E + 1]
+    initial_hidden_code: np.ndarray | None = None  # [E, Dh] int8
+    initial_action_code: np.ndarray | None = None  # [E, Da] int8
+    extras: dict = field(default_factory=dict)  # key -> [N, ...] float64
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self.offsets) - 1
+
+    @property
+    def n_steps(self) -> int:
+        return int(self.offsets[-1])
+
+    @property
+    def lengths(self) -> np.ndarray:
+        return np.diff(self.offsets)
+
+    def episode_of_step(self) -> np.ndarray:
+        return np.repeat(np.arange(self.n_episodes), self.lengths)
+
+    def is_first_step(self) -> np.ndarray:
+        first = np.zeros(self.n_steps, dtype=bool)
+        first[self.offsets[:-1]] = True
+        return first
+
+
+def _to_numpy(value) -> np.ndarray:
+    if isinstance(value, torch.Tensor):
+        return value.detach().cpu().numpy()
+    return np.asarray(value)
+
+
+def _episodes_from_flat(data: TensorDictBase) -> TensorDictBase:
+    """Reshapes a flat ``[N]`` TensorDict into ``[E, T]`` with a ``mask``, by episode id."""
+    ids = None
+    for key in _EPISODE_KEYS:
+        ids = data.get(key, None)
+        if ids is not None:
+            break
+    if ids is None:
+        raise ValueError(
+            "a flat TensorDict of shape [N] needs an episode id key, ('collector', 'traj_ids') "
+            "or 'episode'; otherwise pass a TensorDict of shape [episodes, steps]"
+        )
+    ids = _to_numpy(ids).reshape(len(data))
+    if len(ids) == 0:
+        raise ValueError("empty data: the TensorDict has no steps")
+    first, inverse = unique_inverse(ids)
+    unique = ids[first]
+    rank = np.empty(len(unique), dtype=np.int64)
+    rank[np.argsort(first, kind="stable")] = np.arange(len(unique))
+    episode = rank[inverse.reshape(-1)]
+    order = np.argsort(episode, kind="stable")
+    counts = np.bincount(episode, minlength=len(unique))
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    step = np.arange(len(ids)) - starts[episode[order]]
+    n_ep, n_t = len(unique), int(counts.max())
+    flat_index = torch.as_tensor(order)
+    out = {}
+    for key in CODE_KEYS + EXTRA_KEYS + ("initial_hidden_code", "initial_action_code"):
+        value = data.get(key, None)
+        if value is None:
+            continue
+        value = value[flat_index]
+        padded = torch.zeros((n_ep, n_t) + tuple(value.shape[1:]), dtype=value.dtype)
+        padded[torch.as_tensor(episode[order]), torch.as_tensor(step)] = value
+        out[key] = padded
+    mask = torch.zeros(n_ep, n_t, dtype=torch.bool)
+    mask[torch.as_tensor(episode[order]), torch.as_tensor(step)] = True
+    out["mask"] = mask
+    from tensordict import TensorDict
+
+    return TensorDict(out, batch_size=[n_ep, n_t])
+
+
+def _width(arr: np.ndarray, key: str, shape_prefix: tuple) -> int:
+    if arr.ndim != len(shape_prefix) + 1 or tuple(arr.shape[:-1]) != shape_prefix:
+        raise ValueError(
+            f"`{key}` must have shape {list(shape_prefix) + ['D']}, got {list(arr.shape)}"
+        )
+    if arr.shape[-1] == 0:
+        raise ValueError(f"`{key}` has code width 0")
+    return arr.shape[-1]
+
+
+def read_rollouts(data: TensorDictBase, require_actions: bool = True) -> Rollouts:
+    """Validates recorded rollouts and returns their valid steps, flattened.
+
+    Args:
+        data: TensorDict of batch shape ``[E, T]`` with ``observation_code``, ``hidden_code``
+            and ``action_code`` (``[E, T, D]``), optional ``mask`` ``[E, T]``,
+            ``initial_hidden_code`` / ``initial_action_code`` ``[E, D]`` and extra keys
+            ``action``, ``disturbance``, ``observation``; or a flat ``[N]`` TensorDict with
+            ``("collector", "traj_ids")`` or ``episode``.
+        require_actions: whether ``action_code`` must be present.
+    """
+    if not isinstance(data, TensorDictBase):
+        raise TypeError(f"rollout data must be a TensorDict, got {type(data).__name__}")
+    probe = data.get("hidden_code", None)
+    episode_major = data.batch_dims == 1 and probe is not None and probe.ndim == 3
+    if data.batch_dims == 1 and not episode_major:
+        data = _episodes_from_flat(data)
+    if data.batch_dims != 2 and not episode_major:
+        raise ValueError(
+            f"rollout data must have batch shape [episodes, steps], got {list(data.batch_size)}"
+        )
+    if episode_major:
+        n_ep, n_t = probe.shape[:2]
+    else:
+        n_ep, n_t = data.batch_size
+    if n_ep == 0 or n_t == 0:
+        raise ValueError(f"empty data: {n_ep} episodes of {n_t} steps")
+    needed = CODE_KEYS if require_actions else CODE_KEYS[:2]
+    missing = [k for k in needed if k not in data.keys()]
+    if missing:
+        raise ValueError(
+            f"rollout data is missing key(s) {missing}; it holds {sorted(map(str, data.keys()))}"
+        )
+    mask = data.get("mask", None)
+    if mask is None:
+        mask = np.ones((n_ep, n_t), dtype=bool)
+    else:
+        mask = _to_numpy(mask)
+        if mask.shape == (n_ep, n_t, 1):
+            mask = mask[..., 0]
+        if mask.shape != (n_ep, n_t):
+            raise ValueError(f"`mask` must have shape [{n_ep}, {n_t}], got {list(mask.shape)}")
+        mask = mask.astype(bool)
+    lengths = mask.sum(1)
+    if (lengths == 0).any():
+        bad = np.flatnonzero(lengths == 0)
+        raise ValueError(
+            f"episode(s) {bad[:10].tolist()} have no valid steps (mask all False); drop them"
+        )
+    prefix = np.arange(n_t)[None, :] < lengths[:, None]
+    if not np.array_equal(prefix, mask):
+        bad = np.flatnonzero((prefix != mask).any(1))
+        raise ValueError(
+            f"`mask` must mark a prefix of each episode (valid steps first, then padding); "
+            f"episode(s) {bad[:10].tolist()} have gaps"
+        )
+    flat = mask.reshape(-1)
+    codes = {}
+    for key in CODE_KEYS:
+        if key not in data.keys():
+            continue
+        arr = as_code_array(data.get(key), key)
+        _width(arr, key, (n_ep, n_t))
+        codes[key] = arr.reshape(n_ep * n_t, -1)[flat]
+    if "action_code" not in codes:
+        codes["action_code"] = np.zeros((int(flat.sum()), 0), dtype=np.int8)
+    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+    out = Rollouts(offsets=offsets, **codes)
+    for key, width_of in (("initial_hidden_code", "hidden_code"), ("initial_action_code", "action_code")):
+        value = data.get(key, None)
+        if value is None:
+            continue
+        arr = as_code_array(value, key)
+        # A [E, T] TensorDict cannot hold [E, D] entries: accept them expanded over the
+        # steps ([E, T, D], step 0 is read) or, in a batch-[E] TensorDict, as [E, D].
+        if arr.ndim == 3 and arr.shape[:2] == (n_ep, n_t):
+            arr = arr[:, 0]
+        width = _width(arr, key, (n_ep,))
+        expected = codes[width_of].shape[1]
+        if width != expected:
+            raise ValueError(
+                f"inconsistent code widths: `{key}` has width {width}, `{width_of}` has {expected}"
+            )
+        setattr(out, key, np.ascontiguousarray(arr))
+    for key in EXTRA_KEYS:
+        value = data.get(key, None)
+        if value is None or not isinstance(value, torch.Tensor):
+            continue
+        arr = _to_numpy(value)
+        if arr.shape[:2] != (n_ep, n_t):
+            continue
+        out.extras[key] = arr.reshape((n_ep * n_t,) + arr.shape[2:])[flat].astype(np.float64)
+    return out

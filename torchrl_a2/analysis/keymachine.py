@@ -1,0 +1,482 @@
+"""The key Moore machine network (KMMN): the states most episodes pass through (A² step 8).
+
+The *attention* of a state is the number of studied episodes that visit it. A *key state* has
+sufficient attention (visited by at least ``threshold`` of the studied episodes; the paper
+uses 85% of 20 episodes, i.e. 17) or starts an episode; every other state is a *relay* state.
+The KMMN keeps the key states and connects them through the relay states between them.
+
+Works on a recorded :class:`~torchrl_a2.analysis.moore.MooreMachine` (raw states) or on a
+:class:`~torchrl_a2.analysis.reduced.ReducedMooreMachine` (state groups: each episode's raw
+state sequence read as its sequence of groups).
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections import deque
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from ._codes import codes_to_strs
+from .moore import MooreMachine
+from .reduced import ReducedMooreMachine
+
+__all__ = ["KeyState", "KeyTransition", "KeyMooreMachine", "DEFAULT_THRESHOLD", "DEFAULT_EPISODES"]
+
+DEFAULT_THRESHOLD = 0.85
+DEFAULT_EPISODES = 20
+# Floating point: 0.56 * 100 is 56.00000000000001; a state seen in 56 of 100 episodes is key at 0.56.
+_TOLERANCE = 1e-9
+
+
+@dataclass(frozen=True)
+class KeyState:
+    """A key state of the KMMN.
+
+    Attributes:
+        index: dense key index (initial key states first, then by underlying state id).
+        state: the underlying state (raw state of a MooreMachine, group of a reduced machine).
+        attention: number of studied episodes visiting the state.
+        initial: whether some studied episode starts in it.
+        action_code: the action code the state emits (None when never recorded).
+        action: the mean decoded action of the state (None when the machine has no decoded
+            actions or the state was never seen emitting).
+        hidden_code: the state's hidden code as a ``'-0+'`` string (a group's most visited code).
+    """
+
+    index: int
+    state: int
+    attention: int
+    initial: bool
+    action_code: tuple | None
+    action: tuple | None
+    hidden_code: str | None = None
+
+
+@dataclass(frozen=True)
+class KeyTransition:
+    """A KMMN transition ``source -> target`` between key indices.
+
+    Attributes:
+        count: how often the studied episodes went from ``source`` to ``target`` with only
+            relay states (or nothing) in between; 0 for a structural-only transition.
+        n_episodes: in how many studied episodes that happened.
+        min_relays: fewest relay states between them: on the observed passages for an
+            observed transition, on the machine's transition graph for a structural one.
+    """
+
+    source: int
+    target: int
+    count: int
+    n_episodes: int
+    min_relays: int
+
+
+def _check_threshold(threshold) -> float:
+    value = float(threshold)
+    if not 0.0 < value <= 1.0:
+        raise ValueError(f"threshold must be in (0, 1] (a fraction of the studied episodes), got {threshold!r}")
+    return value
+
+
+def _studied_episodes(episodes, n_available: int) -> list[int]:
+    """The episode ids to study: None -> the first 20 (or all), int n -> the first n, or a list."""
+    if n_available == 0:
+        raise ValueError("the machine has no recorded episodes")
+    if episodes is None:
+        return list(range(min(DEFAULT_EPISODES, n_available)))
+    if isinstance(episodes, (int, np.integer)):
+        n = int(episodes)
+        if not 1 <= n <= n_available:
+            raise ValueError(f"cannot study the first {n} episodes: the machine has {n_available} episodes")
+        return list(range(n))
+    chosen = [int(e) for e in episodes]
+    if not chosen:
+        raise ValueError("the episode list is empty: study at least one episode")
+    seen = set()
+    for e in chosen:
+        if not 0 <= e < n_available:
+            raise ValueError(f"episode index {e} is out of range: the machine has {n_available} episodes "
+                             f"(0..{n_available - 1})")
+        if e in seen:
+            raise ValueError(f"episode {e} is listed twice; each studied episode counts once")
+        seen.add(e)
+    return chosen
+
+
+def _machine_view(machine):
+    """What the KMMN needs of either machine kind: per-state actions and the transition graph."""
+    if isinstance(machine, ReducedMooreMachine):
+        n_states = machine.n_states
+        action_index = machine.group_action
+        mean_action = machine.group_mean_action
+        g, x = np.nonzero(machine.transition >= 0)
+        src, dst = g, machine.transition[g, x]
+        hidden = codes_to_strs(np.stack([machine.representative_hidden_code(s) for s in range(n_states)])) \
+            if n_states and len(machine.hidden_codes) else [None] * n_states
+    elif isinstance(machine, MooreMachine):
+        n_states = machine.n_states
+        action_index = machine.state_action
+        mean_action = machine.state_mean_action
+        src, dst = machine.transition_state, machine.transition_next
+        hidden = codes_to_strs(machine.hidden_codes)
+    else:
+        raise TypeError(f"a KMMN is built from a MooreMachine or a ReducedMooreMachine, got {type(machine).__name__}")
+    return n_states, action_index, machine.action_codes, mean_action, src, dst, hidden
+
+
+def _successor_lists(n_states: int, src: np.ndarray, dst: np.ndarray) -> list[np.ndarray]:
+    """Distinct successors of each state (the MMN's transition graph, observations dropped)."""
+    pairs = np.unique(np.stack([src, dst], 1), axis=0) if len(src) else np.zeros((0, 2), np.int64)
+    starts = np.searchsorted(pairs[:, 0], np.arange(n_states + 1))
+    return [pairs[starts[s]:starts[s + 1], 1] for s in range(n_states)]
+
+
+def _structural_links(key_states: np.ndarray, is_key: np.ndarray, successors) -> dict:
+    """``{(k, k'): fewest relays}`` for key states joined by a chain through relay states only.
+
+    One breadth-first search per key state; a key state ends a chain (the search does not
+    pass through it), so each link found has only relay states inside.
+    """
+    links = {}
+    for k in key_states:
+        depth = {}
+        frontier = deque()
+        for nxt in successors[k]:
+            if is_key[nxt]:
+                links.setdefault((int(k), int(nxt)), 0)
+            elif nxt not in depth:
+                depth[nxt] = 1
+                frontier.append(nxt)
+        while frontier:
+            s = frontier.popleft()
+            for nxt in successors[s]:
+                if is_key[nxt]:
+                    pair = (int(k), int(nxt))
+                    if pair not in links:  # BFS order: the first hit has the fewest relays
+                        links[pair] = depth[s]
+                elif nxt not in depth:
+                    depth[nxt] = depth[s] + 1
+                    frontier.append(nxt)
+    return links
+
+
+class KeyMooreMachine:
+    """The key Moore machine network: key states and the transitions between them.
+
+    Build it with :meth:`from_machine`. Two kinds of KMMN transition:
+
+    * observed (always computed): in each studied episode, every pair of consecutive
+      key-state visits ``k -> k'`` with only relay states between them, counted (``count``)
+      and by episode (``n_episodes``). ``k == k'`` is counted too, both for a direct
+      self-transition (the state repeats) and for a return through relay states;
+    * structural (``structural=True``): ``k -> k'`` whenever a chain of recorded MMN
+      transitions through relay states connects them, on the whole recorded machine (all
+      episodes, not only the studied ones) — the paper's definition. Every observed
+      transition is structural; structural ones never observed have ``count == 0``.
+
+    :attr:`transitions` are the structural ones when computed, else the observed ones.
+
+    Examples:
+        >>> from torchrl_a2.analysis import MooreMachine, minimize, synthetic_machine_data
+        >>> synth = synthetic_machine_data(n_states=6, n_actions=4, n_symbols=4, n_episodes=30,
+        ...     n_steps=30, hidden_codes_per_state=5, observation_codes_per_symbol=5, seed=0)
+        >>> reduced = minimize(MooreMachine.from_rollouts(synth.data))
+        >>> kmmn = KeyMooreMachine.from_machine(reduced, threshold=0.85)
+        >>> kmmn.n_episodes, kmmn.key_states[0].initial
+        (20, True)
+        >>> all(k.attention >= 17 or k.initial for k in kmmn.key_states)
+        True
+        >>> sweep = kmmn.threshold_sweep([0.5, 0.85, 1.0])
+        >>> sweep[0.5] >= sweep[0.85] >= sweep[1.0]
+        True
+    """
+
+    def __init__(self, key_states: Sequence[KeyState], attention, initial_states, episodes: Sequence[int],
+                 threshold: float, episode_key_visits: Sequence[Sequence[int]],
+                 episode_key_steps: Sequence[Sequence[int]], observed_transitions: Sequence[KeyTransition],
+                 structural_transitions: Sequence[KeyTransition] | None = None,
+                 machine_type: str = "MooreMachine"):
+        self.key_states = list(key_states)
+        self.attention = np.asarray(attention, dtype=np.int64)
+        self.initial_states = np.asarray(initial_states, dtype=np.int64)
+        self.episodes = [int(e) for e in episodes]
+        self.threshold = _check_threshold(threshold)
+        # Per studied episode: the key index of every key-state visit, in order, uncollapsed,
+        # and the position of that visit in the episode's state sequence.
+        self.episode_key_visits = [np.asarray(v, dtype=np.int64) for v in episode_key_visits]
+        self.episode_key_steps = [np.asarray(v, dtype=np.int64) for v in episode_key_steps]
+        self.observed_transitions = list(observed_transitions)
+        self.structural_transitions = None if structural_transitions is None else list(structural_transitions)
+        self.machine_type = machine_type
+
+    # ------------------------------------------------------------------ building
+    @classmethod
+    def from_machine(cls, machine: MooreMachine | ReducedMooreMachine, episodes: int | Iterable[int] | None = None,
+                     *, threshold: float = DEFAULT_THRESHOLD, structural: bool = False) -> "KeyMooreMachine":
+        """Finds the key states of ``machine`` on the studied episodes.
+
+        Args:
+            machine: a MooreMachine (raw states) or ReducedMooreMachine (state groups).
+            episodes: the studied episodes: None for the first 20 (all when fewer), an int
+                ``n`` for the first ``n``, or a list of episode ids.
+            threshold: a state is key when ``attention >= threshold * n_episodes``; in (0, 1].
+            structural: also compute the structural transitions (BFS through relay states).
+        """
+        threshold = _check_threshold(threshold)
+        n_states, action_index, action_codes, mean_action, src, dst, hidden = _machine_view(machine)
+        studied = _studied_episodes(episodes, machine.n_episodes)
+        sequences = [np.asarray(machine.episode_states(e), dtype=np.int64) for e in studied]
+        if any(len(s) == 0 for s in sequences):
+            raise ValueError("a studied episode has an empty state sequence")
+        attention = np.bincount(np.concatenate([np.unique(s) for s in sequences]), minlength=n_states)
+        initial_states = np.unique([s[0] for s in sequences])
+        is_key = attention >= threshold * len(studied) - _TOLERANCE
+        is_key[initial_states] = True
+        is_initial = np.zeros(n_states, dtype=bool)
+        is_initial[initial_states] = True
+        # Initial key states first, then the others by state id (first-visit order).
+        key_ids = np.concatenate([initial_states, np.flatnonzero(is_key & ~is_initial)])
+        key_of = np.full(n_states, -1, dtype=np.int64)
+        key_of[key_ids] = np.arange(len(key_ids))
+
+        key_states = []
+        for k, s in enumerate(key_ids):
+            a = int(action_index[s])
+            code = None if a < 0 else tuple(int(v) for v in action_codes[a])
+            mean = None
+            if mean_action is not None and a >= 0 and not np.isnan(mean_action[s]).any():
+                mean = tuple(float(v) for v in mean_action[s])
+            key_states.append(KeyState(k, int(s), int(attention[s]), bool(is_initial[s]), code, mean, hidden[s]))
+
+        visits, steps = [], []
+        for seq in sequences:
+            pos = np.flatnonzero(is_key[seq])
+            visits.append(key_of[seq[pos]])
+            steps.append(pos)
+        observed = _observed_transitions(visits, steps)
+        structural_list = None
+        if structural:
+            links = _structural_links(key_ids, is_key, _successor_lists(n_states, src, dst))
+            by_pair = {(t.source, t.target): t for t in observed}
+            structural_list = []
+            for (s, d), relays in sorted(links.items(), key=lambda kv: (key_of[kv[0][0]], key_of[kv[0][1]])):
+                ks, kd = int(key_of[s]), int(key_of[d])
+                seen = by_pair.get((ks, kd))
+                structural_list.append(KeyTransition(ks, kd, seen.count if seen else 0,
+                                                     seen.n_episodes if seen else 0, int(relays)))
+        return cls(key_states, attention, initial_states, studied, threshold, visits, steps, observed,
+                   structural_list, type(machine).__name__)
+
+    # ------------------------------------------------------------------ views
+    @property
+    def n_key_states(self) -> int:
+        return len(self.key_states)
+
+    @property
+    def n_episodes(self) -> int:
+        """Number of studied episodes."""
+        return len(self.episodes)
+
+    @property
+    def n_states(self) -> int:
+        """Number of states of the underlying machine."""
+        return len(self.attention)
+
+    @property
+    def structural(self) -> bool:
+        return self.structural_transitions is not None
+
+    @property
+    def transitions(self) -> list[KeyTransition]:
+        """The structural transitions when computed, else the observed ones."""
+        return self.structural_transitions if self.structural else self.observed_transitions
+
+    @property
+    def key_of_state(self) -> dict[int, int]:
+        """``{underlying state: key index}``."""
+        return {k.state: k.index for k in self.key_states}
+
+    @property
+    def relay_states(self) -> np.ndarray:
+        """Underlying states visited by a studied episode that are not key states."""
+        visited = np.flatnonzero(self.attention > 0)
+        return visited[~np.isin(visited, [k.state for k in self.key_states])]
+
+    def threshold_sweep(self, thresholds: Iterable[float]) -> dict[float, int]:
+        """Number of key states at each threshold, from the attention counts (initial states included).
+
+        Examples:
+            >>> kmmn = KeyMooreMachine([], attention=[4, 4, 3, 1], initial_states=[0], episodes=range(4),
+            ...     threshold=1.0, episode_key_visits=[], episode_key_steps=[], observed_transitions=[])
+            >>> kmmn.threshold_sweep([0.25, 0.75, 1.0])
+            {0.25: 4, 0.75: 3, 1.0: 2}
+        """
+        thresholds = [_check_threshold(t) for t in thresholds]
+        if not thresholds:
+            return {}
+        t = np.asarray(thresholds, dtype=np.float64)
+        above = self.attention[None, :] >= t[:, None] * self.n_episodes - _TOLERANCE
+        above[:, self.initial_states] = True
+        return dict(zip(thresholds, above.sum(1).tolist()))
+
+    def _position(self, episode: int) -> int:
+        try:
+            return self.episodes.index(int(episode))
+        except ValueError:
+            raise ValueError(f"episode {episode} is not among the studied episodes "
+                             f"({_short(self.episodes)})") from None
+
+    def key_sequence(self, episode: int, collapse: bool = True) -> list[int]:
+        """Key indices visited by ``episode`` (an id of the underlying machine), in order.
+
+        With ``collapse`` (default) consecutive duplicates are merged: ``k``, relays, ``k``
+        and a repeated ``k`` both read as one ``k``, so the sequence lists key *switchings*.
+        """
+        return _collapse(self.episode_key_visits[self._position(episode)], collapse)
+
+    def key_sequences(self, collapse: bool = True) -> list[list[int]]:
+        """:meth:`key_sequence` of every studied episode, in the order of :attr:`episodes`."""
+        return [_collapse(v, collapse) for v in self.episode_key_visits]
+
+    def key_steps(self, episode: int) -> np.ndarray:
+        """Positions in the episode's state sequence at which key states are visited (uncollapsed)."""
+        return self.episode_key_steps[self._position(episode)]
+
+    # ------------------------------------------------------------------ text
+    def key_state_table(self, markdown: bool = True) -> str:
+        """The paper's Table 1: key index, initial, attention, action code, decoded action.
+
+        Examples:
+            >>> kmmn = KeyMooreMachine([KeyState(0, 3, 20, True, (0, 1), (0.0, 1.996))], attention=[0, 0, 0, 20],
+            ...     initial_states=[3], episodes=range(20), threshold=0.85, episode_key_visits=[],
+            ...     episode_key_steps=[], observed_transitions=[])
+            >>> print(kmmn.key_state_table())
+            | key | initial | attention | action code | action |
+            | --- | --- | --- | --- | --- |
+            | 0 | yes | 20/20 | [0, 1] | [0.00, 2.00] |
+        """
+        header = ["key", "initial", "attention", "action code", "action"]
+        rows = []
+        for k in self.key_states:
+            code = "-" if k.action_code is None else "[" + ", ".join(str(v) for v in k.action_code) + "]"
+            act = "-" if k.action is None else "[" + ", ".join(f"{v:.2f}" for v in k.action) + "]"
+            rows.append([str(k.index), "yes" if k.initial else "no", f"{k.attention}/{self.n_episodes}", code, act])
+        if markdown:
+            lines = ["| " + " | ".join(header) + " |", "| " + " | ".join("---" for _ in header) + " |"]
+            lines += ["| " + " | ".join(r) + " |" for r in rows]
+            return "\n".join(lines)
+        widths = [max(len(r[i]) for r in [header] + rows) for i in range(len(header))]
+        return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in [header] + rows)
+
+    def summary(self) -> str:
+        kind = "structural" if self.structural else "observed"
+        return (f"KeyMooreMachine: {self.n_key_states} key states of {self.n_states} "
+                f"({len(self.relay_states)} relay states visited), {len(self.transitions)} {kind} transitions, "
+                f"threshold {self.threshold:g} of {self.n_episodes} episodes")
+
+    def __repr__(self) -> str:
+        return (f"KeyMooreMachine(n_key_states={self.n_key_states}, n_episodes={self.n_episodes}, "
+                f"threshold={self.threshold}, structural={self.structural})")
+
+    # ------------------------------------------------------------------ equality / JSON
+    def to_dict(self) -> dict:
+        def trans(ts):
+            return None if ts is None else [asdict(t) for t in ts]
+
+        return {
+            "type": "KeyMooreMachine", "version": 1, "machine_type": self.machine_type,
+            "threshold": self.threshold, "episodes": list(self.episodes),
+            "attention": self.attention.tolist(), "initial_states": self.initial_states.tolist(),
+            "key_states": [{**asdict(k), "action_code": None if k.action_code is None else list(k.action_code),
+                            "action": None if k.action is None else list(k.action)} for k in self.key_states],
+            "episode_key_visits": [v.tolist() for v in self.episode_key_visits],
+            "episode_key_steps": [v.tolist() for v in self.episode_key_steps],
+            "observed_transitions": trans(self.observed_transitions),
+            "structural_transitions": trans(self.structural_transitions),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "KeyMooreMachine":
+        if not isinstance(d, dict) or d.get("type") != "KeyMooreMachine":
+            found = d.get("type") if isinstance(d, dict) else type(d).__name__
+            raise ValueError(f"expected JSON of a KeyMooreMachine, found type {found!r}")
+        keys = [KeyState(k["index"], k["state"], k["attention"], k["initial"],
+                         None if k["action_code"] is None else tuple(k["action_code"]),
+                         None if k["action"] is None else tuple(float(v) for v in k["action"]),
+                         k.get("hidden_code")) for k in d["key_states"]]
+        structural = d.get("structural_transitions")
+        return cls(keys, d["attention"], d["initial_states"], d["episodes"], d["threshold"],
+                   d["episode_key_visits"], d["episode_key_steps"],
+                   [KeyTransition(**t) for t in d["observed_transitions"]],
+                   None if structural is None else [KeyTransition(**t) for t in structural],
+                   d.get("machine_type", "MooreMachine"))
+
+    def to_json(self, path: str | Path | None = None) -> str:
+        """JSON text of the KMMN; also written (atomically) to ``path`` when given."""
+        text = json.dumps(self.to_dict(), separators=(",", ":"))
+        if path is not None:
+            _write_atomic(Path(path), text.encode())
+        return text
+
+    @classmethod
+    def from_json(cls, text_or_path: str | Path) -> "KeyMooreMachine":
+        """Reads :meth:`to_json` output: JSON text or the path of a file holding it."""
+        if isinstance(text_or_path, Path) or not str(text_or_path).lstrip().startswith("{"):
+            text_or_path = Path(text_or_path).read_text()
+        return cls.from_dict(json.loads(text_or_path))
+
+    def __eq__(self, other) -> bool:
+        if type(other) is not type(self):
+            return NotImplemented
+        return self.to_dict() == other.to_dict()
+
+    __hash__ = None
+
+
+def _observed_transitions(visits: list[np.ndarray], steps: list[np.ndarray]) -> list[KeyTransition]:
+    """Counts consecutive key visits ``k -> k'`` per episode (relays between them skipped)."""
+    rows = []
+    for e, (v, p) in enumerate(zip(visits, steps)):
+        if len(v) > 1:
+            rows.append(np.stack([v[:-1], v[1:], p[1:] - p[:-1] - 1, np.full(len(v) - 1, e)], 1))
+    if not rows:
+        return []
+    rows = np.concatenate(rows)
+    pairs, inverse, counts = np.unique(rows[:, :2], axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    min_relays = np.full(len(pairs), np.iinfo(np.int64).max)
+    np.minimum.at(min_relays, inverse, rows[:, 2])
+    n_episodes = np.bincount(np.unique(np.stack([inverse, rows[:, 3]], 1), axis=0)[:, 0], minlength=len(pairs))
+    return [KeyTransition(int(s), int(d), int(c), int(n), int(r))
+            for (s, d), c, n, r in zip(pairs, counts, n_episodes, min_relays)]
+
+
+def _collapse(visits, collapse: bool) -> list[int]:
+    v = np.asarray(visits, dtype=np.int64)
+    if collapse and len(v):
+        v = v[np.concatenate([[True], v[1:] != v[:-1]])]
+    return v.tolist()
+
+
+def _short(items: list, n: int = 10) -> str:
+    return ", ".join(map(str, items[:n])) + (", ..." if len(items) > n else "")
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    """Writes ``data`` to ``path`` through a temporary file in the same folder and os.replace."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.chmod(tmp, 0o644)  # mkstemp makes the file private; results are meant to be shared
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise

@@ -1,0 +1,226 @@
+"""The reduced Moore machine run closed-loop as a TorchRL policy.
+
+The machine replaces the recurrent network: the observation encoder (OQ) turns each
+observation into a code, the machine moves between state groups on the code's observation
+group, and the action decoder (AQ) turns the new group's action code into an action. Data
+semantics follow :class:`~torchrl_a2.analysis.moore.MooreMachine`: at step ``t`` the policy
+reads ``o_t``, moves from the group of ``h_{t-1}`` to that of ``h_t`` and emits the action
+of ``h_t``.
+"""
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from .reduced import ReducedMooreMachine
+
+__all__ = ["MachinePolicy", "action_agreement"]
+
+
+class MachinePolicy(TensorDictModuleBase):
+    """Runs a :class:`ReducedMooreMachine` closed-loop, one step per call.
+
+    Reads ``observation`` ``[*B, Do_raw]``, ``is_init`` ``[*B, 1]`` and the current group
+    ``machine_state`` (long ``[*B]``); writes ``action`` ``[*B, 3]`` and
+    ``("next", "machine_state")``. Where ``is_init`` is set, or ``machine_state`` is absent,
+    the machine starts in its initial group (the most common first group of the recorded
+    episodes; for a machine recorded without an initial state that is the group of ``h_0``,
+    an approximation).
+
+    Per step: the encoded observation's raw code is looked up exactly. An unknown code
+    (*observation fallback*) is replaced by the nearest recorded code in L1 distance among
+    the codes with a recorded transition from the current group, else among all codes. A
+    (group, observation group) pair never recorded (*transition fallback*) keeps the
+    current group. A group that never emitted an action (*action fallback*, e.g. an
+    initial group reached by a transition fallback) emits the all-zero action code.
+    :meth:`stats` reports the counts and their fractions of the steps.
+
+    Args:
+        machine: the reduced machine.
+        observation_encoder: ``obs [*B, Do_raw] -> code [*B, Do]`` (e.g. the OQ encoder); its
+            output is rounded to ternary codes.
+        action_decoder: ``code [*B, Da] -> action [*B, 3]`` (e.g. the AQ decoder).
+        in_keys: the observation and is-init keys.
+        action_key: where the action is written.
+        state_key: the machine-state key (read at the root, written under ``"next"``).
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from torchrl_a2.analysis import MooreMachine, minimize, synthetic_machine_data
+        >>> synth = synthetic_machine_data(n_states=6, n_actions=4, n_symbols=4, n_episodes=30, n_steps=30,
+        ...     hidden_codes_per_state=5, observation_codes_per_symbol=5, seed=0)
+        >>> reduced = minimize(MooreMachine.from_rollouts(synth.data))
+        >>> policy = MachinePolicy(reduced, lambda obs: obs, synth.decode_action)
+        >>> obs = synth.data["observation_code"][:4, 0].float()
+        >>> td = policy(TensorDict(observation=obs, is_init=torch.ones(4, 1, dtype=torch.bool), batch_size=[4]))
+        >>> torch.equal(td["action"], synth.data["action"][:4, 0])
+        True
+        >>> policy.stats()["observation_fallbacks"]
+        0
+    """
+
+    def __init__(self, machine: ReducedMooreMachine, observation_encoder: Callable[[torch.Tensor], torch.Tensor],
+                 action_decoder: Callable[[torch.Tensor], torch.Tensor], *,
+                 in_keys: Sequence = ("observation", "is_init"), action_key="action", state_key="machine_state"):
+        super().__init__()
+        if not isinstance(machine, ReducedMooreMachine):
+            raise TypeError(f"MachinePolicy runs a ReducedMooreMachine, got {type(machine).__name__}")
+        if len(in_keys) != 2:
+            raise ValueError(f"in_keys must be (observation key, is-init key), got {list(in_keys)}")
+        if machine.n_states == 0 or machine.n_observations == 0:
+            raise ValueError("the machine has no state or observation groups")
+        self.machine = machine
+        self.observation_encoder = observation_encoder
+        self.action_decoder = action_decoder
+        self.observation_key, self.is_init_key = in_keys
+        self.state_key = state_key
+        self.in_keys = [self.observation_key, self.is_init_key, state_key]
+        self.out_keys = [action_key, ("next", state_key)]
+        self.initial_group = _most_common_first_group(machine)
+        self.register_buffer("group_action", torch.as_tensor(machine.group_action, dtype=torch.long),
+                             persistent=False)
+        codes = np.concatenate([machine.action_codes, np.zeros((1, machine.action_codes.shape[1]), np.int8)])
+        # Last row: the all-zero code for groups that never emitted an action.
+        self.register_buffer("action_codes", torch.as_tensor(codes, dtype=torch.float32), persistent=False)
+        self._candidates: dict[int, np.ndarray] = {}
+        self.reset_stats()
+
+    # ------------------------------------------------------------------ statistics
+    def reset_stats(self) -> None:
+        self.n_steps = 0
+        self.observation_fallbacks = 0
+        self.transition_fallbacks = 0
+        self.action_fallbacks = 0
+
+    def stats(self) -> dict:
+        """Counts of steps and fallbacks, with the fallbacks' fractions of the steps."""
+        n = max(self.n_steps, 1)
+        return {
+            "steps": self.n_steps,
+            "observation_fallbacks": self.observation_fallbacks,
+            "transition_fallbacks": self.transition_fallbacks,
+            "action_fallbacks": self.action_fallbacks,
+            "observation_fallback_fraction": self.observation_fallbacks / n,
+            "transition_fallback_fraction": self.transition_fallbacks / n,
+            "action_fallback_fraction": self.action_fallbacks / n,
+        }
+
+    # ------------------------------------------------------------------ TorchRL plumbing
+    def make_tensordict_primer(self):
+        """A ``TensorDictPrimer`` adding ``machine_state`` (long, shape ``()`` per env) to the env.
+
+        Reset rows start in the initial group. Use it with ``InitTracker``:
+        ``TransformedEnv(env, Compose(InitTracker(), policy.make_tensordict_primer()))``.
+        """
+        # Imported here: the analysis subpackage needs torchrl for this method only.
+        from torchrl.data import Unbounded
+        from torchrl.envs import TensorDictPrimer
+
+        return TensorDictPrimer({self.state_key: Unbounded(shape=(), dtype=torch.long)},
+                                default_value=float(self.initial_group), expand_specs=True)
+
+    # ------------------------------------------------------------------ stepping
+    def _reachable_observations(self, group: int) -> np.ndarray:
+        """Raw observation codes with a recorded transition from ``group`` (cached)."""
+        if group not in self._candidates:
+            defined = np.flatnonzero(self.machine.transition[group] >= 0)
+            self._candidates[group] = np.flatnonzero(np.isin(self.machine.observation_group, defined))
+        return self._candidates[group]
+
+    def _observation_groups(self, codes: np.ndarray, groups: np.ndarray) -> np.ndarray:
+        index = self.machine.observation_index
+        raw = index.lookup(codes)
+        unknown = np.flatnonzero(raw < 0)
+        for i in unknown:
+            candidates = self._reachable_observations(int(groups[i]))
+            raw[i] = index.nearest(codes[i], candidates) if len(candidates) else index.nearest(codes[i])
+        self.observation_fallbacks += len(unknown)
+        return self.machine.observation_group[raw]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        obs = tensordict.get(self.observation_key)
+        batch_shape = obs.shape[:-1]
+        device = obs.device
+        state = tensordict.get(self.state_key, None)
+        if state is None:
+            state = torch.full(batch_shape, self.initial_group, dtype=torch.long, device=device)
+        else:
+            state = state.to(torch.long).reshape(batch_shape)
+        is_init = tensordict.get(self.is_init_key, None)
+        if is_init is not None:
+            state = torch.where(is_init.reshape(batch_shape).to(torch.bool), self.initial_group, state)
+        flat_state = state.reshape(-1).cpu().numpy()
+        if len(flat_state) and (flat_state.min() < 0 or flat_state.max() >= self.machine.n_states):
+            bad = flat_state[(flat_state < 0) | (flat_state >= self.machine.n_states)][0]
+            raise ValueError(f"{self.state_key} holds group {bad}, outside 0..{self.machine.n_states - 1}")
+
+        with torch.no_grad():
+            code = self.observation_encoder(obs)
+        codes = _ternary_rows(code, self.machine.observation_index.width)
+        obs_group = self._observation_groups(codes, flat_state)
+
+        nxt = self.machine.transition[flat_state, obs_group]
+        missing = nxt < 0
+        nxt = np.where(missing, flat_state, nxt)  # never recorded: stay in the current group
+        self.transition_fallbacks += int(missing.sum())
+        nxt_t = torch.as_tensor(nxt, device=self.group_action.device)
+        action_index = self.group_action[nxt_t]
+        no_action = action_index < 0
+        self.action_fallbacks += int(no_action.sum())
+        action_index = torch.where(no_action, len(self.action_codes) - 1, action_index)
+        self.n_steps += len(nxt)
+
+        action_code = self.action_codes[action_index].to(device).reshape(*batch_shape, -1)
+        with torch.no_grad():
+            action = self.action_decoder(action_code)
+        tensordict.set(self.out_keys[0], action)
+        tensordict.set(self.out_keys[1], nxt_t.to(device).reshape(batch_shape))
+        return tensordict
+
+
+def _most_common_first_group(machine: ReducedMooreMachine) -> int:
+    first = machine.episode_group_index[machine.episode_offsets[:-1]]
+    if len(first) == 0:
+        return 0
+    return int(np.argmax(np.bincount(first, minlength=machine.n_states)))  # ties: lowest group
+
+
+def _ternary_rows(code: torch.Tensor, width: int) -> np.ndarray:
+    arr = torch.as_tensor(code).detach().cpu().to(torch.float64).numpy()
+    if arr.ndim == 0 or arr.shape[-1] != width:
+        raise ValueError(f"the observation encoder must return codes of width {width}, got shape {list(arr.shape)}")
+    rows = np.rint(arr.reshape(-1, width))
+    if ((rows < -1) | (rows > 1)).any():
+        raise ValueError("the observation encoder must return ternary codes in {-1, 0, 1}")
+    return rows.astype(np.int8)
+
+
+def action_agreement(machine_actions, network_actions, atol: float = 1e-6, mask=None) -> float:
+    """Fraction of steps where the machine's action equals the network's (every component within ``atol``).
+
+    Args:
+        machine_actions, network_actions: ``[*B, Da]`` tensors or arrays of the same shape.
+        atol: absolute tolerance per component.
+        mask: optional ``[*B]`` (or ``[*B, 1]``) boolean of the steps to compare.
+
+    Examples:
+        >>> action_agreement(torch.tensor([[2.0, 0.0], [2.0, -2.0]]), torch.tensor([[2.0, 0.0], [2.0, 2.0]]))
+        0.5
+    """
+    a = torch.as_tensor(np.asarray(machine_actions) if not isinstance(machine_actions, torch.Tensor)
+                        else machine_actions).to(torch.float64)
+    b = torch.as_tensor(np.asarray(network_actions) if not isinstance(network_actions, torch.Tensor)
+                        else network_actions).to(torch.float64)
+    if a.shape != b.shape:
+        raise ValueError(f"action shapes differ: {list(a.shape)} vs {list(b.shape)}")
+    agree = ((a - b).abs() <= atol).all(-1) if a.ndim else (a - b).abs() <= atol
+    if mask is not None:
+        mask = torch.as_tensor(mask, dtype=torch.bool).reshape(agree.shape)
+        agree = agree[mask]
+    if agree.numel() == 0:
+        raise ValueError("no steps to compare")
+    return float(agree.to(torch.float64).mean())

@@ -1,0 +1,353 @@
+"""The Moore machine network (MMN) recorded from the codes of a quantized recurrent policy."""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tensordict import TensorDictBase
+
+from ._codes import codes_to_strs, strs_to_codes, unique_int, unique_inverse, unique_rows
+from ._data import Rollouts, read_rollouts
+
+__all__ = ["MooreMachine", "Conflict", "recorded_transitions"]
+
+
+@dataclass(frozen=True)
+class Conflict:
+    """A contradiction in the recorded data.
+
+    ``kind == "action"``: state ``state`` was seen emitting several actions (``values`` are
+    action indices, ``counts`` how often each was seen). ``kind == "transition"``: the pair
+    (``state``, ``observation``) was seen with several successor states (``values``).
+    """
+
+    kind: str
+    state: int
+    observation: int
+    values: tuple
+    counts: tuple
+
+    def __str__(self) -> str:
+        seen = ", ".join(f"{v} x{c}" for v, c in zip(self.values, self.counts))
+        if self.kind == "action":
+            return f"state {self.state} emits actions {seen}"
+        return f"state {self.state} on observation {self.observation} goes to {seen}"
+
+
+def recorded_transitions(rollouts: Rollouts, hidden: np.ndarray, observation: np.ndarray,
+                         initial: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(source, observation, successor) index triples of the steps of ``rollouts``.
+
+    ``hidden``/``observation`` are per-step state and observation indices; ``initial`` the
+    per-episode index of the state before step 0, or None. At step ``t`` the net reads
+    ``o_t`` and moves from ``h_{t-1}`` to ``h_t``: so step 0 is a transition only from the
+    initial state.
+    """
+    first = rollouts.is_first_step()
+    later = ~first
+    src = np.empty(rollouts.n_steps, dtype=np.int64)
+    src[1:] = hidden[:-1]
+    src = src[later]
+    obs = observation[later]
+    dst = hidden[later]
+    if initial is not None:
+        src = np.concatenate([initial, src])
+        obs = np.concatenate([observation[first], obs])
+        dst = np.concatenate([hidden[first], dst])
+    return src, obs, dst
+
+
+def _group_conflicts(key_a: np.ndarray, key_b: np.ndarray, value: np.ndarray, n_values: int):
+    """Unique (key, value) with counts, the majority value per key and the conflicting keys."""
+    n_b = int(key_b.max()) + 1 if len(key_b) else 1
+    key = key_a * n_b + key_b
+    combo = key * n_values + value
+    first, _, counts = unique_inverse(combo, return_counts=True)
+    uniq = combo[first]
+    ukey, uval = uniq // n_values, uniq % n_values
+    # Majority per key: sort by (key, -count), first row of each key wins (ties: lowest value).
+    order = np.lexsort((uval, -counts, ukey))
+    ukey, uval, counts = ukey[order], uval[order], counts[order]
+    head = np.ones(len(ukey), dtype=bool)
+    head[1:] = ukey[1:] != ukey[:-1]
+    starts = np.flatnonzero(head)
+    sizes = np.diff(np.append(starts, len(ukey)))
+    total = np.add.reduceat(counts, starts) if len(starts) else counts[:0]
+    conflicts = []
+    for s, size in zip(starts[sizes > 1], sizes[sizes > 1]):
+        conflicts.append((int(ukey[s]), tuple(int(v) for v in uval[s:s + size]),
+                          tuple(int(c) for c in counts[s:s + size])))
+    return ukey[head] // n_b, ukey[head] % n_b, uval[head], total, conflicts
+
+
+class MooreMachine:
+    """A Moore machine recorded from rollouts: raw codes indexed, transitions as observed.
+
+    States are the unique hidden codes, observations the unique observation codes, actions
+    the unique action codes; each state emits one action (``state_action``, -1 where never
+    recorded, e.g. the initial state), and each recorded (state, observation) pair has one
+    successor. The machine is incompletely specified: most pairs are never recorded.
+
+    Build it with :meth:`from_rollouts`. Per-episode state sequences are kept
+    (:meth:`episode_states`): with ``initial_hidden_code`` in the data, sequence ``e`` starts
+    with the initial state. ``episode_observations(e)[k]`` is the observation read on the
+    transition from ``episode_states(e)[k]`` to ``episode_states(e)[k + 1]``.
+
+    Examples:
+        >>> from torchrl_a2.analysis import MooreMachine, synthetic_machine_data
+        >>> data = synthetic_machine_data(n_states=6, n_actions=4, n_episodes=8, n_steps=20, seed=0).data
+        >>> mmn = MooreMachine.from_rollouts(data)
+        >>> mmn.n_states > 6
+        True
+    """
+
+    def __init__(self, hidden_codes, observation_codes, action_codes, state_action, state_count,
+                 transition_state, transition_observation, transition_next, transition_count,
+                 episode_state_index, episode_observation_index, episode_offsets,
+                 has_initial=False, conflicts=(), state_mean_action=None):
+        self.hidden_codes = np.asarray(hidden_codes, dtype=np.int8)
+        self.observation_codes = np.asarray(observation_codes, dtype=np.int8)
+        self.action_codes = np.asarray(action_codes, dtype=np.int8)
+        self.state_action = np.asarray(state_action, dtype=np.int64)
+        self.state_count = np.asarray(state_count, dtype=np.int64)
+        self.transition_state = np.asarray(transition_state, dtype=np.int64)
+        self.transition_observation = np.asarray(transition_observation, dtype=np.int64)
+        self.transition_next = np.asarray(transition_next, dtype=np.int64)
+        self.transition_count = np.asarray(transition_count, dtype=np.int64)
+        # Flat per-episode sequences: states of episode e are
+        # episode_state_index[episode_offsets[e] : episode_offsets[e + 1]].
+        self.episode_state_index = np.asarray(episode_state_index, dtype=np.int64)
+        self.episode_observation_index = np.asarray(episode_observation_index, dtype=np.int64)
+        self.episode_offsets = np.asarray(episode_offsets, dtype=np.int64)
+        self.has_initial = bool(has_initial)
+        self.conflicts = list(conflicts)
+        self.state_mean_action = None if state_mean_action is None else np.asarray(state_mean_action, dtype=np.float64)
+
+    # ------------------------------------------------------------------ building
+    @classmethod
+    def from_rollouts(cls, data: TensorDictBase, *, on_conflict: str = "raise") -> "MooreMachine":
+        """Builds the machine from recorded codes.
+
+        Args:
+            data: TensorDict ``[E, T]`` with ``observation_code``, ``hidden_code``,
+                ``action_code``, optional ``mask``, ``initial_hidden_code``,
+                ``initial_action_code`` and ``action`` (decoded actions, averaged per state
+                for tables). A flat ``[N]`` TensorDict with an episode id key is reshaped.
+            on_conflict: ``"raise"`` (default) refuses data where a state emits two actions
+                or a (state, observation) pair has two successors, listing them;
+                ``"majority"`` keeps the most frequent choice and lists the others in
+                :attr:`conflicts`.
+        """
+        if on_conflict not in ("raise", "majority"):
+            raise ValueError(f"on_conflict must be 'raise' or 'majority', got {on_conflict!r}")
+        rollouts = read_rollouts(data)
+        n_ep = rollouts.n_episodes
+        init = rollouts.initial_hidden_code
+        hidden_all = rollouts.hidden_code if init is None else np.concatenate([init, rollouts.hidden_code])
+        hidden_codes, hidden_index = unique_rows(hidden_all)
+        init_index = None
+        if init is not None:
+            init_index, hidden_index = hidden_index[:n_ep], hidden_index[n_ep:]
+        observation_codes, obs_index = unique_rows(rollouts.observation_code)
+        action_all = rollouts.action_code
+        if rollouts.initial_action_code is not None:
+            action_all = np.concatenate([rollouts.initial_action_code, action_all])
+        action_codes, action_index = unique_rows(action_all)
+        emit_state = hidden_index
+        if rollouts.initial_action_code is not None:
+            emit_state = np.concatenate([init_index, hidden_index])
+        n_states, n_actions = len(hidden_codes), max(1, len(action_codes))
+
+        conflicts: list[Conflict] = []
+        s_keys, _, s_action, _, action_conflicts = _group_conflicts(
+            emit_state, np.zeros_like(emit_state), action_index, n_actions)
+        state_action = np.full(n_states, -1, dtype=np.int64)
+        state_action[s_keys] = s_action
+        conflicts += [Conflict("action", k, -1, v, c) for k, v, c in action_conflicts]
+
+        src, obs, dst = recorded_transitions(rollouts, hidden_index, obs_index, init_index)
+        t_state, t_obs, t_next, t_count, trans_conflicts = _group_conflicts(src, obs, dst, n_states)
+        if trans_conflicts:
+            n_obs_max = int(obs.max()) + 1
+            conflicts += [Conflict("transition", k // n_obs_max, k % n_obs_max, v, c)
+                          for k, v, c in trans_conflicts]
+            # Counts of a conflicting pair: only the kept successor's.
+            kept = {(c.state, c.observation): c.counts[0] for c in conflicts if c.kind == "transition"}
+            for i in range(len(t_state)):
+                key = (int(t_state[i]), int(t_obs[i]))
+                if key in kept:
+                    t_count[i] = kept[key]
+        if conflicts and on_conflict == "raise":
+            shown = "; ".join(str(c) for c in conflicts[:5])
+            raise ValueError(
+                f"the recorded data contradicts itself in {len(conflicts)} place(s): {shown}"
+                f"{' ...' if len(conflicts) > 5 else ''}. A deterministic quantized policy should "
+                f"not produce this; pass on_conflict='majority' to keep the most frequent choice "
+                f"(the conflicts are then listed in `machine.conflicts`)"
+            )
+
+        visits = hidden_index if init_index is None else np.concatenate([init_index, hidden_index])
+        state_count = np.bincount(visits, minlength=n_states)
+        # Per-episode sequences (initial state first when recorded).
+        lengths = rollouts.lengths
+        if init_index is None:
+            episode_states = hidden_index
+            ep_offsets = rollouts.offsets
+            later = ~rollouts.is_first_step()
+            episode_obs = obs_index[later]
+        else:
+            ep_lengths = lengths + 1
+            ep_offsets = np.concatenate([[0], np.cumsum(ep_lengths)])
+            episode_states = np.empty(ep_offsets[-1], dtype=np.int64)
+            pos = np.arange(rollouts.n_steps) + np.repeat(np.arange(n_ep), lengths) + 1
+            episode_states[pos] = hidden_index
+            episode_states[ep_offsets[:-1]] = init_index
+            episode_obs = obs_index
+        mean_action = None
+        if "action" in rollouts.extras and rollouts.extras["action"].ndim == 2:
+            act = rollouts.extras["action"]
+            mean_action = np.zeros((n_states, act.shape[1]))
+            np.add.at(mean_action, hidden_index, act)
+            counts = np.bincount(hidden_index, minlength=n_states)
+            mean_action[counts > 0] /= counts[counts > 0, None]
+            mean_action[counts == 0] = np.nan
+        return cls(hidden_codes, observation_codes, action_codes.reshape(-1, rollouts.action_code.shape[1]),
+                   state_action, state_count, t_state, t_obs, t_next, t_count,
+                   episode_states, episode_obs, ep_offsets, has_initial=init_index is not None,
+                   conflicts=conflicts, state_mean_action=mean_action)
+
+    # ------------------------------------------------------------------ views
+    @property
+    def n_states(self) -> int:
+        return len(self.hidden_codes)
+
+    @property
+    def n_observations(self) -> int:
+        return len(self.observation_codes)
+
+    @property
+    def n_actions(self) -> int:
+        return len(self.action_codes)
+
+    @property
+    def n_transitions(self) -> int:
+        """Number of recorded (state, observation) pairs."""
+        return len(self.transition_state)
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self.episode_offsets) - 1
+
+    @property
+    def initial_states(self) -> np.ndarray:
+        """The states the episodes start in (sorted, unique)."""
+        return unique_int(self.episode_state_index[self.episode_offsets[:-1]])
+
+    def episode_states(self, episode: int) -> np.ndarray:
+        return self.episode_state_index[self.episode_offsets[episode]:self.episode_offsets[episode + 1]]
+
+    def episode_observations(self, episode: int) -> np.ndarray:
+        start = self.episode_offsets[episode] - episode
+        stop = self.episode_offsets[episode + 1] - episode - 1
+        return self.episode_observation_index[start:stop]
+
+    def state_sequences(self, n_episodes: int | None = None) -> list[np.ndarray]:
+        n = self.n_episodes if n_episodes is None else min(n_episodes, self.n_episodes)
+        return [self.episode_states(e) for e in range(n)]
+
+    def successor(self, state: int, observation: int) -> int:
+        """Recorded successor of (state, observation), -1 if never recorded."""
+        hit = np.flatnonzero((self.transition_state == state) & (self.transition_observation == observation))
+        return int(self.transition_next[hit[0]]) if len(hit) else -1
+
+    def state_action_code(self, state: int) -> np.ndarray | None:
+        a = int(self.state_action[state])
+        return None if a < 0 else self.action_codes[a]
+
+    def summary(self) -> str:
+        lines = [
+            f"MooreMachine: {self.n_states} states, {self.n_observations} observations, "
+            f"{self.n_actions} actions, {self.n_transitions} recorded transitions, "
+            f"{self.n_episodes} episodes"
+        ]
+        if self.conflicts:
+            lines.append(f"  {len(self.conflicts)} conflicts kept by majority, e.g. {self.conflicts[0]}")
+        return "\n".join(lines)
+
+    def __repr__(self) -> str:
+        return (f"MooreMachine(n_states={self.n_states}, n_observations={self.n_observations}, "
+                f"n_actions={self.n_actions}, n_transitions={self.n_transitions}, n_episodes={self.n_episodes})")
+
+    # ------------------------------------------------------------------ equality / JSON
+    _ARRAYS = ("hidden_codes", "observation_codes", "action_codes", "state_action", "state_count",
+               "transition_state", "transition_observation", "transition_next", "transition_count",
+               "episode_state_index", "episode_observation_index", "episode_offsets")
+
+    def __eq__(self, other) -> bool:
+        if type(other) is not type(self):
+            return NotImplemented
+        if self.has_initial != other.has_initial or self.conflicts != other.conflicts:
+            return False
+        if not all(np.array_equal(getattr(self, k), getattr(other, k)) for k in self._ARRAYS):
+            return False
+        if (self.state_mean_action is None) != (other.state_mean_action is None):
+            return False
+        return self.state_mean_action is None or np.allclose(
+            self.state_mean_action, other.state_mean_action, equal_nan=True)
+
+    __hash__ = None
+
+    def to_dict(self) -> dict:
+        out = {"type": "MooreMachine", "version": 1, "has_initial": self.has_initial}
+        for k in ("hidden_codes", "observation_codes", "action_codes"):
+            arr = getattr(self, k)
+            out[k] = {"width": int(arr.shape[1]), "codes": codes_to_strs(arr)}
+        for k in self._ARRAYS[3:]:
+            out[k] = getattr(self, k).tolist()
+        out["conflicts"] = [{"kind": c.kind, "state": c.state, "observation": c.observation,
+                             "values": list(c.values), "counts": list(c.counts)} for c in self.conflicts]
+        out["state_mean_action"] = None if self.state_mean_action is None else [
+            [None if np.isnan(v) else float(v) for v in row] for row in self.state_mean_action]
+        return out
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "MooreMachine":
+        _check_type(d, "MooreMachine")
+        codes = {k: strs_to_codes(d[k]["codes"], d[k]["width"])
+                 for k in ("hidden_codes", "observation_codes", "action_codes")}
+        arrays = {k: np.asarray(d[k], dtype=np.int64) for k in cls._ARRAYS[3:]}
+        conflicts = [Conflict(c["kind"], c["state"], c["observation"], tuple(c["values"]), tuple(c["counts"]))
+                     for c in d.get("conflicts", [])]
+        sma = d.get("state_mean_action")
+        if sma is not None:
+            sma = np.array([[np.nan if v is None else v for v in row] for row in sma], dtype=np.float64)
+        return cls(**codes, **arrays, has_initial=d["has_initial"], conflicts=conflicts, state_mean_action=sma)
+
+    def to_json(self, path: str | Path | None = None) -> str:
+        """JSON text of the machine; also written to ``path`` when given."""
+        return _dump(self.to_dict(), path)
+
+    @classmethod
+    def from_json(cls, text_or_path: str | Path) -> "MooreMachine":
+        return cls.from_dict(_load(text_or_path))
+
+
+def _check_type(d: dict, name: str) -> None:
+    if not isinstance(d, dict) or d.get("type") != name:
+        found = d.get("type") if isinstance(d, dict) else type(d).__name__
+        raise ValueError(f"expected JSON of a {name}, found type {found!r}")
+
+
+def _dump(d: dict, path) -> str:
+    text = json.dumps(d, separators=(",", ":"))
+    if path is not None:
+        Path(path).write_text(text)
+    return text
+
+
+def _load(text_or_path) -> dict:
+    if isinstance(text_or_path, Path) or (isinstance(text_or_path, str) and not text_or_path.lstrip().startswith("{")):
+        return json.loads(Path(text_or_path).read_text())
+    return json.loads(text_or_path)

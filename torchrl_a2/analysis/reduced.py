@@ -1,0 +1,373 @@
+"""The reduced (minimized) Moore machine: groups of raw states and observations."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+
+from ._codes import CodeIndex, codes_to_strs, strs_to_codes
+from ._data import read_rollouts
+from .moore import MooreMachine, _check_type, _dump, _load, recorded_transitions
+
+__all__ = ["ReducedMooreMachine", "VerificationReport"]
+
+
+@dataclass
+class VerificationReport:
+    """Outcome of :meth:`ReducedMooreMachine.verify`: truthy when everything is reproduced."""
+
+    n_transitions: int
+    n_actions: int
+    transition_mismatches: int
+    action_mismatches: int
+    unknown_codes: int
+    examples: list = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return self.transition_mismatches == 0 and self.action_mismatches == 0 and self.unknown_codes == 0
+
+    def __bool__(self) -> bool:
+        return self.ok
+
+    def __str__(self) -> str:
+        if self.ok:
+            return (f"verified: all {self.n_transitions} recorded transitions and "
+                    f"{self.n_actions} recorded actions are reproduced")
+        return (f"NOT verified: {self.transition_mismatches} transition and {self.action_mismatches} "
+                f"action mismatches, {self.unknown_codes} unknown codes "
+                f"(of {self.n_transitions} transitions, {self.n_actions} actions); e.g. "
+                + "; ".join(self.examples[:3]))
+
+
+def _map_codes(index: CodeIndex, codes, name: str):
+    """Maps codes ``[*B, D]`` (tensor or array) to row indices ``[*B]`` of ``index``."""
+    is_tensor = isinstance(codes, torch.Tensor)
+    arr = codes.detach().cpu().numpy() if is_tensor else np.asarray(codes)
+    if arr.ndim == 0 or arr.shape[-1] != index.width:
+        raise ValueError(f"{name} codes must have width {index.width}, got shape {list(arr.shape)}")
+    rows = np.rint(arr.reshape(-1, index.width)).astype(np.int8)
+    out = index.lookup(rows).reshape(arr.shape[:-1])
+    return torch.from_numpy(out) if is_tensor else out
+
+
+class ReducedMooreMachine:
+    """A minimized Moore machine: state groups, observation groups and their transitions.
+
+    Every recorded raw hidden code belongs to one state group (:meth:`state_group_of`),
+    every recorded raw observation code to one observation group
+    (:meth:`observation_group_of`). Group ``g`` emits ``action_codes[group_action[g]]`` and,
+    on observation group ``x``, moves to ``transition[g, x]`` (-1: never recorded, a
+    don't-care). :meth:`verify` checks, on any recorded data, that every transition and
+    action is reproduced. ``lower_bound`` is a proven lower bound on the number of states
+    of any machine reproducing the source data, so ``proven_minimal`` means no smaller
+    machine exists. Groups are numbered by first visit, so the initial state is group 0.
+
+    Built by :func:`~torchrl_a2.analysis.minimize`.
+
+    Examples:
+        >>> from torchrl_a2.analysis import MooreMachine, minimize, synthetic_machine_data
+        >>> synth = synthetic_machine_data(n_states=6, n_actions=4, n_episodes=30, n_steps=30, seed=0)
+        >>> reduced = minimize(MooreMachine.from_rollouts(synth.data))
+        >>> bool(reduced.verify(synth.data)), reduced.n_states >= reduced.lower_bound
+        (True, True)
+    """
+
+    def __init__(self, hidden_codes, state_group, observation_codes, observation_group, action_codes,
+                 group_action, transition, transition_count, group_count, episode_group_index,
+                 episode_offsets, has_initial, lower_bound, observation_lower_bound,
+                 group_mean_action=None, stats=None, source: MooreMachine | None = None):
+        self.hidden_codes = np.asarray(hidden_codes, dtype=np.int8)
+        self.state_group = np.asarray(state_group, dtype=np.int64)
+        self.observation_codes = np.asarray(observation_codes, dtype=np.int8)
+        self.observation_group = np.asarray(observation_group, dtype=np.int64)
+        self.action_codes = np.asarray(action_codes, dtype=np.int8)
+        self.group_action = np.asarray(group_action, dtype=np.int64)
+        self.transition = np.asarray(transition, dtype=np.int64)
+        self.transition_count = np.asarray(transition_count, dtype=np.int64)
+        self.group_count = np.asarray(group_count, dtype=np.int64)
+        self.episode_group_index = np.asarray(episode_group_index, dtype=np.int64)
+        self.episode_offsets = np.asarray(episode_offsets, dtype=np.int64)
+        self.has_initial = bool(has_initial)
+        self.lower_bound = int(lower_bound)
+        self.observation_lower_bound = int(observation_lower_bound)
+        self.group_mean_action = None if group_mean_action is None else np.asarray(group_mean_action, dtype=np.float64)
+        self.stats = dict(stats or {})
+        self.source = source
+        self._hidden_index: CodeIndex | None = None
+        self._observation_index: CodeIndex | None = None
+        self._action_index: CodeIndex | None = None
+
+    # ------------------------------------------------------------------ sizes and bounds
+    @property
+    def n_states(self) -> int:
+        return self.transition.shape[0]
+
+    @property
+    def n_observations(self) -> int:
+        return self.transition.shape[1]
+
+    @property
+    def n_actions(self) -> int:
+        return len(self.action_codes)
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self.episode_offsets) - 1
+
+    @property
+    def proven_minimal(self) -> bool:
+        """True when the number of state groups equals the proven lower bound."""
+        return self.n_states <= self.lower_bound
+
+    @property
+    def observation_proven_minimal(self) -> bool:
+        """True when the observation grouping (given the state groups) is proven minimal."""
+        return self.n_observations <= self.observation_lower_bound
+
+    @property
+    def initial_groups(self) -> np.ndarray:
+        """Groups the episodes start in."""
+        return np.unique(self.episode_group_index[self.episode_offsets[:-1]])
+
+    # ------------------------------------------------------------------ raw-code maps
+    @property
+    def hidden_index(self) -> CodeIndex:
+        if self._hidden_index is None:
+            self._hidden_index = CodeIndex(self.hidden_codes)
+        return self._hidden_index
+
+    @property
+    def observation_index(self) -> CodeIndex:
+        if self._observation_index is None:
+            self._observation_index = CodeIndex(self.observation_codes)
+        return self._observation_index
+
+    @property
+    def action_index(self) -> CodeIndex:
+        if self._action_index is None:
+            self._action_index = CodeIndex(self.action_codes)
+        return self._action_index
+
+    def state_group_of(self, hidden_code):
+        """Group of each raw hidden code ``[*B, Dh]`` -> ``[*B]`` (-1 for a code never recorded)."""
+        raw = _map_codes(self.hidden_index, hidden_code, "hidden")
+        table = torch.from_numpy(self.state_group) if isinstance(raw, torch.Tensor) else self.state_group
+        return _gather(table, raw)
+
+    def observation_group_of(self, observation_code):
+        """Group of each raw observation code ``[*B, Do]`` -> ``[*B]`` (-1 if never recorded)."""
+        raw = _map_codes(self.observation_index, observation_code, "observation")
+        table = torch.from_numpy(self.observation_group) if isinstance(raw, torch.Tensor) else self.observation_group
+        return _gather(table, raw)
+
+    def state_groups(self) -> dict[str, int]:
+        """``{code string: group}`` for every recorded raw hidden code ('-', '0', '+' per trit)."""
+        return dict(zip(codes_to_strs(self.hidden_codes), self.state_group.tolist()))
+
+    def observation_groups(self) -> dict[str, int]:
+        """``{code string: group}`` for every recorded raw observation code."""
+        return dict(zip(codes_to_strs(self.observation_codes), self.observation_group.tolist()))
+
+    def group_action_code(self, group: int) -> np.ndarray | None:
+        a = int(self.group_action[group])
+        return None if a < 0 else self.action_codes[a]
+
+    def group_members(self, group: int) -> np.ndarray:
+        """Raw state indices (rows of ``hidden_codes``) in ``group``."""
+        return np.flatnonzero(self.state_group == group)
+
+    def representative_hidden_code(self, group: int) -> np.ndarray:
+        """The group's most visited raw hidden code (when the source is known), else its first."""
+        members = self.group_members(group)
+        if self.source is not None and len(self.source.state_count) == len(self.state_group):
+            members = members[np.argsort(-self.source.state_count[members], kind="stable")]
+        return self.hidden_codes[members[0]]
+
+    def episode_states(self, episode: int) -> np.ndarray:
+        """Group sequence of a recorded episode (initial state first when recorded)."""
+        return self.episode_group_index[self.episode_offsets[episode]:self.episode_offsets[episode + 1]]
+
+    def state_sequences(self, n_episodes: int | None = None) -> list[np.ndarray]:
+        n = self.n_episodes if n_episodes is None else min(n_episodes, self.n_episodes)
+        return [self.episode_states(e) for e in range(n)]
+
+    def group_sequences(self, data: TensorDictBase) -> list[np.ndarray]:
+        """Group sequences of the episodes of other recorded ``data`` (-1 for unknown codes)."""
+        rollouts = read_rollouts(data, require_actions=False)
+        groups = self.state_group_of(rollouts.hidden_code)
+        out = []
+        for e in range(rollouts.n_episodes):
+            seq = groups[rollouts.offsets[e]:rollouts.offsets[e + 1]]
+            if rollouts.initial_hidden_code is not None:
+                seq = np.concatenate([self.state_group_of(rollouts.initial_hidden_code[e:e + 1]), seq])
+            out.append(seq)
+        return out
+
+    # ------------------------------------------------------------------ verification
+    def verify(self, data: TensorDictBase | MooreMachine | None = None) -> VerificationReport:
+        """Checks that every recorded transition and action is reproduced by the groups.
+
+        Args:
+            data: recorded rollouts (TensorDict) or a :class:`MooreMachine`; default the
+                machine this one was minimized from.
+
+        Returns a :class:`VerificationReport` (truthy when all is reproduced).
+        """
+        if data is None:
+            if self.source is None:
+                raise ValueError("verify() needs data: this machine has no source machine (loaded from JSON?)")
+            data = self.source
+        if isinstance(data, MooreMachine):
+            raw_h = self.hidden_index.lookup(data.hidden_codes)
+            raw_o = self.observation_index.lookup(data.observation_codes)
+            raw_a = self.action_index.lookup(data.action_codes) if data.n_actions else np.zeros(0, np.int64)
+            src, obs, dst = (raw_h[data.transition_state], raw_o[data.transition_observation],
+                             raw_h[data.transition_next])
+            emitted = np.flatnonzero(data.state_action >= 0)
+            act_state, act_code = raw_h[emitted], raw_a[data.state_action[emitted]]
+        elif isinstance(data, TensorDictBase):
+            rollouts = read_rollouts(data)
+            hidden = self.hidden_index.lookup(rollouts.hidden_code)
+            observation = self.observation_index.lookup(rollouts.observation_code)
+            initial = None
+            if rollouts.initial_hidden_code is not None:
+                initial = self.hidden_index.lookup(rollouts.initial_hidden_code)
+            src, obs, dst = recorded_transitions(rollouts, hidden, observation, initial)
+            act_state, act_code = hidden, self.action_index.lookup(rollouts.action_code)
+            if rollouts.initial_action_code is not None and initial is not None:
+                act_state = np.concatenate([initial, act_state])
+                act_code = np.concatenate([self.action_index.lookup(rollouts.initial_action_code), act_code])
+        else:
+            raise TypeError(f"verify() takes a TensorDict or a MooreMachine, got {type(data).__name__}")
+        examples = []
+        unknown_t = (src < 0) | (obs < 0) | (dst < 0)
+        unknown_a = (act_state < 0) | (act_code < 0)
+        if unknown_t.any():
+            examples.append(f"{int(unknown_t.sum())} transitions use codes never recorded by this machine")
+        ok_t = ~unknown_t
+        g_src = self.state_group[src[ok_t]]
+        x_obs = self.observation_group[obs[ok_t]]
+        predicted = self.transition[g_src, x_obs]
+        expected = self.state_group[dst[ok_t]]
+        bad_t = predicted != expected
+        if bad_t.any():
+            i = np.flatnonzero(bad_t)[0]
+            examples.append(f"group {g_src[i]} on observation group {x_obs[i]} goes to "
+                            f"{predicted[i]}, recorded {expected[i]}")
+        ok_a = ~unknown_a
+        predicted_a = self.group_action[self.state_group[act_state[ok_a]]]
+        bad_a = predicted_a != act_code[ok_a]
+        if bad_a.any():
+            i = np.flatnonzero(bad_a)[0]
+            examples.append(f"group {self.state_group[act_state[ok_a][i]]} emits action {predicted_a[i]}, "
+                            f"recorded {act_code[ok_a][i]}")
+        return VerificationReport(
+            n_transitions=len(src), n_actions=len(act_state),
+            transition_mismatches=int(bad_t.sum()), action_mismatches=int(bad_a.sum()),
+            unknown_codes=int(unknown_t.sum() + unknown_a.sum()), examples=examples)
+
+    # ------------------------------------------------------------------ text
+    def summary(self) -> str:
+        state = "proven minimal" if self.proven_minimal else f"lower bound {self.lower_bound}"
+        obs = ("proven minimal" if self.observation_proven_minimal
+               else f"lower bound {self.observation_lower_bound}")
+        return (f"ReducedMooreMachine: {self.n_states} state groups ({state}), "
+                f"{self.n_observations} observation groups ({obs}), {self.n_actions} actions, "
+                f"from {len(self.hidden_codes)} raw states and {len(self.observation_codes)} raw observations")
+
+    def __repr__(self) -> str:
+        return (f"ReducedMooreMachine(n_states={self.n_states}, n_observations={self.n_observations}, "
+                f"lower_bound={self.lower_bound}, proven_minimal={self.proven_minimal})")
+
+    # ------------------------------------------------------------------ equality / JSON
+    _ARRAYS = ("hidden_codes", "state_group", "observation_codes", "observation_group", "action_codes",
+               "group_action", "transition", "transition_count", "group_count", "episode_group_index",
+               "episode_offsets")
+
+    def __eq__(self, other) -> bool:
+        if type(other) is not type(self):
+            return NotImplemented
+        same = (self.has_initial == other.has_initial and self.lower_bound == other.lower_bound
+                and self.observation_lower_bound == other.observation_lower_bound)
+        same = same and all(np.array_equal(getattr(self, k), getattr(other, k)) for k in self._ARRAYS)
+        if not same or (self.group_mean_action is None) != (other.group_mean_action is None):
+            return False
+        return self.group_mean_action is None or np.allclose(
+            self.group_mean_action, other.group_mean_action, equal_nan=True)
+
+    __hash__ = None
+
+    def to_dict(self) -> dict:
+        out = {"type": "ReducedMooreMachine", "version": 1, "has_initial": self.has_initial,
+               "lower_bound": self.lower_bound, "observation_lower_bound": self.observation_lower_bound,
+               "stats": _jsonable(self.stats)}
+        for k in ("hidden_codes", "observation_codes", "action_codes"):
+            arr = getattr(self, k)
+            out[k] = {"width": int(arr.shape[1]), "codes": codes_to_strs(arr)}
+        for k in ("state_group", "observation_group", "group_action", "group_count",
+                  "episode_group_index", "episode_offsets"):
+            out[k] = getattr(self, k).tolist()
+        out["transition_shape"] = list(self.transition.shape)
+        # Sparse transitions: (group, observation group, successor, count).
+        g, x = np.nonzero(self.transition >= 0)
+        out["transitions"] = np.stack([g, x, self.transition[g, x], self.transition_count[g, x]], 1).tolist()
+        out["group_mean_action"] = None if self.group_mean_action is None else [
+            [None if np.isnan(v) else float(v) for v in row] for row in self.group_mean_action]
+        return out
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ReducedMooreMachine":
+        _check_type(d, "ReducedMooreMachine")
+        codes = {k: strs_to_codes(d[k]["codes"], d[k]["width"]) for k in ("hidden_codes", "observation_codes", "action_codes")}
+        shape = tuple(d["transition_shape"])
+        transition = np.full(shape, -1, dtype=np.int64)
+        count = np.zeros(shape, dtype=np.int64)
+        if d["transitions"]:
+            t = np.asarray(d["transitions"], dtype=np.int64)
+            transition[t[:, 0], t[:, 1]] = t[:, 2]
+            count[t[:, 0], t[:, 1]] = t[:, 3]
+        gma = d.get("group_mean_action")
+        if gma is not None:
+            gma = np.array([[np.nan if v is None else v for v in row] for row in gma], dtype=np.float64)
+        return cls(codes["hidden_codes"], d["state_group"], codes["observation_codes"], d["observation_group"],
+                   codes["action_codes"], d["group_action"], transition, count, d["group_count"],
+                   d["episode_group_index"], d["episode_offsets"], d["has_initial"], d["lower_bound"],
+                   d["observation_lower_bound"], group_mean_action=gma, stats=d.get("stats"))
+
+    def to_json(self, path: str | Path | None = None) -> str:
+        """JSON text of the machine (without its source); also written to ``path`` when given."""
+        return _dump(self.to_dict(), path)
+
+    @classmethod
+    def from_json(cls, text_or_path: str | Path) -> "ReducedMooreMachine":
+        return cls.from_dict(_load(text_or_path))
+
+
+def _gather(table, raw):
+    if isinstance(raw, torch.Tensor):
+        out = torch.full_like(raw, -1)
+        known = raw >= 0
+        out[known] = table[raw[known]]
+        return out
+    out = np.full(raw.shape, -1, dtype=np.int64)
+    known = raw >= 0
+    out[known] = table[raw[known]]
+    return out
+
+
+def _jsonable(value):
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, (np.integer,)):
+        return int(value)
+    if isinstance(value, (np.floating,)):
+        return float(value)
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return value

@@ -1,0 +1,151 @@
+"""The run report: figures and ``report.md`` rebuilt from a run directory's artifacts alone."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+
+from torchrl_a2.checkpoint import atomic_write_text
+from torchrl_a2.report.figures import comparison_figure, synchronisation_figure, trajectory_figure
+
+__all__ = ["build_report", "PAPER"]
+
+#: The paper's numbers (PAPER.md), shown beside ours.
+PAPER = {
+    "reward_change": "-12%", "R_change": "+8%", "oq_aq_reward_change": "about -10%",
+    "raw_states": 16931, "raw_observations": 15619, "actions_used": "80 of 81",
+    "reduced_states": 114, "observation_groups": 2047, "key_states": 6, "cyclic_fraction": "about 70% (14 of 20)",
+    "cyclic_patterns": 3,
+}
+
+
+def _pct(new: float, old: float) -> str:
+    return f"{100.0 * (new - old) / abs(old):+.1f}%"
+
+
+def _policy_table(metrics: dict) -> str:
+    rows = ["| policy | mean R | median R | mean reward | median reward |", "| --- | ---: | ---: | ---: | ---: |"]
+    for name, s in metrics["policies"].items():
+        r, w = s["regulation_error"], s["reward"]
+        rows.append(f"| {s['label']} | {r['mean']:.3f} | {r['median']:.3f} | {w['mean']:.1f} | {w['median']:.1f} |")
+    return "\n".join(rows)
+
+
+def _quantization_section(metrics: dict) -> list[str]:
+    p = metrics["policies"]
+    if not {"dobnet", "quantized", "quantized_oq_aq"} <= set(p):
+        return []
+    c, q, qa = p["dobnet"], p["quantized"], p["quantized_oq_aq"]
+    cr, cR = c["reward"]["mean"], c["regulation_error"]["mean"]
+    return [
+        "| comparison (same episodes) | reward change | R change | paper |",
+        "| --- | ---: | ---: | --- |",
+        f"| OQ + AQ (finetuned) vs continuous | {_pct(qa['reward']['mean'], cr)} | "
+        f"{_pct(qa['regulation_error']['mean'], cR)} | reward {PAPER['oq_aq_reward_change']} |",
+        f"| fully quantized vs continuous | {_pct(q['reward']['mean'], cr)} | {_pct(q['regulation_error']['mean'], cR)} "
+        f"| reward {PAPER['reward_change']}, R {PAPER['R_change']} |",
+        "",
+        "(A negative reward change means a higher cost; rewards are negative.)",
+    ]
+
+
+def _machine_section(machine_dir: Path) -> list[str]:
+    s = json.loads((machine_dir / "summary.json").read_text())
+    z = s["sizes"]
+    lines = [
+        "## Moore machine network",
+        "",
+        f"Recorded from {s['episodes']} episodes x {s['steps']} steps of the fully quantized DOB-net.",
+        "",
+        "| quantity | ours | paper |", "| --- | ---: | ---: |",
+        f"| distinct hidden codes (raw MMN states) | {z['raw_states']} | {PAPER['raw_states']} |",
+        f"| distinct observation codes | {z['raw_observations']} | {PAPER['raw_observations']} |",
+        f"| distinct action codes used | {z['actions_used']} of {z['action_code_space']} | {PAPER['actions_used']} |",
+        f"| minimized states | {z['reduced_states']} (lower bound {z['state_lower_bound']}"
+        f"{', proven minimal' if z['proven_minimal'] else ''}) | {PAPER['reduced_states']} |",
+        f"| observation groups | {z['observation_groups']} (lower bound {z['observation_lower_bound']}"
+        f"{', proven minimal' if z.get('observation_proven_minimal') else ''}) | {PAPER['observation_groups']} |",
+        f"| reduced machine verified on the data | {'yes' if z['verified'] else 'NO'} | - |",
+        "",
+        f"Minimization took {z['minimize_seconds']:.1f} s.",
+        "",
+        "## Key Moore machine",
+        "",
+        f"Key states: attention (episodes visiting the state) >= {s['key']['threshold']:.0%} of "
+        f"{s['key']['episodes']} studied episodes; the initial state is always kept. "
+        f"{len(s['key']['states'])} key states (paper: {PAPER['key_states']}).",
+        "",
+        (machine_dir / "key_states.md").read_text().strip(),
+        "",
+        "Threshold sweep (key states per threshold): "
+        + ", ".join(f"{k}: {v}" for k, v in s["key"]["sweep"].items()),
+        "",
+        "![KMMN](machine/kmmn.svg)" if (machine_dir / "kmmn.svg").exists() else "(KMMN diagram: machine/kmmn.dot; "
+        "install Graphviz to render it)",
+        "",
+        "## Cyclic switchings",
+        "",
+        f"Episodes whose key-state sequence converges to a cycle: {s['cycles']['cyclic_fraction']:.0%} "
+        f"({s['cycles']['cyclic_episodes']} of {s['cycles']['episodes']}; paper: {PAPER['cyclic_fraction']}). "
+        f"Distinct cyclic patterns: {len(s['cycles']['patterns'])} (paper: {PAPER['cyclic_patterns']}).",
+        "",
+        "| cyclic pattern (key states) | episodes |", "| --- | ---: |",
+    ]
+    lines += [f"| {' -> '.join(map(str, p['cycle']))} | {p['episodes']} |" for p in s["cycles"]["patterns"]]
+    lines += ["", "Per-episode key-state transitions (converged cycle in red):", ""]
+    for f in sorted((machine_dir / "episodes").glob("*.svg")):
+        lines.append(f"![{f.stem}](machine/episodes/{f.name})")
+    lines += ["", "Disturbance and the additive inverse of the control, key-state firings marked:", "",
+              "![synchronisation](figures/synchronisation.png)", ""]
+    mp = s.get("machine_policy")
+    if mp:
+        lines += [
+            "## The machine as a policy", "",
+            "The reduced machine run closed-loop (encode the observation, map it to its group, follow the "
+            "transition, decode the state's action; unseen observations fall back to the nearest recorded code, "
+            "unseen transitions keep the state).", "",
+            "| | machine | quantized net |", "| --- | ---: | ---: |",
+            f"| mean R | {mp['R']:.3f} | {mp['network_R']:.3f} |",
+            f"| mean reward | {mp['reward']:.1f} | {mp['network_reward']:.1f} |",
+            f"| step-level action agreement | {mp['action_agreement']:.1%} | - |",
+            f"| steps needing a fallback | {mp['fallback_fraction']:.1%} | - |",
+            f"| episodes | {mp['episodes']} | {mp['episodes']} |", "",
+        ]
+    return lines
+
+
+def build_report(run_dir) -> Path:
+    """Writes ``figures/*.png`` and ``report.md`` of ``run_dir`` from its artifacts."""
+    run_dir = Path(run_dir)
+    metrics = json.loads((run_dir / "evaluation" / "metrics.json").read_text())
+    episodes = torch.load(run_dir / "evaluation" / "episodes.pt", weights_only=False)
+    labels = {k: v["label"] for k, v in metrics["policies"].items()}
+    figs = run_dir / "figures"
+    comparison_figure(episodes["per_episode"], "reward", figs / "reward_comparison.png", labels)
+    comparison_figure(episodes["per_episode"], "regulation_error", figs / "regulation_error_comparison.png", labels)
+    trajectory_figure(episodes["examples"], figs / "trajectories.png")
+    machine_dir = run_dir / "machine"
+    sync = machine_dir / "synchronisation.pt"
+    if sync.exists():
+        synchronisation_figure(torch.load(sync, weights_only=False), figs / "synchronisation.png")
+    config = json.loads((run_dir / "config.json").read_text())
+    lines = [
+        f"# A² run report: {config.get('name', run_dir.name)}", "",
+        config.get("description", ""), "",
+        f"Rebuild with `torchrl-a2 report {run_dir}`. All policies ran on the same {metrics['episodes']} "
+        f"episodes (seed {metrics['seed']}); R is the regulation error max ||x(t)|| over 150 <= t <= 200.", "",
+        "## Continuous vs quantized DOB-net and the references", "",
+        _policy_table(metrics), "",
+        *_quantization_section(metrics), "",
+        "Per-episode reward and regulation error of the first 100 episodes (the paper's comparison plots):", "",
+        "![reward](figures/reward_comparison.png)", "",
+        "![regulation error](figures/regulation_error_comparison.png)", "",
+        "Example trajectories (positions), continuous vs quantized, with spheres of radius R:", "",
+        "![trajectories](figures/trajectories.png)", "",
+    ]
+    if (machine_dir / "summary.json").exists():
+        lines += _machine_section(machine_dir)
+    path = run_dir / "report.md"
+    atomic_write_text(path, "\n".join(lines) + "\n")
+    return path

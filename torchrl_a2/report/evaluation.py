@@ -1,0 +1,57 @@
+"""The run's evaluation stage: every policy on the same fixed-seed episodes."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from tqdm.auto import tqdm
+
+from torchrl_a2.checkpoint import atomic_write_json
+from torchrl_a2.controllers import make_reference
+from torchrl_a2.envs import PlatformConfig
+from torchrl_a2.evaluation import evaluate, state_trajectory
+from torchrl_a2.modules import load_dobnet
+from torchrl_a2.quantized import load_quantized
+from torchrl_a2.training.teacher import TeacherPolicy
+
+__all__ = ["evaluate_run", "POLICY_LABELS"]
+
+POLICY_LABELS = {
+    "pd": "saturated PD", "dob-pd": "DOB + PD", "teacher": "teacher (knows the future disturbance)",
+    "dobnet": "DOB-net (continuous)", "quantized_oq_aq": "quantized DOB-net (OQ + AQ)",
+    "quantized": "quantized DOB-net (OQ + AQ + HQ)",
+}
+
+
+def evaluate_run(out_dir, dobnet_path, quantized_path, config: dict, platform: dict, progress: bool = True,
+                 example_episodes: int = 8) -> dict:
+    """Evaluates the references, the DOB-net and the quantized DOB-net on the same episodes.
+
+    Writes ``metrics.json`` (summaries), ``episodes.pt`` (per-episode reward and R of each policy,
+    and ``example_episodes`` full trajectories of the continuous and quantized nets).
+    """
+    out_dir = Path(out_dir)
+    platform_cfg = PlatformConfig.from_dict(platform or {})
+    episodes, seed = int(config.get("episodes", 1000)), int(config.get("seed", 0))
+    net, _ = load_dobnet(dobnet_path)
+    qnet, _ = load_quantized(quantized_path)
+    policies = {
+        "pd": make_reference("pd"), "dob-pd": make_reference("dob-pd"),
+        "teacher": lambda env: TeacherPolicy(env),
+        "dobnet": net.policy, "quantized_oq_aq": qnet.with_hidden(None).policy, "quantized": qnet.policy,
+    }
+    summaries, per_episode, examples = {}, {}, {}
+    for name, policy in tqdm(policies.items(), desc="evaluate", disable=not progress):
+        res = evaluate(policy, platform_cfg, episodes=episodes, seed=seed,
+                       return_trajectories=name in ("dobnet", "quantized"))
+        summaries[name] = {"label": POLICY_LABELS[name], **res.summary()}
+        per_episode[name] = {"reward": res.reward, "regulation_error": res.regulation_error}
+        if res.rollout is not None:
+            td = res.rollout[:example_episodes]
+            examples[name] = {"states": state_trajectory(td), "action": td["action"], "disturbance": td["disturbance"]}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tmp = out_dir / ".episodes.pt.tmp"
+    torch.save({"per_episode": per_episode, "examples": examples, "episodes": episodes, "seed": seed}, tmp)
+    tmp.replace(out_dir / "episodes.pt")
+    atomic_write_json(out_dir / "metrics.json", {"episodes": episodes, "seed": seed, "policies": summaries})
+    return summaries

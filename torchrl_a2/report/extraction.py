@@ -1,0 +1,185 @@
+"""The run's extraction stage: record codes of the quantized DOB-net, build and reduce its machines."""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from torchrl_a2.analysis import MooreMachine, minimize
+from torchrl_a2.analysis.diagrams import episode_to_dot, kmmn_to_dot, render, write_dot
+from torchrl_a2.analysis.keymachine import KeyMooreMachine
+from torchrl_a2.analysis.machine_policy import MachinePolicy, action_agreement
+from torchrl_a2.analysis.switching import analyse_cycles
+from torchrl_a2.checkpoint import atomic_write_json, atomic_write_text
+from torchrl_a2.envs import PlatformConfig
+from torchrl_a2.evaluation import evaluate
+from torchrl_a2.quantized import QuantizedDOBNet, load_quantized
+
+__all__ = ["EXTRACT_DEFAULTS", "record_codes", "extract_machine"]
+
+EXTRACT_DEFAULTS = {"episodes": 400, "key_episodes": 20, "threshold": 0.85, "seed": 30000,
+                    "minimize_time_limit": 20.0, "diagram_episodes": 8, "policy_episodes": 100,
+                    "sweep": [0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 1.0]}
+
+
+def record_codes(qnet: QuantizedDOBNet, episodes: int, seed: int, platform: PlatformConfig | None = None) -> TensorDict:
+    """Rollouts of the fully quantized net as the analysis reads them: a TensorDict [E, T].
+
+    Holds ``observation_code``, ``hidden_code``, ``action_code`` per step, the decoded ``action``, the
+    true ``disturbance`` and ``observation``. Every episode starts from the all-zero GRU state, which
+    is no decoded hidden code and sees ``prev_action = 0``: it is a state of its own, marked by an
+    extra code unit (1 for the initial state, 0 for every recorded state), and emits the code of the
+    zero action (the control applied before the first step is zero).
+    """
+    if qnet.hq is None or qnet.oq is None or qnet.aq is None:
+        raise ValueError("record_codes needs a fully quantized net (OQ, AQ and HQ inserted)")
+    res = evaluate(qnet.policy, platform, episodes=episodes, seed=seed, return_trajectories=True)
+    td = res.rollout
+    E, T = td.shape
+    hidden = td["hidden_code"]
+    flag = hidden.new_zeros(E, T, 1)
+    with torch.no_grad():
+        zero_action_code = qnet.aq.encode(torch.zeros(1, 3)).expand(E, -1)
+    initial = torch.cat([qnet.initial_hidden_code(E), hidden.new_ones(E, 1)], -1)
+    return TensorDict(
+        observation_code=td["observation_code"], hidden_code=torch.cat([hidden, flag], -1),
+        action_code=td["action_code"], action=td["action"], disturbance=td["disturbance"],
+        observation=td["observation"],
+        # per-episode codes, repeated along time to live in the [E, T] TensorDict
+        initial_hidden_code=initial.unsqueeze(1).expand(E, T, -1),
+        initial_action_code=zero_action_code.unsqueeze(1).expand(E, T, -1),
+        batch_size=[E, T])
+
+
+def _decoder(qnet):
+    def decode(code: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return qnet.aq.decode(torch.as_tensor(code, dtype=torch.float32))
+    return decode
+
+
+def _encoder(qnet):
+    def encode(obs: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return qnet.oq.encode(obs)
+    return encode
+
+
+def extract_machine(quantized_path, out_dir, config: dict, platform: dict | None = None, progress: bool = True) -> dict:
+    """Records codes, builds the MMN, minimizes and verifies it, keys it, finds cycles, draws it.
+
+    Writes into ``out_dir``: ``records.pt``, ``mmn.json``, ``reduced.json``, ``kmmn.json``,
+    ``kmmn.dot`` (+ ``.svg`` with Graphviz), ``episodes/*.dot|svg``, ``key_states.md``,
+    ``synchronisation.pt`` and ``summary.json`` (last).
+    """
+    cfg = {**EXTRACT_DEFAULTS, **(config or {})}
+    unknown = set(cfg) - set(EXTRACT_DEFAULTS)
+    if unknown:
+        raise ValueError(f"unknown extract option(s) {sorted(unknown)}; known: {sorted(EXTRACT_DEFAULTS)}")
+    out = Path(out_dir)
+    (out / "episodes").mkdir(parents=True, exist_ok=True)
+    platform_cfg = PlatformConfig.from_dict(platform or {})
+    qnet, _ = load_quantized(quantized_path)
+    timing = {}
+    t = time.perf_counter()
+    data = record_codes(qnet, cfg["episodes"], cfg["seed"], platform_cfg)
+    timing["record_s"] = time.perf_counter() - t
+    tmp = out / ".records.pt.tmp"
+    torch.save(data, tmp)
+    tmp.replace(out / "records.pt")
+
+    t = time.perf_counter()
+    mmn = MooreMachine.from_rollouts(data, on_conflict="majority")
+    timing["build_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    reduced = minimize(mmn, time_limit=cfg["minimize_time_limit"])
+    timing["minimize_s"] = time.perf_counter() - t
+    report = reduced.verify(data)
+    mmn.to_json(out / "mmn.json")
+    reduced.to_json(out / "reduced.json")
+
+    key = KeyMooreMachine.from_machine(reduced, episodes=cfg["key_episodes"], threshold=cfg["threshold"])
+    key.to_json(out / "kmmn.json")
+    cycles = analyse_cycles(key)
+    atomic_write_text(out / "key_states.md", key.key_state_table(markdown=True) + "\n")
+    dot = kmmn_to_dot(key, title="KMMN of the quantized DOB-net")
+    write_dot(dot, out / "kmmn.dot")
+    rendered = _try_render(dot, out / "kmmn.svg")
+    for e in range(min(cfg["diagram_episodes"], cfg["key_episodes"])):
+        ep = episode_to_dot(key, e, cycle=cycles.cycle_of(e))
+        write_dot(ep, out / "episodes" / f"episode_{e:02d}.dot")
+        if rendered:
+            _try_render(ep, out / "episodes" / f"episode_{e:02d}.svg")
+
+    # Synchronisation: disturbances and controls of the diagrammed episodes, key-state firings marked.
+    sync = []
+    for e in range(min(cfg["diagram_episodes"], cfg["key_episodes"])):
+        sync.append({"episode": e, "disturbance": data["disturbance"][e].numpy(), "action": data["action"][e].numpy(),
+                     # positions in the state sequence: 0 is the initial state, k is step k - 1
+                     "key_steps": [int(k) - 1 for k in key.key_steps(e) if k >= 1]})
+    tmp = out / ".synchronisation.pt.tmp"
+    torch.save(sync, tmp)
+    tmp.replace(out / "synchronisation.pt")
+
+    policy_stats = _machine_as_policy(qnet, reduced, cfg, platform_cfg)
+    codes = {k: int(torch.unique(data[k].flatten(0, 1), dim=0).shape[0])
+             for k in ("observation_code", "hidden_code", "action_code")}
+    summary = {
+        "episodes": cfg["episodes"], "steps": int(data.shape[1]),
+        "sizes": {
+            "raw_states": int(mmn.n_states), "raw_observations": int(mmn.n_observations),
+            "actions_used": int(mmn.n_actions), "action_code_space": 3 ** int(qnet.aq.code_width),
+            "reduced_states": int(reduced.n_states), "state_lower_bound": int(reduced.lower_bound),
+            "proven_minimal": bool(reduced.proven_minimal), "observation_groups": int(reduced.n_observations),
+            "observation_lower_bound": int(reduced.observation_lower_bound),
+            "observation_proven_minimal": bool(reduced.observation_proven_minimal),
+            "verified": bool(report.ok), "conflicts": len(mmn.conflicts), "minimize_seconds": timing["minimize_s"],
+        },
+        "distinct_codes": codes,
+        "key": {"threshold": cfg["threshold"], "episodes": cfg["key_episodes"],
+                "states": key.to_dict()["key_states"],
+                "sweep": {str(k): int(v) for k, v in key.threshold_sweep(cfg["sweep"]).items()}},
+        "cycles": {**cycles.to_dict(), "episodes": cycles.n_episodes},
+        "machine_policy": policy_stats,
+        "timing": timing,
+        "rendered": rendered,
+    }
+    summary["cycles"]["cyclic_episodes"] = cycles.n_cyclic
+    atomic_write_json(out / "summary.json", summary)
+    return summary["sizes"]
+
+
+def _try_render(dot, path: Path) -> bool:
+    try:
+        render(dot, path, format="svg")
+        return True
+    except RuntimeError as err:  # no Graphviz: the .dot files stand, the report says so
+        print(f"[torchrl-a2] {err}")
+        return False
+
+
+def _machine_as_policy(qnet, reduced, cfg, platform_cfg) -> dict:
+    episodes, seed = cfg["policy_episodes"], cfg["seed"] + 1
+    machine = MachinePolicy(reduced, _encoder(qnet), _decoder(qnet))
+    mres = evaluate(machine, platform_cfg, episodes=episodes, seed=seed, return_trajectories=True)
+    nres = evaluate(qnet.policy, platform_cfg, episodes=episodes, seed=seed, return_trajectories=True)
+    stats = machine.stats()
+    # Step-level agreement: the machine's action against the network's on the states the machine visited.
+    replay = qnet.policy
+    from torchrl_a2.evaluation import make_policy_env  # noqa: F401  (same wrapping as evaluate)
+    with torch.no_grad():
+        td = mres.rollout.exclude("action").clone()
+        from torchrl.modules import set_recurrent_mode
+        with set_recurrent_mode(True):
+            replay(td)
+    agreement = action_agreement(mres.rollout["action"], td["action"], atol=1e-4)
+    ms, ns = mres.summary(), nres.summary()
+    return {"episodes": episodes, "R": ms["regulation_error"]["mean"], "reward": ms["reward"]["mean"],
+            "network_R": ns["regulation_error"]["mean"], "network_reward": ns["reward"]["mean"],
+            "action_agreement": float(agreement),
+            "fallback_fraction": float(stats["observation_fallbacks"] + stats["transition_fallbacks"]) / max(stats["steps"], 1),
+            "stats": {k: float(v) for k, v in stats.items()}}

@@ -1,0 +1,111 @@
+"""Matplotlib figures of a run (PNG), each a function of the run's artifacts."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # headless: figures are files
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+__all__ = ["comparison_figure", "trajectory_figure", "synchronisation_figure", "learning_curve_figure"]
+
+
+def _save(fig, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    tmp.replace(path)
+    return path
+
+
+def comparison_figure(per_episode: dict, metric: str, path: Path, labels: dict, show: int = 100) -> Path:
+    """The paper's comparison plot: ``metric`` per episode, continuous vs quantized, references as lines."""
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    for name, style in (("dobnet", dict(color="C0", marker="o")), ("quantized", dict(color="C3", marker="x"))):
+        if name in per_episode:
+            y = per_episode[name][metric][:show].numpy()
+            ax.plot(np.arange(len(y)), y, lw=0.8, ms=3, label=labels.get(name, name), **style)
+    for name, color in (("dob-pd", "C2"), ("pd", "C7")):
+        if name in per_episode:
+            ax.axhline(per_episode[name][metric].mean().item(), color=color, ls="--", lw=1,
+                       label=f"{labels.get(name, name)} (mean)")
+    ax.set_xlabel("episode")
+    ax.set_ylabel({"reward": "episode reward", "regulation_error": "regulation error R"}[metric])
+    ax.legend(fontsize=7, ncol=2)
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def trajectory_figure(examples: dict, path: Path, episodes: int = 4, start: int = 150) -> Path:
+    """Example 3-D position trajectories, continuous vs quantized, with their regulation-error spheres."""
+    fig = plt.figure(figsize=(4 * episodes, 4))
+    u, v = np.mgrid[0:2 * np.pi:24j, 0:np.pi:12j]
+    for k in range(episodes):
+        ax = fig.add_subplot(1, episodes, k + 1, projection="3d")
+        for name, color in (("dobnet", "C0"), ("quantized", "C3")):
+            if name not in examples:
+                continue
+            states = examples[name]["states"][k].numpy()
+            q = states[:, :3]
+            ax.plot(q[:, 0], q[:, 1], q[:, 2], color=color, lw=0.8, label=name)
+            r = np.linalg.norm(states[start:], axis=-1).max()
+            ax.plot_wireframe(r * np.cos(u) * np.sin(v), r * np.sin(u) * np.sin(v), r * np.cos(v), color=color,
+                              lw=0.2, alpha=0.3)
+        ax.set_title(f"episode {k}", fontsize=8)
+        ax.tick_params(labelsize=6)
+        if k == 0:
+            ax.legend(fontsize=7)
+    return _save(fig, path)
+
+
+def synchronisation_figure(episodes: list[dict], path: Path, dt: float = 0.05) -> Path:
+    """Disturbance and the additive inverse of the control over time, key-state firings marked.
+
+    ``episodes[i]`` holds ``disturbance`` [T, 3], ``action`` [T, 3], ``key_steps`` (step indices at
+    which a key state fires) and ``key_labels``.
+    """
+    n = len(episodes)
+    fig, axes = plt.subplots(n, 3, figsize=(12, 1.6 * n + 0.5), sharex=True, squeeze=False)
+    for i, ep in enumerate(episodes):
+        d, a = np.asarray(ep["disturbance"]), np.asarray(ep["action"])
+        t = np.arange(len(d)) * dt
+        for axis in range(3):
+            ax = axes[i, axis]
+            ax.plot(t, d[:, axis], color="C0", lw=0.8, label="disturbance d")
+            ax.plot(t, -a[:, axis], color="C3", lw=0.8, label="-u")
+            ks = np.asarray(ep["key_steps"], dtype=int)
+            if len(ks):
+                ax.scatter(t[ks], -a[ks, axis], s=6, color="k", zorder=3, label="key state")
+            ax.axhline(2.0, color="grey", lw=0.5, ls=":")
+            ax.axhline(-2.0, color="grey", lw=0.5, ls=":")
+            if i == 0:
+                ax.set_title("xyz"[axis] + " axis", fontsize=9)
+            if axis == 0:
+                ax.set_ylabel(f"ep {ep.get('episode', i)}", fontsize=8)
+            ax.tick_params(labelsize=6)
+    axes[0, 0].legend(fontsize=6, loc="upper right")
+    for ax in axes[-1]:
+        ax.set_xlabel("t [s]")
+    return _save(fig, path)
+
+
+def learning_curve_figure(curves: dict[str, list[tuple[float, float]]], path: Path, references: dict | None = None,
+                          xlabel: str = "wall time [min]") -> Path:
+    """Evaluation R over training for several recipes, references as horizontal lines."""
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    for name, points in curves.items():
+        x, y = zip(*points)
+        ax.plot(x, y, marker="o", ms=3, label=name)
+    for name, value in (references or {}).items():
+        ax.axhline(value, ls="--", lw=1, color="grey")
+        ax.text(ax.get_xlim()[1] if ax.lines else 0, value, f" {name}", va="center", fontsize=7)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("mean regulation error R (eval episodes)")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7)
+    return _save(fig, path)
