@@ -18,16 +18,22 @@ recorded successors into one block. The steps:
    DFA identification): states in decreasing order of evidence either join the existing
    block that shares the most recorded transitions with them, with all successor merges the
    closure forces and a rollback when they conflict, or open a block. A merge without shared
-   evidence is deferred until the evidence is in. A final pass merges whole blocks.
-4. **Exact residue.** When the bounds differ, a SAT model (Heule & Verwer style colouring,
-   restricted by action class, the clique fixing colours to break symmetry) asks for a
-   closed cover with ``lower bound + k`` blocks, k = 0, 1, ...: a model improves the upper
-   bound, an UNSAT answer raises the lower bound; both under a time limit.
+   evidence is deferred until the evidence is in; states the data leaves free (any block of
+   their action is consistent) are placed last, by the observation groups of the confident
+   blocks (a wrong choice costs observation groups, not states). States without a recorded
+   action (initial states) are placed after the evidence phase. A final pass merges whole
+   blocks.
+4. **Exact residue.** When the bounds differ, a SAT model (Heule & Verwer style colouring
+   with transition variables, restricted by action class, the clique fixing colours to break
+   symmetry) asks for a closed cover with ``lower bound + k`` blocks, k = 0, 1, ...: a model
+   improves the upper bound, an UNSAT answer raises the lower bound; both under a time limit.
 5. **Observation groups.** With the state blocks fixed, two raw observations are
    compatible when, from every block where both were recorded, they lead to the same block
    (unrecorded entries are don't-cares). The observation incompatibility graph is coloured
-   greedily, most constrained first, into the colour that shares the most entries; a clique
-   gives the lower bound.
+   greedily, most constrained first, into the colour that shares the most entries; single
+   raw states are then moved between blocks of their action where the closure allows and
+   the observation groups agree better, and the observations regrouped, while the groups
+   shrink. A greedy clique gives the lower bound (for the chosen state blocks).
 
 The greedy pairwise merging without a closure check used in the public QBN code is *not*
 used: it can merge two states whose successors must stay apart, producing a machine that
@@ -302,7 +308,10 @@ class _ClosedMerger:
         """
         parent, action, table, size, red, find = self.parent, self.action, self.table, self.size, self.red, self.find
         # The requested pair itself is no evidence: only what the closure meets counts.
-        score = -1 if action[find(a)] >= 0 and action[find(b)] >= 0 else 0
+        ra, rb = find(a), find(b)
+        if ra == rb:
+            return 0
+        score = -1 if action[ra] >= 0 and action[rb] >= 0 else 0
         stack = [(a, b)]
         while stack:
             x, y = stack.pop()
@@ -374,80 +383,203 @@ class _ClosedMerger:
         return np.array([self.find(x) for x in range(len(self.parent))], dtype=np.int64)
 
 
-def _greedy_closed_partition(machine: MooreMachine, deadline: float) -> np.ndarray:
-    """Evidence-driven merging with closure; returns a block label per raw state."""
-    m = _ClosedMerger(machine)
-    find, red, action = m.find, m.red, m.action
-    out_degree = np.array([len(t) for t in m.table])
-    in_degree = np.bincount(machine.transition_next, minlength=machine.n_states)
-    evidence = out_degree + in_degree
-    order = np.lexsort((np.arange(machine.n_states), -evidence)).tolist()
-    reds: set[int] = set()
+class _Blocks:
+    """The 'red' blocks of a merger: those holding a placed state, with placement moves."""
 
-    def refresh(log: list) -> None:
+    def __init__(self, merger: _ClosedMerger):
+        self.m = merger
+        self.reds: set[int] = set()
+
+    def refresh(self, log: list) -> None:
+        find, reds = self.m.find, self.reds
         for kind, y, _ in log:
             if kind == 0 and y in reds:
                 reds.discard(y)
                 reds.add(find(y))
 
-    def candidates(c: int) -> list[int]:
+    def candidates(self, c: int) -> list[int]:
+        action = self.m.action
         if c < 0:
-            return sorted(reds)
-        return sorted(r for r in reds if action[r] == c or action[r] < 0)
+            return sorted(self.reds)
+        return sorted(r for r in self.reds if action[r] == c or action[r] < 0)
 
-    def best_merge(v: int) -> tuple[int, int]:
-        rv = find(v)
+    def placed(self, v: int) -> bool:
+        return self.m.red[self.m.find(v)]
+
+    def best_merge(self, v: int) -> tuple[int, int]:
+        m = self.m
+        rv = m.find(v)
         best_r, best_s = -1, -1
-        for r in candidates(action[rv]):
+        for r in self.candidates(m.action[rv]):
             s = m.trial(r, rv)
             # Ties: the larger block (more evidence that it is a real state).
             if s > best_s or (s == best_s and s >= 0 and m.size[r] > m.size[best_r]):
                 best_r, best_s = r, s
         return best_r, best_s
 
-    def promote(v: int) -> None:
-        rv = find(v)
-        red[rv] = True
-        reds.add(rv)
+    def merge(self, r: int, v: int) -> None:
+        self.refresh(self.m.commit(r, v))
 
+    def promote(self, v: int) -> None:
+        rv = self.m.find(v)
+        self.m.red[rv] = True
+        self.reds.add(rv)
+
+    def place_by_observations(self, machine: MooreMachine, states: list[int]) -> None:
+        """Places states no transition ties to a block (any block of their action is
+        consistent): by the observation groups of the blocks placed so far (a wrong choice
+        costs observation groups, not states), then by evidence and size."""
+        m = self.m
+        todo = [v for v in states if not self.placed(v)]
+        if not todo:
+            return
+        roots = m.roots()
+        prefer = _ObservationEvidence(machine, roots, np.array(m.red, dtype=bool)[roots])
+        for v in todo:
+            if self.placed(v):
+                continue
+            rv = m.find(v)
+            best_key, best_r = None, -1
+            for r in self.candidates(m.action[rv]):
+                s = m.trial(r, rv)
+                if s < 0:
+                    continue
+                key = (prefer.score(v, r), s, m.size[r])
+                if best_key is None or key > best_key:
+                    best_key, best_r = key, r
+            if best_r >= 0:
+                self.merge(best_r, v)
+            else:
+                self.promote(v)
+
+
+def _greedy_closed_partition(machine: MooreMachine, deadline: float) -> tuple[np.ndarray, np.ndarray]:
+    """Evidence-driven merging with closure.
+
+    Returns a block label per raw state and the mask of the states placed on evidence
+    (before the states the data leaves free were placed).
+    """
+    m = _ClosedMerger(machine)
+    blocks = _Blocks(m)
+    out_degree = np.array([len(t) for t in m.table])
+    in_degree = np.bincount(machine.transition_next, minlength=machine.n_states)
+    evidence = out_degree + in_degree
+    # States without a recorded action (initial states) go last: placed early, they would
+    # take the action of whatever block they meet first and then block the right merges.
+    dont_care = machine.state_action < 0
+    order = np.lexsort((np.arange(machine.n_states), -evidence, dont_care))
+    order, late = order[~dont_care[order]].tolist(), order[dont_care[order]].tolist()
     deferred = []
     for v in order:
-        if red[find(v)]:
+        if blocks.placed(v):
             continue
-        r, s = best_merge(v)
+        r, s = blocks.best_merge(v)
         if s > 0:
-            refresh(m.commit(r, v))
+            blocks.merge(r, v)
         elif s == 0:
-            deferred.append(v)
+            deferred.append(v)  # consistent somewhere, but no evidence yet
         else:
-            promote(v)
+            blocks.promote(v)
     # Deferred states, now that the evidence of the others is in.
     progress = True
     while deferred and progress:
         progress, still = False, []
         for v in deferred:
-            if red[find(v)]:
+            if blocks.placed(v):
                 continue
-            r, s = best_merge(v)
+            r, s = blocks.best_merge(v)
             if s > 0:
-                refresh(m.commit(r, v))
+                blocks.merge(r, v)
                 progress = True
             elif s < 0:
-                promote(v)
+                blocks.promote(v)
                 progress = True
             else:
                 still.append(v)
         deferred = still
-    for v in deferred:
-        if red[find(v)]:
-            continue
-        r, s = best_merge(v)
-        if s >= 0:
-            refresh(m.commit(r, v))
+    # Don't-care states carry much evidence (an initial state has a transition per
+    # episode): place them on it before the free states can take their places.
+    for v in late:
+        if not blocks.placed(v):
+            r, s = blocks.best_merge(v)
+            blocks.merge(r, v) if s >= 0 else blocks.promote(v)
+    roots = m.roots()
+    confident = np.array(m.red, dtype=bool)[roots]
+    blocks.place_by_observations(machine, deferred)
+    _merge_blocks(m, blocks.reds, deadline)
+    return m.roots(), confident
+
+
+def _repair_for_observations(machine: MooreMachine, labels: np.ndarray, confident: np.ndarray,
+                             deadline: float) -> np.ndarray:
+    """Re-places, in a closed cover, the states placed without evidence.
+
+    The confident states keep their blocks (merging subsets of a closed cover's blocks
+    stays inside it); the others are placed again by observation evidence. The result is a
+    closed cover; it may have more blocks than ``labels`` (the caller keeps the better).
+    """
+    m = _ClosedMerger(machine)
+    blocks = _Blocks(m)
+    first_of: dict[int, int] = {}
+    for v in np.flatnonzero(confident).tolist():
+        b = int(labels[v])
+        if b in first_of:
+            blocks.merge(first_of[b], v)
         else:
-            promote(v)
-    _merge_blocks(m, reds, deadline)
+            first_of[b] = v
+            blocks.promote(v)
+        if time.perf_counter() > deadline:
+            raise TimeoutError
+    rest = np.flatnonzero(~confident)
+    order = rest[np.argsort(machine.state_action[rest] < 0, kind="stable")].tolist()
+    blocks.place_by_observations(machine, order)
+    _merge_blocks(m, blocks.reds, deadline)
     return m.roots()
+
+
+class _ObservationEvidence:
+    """How well a raw state's transitions fit a block, judged by observation groups.
+
+    The groups are coloured from the transitions between confident blocks only; a state
+    placed in block B agrees when, for the observation groups of its transitions, B's column
+    (or its predecessor's) already leads where its transitions lead.
+    """
+
+    def __init__(self, machine: MooreMachine, roots: np.ndarray, confident: np.ndarray):
+        src, obs, dst = machine.transition_state, machine.transition_observation, machine.transition_next
+        label = np.where(confident, roots, -1)
+        blocks, dense = unique_inverse(label)
+        dense = np.where(label >= 0, dense - (1 if (label < 0).any() else 0), -1)
+        self.block = dense
+        both = (dense[src] >= 0) & (dense[dst] >= 0)
+        n_blocks = int(dense.max()) + 1 if (dense >= 0).any() else 1
+        colour, n_colours = _colour_observations(machine.n_observations, obs[both], dense[src[both]],
+                                                 dense[dst[both]], n_blocks)
+        seen = np.zeros(machine.n_observations, dtype=bool)
+        seen[obs[both]] = True
+        self.colour = np.where(seen, colour, -1)
+        self.table = np.full((n_colours, n_blocks), -1, dtype=np.int64)
+        self.table[colour[obs[both]], dense[src[both]]] = dense[dst[both]]
+        self.out_of: dict[int, list] = {}
+        self.in_of: dict[int, list] = {}
+        for s_, o, d in zip(src.tolist(), obs.tolist(), dst.tolist()):
+            self.out_of.setdefault(s_, []).append((o, d))
+            self.in_of.setdefault(d, []).append((s_, o))
+
+    def score(self, state: int, block_state: int) -> int:
+        b = self.block[block_state]
+        if b < 0:
+            return 0
+        total = 0
+        for o, d in self.out_of.get(state, ()):
+            x, target = self.colour[o], self.block[d]
+            if x >= 0 and target >= 0 and self.table[x, b] >= 0:
+                total += 1 if self.table[x, b] == target else -1
+        for p, o in self.in_of.get(state, ()):
+            x, source = self.colour[o], self.block[p]
+            if x >= 0 and source >= 0 and self.table[x, source] >= 0:
+                total += 1 if self.table[x, source] == b else -1
+        return total
 
 
 def _merge_blocks(m: _ClosedMerger, reds: set, deadline: float) -> None:
@@ -546,6 +678,9 @@ class _CoverModel:
                 top += 1
                 private[v] = (n_colours + k, top)
         self.first, self.count, self.var0, self.private = first, count, var0, private
+        self.start = start
+        self.size = {c: len(cliques[c]) + gap for c in classes}
+        self.state_class = act
         clauses: list[list[int]] = []
 
         def x_lit(states: np.ndarray, colours: np.ndarray) -> np.ndarray:
@@ -650,6 +785,35 @@ class _CoverModel:
         self.top = top
         self.clauses = clauses
 
+    def phases(self, hint: np.ndarray, cliques: dict) -> list[int]:
+        """Literals that keep the states of each hinted block (a greedy solution) together.
+
+        A hinted block holding clique member k of its class maps to the class's colour k,
+        the others to its extra colours in turn; states of blocks left over get no hint.
+        """
+        colour_of_block: dict[int, int] = {}
+        next_extra: dict[int, int] = {}
+        for c, members in cliques.items():
+            for k, v in enumerate(members):
+                colour_of_block.setdefault(int(hint[v]), int(self.start[c] + k))
+        lits = []
+        for v in np.flatnonzero(self.count > 1).tolist():
+            b = int(hint[v])
+            colour = colour_of_block.get(b)
+            if colour is None:
+                c = self.state_class[v]
+                if c < 0:
+                    continue
+                k = next_extra.get(c, len(cliques[c]))
+                if k >= self.size[c]:
+                    continue
+                next_extra[c] = k + 1
+                colour = colour_of_block[b] = int(self.start[c] + k)
+            offset = colour - int(self.first[v])
+            if 0 <= offset < self.count[v]:
+                lits.append(int(self.var0[v] + offset))
+        return lits
+
     def decode(self, model: list[int]) -> np.ndarray:
         value = np.zeros(self.top + 1, dtype=bool)
         pos = np.asarray([v for v in model if 0 < v <= self.top], dtype=np.int64)
@@ -662,14 +826,19 @@ class _CoverModel:
         return labels
 
 
-def _solve_with_timeout(clauses, deadline: float, solver_name: str = "g4"):
-    """Returns (status, model): status True/False, or None when the time ran out."""
+def _solve_with_timeout(clauses, deadline: float, phases=None, solver_name: str = "g4"):
+    """Returns (status, model): status True/False, or None when the time ran out.
+
+    ``phases``: literals the solver tries first (a hint, not a constraint).
+    """
     from pysat.solvers import Solver
 
     remaining = deadline - time.perf_counter()
     if remaining <= 0:
         return None, None
     with Solver(name=solver_name, bootstrap_with=clauses) as solver:
+        if phases:
+            solver.set_phases(phases)
         timer = threading.Timer(remaining, solver.interrupt)
         timer.start()
         try:
@@ -679,7 +848,7 @@ def _solve_with_timeout(clauses, deadline: float, solver_name: str = "g4"):
         return status, (solver.get_model() if status else None)
 
 
-def _sat_residue(machine, ip, iq, cliques, lower, upper, deadline, max_gap, log):
+def _sat_residue(machine, ip, iq, cliques, lower, upper, deadline, max_gap, log, hint=None):
     """Ascending SAT search for closed covers with lower + gap states.
 
     Returns (labels or None, proven lower bound).
@@ -697,7 +866,8 @@ def _sat_residue(machine, ip, iq, cliques, lower, upper, deadline, max_gap, log)
         except TimeoutError:
             log.append({"gap": gap, "status": "timeout (encoding)", "seconds": time.perf_counter() - started})
             break
-        status, assignment = _solve_with_timeout(model.clauses, deadline)
+        phases = model.phases(hint, cliques) if hint is not None else None
+        status, assignment = _solve_with_timeout(model.clauses, deadline, phases)
         log.append({"gap": gap, "status": {True: "sat", False: "unsat", None: "timeout"}[status],
                     "variables": model.top, "clauses": len(model.clauses),
                     "seconds": time.perf_counter() - started})
@@ -737,26 +907,48 @@ def _colour_observations(n_obs: int, t_obs: np.ndarray, g_src: np.ndarray, g_dst
     table = np.full((capacity, n_groups), -1, dtype=np.int32)
     n_colours = 0
     colour = np.full(n_obs, -1, dtype=np.int64)
-    for o in order.tolist():
+
+    def new_colour() -> int:
+        nonlocal table, capacity, n_colours
+        if n_colours == capacity:
+            capacity *= 2
+            grown = np.full((capacity, n_groups), -1, dtype=np.int32)
+            grown[:n_colours] = table[:n_colours]
+            table = grown
+        n_colours += 1
+        return n_colours - 1
+
+    multi = order[n_entries[order] > 1]
+    for o in multi.tolist():
         a, b = starts[o], stops[o]
-        if a == b:
-            continue
         g, d = gs[a:b], gd[a:b]
         sub = table[:n_colours, g]
         agree = sub == d
         fits = ((sub < 0) | agree).all(1)
-        if fits.any():
-            k = int(np.argmax(np.where(fits, agree.sum(1), -1)))
-        else:
-            if n_colours == capacity:
-                capacity *= 2
-                grown = np.full((capacity, n_groups), -1, dtype=np.int32)
-                grown[:n_colours] = table[:n_colours]
-                table = grown
-            k = n_colours
-            n_colours += 1
+        k = int(np.argmax(np.where(fits, agree.sum(1), -1))) if fits.any() else new_colour()
         table[k, g] = d
         colour[o] = k
+    # Observations with one entry (block g -> d) all go where their first one goes: the
+    # first colour already mapping g to d, else the first leaving g open, else a new one.
+    single = order[n_entries[order] == 1]
+    if len(single):
+        g1, d1 = gs[starts[single]], gd[starts[single]]
+        pair = g1 * np.int64(n_groups) + d1
+        first, inverse = unique_inverse(pair)
+        chosen = np.empty(len(first), dtype=np.int64)
+        # In the order of each pair's first (most constrained) observation.
+        for u in np.argsort(first, kind="stable").tolist():
+            g, d = int(g1[first[u]]), int(d1[first[u]])
+            column = table[:n_colours, g]
+            hit = np.flatnonzero(column == d)
+            if len(hit):
+                k = int(hit[0])
+            else:
+                free = np.flatnonzero(column < 0)
+                k = int(free[0]) if len(free) else new_colour()
+                table[k, g] = d
+            chosen[u] = k
+        colour[single] = chosen[inverse]
     colour[colour < 0] = 0
     return colour, max(n_colours, 1)
 
@@ -800,10 +992,10 @@ def _refine_for_observations(machine: MooreMachine, labels: np.ndarray, deadline
         out_of[s].append(t)
         in_of[d].append(t)
     best = (n_colours, labels.copy(), colour)
+    n_blocks = int(labels.max()) + 1  # labels stay below this (blocks may empty, never appear)
     for _ in range(max_rounds):
         if time.perf_counter() > deadline:
             break
-        n_blocks = int(labels.max()) + 1
         # Evidence per (observation group, block, successor block), and successors per
         # (block, raw observation) for the closure checks.
         support = np.zeros((n_colours, n_blocks, n_blocks), dtype=np.int64)
@@ -814,6 +1006,12 @@ def _refine_for_observations(machine: MooreMachine, labels: np.ndarray, deadline
         for k, d_b in zip(keys, labels[dst].tolist()):
             inner = key_next.setdefault(k, {})
             inner[d_b] = inner.get(d_b, 0) + 1
+        # Only states with a transition that disagrees with its observation group's column.
+        entry = (colour[obs], labels[src], labels[dst])
+        disagree = row_total[entry[0], entry[1]] > support[entry]
+        touched = np.zeros(machine.n_states, dtype=bool)
+        touched[src[disagree]] = True
+        touched[dst[disagree]] = True
         moved = 0
         for r in candidates:
             if self_loop[r]:
@@ -882,7 +1080,7 @@ def _refine_for_observations(machine: MooreMachine, labels: np.ndarray, deadline
             moved += 1
         if not moved:
             break
-        colour, n_colours = _colour_observations(n_obs, obs, labels[src], labels[dst], int(labels.max()) + 1)
+        colour, n_colours = _colour_observations(n_obs, obs, labels[src], labels[dst], n_blocks)
         history.append(n_colours)
         if n_colours < best[0]:
             best = (n_colours, labels.copy(), colour)
@@ -992,7 +1190,7 @@ def minimize(machine: MooreMachine, *, time_limit: float = 20.0, exact: bool = T
                  seconds_incompatibility=t1 - t0, seconds_clique=time.perf_counter() - t1)
 
     t2 = time.perf_counter()
-    labels = _greedy_closed_partition(machine, t2 + time_limit)
+    labels, confident = _greedy_closed_partition(machine, t2 + time_limit)
     if not closed_partition_is_valid(machine, labels):
         raise RuntimeError("internal error: the greedy partition is not a closed cover")
     upper = len(unique_int(labels))
@@ -1002,11 +1200,20 @@ def minimize(machine: MooreMachine, *, time_limit: float = 20.0, exact: bool = T
     if exact and upper > lower:
         t3 = time.perf_counter()
         sat_labels, lower = _sat_residue(machine, ip, iq, cliques, lower, upper,
-                                         t3 + time_limit, max_gap, sat_log)
+                                         t3 + time_limit, max_gap, sat_log, hint=labels)
         if sat_labels is not None and closed_partition_is_valid(machine, sat_labels):
             n_sat = len(unique_int(sat_labels))
             if n_sat < upper:
                 labels, upper = sat_labels, n_sat
+                # The solver places unconstrained states anywhere: place them again by
+                # observation evidence, keeping the solver's count.
+                try:
+                    repaired = _repair_for_observations(machine, sat_labels, confident, t3 + 2 * time_limit)
+                except TimeoutError:
+                    repaired = None
+                if repaired is not None and len(unique_int(repaired)) <= n_sat:
+                    labels = repaired
+                    stats["repaired"] = True
         stats["seconds_sat"] = time.perf_counter() - t3
     stats["sat"] = sat_log
     lower = min(lower, upper)

@@ -25,15 +25,16 @@ __all__ = ["QUANTIZE_DEFAULTS", "quantize_dobnet", "train_qbn_on"]
 
 QUANTIZE_DEFAULTS = {
     "collect_episodes": 400, "collect_seed": 20000,
-    "observation_code": 64, "action_code": 4, "hidden_code": 64,
-    "qbn_steps": 3000, "hidden_steps": 10000, "qbn_lr": 1e-3, "qbn_batch_size": 256,
+    "observation_code": 64, "action_code": 4, "hidden_code": 128,
+    "qbn_steps": 3000, "hidden_steps": 5000, "qbn_lr": 1e-3, "qbn_batch_size": 256,
     "finetune": {"method": "backprop", "iterations": 600, "lr": 3e-4},
     "hidden_loss": "recursive", "eta": 10.0,
     # HQ data: the paper recorded 1000 episodes. Later rounds add the states the loop visits with HQ
     # inserted (quantization errors move the closed loop off the data HQ was trained on).
-    "hidden_episodes": 1000, "hidden_rounds": 2,
-    # Beyond the paper (which inserts HQ as-is): finetune the fully quantized net through the dynamics.
-    "finetune_full": {"method": "backprop", "iterations": 300, "lr": 1e-4},
+    "hidden_episodes": 1000, "hidden_rounds": 3,
+    # Optional, beyond the paper (which inserts HQ as-is): finetune the fully quantized net. Off by
+    # default: through the dynamics with straight-through gradients across HQ it made the loop worse.
+    "finetune_full": None,
     "validation_episodes": 200, "validation_seed": 10_000, "seed": 0,
 }
 

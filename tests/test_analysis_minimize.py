@@ -1,0 +1,232 @@
+"""Minimization: soundness (closed cover, verify), proven bounds, planted recovery, exactness."""
+import itertools
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_a2.analysis import (
+    MooreMachine,
+    ReducedMooreMachine,
+    closed_partition_is_valid,
+    incompatible_pairs,
+    minimize,
+    state_lower_bound,
+    synthetic_machine_data,
+)
+from torchrl_a2.analysis._codes import CodeIndex
+
+
+def label_codes(labels, width=6):
+    """A distinct ternary code per non-negative label (its base-3 digits, shifted)."""
+    labels = np.asarray(labels) + 1
+    digits = np.stack([(labels // 3 ** k) % 3 for k in range(width)], -1) - 1
+    return torch.from_numpy(digits.astype(np.float32))
+
+
+def rollouts(episodes, actions):
+    """TensorDict from episodes given as [(state, observation read to enter it), ...].
+
+    ``actions[state]`` is the action label of each state. No initial state: the first
+    observation of an episode is not a transition.
+    """
+    n_t = max(len(e) for e in episodes)
+    states = np.zeros((len(episodes), n_t), dtype=np.int64)
+    obs = np.zeros_like(states)
+    mask = np.zeros(states.shape, dtype=bool)
+    for i, e in enumerate(episodes):
+        for t, (s, o) in enumerate(e):
+            states[i, t], obs[i, t], mask[i, t] = s, o, True
+    act = np.asarray([actions[s] for s in states.reshape(-1)]).reshape(states.shape)
+    return TensorDict({"hidden_code": label_codes(states), "observation_code": label_codes(obs),
+                       "action_code": label_codes(act), "mask": torch.from_numpy(mask)},
+                      batch_size=list(states.shape))
+
+
+def naive_pairwise_merge(machine: MooreMachine) -> np.ndarray:
+    """The rejected heuristic: first-fit merging of same-action states that agree one step
+    ahead (their successors on a shared observation have the same action), no closure."""
+    act, n = machine.state_action, machine.n_states
+    succ = {}
+    for s, o, d in zip(machine.transition_state, machine.transition_observation, machine.transition_next):
+        succ[(int(s), int(o))] = int(d)
+
+    def looks_compatible(p, q):
+        if act[p] != act[q]:
+            return False
+        for (s, o), d in succ.items():
+            if s == p and (q, o) in succ and act[d] != act[succ[(q, o)]]:
+                return False
+        return True
+
+    groups: list[list[int]] = []
+    for s in range(n):
+        for g in groups:
+            if all(looks_compatible(s, t) for t in g):
+                g.append(s)
+                break
+        else:
+            groups.append([s])
+    labels = np.zeros(n, dtype=np.int64)
+    for k, g in enumerate(groups):
+        labels[g] = k
+    return labels
+
+
+@pytest.fixture(scope="module")
+def trap():
+    """A, B, C, D emit action 0, E action 1, F action 2. A -x-> C, B -x-> D, C -y-> E, D -y-> F.
+
+    A and B look alike one step ahead (C and D share an action) but C and D differ on y, so
+    A and B must stay apart; A may join C and B may join D. Minimum: 4 states.
+    """
+    A, B, C, D, E, F = range(6)
+    x, y = 0, 1
+    actions = {A: 0, B: 0, C: 0, D: 0, E: 1, F: 2}
+    data = rollouts([[(A, x), (C, x), (E, y)], [(B, x), (D, x), (F, y)]], actions)
+    return data, MooreMachine.from_rollouts(data)
+
+
+def test_naive_merging_is_inconsistent_where_closure_is_not(trap):
+    data, mmn = trap
+    naive = naive_pairwise_merge(mmn)
+    assert not closed_partition_is_valid(mmn, naive)  # {A, B, C} on x goes to C and to D
+    reduced = minimize(mmn)
+    assert reduced.n_states == 4 and reduced.lower_bound == 4 and reduced.proven_minimal
+    assert reduced.verify(data).ok and reduced.verify().ok
+    groups = reduced.state_group_of(label_codes(np.arange(6)))
+    assert groups[0] != groups[1] and groups[2] != groups[3]  # A|B apart, C|D apart
+    ip, iq = incompatible_pairs(mmn)
+    rows = CodeIndex(mmn.hidden_codes).lookup(label_codes(np.arange(6)).numpy().astype(np.int8))
+    found = {(int(p), int(q)) for p, q in zip(ip, iq)}
+    a, b, c, d = rows[:4]
+    assert (min(a, b), max(a, b)) in found and (min(c, d), max(c, d)) in found
+
+
+def test_group_maps_cover_every_recorded_code(trap):
+    data, mmn = trap
+    reduced = minimize(mmn)
+    as_tensor = reduced.state_group_of(data["hidden_code"])
+    assert isinstance(as_tensor, torch.Tensor) and as_tensor.shape == data.batch_size
+    assert (as_tensor[data["mask"]] >= 0).all()
+    assert (reduced.observation_group_of(data["observation_code"])[data["mask"]] >= 0).all()
+    assert set(reduced.state_groups().values()) == set(range(reduced.n_states))
+    assert len(reduced.observation_groups()) == mmn.n_observations
+    assert reduced.state_group_of(np.ones((2, 6))).tolist() == [-1, -1]  # never recorded
+    with pytest.raises(ValueError, match="width 6"):
+        reduced.state_group_of(np.ones((2, 5)))
+
+
+def test_verify_detects_a_wrong_machine(trap):
+    data, mmn = trap
+    reduced = minimize(mmn)
+    broken = ReducedMooreMachine.from_json(reduced.to_json())
+    g, x = np.argwhere(broken.transition >= 0)[0]
+    broken.transition[g, x] = (broken.transition[g, x] + 1) % broken.n_states
+    report = broken.verify(data)
+    assert not report.ok and report.transition_mismatches >= 1 and "NOT verified" in str(report)
+    broken = ReducedMooreMachine.from_json(reduced.to_json())
+    broken.group_action[0] = (broken.group_action[0] + 1) % broken.n_actions
+    assert broken.verify(data).action_mismatches >= 1
+    with pytest.raises(ValueError, match="needs data"):
+        broken.verify()
+    other = rollouts([[(9, 9), (10, 9)]], {9: 0, 10: 0})
+    assert broken.verify(other).unknown_codes > 0
+
+
+def _partitions(items):
+    if not items:
+        yield []
+        return
+    head, rest = items[0], items[1:]
+    for p in _partitions(rest):
+        for i in range(len(p)):
+            yield p[:i] + [[head] + p[i]] + p[i + 1:]
+        yield [[head]] + p
+
+
+def _brute_force_minimum(mmn: MooreMachine) -> int:
+    best = mmn.n_states
+    for p in _partitions(list(range(mmn.n_states))):
+        if len(p) < best:
+            labels = np.zeros(mmn.n_states, dtype=np.int64)
+            for k, block in enumerate(p):
+                labels[block] = k
+            if closed_partition_is_valid(mmn, labels):
+                best = len(p)
+    return best
+
+
+def _random_machine(rng, n_states, n_obs, n_actions, n_transitions, dont_care):
+    act = rng.integers(0, n_actions, n_states)
+    if dont_care:
+        act[0] = -1
+    pairs = rng.permutation(n_states * n_obs)[: min(n_transitions, n_states * n_obs)]
+    src, obs = pairs // n_obs, pairs % n_obs
+    dst = rng.integers(0, n_states, len(src))
+    eye = lambda k: np.eye(k, dtype=np.int8)  # noqa: E731
+    return MooreMachine(eye(n_states), eye(n_obs), eye(n_actions), act, np.ones(n_states), src, obs, dst,
+                        np.ones(len(src)), np.arange(n_states), np.zeros(n_states - 1), [0, n_states])
+
+
+def test_exact_on_small_random_machines():
+    """On machines small enough to enumerate every partition, the result is the minimum."""
+    rng = np.random.default_rng(0)
+    for _ in range(40):
+        n = int(rng.integers(4, 8))
+        mmn = _random_machine(rng, n, int(rng.integers(2, 4)), int(rng.integers(1, 3)),
+                              int(rng.integers(n, 2 * n)), bool(rng.integers(2)))
+        reduced = minimize(mmn)
+        best = _brute_force_minimum(mmn)
+        assert reduced.n_states == best
+        assert reduced.lower_bound <= best and reduced.verify().ok
+        assert state_lower_bound(mmn) <= best
+
+
+def test_planted_machine_is_recovered_and_proven():
+    synth = synthetic_machine_data(n_states=12, n_actions=8, n_symbols=4, n_episodes=60, n_steps=50,
+                                   hidden_codes_per_state=40, observation_codes_per_symbol=60, seed=0)
+    mmn = MooreMachine.from_rollouts(synth.data)
+    assert mmn.n_states > 200  # many raw codes per logical state
+    reduced = minimize(mmn)
+    assert reduced.n_states == 12 and reduced.lower_bound == 12 and reduced.proven_minimal
+    assert reduced.verify(synth.data).ok
+    # Groups are the planted states: visits of each group come from one logical state.
+    logical = synth.hidden_pool_state[CodeIndex(synth.hidden_pool).lookup(mmn.hidden_codes)]
+    counts = np.zeros((reduced.n_states, synth.n_states))
+    known = logical >= 0
+    np.add.at(counts, (reduced.state_group[known], logical[known]), mmn.state_count[known])
+    assert counts.max(1).sum() / counts.sum() > 0.99
+    # Observation groups are sound and at least the proven bound.
+    assert reduced.n_observations >= reduced.observation_lower_bound >= 1
+    assert reduced.initial_groups.tolist() == [0]
+
+
+def test_exact_stage_closes_the_greedy_gap():
+    synth = synthetic_machine_data(n_states=30, n_actions=20, n_symbols=6, n_episodes=40, n_steps=60,
+                                   hidden_codes_per_state=80, observation_codes_per_symbol=200, seed=7)
+    mmn = MooreMachine.from_rollouts(synth.data)
+    greedy = minimize(mmn, exact=False)
+    assert greedy.verify().ok and greedy.n_states > greedy.lower_bound
+    reduced = minimize(mmn)
+    assert reduced.stats["greedy_states"] == greedy.n_states and reduced.stats["sat"][0]["status"] == "sat"
+    assert reduced.n_states == reduced.lower_bound < greedy.n_states
+    assert reduced.proven_minimal and reduced.verify(synth.data).ok
+
+
+def test_reduced_json_round_trip_and_summary(tmp_path):
+    synth = synthetic_machine_data(n_states=6, n_actions=4, n_symbols=3, n_episodes=20, n_steps=20, seed=1)
+    reduced = minimize(MooreMachine.from_rollouts(synth.data))
+    again = ReducedMooreMachine.from_json(reduced.to_json(tmp_path / "reduced.json"))
+    assert again == reduced and again.source is None
+    assert ReducedMooreMachine.from_json(tmp_path / "reduced.json") == reduced
+    assert again.verify(synth.data).ok
+    assert "proven minimal" in reduced.summary()
+    with pytest.raises(ValueError, match="expected JSON of a ReducedMooreMachine"):
+        ReducedMooreMachine.from_json(MooreMachine.from_rollouts(synth.data).to_json())
+
+
+def test_minimize_refuses_bad_input():
+    with pytest.raises(TypeError, match="MooreMachine"):
+        minimize("not a machine")

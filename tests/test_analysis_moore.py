@@ -1,0 +1,180 @@
+"""MooreMachine from recorded codes: indexing, transitions, episodes, conflicts, bad input, JSON."""
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_a2.analysis import MooreMachine, synthetic_machine_data
+from torchrl_a2.analysis._codes import CodeIndex, pack_codes, unique_rows
+
+
+def onehot_codes(labels, width):
+    """Distinct ternary codes per label: label k -> +1 at position k (0: all zeros... avoided)."""
+    labels = np.asarray(labels)
+    out = np.zeros(labels.shape + (width,), dtype=np.float32)
+    np.put_along_axis(out, labels[..., None] % width, 1.0, axis=-1)
+    out[labels >= width] *= -1  # a second set of codes for labels >= width
+    return torch.from_numpy(out)
+
+
+def rollouts(states, observations, actions, width=8, initial=None, mask=None):
+    """TensorDict [E, T] from label arrays (hidden/observation/action labels)."""
+    states, observations, actions = map(np.asarray, (states, observations, actions))
+    fields = {
+        "hidden_code": onehot_codes(states, width),
+        "observation_code": onehot_codes(observations, width),
+        "action_code": onehot_codes(actions, width),
+    }
+    e, t = states.shape
+    if initial is not None:
+        fields["initial_hidden_code"] = onehot_codes(np.asarray(initial), width)[:, None].expand(e, t, width)
+    if mask is not None:
+        fields["mask"] = torch.as_tensor(mask)
+    return TensorDict(fields, batch_size=[e, t])
+
+
+def test_codes_pack_unique_lookup():
+    codes = np.array([[1, 0, -1], [0, 0, 0], [1, 0, -1], [-1, 1, 1]], dtype=np.int8)
+    uniq, inverse = unique_rows(codes)
+    assert uniq.tolist() == [[1, 0, -1], [0, 0, 0], [-1, 1, 1]]  # numbered by first appearance
+    assert inverse.tolist() == [0, 1, 0, 2]
+    assert len({tuple(k) for k in pack_codes(codes).tolist()}) == 3
+    index = CodeIndex(uniq)
+    assert index.lookup(np.array([[-1, 1, 1], [1, 1, 1]])).tolist() == [2, -1]
+    big = np.repeat(codes, 100, axis=0)  # the sort-based path (> 256 rows)
+    assert (index.lookup(big) == np.repeat(inverse, 100)).all()
+    assert index.nearest(np.array([1, 1, -1])) == 0
+
+
+def test_build_transitions_actions_episodes():
+    # Episode 0: states 0 1 2, episode 1: states 0 2 1; observations name the successor.
+    states = [[0, 1, 2], [0, 2, 1]]
+    observations = [[5, 1, 2], [5, 2, 1]]
+    actions = [[0, 1, 2], [0, 2, 1]]
+    mmn = MooreMachine.from_rollouts(rollouts(states, observations, actions, initial=[7, 7]))
+    assert mmn.has_initial and mmn.n_states == 4 and mmn.n_observations == 3 and mmn.n_actions == 3
+    # The initial state is state 0 (first appearance) and has no recorded action.
+    assert mmn.state_action[0] == -1 and mmn.initial_states.tolist() == [0]
+    assert mmn.n_transitions == 5  # (init, o5) -> h0 (twice, one pair), and 4 later ones
+    init = 0
+    h = {lab: i for i, lab in enumerate([0, 1, 2], start=1)}
+    o = CodeIndex(mmn.observation_codes).lookup(onehot_codes(np.array([5, 1, 2]), 8).numpy().astype(np.int8))
+    assert mmn.successor(init, o[0]) == h[0]
+    assert mmn.successor(h[0], o[1]) == h[1] and mmn.successor(h[1], o[2]) == h[2]
+    assert mmn.successor(h[0], o[2]) == h[2] and mmn.successor(h[2], o[1]) == h[1]
+    assert mmn.successor(h[1], o[1]) == -1
+    counts = dict(zip(zip(mmn.transition_state.tolist(), mmn.transition_observation.tolist()),
+                      mmn.transition_count.tolist()))
+    assert counts[(init, o[0])] == 2
+    assert mmn.episode_states(0).tolist() == [init, h[0], h[1], h[2]]
+    assert mmn.episode_observations(1).tolist() == [o[0], o[2], o[1]]
+    assert mmn.state_count.tolist() == [2, 2, 2, 2]
+
+
+def test_without_initial_and_masked_episodes():
+    states = [[0, 1, 2, 1], [0, 2, 9, 9]]
+    mask = [[True, True, True, True], [True, True, False, False]]
+    mmn = MooreMachine.from_rollouts(rollouts(states, states, states, mask=mask))
+    assert not mmn.has_initial
+    assert mmn.n_states == 3  # label 9 only appears in padding
+    assert mmn.n_transitions == 4  # 0->1, 1->2, 2->1 in episode 0; 0->2 in episode 1
+    assert [len(mmn.episode_states(e)) for e in range(2)] == [4, 2]
+    assert [len(mmn.episode_observations(e)) for e in range(2)] == [3, 1]
+    assert (mmn.state_action >= 0).all()
+
+
+def test_flat_and_episode_major_layouts_match():
+    synth = synthetic_machine_data(n_states=5, n_actions=3, n_symbols=3, n_episodes=4, n_steps=6,
+                                   hidden_codes_per_state=4, observation_codes_per_symbol=4, seed=2)
+    reference = MooreMachine.from_rollouts(synth.data)
+    flat = synth.data.reshape(-1).clone()
+    flat["episode"] = torch.arange(4).repeat_interleave(6)
+    assert MooreMachine.from_rollouts(flat) == reference
+    collector = synth.data.reshape(-1).clone()
+    collector["collector", "traj_ids"] = torch.arange(4).repeat_interleave(6) + 10
+    assert MooreMachine.from_rollouts(collector) == reference
+    per_episode = TensorDict({k: synth.data[k] for k in ("hidden_code", "observation_code", "action_code", "action")},
+                             batch_size=[4])
+    per_episode["initial_hidden_code"] = synth.data["initial_hidden_code"][:, 0]
+    assert MooreMachine.from_rollouts(per_episode) == reference
+
+
+def test_conflicts_are_reported_not_overwritten():
+    # State 1 emits action 1 twice and action 3 once; (1, o=2) goes to 2 twice and to 3 once.
+    states = [[1, 2], [1, 2], [1, 3]]
+    observations = [[0, 2], [0, 2], [0, 2]]
+    actions = [[1, 2], [1, 2], [3, 3]]
+    data = rollouts(states, observations, actions)
+    with pytest.raises(ValueError, match="contradicts itself in 2 place"):
+        MooreMachine.from_rollouts(data)
+    mmn = MooreMachine.from_rollouts(data, on_conflict="majority")
+    kinds = sorted(c.kind for c in mmn.conflicts)
+    assert kinds == ["action", "transition"]
+    action_conflict = next(c for c in mmn.conflicts if c.kind == "action")
+    assert action_conflict.counts == (2, 1)
+    s1 = mmn.episode_states(0)[0]
+    assert mmn.action_codes[mmn.state_action[s1]].tolist() == onehot_codes(np.array([1]), 8).numpy()[0].tolist()
+    assert "conflicts kept by majority" in mmn.summary()
+    with pytest.raises(ValueError, match="on_conflict"):
+        MooreMachine.from_rollouts(data, on_conflict="last")
+
+
+def test_bad_inputs_are_refused_with_clear_messages():
+    good = rollouts([[0, 1]], [[0, 1]], [[0, 1]])
+    with pytest.raises(ValueError, match="empty data"):
+        MooreMachine.from_rollouts(good[:0])
+    with pytest.raises(ValueError, match="missing key.*hidden_code"):
+        MooreMachine.from_rollouts(good.exclude("hidden_code"))
+    bad_width = good.clone()
+    bad_width["initial_hidden_code"] = torch.zeros(1, 2, 5)
+    with pytest.raises(ValueError, match="inconsistent code widths"):
+        MooreMachine.from_rollouts(bad_width)
+    no_steps = rollouts([[0, 1], [1, 0]], [[0, 1], [1, 0]], [[0, 1], [1, 0]],
+                        mask=[[True, True], [False, False]])
+    with pytest.raises(ValueError, match=r"episode\(s\) \[1\] have no valid steps"):
+        MooreMachine.from_rollouts(no_steps)
+    gaps = rollouts([[0, 1, 0]], [[0, 1, 0]], [[0, 1, 0]], mask=[[True, False, True]])
+    with pytest.raises(ValueError, match="prefix"):
+        MooreMachine.from_rollouts(gaps)
+    not_ternary = good.clone()
+    not_ternary["action_code"] = not_ternary["action_code"] * 0.5
+    with pytest.raises(ValueError, match="`action_code` must hold ternary codes"):
+        MooreMachine.from_rollouts(not_ternary)
+    with pytest.raises(ValueError, match="batch shape"):
+        MooreMachine.from_rollouts(good.unsqueeze(0))
+    with pytest.raises(ValueError, match="episode id key"):
+        MooreMachine.from_rollouts(good.reshape(-1))
+    with pytest.raises(TypeError, match="TensorDict"):
+        MooreMachine.from_rollouts({"hidden_code": torch.zeros(1, 2, 3)})
+
+
+def test_json_round_trip(tmp_path):
+    synth = synthetic_machine_data(n_states=6, n_actions=4, n_symbols=3, n_episodes=5, n_steps=10, seed=0)
+    mmn = MooreMachine.from_rollouts(synth.data)
+    assert mmn.state_mean_action is not None
+    again = MooreMachine.from_json(mmn.to_json())
+    assert again == mmn
+    path = tmp_path / "mmn.json"
+    mmn.to_json(path)
+    assert MooreMachine.from_json(path) == mmn
+    with pytest.raises(ValueError, match="expected JSON of a MooreMachine"):
+        MooreMachine.from_json('{"type": "KeyMooreMachine"}')
+
+
+def test_initial_action_code_gives_the_initial_state_an_action():
+    data = rollouts([[0, 1], [1, 0]], [[0, 1], [1, 0]], [[0, 1], [1, 0]], initial=[7, 7])
+    data["initial_action_code"] = onehot_codes(np.array([3, 3]), 8)[:, None].expand(2, 2, 8)
+    mmn = MooreMachine.from_rollouts(data)
+    init = mmn.initial_states[0]
+    assert mmn.state_action[init] >= 0 and mmn.n_actions == 3
+    assert mmn.action_codes[mmn.state_action[init]].tolist() == onehot_codes(np.array([3]), 8).numpy()[0].tolist()
+
+
+def test_docstring_examples_run():
+    import doctest
+
+    import importlib
+
+    for name in ("_codes", "moore", "reduced", "minimize", "synthetic"):
+        module = importlib.import_module(f"torchrl_a2.analysis.{name}")
+        assert doctest.testmod(module).failed == 0, name
