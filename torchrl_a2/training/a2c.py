@@ -20,8 +20,7 @@ from torchrl.objectives.value import GAE
 from tqdm.auto import tqdm
 
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
-from torchrl_a2.evaluation import evaluate
-from torchrl_a2.training.common import ResumableState, make_logger
+from torchrl_a2.training.common import ResumableState, evaluation_metrics, log_record, make_logger
 
 __all__ = ["ActorCriticConfig", "train_actor_critic"]
 
@@ -154,14 +153,10 @@ def train_actor_critic(actor, critic, run_dir, config: ActorCriticConfig | None 
                       "train_reward": batch["next", "reward"].mean().item() / config.reward_scale,
                       **{k: v.item() for k, v in losses.items() if k.startswith("loss_")}}
             if it % config.eval_every == 0 or frames >= config.total_frames:
-                res = evaluate(eval_policy, platform, episodes=config.eval_episodes, seed=config.eval_seed).summary()
-                record.update(eval_R=res["regulation_error"]["mean"], eval_reward=res["reward"]["mean"])
+                record.update(evaluation_metrics(eval_policy, platform, config.eval_episodes, config.eval_seed))
                 history.append(record)
                 summary = record
-            if log is not None:
-                for key, value in record.items():
-                    if key != "iteration":
-                        log.log_scalar(f"{name}/{key}", value, step=frames)
+            log_record(log, name, record, frames)
             bar.update(1)
             bar.set_postfix(R=f"{summary.get('eval_R', float('nan')):.3f}")
             if it % config.checkpoint_every == 0 or frames >= config.total_frames:

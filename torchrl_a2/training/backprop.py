@@ -15,8 +15,7 @@ import torch
 from tqdm.auto import tqdm
 
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig, platform_step
-from torchrl_a2.evaluation import evaluate
-from torchrl_a2.training.common import ResumableState, cosine_lr, make_logger
+from torchrl_a2.training.common import ResumableState, cosine_lr, evaluation_metrics, log_record, make_logger
 
 __all__ = ["BackpropConfig", "closed_loop_norms", "backprop_finetune"]
 
@@ -134,14 +133,10 @@ def backprop_finetune(net, run_dir, config: BackpropConfig | None = None, platfo
         record = {"iteration": it + 1, "frames": frames, "wall_s": time.perf_counter() - t0, "loss": loss.item(),
                   "train_R": window.max(1).values.mean().item()}
         if (it + 1) % config.eval_every == 0 or it + 1 == config.iterations:
-            res = evaluate(policy, platform, episodes=config.eval_episodes, seed=config.eval_seed).summary()
-            record.update(eval_R=res["regulation_error"]["mean"], eval_reward=res["reward"]["mean"])
+            record.update(evaluation_metrics(policy, platform, config.eval_episodes, config.eval_seed))
             history.append(record)
             summary = record
-        if log is not None:
-            for key, value in record.items():
-                if key != "iteration":
-                    log.log_scalar(f"{name}/{key}", value, step=frames)
+        log_record(log, name, record, frames)
         bar.set_postfix(loss=f"{record['loss']:.3f}", R=f"{summary.get('eval_R', float('nan')):.3f}")
         if (it + 1) % config.checkpoint_every == 0 or it + 1 == config.iterations:
             state.save(it + 1, net, optimizer, history=history, elapsed=record["wall_s"], frames=frames,

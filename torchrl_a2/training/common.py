@@ -9,7 +9,7 @@ from torchrl.record.loggers import CSVLogger, Logger
 
 from torchrl_a2.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 
-__all__ = ["make_logger", "cosine_lr", "ResumableState"]
+__all__ = ["make_logger", "log_record", "evaluation_metrics", "cosine_lr", "ResumableState"]
 
 
 def make_logger(kind: str | None, log_dir, name: str) -> Logger | None:
@@ -22,6 +22,23 @@ def make_logger(kind: str | None, log_dir, name: str) -> Logger | None:
         from torchrl.record.loggers import TensorboardLogger
         return TensorboardLogger(exp_name=name, log_dir=str(log_dir))
     raise ValueError(f"unknown logger {kind!r}; choose csv, tensorboard or none")
+
+
+def log_record(logger: Logger | None, prefix: str, record: dict, step: int) -> None:
+    """Logs every scalar of a training record (but its counter) under ``prefix/``."""
+    if logger is None:
+        return
+    for key, value in record.items():
+        if key not in ("iteration", "round"):
+            logger.log_scalar(f"{prefix}/{key}", value, step=step)
+
+
+def evaluation_metrics(policy, platform, episodes: int, seed: int) -> dict:
+    """The periodic evaluation every recipe records: mean R and reward on fixed-seed episodes."""
+    from torchrl_a2.evaluation import evaluate  # training stands on evaluation, not the reverse
+
+    res = evaluate(policy, platform, episodes=episodes, seed=seed).summary()
+    return {"eval_R": res["regulation_error"]["mean"], "eval_reward": res["reward"]["mean"], "episodes": res["episodes"]}
 
 
 def cosine_lr(step: int, total: int, lr: float, lr_min: float) -> float:

@@ -20,9 +20,9 @@ from torchrl.data.replay_buffers import RandomSampler
 from tqdm.auto import tqdm
 
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
-from torchrl_a2.evaluation import evaluate, make_policy_env
+from torchrl_a2.evaluation import make_policy_env
 from torchrl_a2.modules import DOBNet
-from torchrl_a2.training.common import ResumableState, cosine_lr, make_logger
+from torchrl_a2.training.common import ResumableState, cosine_lr, evaluation_metrics, log_record, make_logger
 from torchrl_a2.training.teacher import RecedingHorizonTeacher
 
 __all__ = ["DistillConfig", "DAggerPolicy", "distill"]
@@ -161,15 +161,10 @@ def distill(net: DOBNet, run_dir, config: DistillConfig | None = None, platform:
         wall = time.perf_counter() - t0
         record = {"round": rnd + 1, "frames": frames, "wall_s": wall, "loss": sum(losses) / len(losses)}
         if (rnd + 1) % config.eval_every == 0 or rnd + 1 == config.rounds:
-            res = evaluate(net.policy, platform, episodes=config.eval_episodes, seed=config.eval_seed).summary()
-            record.update(eval_R=res["regulation_error"]["mean"], eval_reward=res["reward"]["mean"],
-                          episodes=res["episodes"])
+            record.update(evaluation_metrics(net.policy, platform, config.eval_episodes, config.eval_seed))
             history.append(record)
             summary = record
-        if log is not None:
-            for key, value in record.items():
-                if key != "round":
-                    log.log_scalar(f"distill/{key}", value, step=frames)
+        log_record(log, "distill", record, frames)
         bar.set_postfix(loss=f"{record['loss']:.4f}", R=f"{summary.get('eval_R', float('nan')):.3f}")
         if (rnd + 1) % config.checkpoint_every == 0 or rnd + 1 == config.rounds:
             state.save(rnd + 1, net, optimizer, frames=frames, history=history, elapsed=wall,
