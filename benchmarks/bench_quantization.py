@@ -44,11 +44,19 @@ def main():
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--widths", type=int, nargs="*", default=[3, 4, 5])
     p.add_argument("--finetune", type=int, default=0, help="finetuning iterations per AQ width (0: inserted as-is only)")
+    p.add_argument("--skip-nets", action="store_true", help="only the AQ width study (oq.pt of --quantize-dir, --source net)")
+    p.add_argument("--source", help="the DOB-net checkpoint quantized (with --skip-nets)")
     p.add_argument("--json")
     a = p.parse_args()
     torch.set_num_threads(1)
     rows, t0 = {}, time.perf_counter()
-    if a.quantize_dir:
+    if a.quantize_dir and a.skip_nets:
+        q = Path(a.quantize_dir)
+        payload = {"source_checkpoint": a.source}
+        net, _ = load_dobnet(payload["source_checkpoint"])
+        rows["continuous"] = summary(net.policy, a.episodes, a.seed)
+        full = None
+    elif a.quantize_dir:
         q = Path(a.quantize_dir)
         full, payload = load_quantized(q / "quantized_dobnet.pt")
         net, _ = load_dobnet(payload["source_checkpoint"])
@@ -72,7 +80,7 @@ def main():
     for name, r in rows.items():
         print(f"| {name} | {r['R']:.3f} | {100 * (r['R'] / c['R'] - 1):+.1f}% | {r['reward']:.1f} "
               f"| {100 * (r['reward'] / c['reward'] - 1):+.1f}% cost |")
-    codes = distinct_codes(full)
+    codes = distinct_codes(full) if full is not None else {}
     print("distinct codes in 400 episodes:", codes)
     widths = {}
     if a.quantize_dir and a.widths:

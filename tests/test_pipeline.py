@@ -74,3 +74,13 @@ def test_missing_stage_is_named(tmp_path):
     from torchrl_a2.pipeline import stage_report
     with pytest.raises(FileNotFoundError, match="'evaluate' stage"):
         stage_report(run)
+
+
+def test_force_empties_a_stage_directory_before_it_runs(tmp_path):
+    run = Run(tmp_path, {"name": "a"})
+    (run.fresh("quantize") / "oq.pt").write_text("old")
+    assert (Run(tmp_path, {"name": "a"}).fresh("quantize") / "oq.pt").exists()  # resume keeps it
+    with pytest.raises(StageMismatch):
+        Run(tmp_path, {"name": "b"})
+    forced = Run(tmp_path, {"name": "b"}, force=True)
+    assert not (forced.fresh("quantize") / "oq.pt").exists()

@@ -101,7 +101,7 @@ def _cmd_stage(stage: str):
         from torchrl_a2 import pipeline
 
         torch.set_num_threads(1)
-        preset = _load_config(args) if hasattr(args, "preset") else None
+        preset = _load_config(args) if stage in ("quantize", "extract") else None
         return pipeline.run_cli_stage(stage, args, preset)
     return run
 

@@ -96,6 +96,15 @@ class Run:
                                 f"use --force to redo it")
         return all(self.path(o).exists() for o in outputs)
 
+    def fresh(self, *parts) -> Path:
+        """The directory of a stage about to run: emptied first under ``force`` (nothing of the old
+        config is reused), else kept so an interrupted stage resumes from what it left."""
+        path = self.path(*parts)
+        if self.force and path.exists():
+            shutil.rmtree(path)
+        path.mkdir(parents=True, exist_ok=True)
+        return path
+
     def mark_done(self, stage: str, inputs: dict, seconds: float, **info) -> None:
         atomic_write_json(self._record_path(stage), {"stage": stage, "fingerprint": _fingerprint(inputs),
                                                      "inputs": inputs, "seconds": seconds, **info})
@@ -121,7 +130,7 @@ def stage_train(run: Run, logger="csv", progress=True) -> Path:
         _progress(f"train: up to date ({out})")
         return out
     t = time.perf_counter()
-    _, metrics = train_dobnet(run.config, run.path("train"), logger=logger, progress=progress, resume=True)
+    _, metrics = train_dobnet(run.config, run.fresh("train"), logger=logger, progress=progress, resume=True)
     run.mark_done("train", inputs, time.perf_counter() - t, evaluation=metrics["evaluation"])
     return out
 
@@ -136,7 +145,7 @@ def stage_quantize(run: Run, checkpoint: Path, logger="csv", progress=True) -> P
         _progress(f"quantize: up to date ({out})")
         return out
     t = time.perf_counter()
-    metrics = quantize_dobnet(checkpoint, run.path("quantize"), run.config, logger=logger, progress=progress)
+    metrics = quantize_dobnet(checkpoint, run.fresh("quantize"), run.config, logger=logger, progress=progress)
     run.mark_done("quantize", inputs, time.perf_counter() - t, metrics=metrics)
     return out
 
@@ -152,7 +161,7 @@ def stage_evaluate(run: Run, dobnet: Path, quantized: Path, progress=True) -> Pa
         _progress(f"evaluate: up to date ({out})")
         return out
     t = time.perf_counter()
-    evaluate_run(run.path("evaluation"), dobnet, quantized, cfg, run.config.get("platform", {}), progress=progress)
+    evaluate_run(run.fresh("evaluation"), dobnet, quantized, cfg, run.config.get("platform", {}), progress=progress)
     run.mark_done("evaluate", inputs, time.perf_counter() - t)
     return out
 
@@ -167,7 +176,7 @@ def stage_extract(run: Run, quantized: Path, progress=True) -> Path:
         _progress(f"extract: up to date ({out})")
         return out
     t = time.perf_counter()
-    summary = extract_machine(quantized, run.path("machine"), cfg, run.config.get("platform", {}), progress=progress)
+    summary = extract_machine(quantized, run.fresh("machine"), cfg, run.config.get("platform", {}), progress=progress)
     run.mark_done("extract", inputs, time.perf_counter() - t, summary=summary)
     return out
 

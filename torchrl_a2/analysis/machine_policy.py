@@ -86,7 +86,7 @@ class MachinePolicy(TensorDictModuleBase):
         codes = np.concatenate([machine.action_codes, np.zeros((1, machine.action_codes.shape[1]), np.int8)])
         # Last row: the all-zero code for groups that never emitted an action.
         self.register_buffer("action_codes", torch.as_tensor(codes, dtype=torch.float32), persistent=False)
-        self._candidates: dict[int, np.ndarray] = {}
+        self._known: torch.Tensor | None = None  # recorded observation codes, for the nearest-code fallback
         self.reset_stats()
 
     # ------------------------------------------------------------------ statistics
@@ -124,20 +124,25 @@ class MachinePolicy(TensorDictModuleBase):
                                 default_value=float(self.initial_group), expand_specs=True)
 
     # ------------------------------------------------------------------ stepping
-    def _reachable_observations(self, group: int) -> np.ndarray:
-        """Raw observation codes with a recorded transition from ``group`` (cached)."""
-        if group not in self._candidates:
-            defined = np.flatnonzero(self.machine.transition[group] >= 0)
-            self._candidates[group] = np.flatnonzero(np.isin(self.machine.observation_group, defined))
-        return self._candidates[group]
-
     def _observation_groups(self, codes: np.ndarray, groups: np.ndarray) -> np.ndarray:
         index = self.machine.observation_index
         raw = index.lookup(codes)
         unknown = np.flatnonzero(raw < 0)
-        for i in unknown:
-            candidates = self._reachable_observations(int(groups[i]))
-            raw[i] = index.nearest(codes[i], candidates) if len(candidates) else index.nearest(codes[i])
+        if len(unknown):
+            # Nearest recorded code (L1, ties: lowest index) among those whose group has a recorded
+            # transition from the current group; among all codes when there is none. One batched
+            # distance matrix per step: a per-query search was the bottleneck of closed-loop runs.
+            if self._known is None:
+                self._known = _thermometer(index.codes)
+            query = _thermometer(codes[unknown])
+            # L1 between ternary codes = squared distance between their 0/1 thermometer codes: a matmul.
+            dist = (query.sum(1, keepdim=True) + self._known.sum(1) - 2.0 * query @ self._known.T).round()
+            defined = torch.from_numpy(self.machine.transition[groups[unknown]] >= 0)
+            allowed = defined[:, torch.from_numpy(self.machine.observation_group)]
+            best = dist.masked_fill(~allowed, float("inf")).argmin(1)
+            none = ~allowed.any(1)
+            best[none] = dist[none].argmin(1)
+            raw[unknown] = best.numpy()
         self.observation_fallbacks += len(unknown)
         return self.machine.observation_group[raw]
 
@@ -187,6 +192,12 @@ def _most_common_first_group(machine: ReducedMooreMachine) -> int:
     if len(first) == 0:
         return 0
     return int(np.argmax(np.bincount(first, minlength=machine.n_states)))  # ties: lowest group
+
+
+def _thermometer(codes: np.ndarray) -> torch.Tensor:
+    """Ternary rows as 0/1 rows, two units a trit (-1 -> 00, 0 -> 10, 1 -> 11)."""
+    c = torch.from_numpy(np.asarray(codes, dtype=np.float32))
+    return torch.cat([(c >= 0).float(), (c >= 1).float()], 1)
 
 
 def _ternary_rows(code: torch.Tensor, width: int) -> np.ndarray:

@@ -27,7 +27,7 @@ QUANTIZE_DEFAULTS = {
     "collect_episodes": 400, "collect_seed": 20000,
     "observation_code": 64, "action_code": 4, "hidden_code": 128,
     "qbn_steps": 3000, "hidden_steps": 5000, "qbn_lr": 1e-3, "qbn_batch_size": 256,
-    "finetune": {"method": "backprop", "iterations": 600, "lr": 3e-4},
+    "finetune": {"method": "backprop", "iterations": 300, "lr": 1e-4},
     "hidden_loss": "recursive", "eta": 10.0,
     # HQ data: the paper recorded 1000 episodes. Later rounds add the states the loop visits with HQ
     # inserted (quantization errors move the closed loop off the data HQ was trained on).
