@@ -14,14 +14,13 @@ One file, top to bottom, nothing of the package's own training or env code: only
    the Moore machine, its minimization and verification, the key machine, cycles and a DOT file,
    and the reduced machine run closed-loop in CartPole in place of the network.
 
-    python examples/analyze_other_policy.py                  # ~2-3 minutes on one core
-    python examples/analyze_other_policy.py --frames 2000 --episodes 8 --qbn-steps 50   # smoke run
+    python examples/analyze_other_policy.py              # about 1.5 minutes of one CPU core
+    python examples/analyze_other_policy.py --frames 1024 --max-steps 60 --qbn-steps 50 --episodes 8   # smoke run
 
 The GRU needs no memory on CartPole (the observation is the full state), so the machine mostly
 encodes "which observation region am I in"; the point is the plumbing, not the task.
 """
 import argparse
-import os
 import time
 from pathlib import Path
 
@@ -30,7 +29,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.collectors import Collector
-from torchrl.envs import Compose, GymEnv, InitTracker, ObservationNorm, RewardSum, SerialEnv, TransformedEnv
+from torchrl.envs import Compose, GymEnv, InitTracker, RewardSum, SerialEnv, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import MLP, GRUModule, OneHotCategorical, ProbabilisticActor, ValueOperator
 from torchrl.objectives import ClipPPOLoss
@@ -53,9 +52,9 @@ parser.add_argument("--hidden", type=int, default=32, help="GRU hidden size")
 parser.add_argument("--max-steps", type=int, default=500, help="episode cap for evaluation and recording")
 parser.add_argument("--eval-episodes", type=int, default=16)
 parser.add_argument("--qbn-episodes", type=int, default=16, help="episodes recorded to train OQ and HQ")
-parser.add_argument("--obs-code", type=int, default=12, help="OQ code width")
-parser.add_argument("--hidden-code", type=int, default=24, help="HQ code width")
-parser.add_argument("--qbn-steps", type=int, default=1500, help="gradient steps per quantizer")
+parser.add_argument("--obs-code", type=int, default=16, help="OQ code width")
+parser.add_argument("--hidden-code", type=int, default=32, help="HQ code width")
+parser.add_argument("--qbn-steps", type=int, default=3000, help="gradient steps per quantizer")
 parser.add_argument("--episodes", type=int, default=32, help="episodes recorded for the Moore machine")
 parser.add_argument("--time-limit", type=float, default=20.0, help="seconds for minimize()")
 parser.add_argument("--out", default="runs/example_other_policy", help="where the DOT/SVG diagrams go")
@@ -63,7 +62,7 @@ parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is 
 args = parser.parse_args()
 
 torch.set_num_threads(args.threads)  # TORCHRL_NOTES.md: 1 thread is ~10x faster than 2 here
-torch.set_flush_denormal(True)  # denormal floats in these small nets made every step ~5x slower here
+torch.set_flush_denormal(True)  # denormal floats slowed training by ~25% here
 torch.manual_seed(args.seed)
 start = time.perf_counter()
 
@@ -71,9 +70,6 @@ start = time.perf_counter()
 probe = GymEnv(args.env)
 obs_dim, n_actions = probe.observation_spec["observation"].shape[-1], probe.action_spec.shape[-1]
 probe.close()
-# Observation standardization (set below from random-action episodes): the quantizer's MSE then
-# weighs the pole angle like the cart velocity, which raw units would not.
-obs_loc, obs_scale = torch.zeros(obs_dim), torch.ones(obs_dim)
 
 gru = GRUModule(obs_dim, args.hidden, in_keys=["observation", "recurrent_state", "is_init"],
                 out_keys=["features", ("next", "recurrent_state")],
@@ -87,8 +83,9 @@ def close(env):
 
 
 def make_env(n, seed, primer=None):
+    # No ObservationNorm here: with break_when_all_done (run_episodes) torchrl 0.14 re-applies it to the
+    # observation of envs that have stopped stepping, so what the policy reads there blows up.
     env = TransformedEnv(SerialEnv(n, lambda: GymEnv(args.env)), Compose(
-        *([] if os.environ.get("NONORM") else [ObservationNorm(loc=obs_loc.clone(), scale=obs_scale.clone(), in_keys=["observation"], standard_normal=True)]),
         InitTracker(), RewardSum(), primer if primer is not None else gru.make_tensordict_primer()))
     env.set_seed(seed)
     return env
@@ -115,13 +112,11 @@ def run_episodes(policy, n, seed, primer=None):
 
 
 def show(name, returns):
-    print(f"[{time.perf_counter() - start:4.0f}s] {name:<34} mean return {returns.mean():7.1f}  (min {returns.min():.0f}, max {returns.max():.0f}, "
-          f"{len(returns)} episodes)", flush=True)
+    print(f"[{time.perf_counter() - start:4.0f}s] {name:<34} mean return {returns.mean():7.1f}  "
+          f"(min {returns.min():.0f}, max {returns.max():.0f}, {len(returns)} episodes)", flush=True)
 
 
-td, mask, returns = run_episodes(None, 4 * args.eval_episodes, args.seed + 1)
-show("random actions", returns)
-obs_loc, obs_scale = td["observation"][mask].mean(0), td["observation"][mask].std(0).clamp_min(1e-3)
+show("random actions", run_episodes(None, args.eval_episodes, args.seed + 1)[2])
 show("GRU policy, untrained", run_episodes(actor, args.eval_episodes, args.seed + 1)[2])
 
 loss_module = ClipPPOLoss(actor, critic, clip_epsilon=0.2, entropy_coeff=0.01, critic_coeff=0.5,
@@ -156,29 +151,38 @@ _, _, trained = run_episodes(actor, args.eval_episodes, args.seed + 1)
 show("GRU policy, trained (deterministic)", trained)
 
 # --- 3. quantizers: OQ on the observations, then HQ on the hidden states, inside the recurrence -------
+def train_standardized(qbn, x, loss="mse"):
+    """``train_quantizer`` on standardized ``x``, the standardization then folded into the QBN.
+
+    Plain MSE on raw values ignores the small-variance components (the pole angle, some GRU units),
+    and those are the ones the policy is sensitive to: trained on raw values, OQ and HQ each cut
+    the return several-fold here. The QBN's first and last layers are Linear (no output bound), so
+    folding ``(x - mean) / std`` into them leaves a QBN that reads and writes raw values.
+    """
+    mean, std = x.mean(0), x.std(0).clamp_min(1e-6)
+    mse = train_quantizer(qbn, (x - mean) / std, qbn.role, steps=args.qbn_steps, lr=3e-3, loss=loss, progress=False)
+    with torch.no_grad():
+        first, last = qbn.encoder[0], qbn.decoder[-1]
+        first.bias -= first.weight @ (mean / std)
+        first.weight /= std
+        last.weight *= std[:, None]
+        last.bias.mul_(std).add_(mean)
+    return mse
+
+
 td, mask, _ = run_episodes(actor, args.qbn_episodes, args.seed + 2)
-obs = td["observation"][mask]
-mean, std = obs.mean(0), obs.std(0).clamp_min(1e-6)
-# Trained on standardized observations, so that its MSE weighs the pole angle (std ~0.05) like the cart
-# position (std ~1); then the standardization is folded into its first and last Linear layers, so the
-# OQ inserted in the policy reads and writes the policy's observations.
 oq = observation_quantizer(obs_dim, args.obs_code, encoder_cells=(64, 32), decoder_cells=(32,), seed=args.seed)
-mse = train_quantizer(oq, (obs - mean) / std, "observation", steps=args.qbn_steps, lr=3e-3, progress=False)
-with torch.no_grad():
-    first, last = oq.encoder[0], oq.decoder[-1]
-    first.bias -= first.weight @ (mean / std)
-    first.weight /= std
-    last.weight *= std[:, None]
-    last.bias.mul_(std).add_(mean)
+mse = train_standardized(oq, td["observation"][mask])
 print(f"OQ: {obs_dim} -> {args.obs_code} ternary units, reconstruction MSE {mse:.4f} (standardized units)")
 with_oq = insert_quantizers(actor, observation=oq)
 show("GRU policy + OQ", run_episodes(with_oq, args.eval_episodes, args.seed + 1)[2])
 
 td, mask, _ = run_episodes(with_oq, args.qbn_episodes, args.seed + 3)
-h = td["next", "recurrent_state"][mask].flatten(1)  # [N, num_layers * hidden]
-hq = hidden_quantizer(args.hidden, args.hidden_code, encoder_cells=(64, 48), decoder_cells=(48, 64), seed=args.seed)
-mse = train_quantizer(hq, h, "hidden", steps=args.qbn_steps, lr=3e-3, loss="recursive", progress=False)
-print(f"HQ: {args.hidden} -> {args.hidden_code} ternary units, reconstruction MSE {mse:.4f}")
+h = td["next", "recurrent_state"][mask].flatten(1)  # the states HQ will sit on: [N, num_layers * hidden]
+hq = hidden_quantizer(args.hidden, args.hidden_code, encoder_cells=(64, 48), decoder_cells=(48, 64),
+                      output_bound=None, seed=args.seed)
+mse = train_standardized(hq, h, loss="recursive")
+print(f"HQ: {args.hidden} -> {args.hidden_code} ternary units, recursive-loss MSE {mse:.4f} (standardized units)")
 quantized = insert_quantizers(actor, observation=oq, hidden=hq)
 show("GRU policy + OQ + HQ (quantized)", run_episodes(quantized, args.eval_episodes, args.seed + 1)[2])
 
@@ -214,7 +218,8 @@ try:
     from torchrl_a2.analysis.machine_policy import MachinePolicy
     from torchrl_a2.analysis.switching import analyse_cycles
 except ImportError as err:  # optional parts of the analysis not in this version of the package
-    print(f"note: key machine / cycles / diagrams / machine policy not available ({err}); stopping at the reduced machine")
+    print(f"note: key machine / cycles / diagrams / machine policy not available ({err}): "
+          "stopping at the reduced machine")
 else:
     kmmn = KeyMooreMachine.from_machine(reduced, threshold=0.85, structural=True)
     print(kmmn.summary())
@@ -229,13 +234,15 @@ else:
         print(f"note: {err}")
 
     # The reduced machine in place of the network: OQ's encoder in, the one-hot action out.
+    # Observation codes never recorded fall back to the nearest recorded one (MachinePolicy's docs).
     machine_policy = MachinePolicy(reduced, oq.encode,
                                    lambda code: nn.functional.one_hot(code.argmax(-1), n_actions))
-    _, _, machine_returns = run_episodes(machine_policy, args.eval_episodes, args.seed + 1,
-                                         primer=machine_policy.make_tensordict_primer())
+    td, mask, machine_returns = run_episodes(machine_policy, args.eval_episodes, args.seed + 1,
+                                             primer=machine_policy.make_tensordict_primer())
     show("reduced machine, closed loop", machine_returns)
-    stats = machine_policy.stats()
-    print(f"  fallbacks: {stats['observation_fallback_fraction']:.1%} unknown observation codes, "
-          f"{stats['transition_fallback_fraction']:.1%} unrecorded transitions")
+    with torch.no_grad():
+        codes = oq.encode(td["observation"][mask]).to(torch.int8).numpy()
+    unknown = (reduced.observation_index.lookup(codes) < 0).mean()
+    print(f"  {unknown:.0%} of its steps read an observation code the recording never saw")
 
 print(f"total time {time.perf_counter() - start:.0f} s wall, {time.process_time():.0f} s CPU")
