@@ -13,7 +13,6 @@ import shutil
 import time
 from pathlib import Path
 
-import torch
 
 from torchrl_a2.checkpoint import atomic_write_json, load_checkpoint
 

@@ -5,7 +5,7 @@ The actor reads only ``observation`` and ``prev_action``; the critic may also re
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential

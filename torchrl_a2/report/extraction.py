@@ -1,13 +1,12 @@
 """The run's extraction stage: record codes of the quantized DOB-net, build and reduce its machines."""
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 from tensordict import TensorDict
+from torchrl.modules import set_recurrent_mode
 
 from torchrl_a2.analysis import MooreMachine, minimize
 from torchrl_a2.analysis.diagrams import episode_to_dot, kmmn_to_dot, render, write_dot
@@ -168,14 +167,10 @@ def _machine_as_policy(qnet, reduced, cfg, platform_cfg) -> dict:
     mres = evaluate(machine, platform_cfg, episodes=episodes, seed=seed, return_trajectories=True)
     nres = evaluate(qnet.policy, platform_cfg, episodes=episodes, seed=seed, return_trajectories=True)
     stats = machine.stats()
-    # Step-level agreement: the machine's action against the network's on the states the machine visited.
-    replay = qnet.policy
-    from torchrl_a2.evaluation import make_policy_env  # noqa: F401  (same wrapping as evaluate)
-    with torch.no_grad():
-        td = mres.rollout.exclude("action").clone()
-        from torchrl.modules import set_recurrent_mode
-        with set_recurrent_mode(True):
-            replay(td)
+    # Step-level agreement: the network replayed (recurrent mode) on the inputs the machine saw,
+    # its action against the machine's.
+    with torch.no_grad(), set_recurrent_mode(True):
+        td = qnet.policy(mres.rollout.exclude("action").clone())
     agreement = action_agreement(mres.rollout["action"], td["action"], atol=1e-4)
     ms, ns = mres.summary(), nres.summary()
     return {"episodes": episodes, "R": ms["regulation_error"]["mean"], "reward": ms["reward"]["mean"],

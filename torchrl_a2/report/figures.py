@@ -8,7 +8,7 @@ import matplotlib
 matplotlib.use("Agg")  # headless: figures are files
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-import torch  # noqa: E402
+
 
 __all__ = ["comparison_figure", "trajectory_figure", "synchronisation_figure", "learning_curve_figure"]
 

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import torch
 
 from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.evaluation import evaluate
