@@ -151,3 +151,13 @@ def test_gymnasium_options_and_wrapper():
     wrapped = GymWrapper(genv.unwrapped)
     td = wrapped.rollout(3)
     assert td["observation"].shape == (3, 6) and td["prev_action"].shape == (3, 3)
+
+
+def test_disturbance_value_over_a_time_grid_matches_pointwise():
+    s = SinusoidalDisturbance(num_sinusoids=(1, 3))
+    p = s.sample(5, torch.Generator().manual_seed(0))
+    t = torch.rand(5, 7) * 10
+    grid = s.value(p, t)
+    assert grid.shape == (5, 7, 3)
+    for k in range(7):
+        torch.testing.assert_close(grid[:, k], s.value(p, t[:, k]))

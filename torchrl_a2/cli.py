@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -70,16 +69,8 @@ def _cmd_evaluate(args) -> int:
 
 
 def _load_config(args) -> dict:
-    from torchrl_a2.presets import load_preset
-    if getattr(args, "config", None):
-        path = Path(args.config)
-        if not path.is_file():
-            raise SystemExit(f"error: config file not found: {path}")
-        try:
-            return json.loads(path.read_text())
-        except json.JSONDecodeError as err:
-            raise SystemExit(f"error: config file {path} is not valid JSON: {err}") from err
-    return load_preset(args.preset)
+    from torchrl_a2.pipeline import load_config
+    return load_config(getattr(args, "preset", None), getattr(args, "config", None))
 
 
 def _cmd_train(args) -> int:

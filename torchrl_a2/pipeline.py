@@ -16,7 +16,7 @@ from pathlib import Path
 
 from torchrl_a2.checkpoint import atomic_write_json, load_checkpoint
 
-__all__ = ["Run", "StageMismatch", "default_config", "run_pipeline", "run_cli_stage", "STAGES"]
+__all__ = ["Run", "StageMismatch", "load_config", "default_config", "run_pipeline", "run_cli_stage", "STAGES"]
 
 STAGES = ("train", "quantize", "evaluate", "extract", "report")
 
@@ -35,6 +35,21 @@ def _file_digest(path: Path) -> str:
 
 def _fingerprint(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def load_config(preset: str | None, config_file: str | None = None) -> dict:
+    """A run config: the JSON file ``config_file`` if given, else the embedded ``preset``."""
+    from torchrl_a2.presets import load_preset
+
+    if config_file:
+        path = Path(config_file)
+        if not path.is_file():
+            raise FileNotFoundError(f"config file not found: {path}")
+        try:
+            return json.loads(path.read_text())
+        except json.JSONDecodeError as err:
+            raise ValueError(f"config file {path} is not valid JSON: {err}") from err
+    return load_preset(preset)
 
 
 def default_config() -> dict:
@@ -230,8 +245,7 @@ def run_cli_stage(stage: str, args, preset: dict | None) -> int:
         return 0
     if stage == "pipeline":
         if args.config or args.preset:
-            from torchrl_a2.cli import _load_config
-            config = _load_config(args)
+            config = load_config(args.preset, args.config)
         else:
             config = default_config()
         run_pipeline(args.out, config, force=args.force, logger=logger, progress=progress)

@@ -90,9 +90,12 @@ class SinusoidalDisturbance:
 
     @staticmethod
     def value(params: TensorDict, t: torch.Tensor) -> torch.Tensor:
-        """Disturbance force [n, axes] at times ``t`` [n] (seconds)."""
-        arg = math.pi / params["period"] * t.view(-1, 1, 1) + params["phase"]
-        return (params["amplitude"] * torch.sin(arg)).sum(-1)
+        """Disturbance force at times ``t`` (seconds): [n, axes] for ``t`` [n], [n, K, axes] for [n, K]."""
+        if t.dim() == 1:
+            return (params["amplitude"] * torch.sin(math.pi / params["period"] * t.view(-1, 1, 1)
+                                                    + params["phase"])).sum(-1)
+        arg = math.pi / params["period"].unsqueeze(1) * t[..., None, None] + params["phase"].unsqueeze(1)
+        return (params["amplitude"].unsqueeze(1) * torch.sin(arg)).sum(-1)
 
     @staticmethod
     def rate(params: TensorDict, t: torch.Tensor) -> torch.Tensor:

@@ -8,6 +8,7 @@ import torch
 from torchrl.record.loggers import CSVLogger, Logger
 
 from torchrl_a2.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from torchrl_a2.evaluation import evaluate
 
 __all__ = ["make_logger", "log_record", "evaluation_metrics", "cosine_lr", "ResumableState"]
 
@@ -35,8 +36,6 @@ def log_record(logger: Logger | None, prefix: str, record: dict, step: int) -> N
 
 def evaluation_metrics(policy, platform, episodes: int, seed: int) -> dict:
     """The periodic evaluation every recipe records: mean R and reward on fixed-seed episodes."""
-    from torchrl_a2.evaluation import evaluate  # training stands on evaluation, not the reverse
-
     res = evaluate(policy, platform, episodes=episodes, seed=seed).summary()
     return {"eval_R": res["regulation_error"]["mean"], "eval_reward": res["reward"]["mean"], "episodes": res["episodes"]}
 

@@ -84,9 +84,7 @@ def _aux_targets(env: DisturbedPlatformEnv, horizons, steps: int) -> torch.Tenso
     params = env.disturbance_params
     E = params.shape[0]
     times = (t.flatten().float() * env.config.dt).view(1, -1).expand(E, -1)  # [E, T*nh]
-    arg = torch.pi / params["period"].unsqueeze(1) * times.view(E, -1, 1, 1) + params["phase"].unsqueeze(1)
-    d = (params["amplitude"].unsqueeze(1) * torch.sin(arg)).sum(-1)  # [E, T*nh, 3]
-    return d.view(E, steps, len(horizons), 3)
+    return env.config.disturbance.value(params, times).view(E, steps, len(horizons), 3)
 
 
 def distill(net: DOBNet, run_dir, config: DistillConfig | None = None, platform: PlatformConfig | None = None,

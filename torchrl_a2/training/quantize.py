@@ -49,17 +49,22 @@ def _save_qbn(path: Path, qbn: QBN, **extra) -> None:
 
 
 def _load_qbn(path: Path) -> QBN:
+    return _load_trained_qbn(path)[0]
+
+
+def _load_trained_qbn(path: Path) -> tuple[QBN, float]:
+    """A quantizer saved by :func:`_save_qbn` and its train MSE."""
     payload = load_checkpoint(path, "qbn")
     qbn = QBN.from_config(payload["config"])
     qbn.load_state_dict(payload["state_dict"])
-    return qbn
+    return qbn, payload["train_mse"]
 
 
 def train_qbn_on(path: Path, make: callable, data, key: str, cfg: dict, seed: int = 0, progress: bool = True,
                  logger=None) -> tuple[QBN, float]:
     """Trains (or reloads, when ``path`` exists) one quantizer; returns it and its train MSE."""
     if path.exists():
-        return _load_qbn(path), load_checkpoint(path, "qbn")["train_mse"]
+        return _load_trained_qbn(path)
     qbn = make()
     mse = train_quantizer(qbn, data, key, steps=cfg["qbn_steps"], lr=cfg["qbn_lr"], batch_size=cfg["qbn_batch_size"],
                           seed=seed, progress=progress, logger=logger)
@@ -163,7 +168,7 @@ def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv
     hidden = {}
     for loss, path in hq_paths.items():
         if path.exists():
-            hq, mse = _load_qbn(path), load_checkpoint(path, "qbn")["train_mse"]
+            hq, mse = _load_trained_qbn(path)
         else:
             hq, mse = _train_hidden_quantizer(qnet, cfg, loss, platform, progress, log)
             _save_qbn(path, hq, train_mse=mse)

@@ -67,8 +67,7 @@ class RecedingHorizonTeacher:
     def future_disturbance(self, step: torch.Tensor, params: TensorDictBase) -> torch.Tensor:
         """``d`` at steps ``step .. step + H - 1`` as [B, 3, H]."""
         t = (step.view(-1, 1).float() + torch.arange(self.horizon).view(1, -1)) * self.config.dt  # [B, H]
-        arg = torch.pi / params["period"].unsqueeze(-1) * t.view(-1, 1, 1, self.horizon) + params["phase"].unsqueeze(-1)
-        return (params["amplitude"].unsqueeze(-1) * torch.sin(arg)).sum(-2)
+        return self.config.disturbance.value(params, t).transpose(1, 2)
 
     @torch.no_grad()
     def __call__(self, observation: torch.Tensor, step_count: torch.Tensor, params: TensorDictBase) -> torch.Tensor:
