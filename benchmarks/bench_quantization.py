@@ -2,7 +2,7 @@
 code-width study of the paper (3, 4, 5).
 
     python benchmarks/bench_quantization.py --quantize-dir runs/paper/quantize --episodes 1000 \
-        --widths 3 4 5 --finetune 100 --json benchmarks/results/quantization.json
+        --widths 3 4 5 --finetune 5 --json benchmarks/results/quantization.json
 
 ``--quantize-dir`` is the output of ``torchrl-a2 quantize`` (its OQ, AQ, finetuned net and HQs); without
 it the shipped quantized net is measured and the width study is skipped.
@@ -20,9 +20,9 @@ from torchrl_a2.evaluation import evaluate
 from torchrl_a2.modules import action_quantizer, load_dobnet
 from torchrl_a2.pretrained import pretrained_path
 from torchrl_a2.quantized import QuantizedDOBNet, load_quantized
-from torchrl_a2.training import BackpropConfig, backprop_finetune
+from torchrl_a2.training import ImitationConfig, imitate
 from torchrl_a2.training.qbn import collect_rollout_data, train_quantizer
-from torchrl_a2.training.quantize import _load_qbn
+from torchrl_a2.training.quantize import QUANTIZE_DEFAULTS, _load_qbn
 
 
 def summary(policy, episodes, seed):
@@ -43,7 +43,7 @@ def main():
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--widths", type=int, nargs="*", default=[3, 4, 5])
-    p.add_argument("--finetune", type=int, default=0, help="finetuning iterations per AQ width (0: inserted as-is only)")
+    p.add_argument("--finetune", type=int, default=0, help="imitation rounds per AQ width (0: inserted as-is only)")
     p.add_argument("--skip-nets", action="store_true", help="only the AQ width study (oq.pt of --quantize-dir, --source net)")
     p.add_argument("--source", help="the DOB-net checkpoint quantized (with --skip-nets)")
     p.add_argument("--json")
@@ -63,12 +63,14 @@ def main():
         oq, aq = _load_qbn(q / "oq.pt"), _load_qbn(q / "aq.pt")
         finetuned, _ = load_quantized(q / "finetuned_oq_aq.pt")
         rows["continuous"] = summary(net.policy, a.episodes, a.seed)
+        rows["OQ only, inserted"] = summary(QuantizedDOBNet(net, oq, None).policy, a.episodes, a.seed)
+        rows["AQ only, inserted"] = summary(QuantizedDOBNet(net, None, aq).policy, a.episodes, a.seed)
         rows["OQ+AQ inserted (before finetuning)"] = summary(QuantizedDOBNet(net, oq, aq).policy, a.episodes, a.seed)
         rows["OQ+AQ finetuned"] = summary(finetuned.policy, a.episodes, a.seed)
         for loss in ("recursive", "mse"):
             hq = _load_qbn(q / f"hq_{loss}.pt")
-            rows[f"full (HQ {loss} loss)"] = summary(finetuned.with_hidden(hq).policy, a.episodes, a.seed)
-        rows["full (shipped choice)"] = summary(full.policy, a.episodes, a.seed)
+            rows[f"HQ ({loss} loss) inserted as-is"] = summary(finetuned.with_hidden(hq).policy, a.episodes, a.seed)
+        rows["fully quantized (shipped)"] = summary(full.policy, a.episodes, a.seed)
     else:
         full, payload = load_quantized(pretrained_path("quantized"))
         net, _ = load_dobnet(pretrained_path("dobnet"))
@@ -87,14 +89,18 @@ def main():
         data = collect_rollout_data(net.policy, 400, 20000, keys=("observation", "action"))
         for e in a.widths:
             aq_e = action_quantizer(3, e, seed=0)
-            mse = train_quantizer(aq_e, data, "action", steps=3000, progress=False)
+            mse = train_quantizer(aq_e, data, "action", steps=QUANTIZE_DEFAULTS["qbn_steps"], lr_min=1e-5,
+                                  batch_size=QUANTIZE_DEFAULTS["qbn_batch_size"], progress=False)
             base, _ = load_dobnet(payload["source_checkpoint"])
+            teacher, _ = load_dobnet(payload["source_checkpoint"])
             qn = QuantizedDOBNet(base, _load_qbn(q / "oq.pt"), aq_e)
             row = {"code_width": e, "actions": 3 ** e, "train_mse": mse, "inserted": summary(qn.policy, a.episodes, a.seed)}
             if a.finetune:
                 with tempfile.TemporaryDirectory() as d:
-                    backprop_finetune(qn, d, BackpropConfig(iterations=a.finetune, lr=1e-4, eval_every=a.finetune),
-                                      step_fn=qn.step, policy=qn.policy, logger=None, progress=False, name="finetune")
+                    # the quantize recipe's step three, with --finetune rounds
+                    recipe = {k: v for k, v in QUANTIZE_DEFAULTS["finetune"].items() if k != "method"}
+                    recipe.update(rounds=a.finetune, eval_every=a.finetune)
+                    imitate(qn, teacher, d, ImitationConfig(**recipe), logger=None, progress=False, name="finetune")
                 row["finetuned"] = summary(qn.policy, a.episodes, a.seed)
             widths[e] = row
         print("\n| AQ code width | actions | train MSE | R inserted | reward inserted |"

@@ -1,29 +1,42 @@
-"""OQ variants inserted alone into the shipped DOB-net (no finetuning), 200 validation episodes:
-code width 64 vs 128, raw vs standardized training data (the scaling folded into the first and last layers).
+"""OQ variants inserted alone into the shipped DOB-net (no finetuning), 200 validation episodes.
 
-    python benchmarks/oq_variants.py
+Code width 64 vs 128; the previous recipe (3000 steps on raw values) vs the current one (20000
+steps, cosine learning rate, standardized values folded back in afterwards).
+
+    python benchmarks/oq_variants.py [--out benchmarks/results/oq_variants.json]
 """
+import argparse
+
 import torch
-torch.set_num_threads(1)
+
+from torchrl_a2.checkpoint import atomic_write_json
+from torchrl_a2.evaluation import evaluate
 from torchrl_a2.modules import load_dobnet, observation_quantizer
 from torchrl_a2.pretrained import pretrained_path
 from torchrl_a2.quantized import QuantizedDOBNet
-from torchrl_a2.evaluation import evaluate
 from torchrl_a2.training.qbn import collect_rollout_data, train_quantizer
+
+parser = argparse.ArgumentParser()
+parser.add_argument("--out", default="benchmarks/results/oq_variants.json")
+args = parser.parse_args()
+torch.set_num_threads(1)
+
 net, _ = load_dobnet(pretrained_path("dobnet"))
 data = collect_rollout_data(net.policy, 400, 20000, keys=("observation",))
 x = data[:]["observation"]
-mean, std = x.mean(0), x.std(0)
-def fold(oq):
-    # standardized training: fold (x - mean) / std into the first layer and the inverse into the last
-    first = oq.encoder[0]; last = [m for m in oq.decoder if isinstance(m, torch.nn.Linear)][-1]
-    with torch.no_grad():
-        first.bias -= (first.weight * (mean / std)).sum(1); first.weight /= std
-        last.weight *= std.unsqueeze(1); last.bias.mul_(std).add_(mean)
-for name, width, standardize in [("64 raw", 64, False), ("128 raw", 128, False), ("64 standardized", 64, True)]:
-    oq = observation_quantizer(6, width, seed=0)
-    train_quantizer(oq, (x - mean) / std if standardize else x, "observation", steps=3000, progress=False)
-    if standardize:
-        fold(oq)
-    s = evaluate(QuantizedDOBNet(net, oq, None).policy, episodes=200, seed=10000).summary()
-    print(name, round(s["regulation_error"]["mean"], 3), round(s["reward"]["mean"], 1), flush=True)
+continuous = evaluate(net.policy, episodes=200, seed=10_000).summary()["regulation_error"]["mean"]
+print(f"continuous: R {continuous:.3f}")
+recipes = {"3000 steps, raw": dict(steps=3000, batch_size=256),
+           "20000 steps, standardized": dict(steps=20000, batch_size=512, lr_min=1e-5, standardize=True)}
+rows = []
+for width in (64, 128):
+    for name, options in recipes.items():
+        oq = observation_quantizer(6, width, seed=0)
+        mse = train_quantizer(oq, x, "observation", progress=False, **options)
+        s = evaluate(QuantizedDOBNet(net, oq, None).policy, episodes=200, seed=10_000).summary()
+        row = {"code_width": width, "recipe": name, "train_mse": mse, "R": s["regulation_error"]["mean"],
+               "reward": s["reward"]["mean"]}
+        rows.append(row)
+        print(f"OQ {width:3d}, {name:26s}: train MSE {mse:.5f}  R {row['R']:.3f}  reward {row['reward']:.1f}",
+              flush=True)
+atomic_write_json(args.out, {"continuous_R": continuous, "episodes": 200, "seed": 10_000, "rows": rows})

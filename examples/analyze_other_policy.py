@@ -152,28 +152,20 @@ show("GRU policy, trained (deterministic)", trained)
 
 # --- 3. quantizers: OQ on the observations, then HQ on the hidden states, inside the recurrence -------
 def train_standardized(qbn, x, loss="mse"):
-    """``train_quantizer`` on standardized ``x``, the standardization then folded into the QBN.
+    """``train_quantizer`` on standardized ``x``, the scaling then folded into the QBN (raw in, raw out).
 
     Plain MSE on raw values ignores the small-variance components (the pole angle, some GRU units),
     and those are the ones the policy is sensitive to: trained on raw values, OQ and HQ each cut
-    the return several-fold here. The QBN's first and last layers are Linear (no output bound), so
-    folding ``(x - mean) / std`` into them leaves a QBN that reads and writes raw values.
+    the return several-fold here.
     """
-    mean, std = x.mean(0), x.std(0).clamp_min(1e-6)
-    mse = train_quantizer(qbn, (x - mean) / std, qbn.role, steps=args.qbn_steps, lr=3e-3, loss=loss, progress=False)
-    with torch.no_grad():
-        first, last = qbn.encoder[0], qbn.decoder[-1]
-        first.bias -= first.weight @ (mean / std)
-        first.weight /= std
-        last.weight *= std[:, None]
-        last.bias.mul_(std).add_(mean)
-    return mse
+    return train_quantizer(qbn, x, qbn.role, steps=args.qbn_steps, lr=3e-3, loss=loss, standardize=True,
+                           progress=False)
 
 
 td, mask, _ = run_episodes(actor, args.qbn_episodes, args.seed + 2)
 oq = observation_quantizer(obs_dim, args.obs_code, encoder_cells=(64, 32), decoder_cells=(32,), seed=args.seed)
 mse = train_standardized(oq, td["observation"][mask])
-print(f"OQ: {obs_dim} -> {args.obs_code} ternary units, reconstruction MSE {mse:.4f} (standardized units)")
+print(f"OQ: {obs_dim} -> {args.obs_code} ternary units, reconstruction MSE {mse:.4f}")
 with_oq = insert_quantizers(actor, observation=oq)
 show("GRU policy + OQ", run_episodes(with_oq, args.eval_episodes, args.seed + 1)[2])
 
@@ -182,7 +174,7 @@ h = td["next", "recurrent_state"][mask].flatten(1)  # the states HQ will sit on:
 hq = hidden_quantizer(args.hidden, args.hidden_code, encoder_cells=(64, 48), decoder_cells=(48, 64),
                       output_bound=None, seed=args.seed)
 mse = train_standardized(hq, h, loss="recursive")
-print(f"HQ: {args.hidden} -> {args.hidden_code} ternary units, recursive-loss MSE {mse:.4f} (standardized units)")
+print(f"HQ: {args.hidden} -> {args.hidden_code} ternary units, reconstruction MSE {mse:.4f}")
 quantized = insert_quantizers(actor, observation=oq, hidden=hq)
 show("GRU policy + OQ + HQ (quantized)", run_episodes(quantized, args.eval_episodes, args.seed + 1)[2])
 

@@ -1,6 +1,4 @@
 """Minimization: soundness (closed cover, verify), proven bounds, planted recovery, exactness."""
-import itertools
-
 import numpy as np
 import pytest
 import torch

@@ -33,7 +33,7 @@ def test_docs_page_runs(page, tmp_path, monkeypatch):
         for line in code.strip().splitlines():
             if not line.strip() or line.startswith("#") or line.startswith(HEAVY):
                 continue
-            argv = shlex.split(line)
+            argv = shlex.split(line, comments=True)
             assert argv[0] == "torchrl-a2", f"{page.name}: unexpected shell command {line!r}"
             assert cli_main(argv[1:]) == 0, line
 
@@ -45,4 +45,4 @@ def test_heavy_commands_parse():
         for lang, code in _blocks(page):
             for line in code.strip().splitlines() if lang == "bash" else []:
                 if line.startswith("torchrl-a2"):
-                    parser.parse_args(shlex.split(line)[1:])  # raises SystemExit on a wrong flag
+                    parser.parse_args(shlex.split(line, comments=True)[1:])  # SystemExit on a wrong flag

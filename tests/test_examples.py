@@ -3,8 +3,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -28,7 +26,7 @@ def test_evaluate_references_example(tmp_path):
 
 def test_quantize_example(tmp_path):
     out = run("quantize_dobnet.py", "--out", str(tmp_path / "q"), "--episodes", "4", "--steps", "5",
-              "--finetune", "1", cwd=tmp_path)
+              "--rounds", "1", cwd=tmp_path)
     assert "fully quantized      R" in out and (tmp_path / "q" / "quantized_dobnet.pt").exists()
 
 

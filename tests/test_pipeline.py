@@ -1,11 +1,9 @@
 import json
 
 import pytest
-import torch
 
 from torchrl_a2.modules import DOBNet, DOBNetConfig, action_quantizer, hidden_quantizer, observation_quantizer, save_dobnet
 from torchrl_a2.pipeline import Run, StageMismatch, run_pipeline
-from torchrl_a2.presets import load_preset
 from torchrl_a2.quantized import QuantizedDOBNet, load_quantized, save_quantized
 from torchrl_a2.report.extraction import extract_machine, record_codes
 

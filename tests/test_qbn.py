@@ -5,7 +5,7 @@ from torchrl.data import ReplayBuffer
 
 from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.graph import insert_quantizers
-from torchrl_a2.modules import DOBNet, DOBNetConfig, action_quantizer, hidden_quantizer
+from torchrl_a2.modules import DOBNet, DOBNetConfig, action_quantizer, hidden_quantizer, observation_quantizer
 from torchrl_a2.training.qbn import collect_rollout_data, load_rollout_data, recursive_loss, train_quantizer
 
 torch.set_num_threads(1)
@@ -93,3 +93,33 @@ def test_train_logs(data, tmp_path):
     logger = CSVLogger(exp_name="qbn", log_dir=str(tmp_path))
     train_quantizer(action_quantizer(seed=0), data, "action", steps=3, progress=False, logger=logger)
     assert any(tmp_path.rglob("*final_mse*"))
+
+
+def test_standardized_training_reads_raw_values_and_continues(data):
+    # Features on very different scales: standardized training must still return a QBN on raw values.
+    x = data[:]["observation"] * torch.tensor([100.0, 1.0, 1.0, 0.01, 1.0, 1.0])
+    oq = observation_quantizer(6, 16, (32,), (32,), seed=0)
+    mse = train_quantizer(oq, x, "observation", steps=300, lr=3e-3, lr_min=1e-4, standardize=True, progress=False)
+    assert mse == pytest.approx(_mse(oq, x), rel=1e-5)
+    raw = observation_quantizer(6, 16, (32,), (32,), seed=0)
+    train_quantizer(raw, x, "observation", steps=300, lr=3e-3, lr_min=1e-4, progress=False)
+    relative = lambda q: ((q(x)[0] - x).pow(2).mean(0) / x.var(0)).detach()  # noqa: E731
+    # Trained on raw values the 0.01-scaled feature is ignored; standardized, it is reconstructed.
+    assert relative(raw)[3] > 1.0 and relative(oq)[3] < 0.25 * relative(raw)[3]
+    # A second call continues from the folded QBN (it is unfolded first), it does not start over.
+    again = train_quantizer(oq, x, "observation", steps=1, lr=1e-6, standardize=True, progress=False)
+    assert again == pytest.approx(mse, rel=0.05)
+    # Bounded outputs (HQ) keep raw targets; the recursive loss works in the same units.
+    hq = hidden_quantizer(8, 6, (16,), (16,), seed=0)
+    h = data[:]["hidden"]
+    before = _mse(hq, h)
+    assert train_quantizer(hq, h, "hidden", steps=200, lr=3e-3, loss="recursive", standardize=True,
+                           progress=False) < before
+
+
+def test_fold_standardization_checks_shapes():
+    qbn = observation_quantizer(6, 4, seed=0)
+    with pytest.raises(ValueError, match=r"shape \(6,\)"):
+        qbn.fold_standardization(torch.zeros(5), torch.ones(5))
+    with pytest.raises(ValueError, match="std > 0"):
+        qbn.fold_standardization(torch.zeros(6), torch.zeros(6))

@@ -89,6 +89,28 @@ class QuantizedDOBNet(nn.Module):
             action = self.aq(action)[0]
         return action, h
 
+    def observe_sequence(self, observation: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
+        """GRU features ``[B, T, H]`` over ``[B, T]`` inputs from the zero state, OQ and HQ applied.
+
+        With HQ the recurrence is unrolled step by step (the quantized state is what the next step
+        receives); without it the GRU runs over the whole sequence at once.
+        """
+        obs = observation if self.oq is None else self.oq(observation)[0]
+        if self.hq is None:
+            return self.net.observe_sequence(obs, prev_action)[0]
+        x = self.net.input_module.module(obs, prev_action)
+        gru, h, out = self.net.observer.gru, None, []
+        for t in range(x.shape[1]):
+            _, hn = gru(x[:, t:t + 1], h)
+            h = self.hq(hn.transpose(0, 1).flatten(-2))[0].unflatten(-1, (hn.shape[0], hn.shape[-1])).transpose(0, 1)
+            out.append(h[-1])
+        return torch.stack(out, 1)
+
+    def act(self, features: torch.Tensor, quantize: bool = True) -> torch.Tensor:
+        """The head's action on ``features``, through AQ when ``quantize`` (and AQ is inserted)."""
+        action = self.net.act(features)
+        return action if self.aq is None or not quantize else self.aq(action)[0]
+
     def initial_hidden_code(self, batch: int = 1) -> torch.Tensor | None:
         """HQ's code of the all-zero state every episode starts from (None without HQ)."""
         if self.hq is None:

@@ -190,6 +190,43 @@ class QBN(nn.Module):
         code = self.encode(x)
         return self.decode(code), code
 
+    @torch.no_grad()
+    def fold_standardization(self, mean: torch.Tensor, std: torch.Tensor, inverse: bool = False) -> None:
+        """Makes a QBN trained on ``(x - mean) / std`` read raw ``x`` (and, unbounded, write raw ``x``).
+
+        The input scaling goes into the first Linear layer. The inverse scaling goes into the last
+        Linear layer only when the output is unbounded: a bounded output (AQ, HQ) was trained on
+        raw targets. The shape and config are unchanged. ``inverse=True`` undoes the fold (the QBN
+        then reads standardized values again), so that training can continue in those units.
+
+        Examples:
+            >>> qbn = QBN(2, 3, seed=0)
+            >>> z = torch.tensor([[0.5, -1.0]])
+            >>> before = qbn(z)[0]
+            >>> qbn.fold_standardization(torch.tensor([1.0, 2.0]), torch.tensor([2.0, 4.0]))
+            >>> torch.allclose(qbn(z * torch.tensor([2.0, 4.0]) + torch.tensor([1.0, 2.0]))[0],
+            ...                before * torch.tensor([2.0, 4.0]) + torch.tensor([1.0, 2.0]), atol=1e-6)
+            True
+        """
+        mean, std = torch.as_tensor(mean, dtype=torch.float32), torch.as_tensor(std, dtype=torch.float32)
+        if mean.shape != (self.in_features,) or std.shape != (self.in_features,) or not bool((std > 0).all()):
+            raise ValueError(f"mean and std must have shape ({self.in_features},) with std > 0, got "
+                             f"{tuple(mean.shape)} / {tuple(std.shape)}")
+        first = self.encoder[0]
+        last = [m for m in self.decoder if isinstance(m, nn.Linear)][-1] if self.output_bound is None else None
+        if inverse:
+            first.weight *= std
+            first.bias += first.weight @ (mean / std)
+            if last is not None:
+                last.bias.sub_(mean).div_(std)
+                last.weight /= std[:, None]
+            return
+        first.bias -= first.weight @ (mean / std)
+        first.weight /= std
+        if last is not None:
+            last.weight *= std[:, None]
+            last.bias.mul_(std).add_(mean)
+
     def to_config(self) -> dict:
         """Everything needed to rebuild this QBN (its state dict holds the rest)."""
         return {"in_features": self.in_features, "code_width": self.code_width,

@@ -41,7 +41,7 @@ def _quantization_section(metrics: dict) -> list[str]:
     return [
         "| comparison (same episodes) | reward change | R change | paper |",
         "| --- | ---: | ---: | --- |",
-        f"| OQ + AQ (finetuned) vs continuous | {_pct(qa['reward']['mean'], cr)} | "
+        f"| OQ + AQ (HQ removed) vs continuous | {_pct(qa['reward']['mean'], cr)} | "
         f"{_pct(qa['regulation_error']['mean'], cR)} | reward {PAPER['oq_aq_reward_change']} |",
         f"| fully quantized vs continuous | {_pct(q['reward']['mean'], cr)} | {_pct(q['regulation_error']['mean'], cR)} "
         f"| reward {PAPER['reward_change']}, R {PAPER['R_change']} |",

@@ -18,7 +18,7 @@ __all__ = ["evaluate_run", "POLICY_LABELS"]
 
 POLICY_LABELS = {
     "pd": "saturated PD", "dob-pd": "DOB + PD", "teacher": "teacher (knows the future disturbance)",
-    "dobnet": "DOB-net (continuous)", "quantized_oq_aq": "quantized DOB-net (OQ + AQ)",
+    "dobnet": "DOB-net (continuous)", "quantized_oq_aq": "quantized DOB-net with HQ removed (OQ + AQ)",
     "quantized": "quantized DOB-net (OQ + AQ + HQ)",
 }
 

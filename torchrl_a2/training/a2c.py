@@ -20,7 +20,7 @@ from torchrl.objectives.value import GAE
 from tqdm.auto import tqdm
 
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
-from torchrl_a2.training.common import ResumableState, evaluation_metrics, log_record, make_logger
+from torchrl_a2.training.common import ResumableState, evaluation_metrics, log_record, make_logger, require_positive
 
 __all__ = ["ActorCriticConfig", "train_actor_critic"]
 
@@ -52,9 +52,7 @@ class ActorCriticConfig:
     def __post_init__(self):
         if self.algorithm not in ("a2c", "ppo"):
             raise ValueError(f"algorithm must be 'a2c' or 'ppo', got {self.algorithm!r}")
-        for name in ("total_frames", "envs", "rollout_steps", "eval_every", "checkpoint_every"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        require_positive(self, "total_frames", "envs", "rollout_steps", "eval_every", "checkpoint_every")
 
     @property
     def frames_per_batch(self) -> int:

@@ -15,7 +15,8 @@ import torch
 from tqdm.auto import tqdm
 
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig, platform_step
-from torchrl_a2.training.common import ResumableState, cosine_lr, evaluation_metrics, log_record, make_logger
+from torchrl_a2.training.common import (ResumableState, cosine_lr, evaluation_metrics, log_record, make_logger,
+                                        require_positive)
 
 __all__ = ["BackpropConfig", "closed_loop_norms", "backprop_finetune"]
 
@@ -39,9 +40,7 @@ class BackpropConfig:
     seed: int = 1
 
     def __post_init__(self):
-        for name in ("iterations", "episodes", "eval_every", "checkpoint_every"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        require_positive(self, "iterations", "episodes", "eval_every", "checkpoint_every")
         if not 0 <= self.window[0] <= self.window[1]:
             raise ValueError(f"window must satisfy 0 <= start <= stop, got {self.window}")
         if self.temperature <= 0:

@@ -10,7 +10,7 @@ from torchrl.record.loggers import CSVLogger, Logger
 from torchrl_a2.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from torchrl_a2.evaluation import evaluate
 
-__all__ = ["make_logger", "log_record", "evaluation_metrics", "cosine_lr", "ResumableState"]
+__all__ = ["make_logger", "log_record", "evaluation_metrics", "cosine_lr", "require_positive", "ResumableState"]
 
 
 def make_logger(kind: str | None, log_dir, name: str) -> Logger | None:
@@ -38,6 +38,13 @@ def evaluation_metrics(policy, platform, episodes: int, seed: int) -> dict:
     """The periodic evaluation every recipe records: mean R and reward on fixed-seed episodes."""
     res = evaluate(policy, platform, episodes=episodes, seed=seed).summary()
     return {"eval_R": res["regulation_error"]["mean"], "eval_reward": res["reward"]["mean"], "episodes": res["episodes"]}
+
+
+def require_positive(config, *names: str) -> None:
+    """Raises ``ValueError`` naming the first of ``config``'s fields ``names`` that is below 1."""
+    for name in names:
+        if getattr(config, name) < 1:
+            raise ValueError(f"{name} must be >= 1, got {getattr(config, name)}")
 
 
 def cosine_lr(step: int, total: int, lr: float, lr_min: float) -> float:

@@ -22,7 +22,8 @@ from tqdm.auto import tqdm
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import make_policy_env
 from torchrl_a2.modules import DOBNet
-from torchrl_a2.training.common import ResumableState, cosine_lr, evaluation_metrics, log_record, make_logger
+from torchrl_a2.training.common import (ResumableState, cosine_lr, evaluation_metrics, log_record, make_logger,
+                                        require_positive)
 from torchrl_a2.training.teacher import RecedingHorizonTeacher
 
 __all__ = ["DistillConfig", "DAggerPolicy", "distill"]
@@ -51,10 +52,8 @@ class DistillConfig:
     seed: int = 0
 
     def __post_init__(self):
-        for name in ("rounds", "episodes_per_round", "updates_per_round", "batch_size", "buffer_episodes",
-                     "eval_every", "checkpoint_every"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        require_positive(self, "rounds", "episodes_per_round", "updates_per_round", "batch_size", "buffer_episodes",
+                         "eval_every", "checkpoint_every")
         if not 0.0 <= self.beta_decay <= 1.0:
             raise ValueError(f"beta_decay must be in [0, 1], got {self.beta_decay}")
 

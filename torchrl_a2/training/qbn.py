@@ -137,6 +137,23 @@ def recursive_loss(qbn: QBN, h: torch.Tensor, eta: float = 10.0) -> torch.Tensor
     return torch.nn.functional.mse_loss(once, h) + eta * torch.nn.functional.mse_loss(twice, h)
 
 
+class _StandardizedQBN(torch.nn.Module):
+    """A QBN seen in standardized units while it trains (before its scaling is folded in).
+
+    An unbounded QBN maps standardized inputs to standardized outputs directly; a bounded one
+    writes raw values, which are standardized here so that the loss (and the recursive loss's
+    second pass) stays in one set of units.
+    """
+
+    def __init__(self, qbn: QBN, mean: torch.Tensor, std: torch.Tensor):
+        super().__init__()
+        self.qbn, self.mean, self.std = qbn, mean, std
+
+    def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        out, code = self.qbn(z)
+        return (out if self.qbn.output_bound is None else (out - self.mean) / self.std), code
+
+
 def _as_tensor(data, key: str) -> torch.Tensor:
     if isinstance(data, ReplayBuffer):
         data = data[:]
@@ -161,8 +178,8 @@ def _make_optimizer(optimizer, params, lr: float) -> torch.optim.Optimizer:
 
 def train_quantizer(qbn: QBN, data, key: str, steps: int | None = None, epochs: int | None = None,
                     lr: float = 1e-3, batch_size: int = 256, seed: int = 0, loss: str = "mse", eta: float = 10.0,
-                    optimizer: str | Callable = "adam", progress: bool = True, logger: Logger | None = None,
-                    log_every: int = 50) -> float:
+                    optimizer: str | Callable = "adam", lr_min: float | None = None, standardize: bool = False,
+                    progress: bool = True, logger: Logger | None = None, log_every: int = 50) -> float:
     """Trains ``qbn`` to reconstruct ``data[key]``; returns the final train MSE ``mse(x, QBN(x))``.
 
     Args:
@@ -177,6 +194,11 @@ def train_quantizer(qbn: QBN, data, key: str, steps: int | None = None, epochs: 
         eta: weight of the second reconstruction in the recursive loss.
         optimizer: ``"adam"`` (default), ``"sgd"`` (the paper's HQ: SGD, lr 1e-4, slow) or a
             ``torch.optim`` class.
+        lr_min: if given, the learning rate follows a cosine from ``lr`` down to ``lr_min``.
+        standardize: train on ``(x - mean) / std`` (per feature, from ``data``) with the loss in those
+            units, then fold the scaling into the QBN (:meth:`QBN.fold_standardization`), which keeps
+            reading raw values. Without it, small-variance features (velocities, some GRU units)
+            get little of the code, and those are often what the policy is sensitive to.
         progress: show a tqdm bar.
         logger: a TorchRL logger; ``qbn/<key>/loss`` is logged every ``log_every`` steps.
 
@@ -201,6 +223,11 @@ def train_quantizer(qbn: QBN, data, key: str, steps: int | None = None, epochs: 
     total = epochs * per_epoch if epochs is not None else (steps if steps is not None else 1000)
     opt = _make_optimizer(optimizer, qbn.parameters(), lr)
     generator = torch.Generator().manual_seed(seed)
+    raw, model = x, qbn
+    if standardize:
+        mean, std = x.mean(0), x.std(0).clamp_min(1e-6)
+        x, model = (x - mean) / std, _StandardizedQBN(qbn, mean, std)
+        qbn.fold_standardization(mean, std, inverse=True)  # a QBN reads raw values; train it in these units
     qbn.train()
     order = torch.empty(0, dtype=torch.long)
     bar = tqdm(range(total), desc=f"train {qbn.role} QBN", disable=not progress)
@@ -208,11 +235,14 @@ def train_quantizer(qbn: QBN, data, key: str, steps: int | None = None, epochs: 
         pos = step % per_epoch
         if pos == 0:
             order = torch.randperm(n, generator=generator)
+        if lr_min is not None:
+            for group in opt.param_groups:
+                group["lr"] = lr_min + 0.5 * (lr - lr_min) * (1 + math.cos(math.pi * step / total))
         batch = x[order[pos * batch_size:(pos + 1) * batch_size]]
         if loss == "recursive":
-            value = recursive_loss(qbn, batch, eta)
+            value = recursive_loss(model, batch, eta)
         else:
-            value = torch.nn.functional.mse_loss(qbn(batch)[0], batch)
+            value = torch.nn.functional.mse_loss(model(batch)[0], batch)
         opt.zero_grad()
         value.backward()
         opt.step()
@@ -221,8 +251,10 @@ def train_quantizer(qbn: QBN, data, key: str, steps: int | None = None, epochs: 
         if step % log_every == 0:
             bar.set_postfix(loss=f"{value.item():.3g}")
     qbn.eval()
+    if standardize:
+        qbn.fold_standardization(mean, std)
     with torch.no_grad():
-        mse = torch.cat([(qbn(chunk)[0] - chunk).pow(2).flatten(1).mean(1) for chunk in x.split(4096)]).mean().item()
+        mse = torch.cat([(qbn(chunk)[0] - chunk).pow(2).flatten(1).mean(1) for chunk in raw.split(4096)]).mean().item()
     if logger is not None:
         logger.log_scalar(f"qbn/{key}/final_mse", mse, step=total)
     return mse

@@ -19,24 +19,35 @@ from torchrl_a2.quantized import QuantizedDOBNet, load_quantized, save_quantized
 from torchrl_a2.training.a2c import ActorCriticConfig, train_actor_critic
 from torchrl_a2.training.backprop import BackpropConfig, backprop_finetune, closed_loop_norms
 from torchrl_a2.training.common import make_logger
+from torchrl_a2.training.imitate import ImitationConfig, imitate
 from torchrl_a2.training.qbn import collect_rollout_data, train_quantizer
 
 __all__ = ["QUANTIZE_DEFAULTS", "quantize_dobnet", "train_qbn_on"]
 
 QUANTIZE_DEFAULTS = {
     "collect_episodes": 400, "collect_seed": 20000,
-    "observation_code": 64, "action_code": 4, "hidden_code": 128,
-    "qbn_steps": 3000, "hidden_steps": 5000, "qbn_lr": 1e-3, "qbn_batch_size": 256,
-    "finetune": {"method": "backprop", "iterations": 300, "lr": 1e-4},
+    # OQ 128 wide: the observer differences velocities, so OQ's error reaches the disturbance estimate
+    # amplified by 1/dt; 128 units halved the reconstruction error of 64 (benchmarks/oq_variants.py).
+    "observation_code": 128, "action_code": 4, "hidden_code": 128,
+    "qbn_steps": 20000, "hidden_steps": 20000, "qbn_lr": 1e-3, "qbn_lr_min": 1e-5, "qbn_batch_size": 512,
+    # Quantizers trained on standardized data (folded back in afterwards): OQ's velocities have the
+    # smaller spread but matter most. AQ did better on raw actions.
+    "standardize": ["observation"],
+    # Step three: DAgger imitation of the continuous net (its own recipe, distillation), the quantizers
+    # trained with the net (straight-through); "backprop" through the dynamics and "a2c"/"ppo" are
+    # the alternatives (backprop gave less here).
+    "finetune": {"method": "imitate", "rounds": 10, "train_quantizers": True},
     "hidden_loss": "recursive", "eta": 10.0,
     # HQ data: the paper recorded 1000 episodes. Later rounds add the states the loop visits with HQ
     # inserted (quantization errors move the closed loop off the data HQ was trained on).
     "hidden_episodes": 1000, "hidden_rounds": 3,
-    # Optional, beyond the paper (which inserts HQ as-is): finetune the fully quantized net. Off by
-    # default: through the dynamics with straight-through gradients across HQ it made the loop worse.
-    "finetune_full": None,
+    # Beyond the paper (which inserts HQ as-is): finetune the fully quantized net the same way, HQ
+    # inside the recurrence; None inserts HQ as-is.
+    "finetune_full": {"method": "imitate", "rounds": 12, "updates_per_round": 50, "batch_size": 64,
+                      "train_quantizers": True},
     "validation_episodes": 200, "validation_seed": 10_000, "seed": 0,
 }
+_ROLES = ("observation", "action", "hidden")
 
 
 def _summary(policy, platform, cfg) -> dict:
@@ -66,8 +77,9 @@ def train_qbn_on(path: Path, make: callable, data, key: str, cfg: dict, seed: in
     if path.exists():
         return _load_trained_qbn(path)
     qbn = make()
-    mse = train_quantizer(qbn, data, key, steps=cfg["qbn_steps"], lr=cfg["qbn_lr"], batch_size=cfg["qbn_batch_size"],
-                          seed=seed, progress=progress, logger=logger)
+    mse = train_quantizer(qbn, data, key, steps=cfg["qbn_steps"], lr=cfg["qbn_lr"], lr_min=cfg["qbn_lr_min"],
+                          batch_size=cfg["qbn_batch_size"], standardize=key in cfg["standardize"], seed=seed,
+                          progress=progress, logger=logger)
     _save_qbn(path, qbn, train_mse=mse)
     return qbn, mse
 
@@ -93,18 +105,21 @@ def _train_hidden_quantizer(qnet: QuantizedDOBNet, cfg: dict, loss: str, platfor
         if r:
             data = torch.cat([data, closed_loop_hidden(qnet.with_hidden(hq), cfg["hidden_episodes"],
                                                        cfg["collect_seed"] + 1 + r, platform)])
-        mse = train_quantizer(hq, data, "hidden", steps=cfg["hidden_steps"], lr=cfg["qbn_lr"],
-                              batch_size=cfg["qbn_batch_size"], seed=cfg["seed"] + r, loss=loss, eta=cfg["eta"],
-                              progress=progress, logger=log)
+        mse = train_quantizer(hq, data, "hidden", steps=cfg["hidden_steps"], lr=cfg["qbn_lr"], lr_min=cfg["qbn_lr_min"],
+                              batch_size=cfg["qbn_batch_size"], standardize="hidden" in cfg["standardize"],
+                              seed=cfg["seed"] + r, loss=loss, eta=cfg["eta"], progress=progress, logger=log)
     return hq, mse
 
 
 def _finetune(qnet: QuantizedDOBNet, out_dir: Path, options: dict, platform: PlatformConfig, logger, progress: bool,
-              name: str) -> None:
-    """RL finetuning of a quantized net in place: ``backprop`` (through the dynamics) or ``a2c``/``ppo``."""
+              name: str, teacher) -> None:
+    """Finetunes a quantized net in place: ``imitate`` (DAgger on the continuous ``teacher``),
+    ``backprop`` (through the dynamics) or ``a2c``/``ppo`` (TorchRL RL)."""
     ft = dict(options)
-    method = ft.pop("method", "backprop")
-    if method == "backprop":
+    method = ft.pop("method", "imitate")
+    if method == "imitate":
+        imitate(qnet, teacher, out_dir, ImitationConfig(**ft), platform, logger=logger, progress=progress, name=name)
+    elif method == "backprop":
         ft.setdefault("lr", 1e-4)
         ft.setdefault("eval_every", max(1, ft.get("iterations", 300) // 3))
         backprop_finetune(qnet, out_dir, BackpropConfig(**ft), platform, step_fn=qnet.step,
@@ -115,7 +130,7 @@ def _finetune(qnet: QuantizedDOBNet, out_dir: Path, options: dict, platform: Pla
                            eval_policy=qnet.policy, model=qnet, logger=logger, progress=progress,
                            name=name, state_config={"net": qnet.net.config.to_dict()})
     else:
-        raise ValueError(f"quantize finetune method must be backprop, a2c or ppo, got {method!r}")
+        raise ValueError(f"quantize finetune method must be imitate, backprop, a2c or ppo, got {method!r}")
 
 
 def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv", progress: bool = True) -> dict:
@@ -129,6 +144,9 @@ def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv
     unknown = set(cfg) - set(QUANTIZE_DEFAULTS)
     if unknown:
         raise ValueError(f"unknown quantize option(s) {sorted(unknown)}; known: {sorted(QUANTIZE_DEFAULTS)}")
+    bad_roles = [r for r in cfg["standardize"] if r not in _ROLES]
+    if bad_roles:
+        raise ValueError(f"quantize.standardize names unknown quantizer(s) {bad_roles}; choose from {list(_ROLES)}")
     if cfg["hidden_loss"] not in ("recursive", "mse", "best"):
         raise ValueError(f"quantize.hidden_loss must be 'recursive', 'mse' or 'best', got {cfg['hidden_loss']!r}")
     platform = PlatformConfig.from_dict(config.get("platform", {}))
@@ -158,7 +176,7 @@ def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv
         if "inserted_oq_aq" not in metrics:
             note("inserted_oq_aq", _summary(qnet.policy, platform, cfg))
         # Step three: finetune the whole quantized net (straight-through gradients through rounding).
-        _finetune(qnet, out_dir, cfg["finetune"], platform, logger, progress, "finetune")
+        _finetune(qnet, out_dir, cfg["finetune"], platform, logger, progress, "finetune", load_dobnet(checkpoint)[0])
         save_quantized(finetuned_path, qnet)
     qnet, _ = load_quantized(finetuned_path)
     if "finetuned_oq_aq" not in metrics:
@@ -183,7 +201,8 @@ def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv
     if cfg["finetune_full"]:
         full_path = out_dir / "finetuned_full.pt"
         if not full_path.exists():
-            _finetune(full, out_dir, cfg["finetune_full"], platform, logger, progress, "finetune_full")
+            _finetune(full, out_dir, cfg["finetune_full"], platform, logger, progress, "finetune_full",
+                      load_dobnet(checkpoint)[0])
             save_quantized(full_path, full)
         full, _ = load_quantized(full_path)
         if "full_finetuned" not in metrics:

@@ -1,0 +1,50 @@
+"""``quantize_dobnet`` end to end on a tiny config: artifacts, metrics, resumption, bad options."""
+import json
+
+import pytest
+
+from torchrl_a2.modules import DOBNet, DOBNetConfig, save_dobnet
+from torchrl_a2.quantized import load_quantized
+from torchrl_a2.training.quantize import quantize_dobnet
+
+TINY_IMITATION = {"method": "imitate", "rounds": 1, "episodes_per_round": 4, "updates_per_round": 2, "batch_size": 2,
+                  "eval_episodes": 2, "train_quantizers": True}
+CONFIG = {"platform": {"max_steps": 20},
+          "quantize": {"collect_episodes": 4, "observation_code": 8, "hidden_code": 6, "qbn_steps": 20,
+                       "hidden_steps": 20, "qbn_batch_size": 32, "hidden_episodes": 4, "hidden_rounds": 2,
+                       "finetune": TINY_IMITATION, "finetune_full": TINY_IMITATION, "validation_episodes": 4}}
+
+
+@pytest.fixture
+def checkpoint(tmp_path):
+    path = tmp_path / "dobnet.pt"
+    save_dobnet(path, DOBNet(DOBNetConfig(hidden_size=8, head_cells=(8,), critic_cells=(8,)), max_steps=20))
+    return path
+
+
+def test_quantize_writes_every_artifact_and_resumes(tmp_path, checkpoint):
+    out = tmp_path / "q"
+    metrics = quantize_dobnet(checkpoint, out, CONFIG, logger=None, progress=False)
+    for name in ("oq.pt", "aq.pt", "finetuned_oq_aq.pt", "hq_recursive.pt", "hq_mse.pt", "finetuned_full.pt",
+                 "quantized_dobnet.pt"):
+        assert (out / name).is_file(), name
+    assert {"continuous", "inserted_oq_aq", "finetuned_oq_aq", "full_recursive", "full_mse",
+            "full_finetuned"} <= set(metrics)
+    assert metrics["hidden_loss_used"] == "recursive"
+    qnet, payload = load_quantized(out / "quantized_dobnet.pt")
+    assert qnet.oq.code_width == 8 and qnet.hq.code_width == 6 and payload["recipe"]["finetune"] == TINY_IMITATION
+    assert json.loads((out / "quantize_metrics.json").read_text()) == metrics
+    # A second call finds every artifact and trains nothing again.
+    stamps = {p.name: p.stat().st_mtime_ns for p in out.glob("*.pt") if p.name != "quantized_dobnet.pt"}
+    assert quantize_dobnet(checkpoint, out, CONFIG, logger=None, progress=False) == metrics
+    assert {p.name: p.stat().st_mtime_ns for p in out.glob("*.pt") if p.name in stamps} == stamps
+
+
+def test_quantize_refuses_unknown_options(tmp_path, checkpoint):
+    with pytest.raises(ValueError, match="standardize.*'velocity'"):
+        quantize_dobnet(checkpoint, tmp_path, {"quantize": {"standardize": ["velocity"]}}, logger=None, progress=False)
+    with pytest.raises(ValueError, match="unknown quantize option.*'qbn_stepz'"):
+        quantize_dobnet(checkpoint, tmp_path, {"quantize": {"qbn_stepz": 1}}, logger=None, progress=False)
+    bad = {**CONFIG, "quantize": {**CONFIG["quantize"], "finetune": {"method": "sgd"}}}
+    with pytest.raises(ValueError, match="imitate, backprop, a2c or ppo"):
+        quantize_dobnet(checkpoint, tmp_path / "b", bad, logger=None, progress=False)

@@ -1,0 +1,158 @@
+"""Finetuning a quantized DOB-net by imitating the continuous one on its own trajectories (DAgger).
+
+The DOB-net's own recipe (:mod:`~torchrl_a2.training.distill`) applied to step three of A²:
+each round rolls out fresh episodes in the TorchRL env with the quantized student; the
+continuous net, run on the same observations and applied actions, labels every step with its
+action and its GRU state. The student is fitted to both on full 200-step sequences from a TorchRL
+replay buffer of recent rounds: the action target asks it to act as the continuous net would,
+the state target asks its observer, which now sees only OQ's reconstructions (and, with HQ
+inserted, its own quantized state), to keep tracking what the continuous observer tracks.
+
+Quantization errors compound in closed loop, so these labels follow the student's own state
+distribution, which is where the gradient through the dynamics (``backprop``) gave little here.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+import time
+
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.data.replay_buffers import RandomSampler
+from tqdm.auto import tqdm
+
+from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
+from torchrl_a2.evaluation import make_policy_env
+from torchrl_a2.modules import DOBNet
+from torchrl_a2.training.common import (ResumableState, cosine_lr, evaluation_metrics, log_record, make_logger,
+                                        require_positive)
+
+__all__ = ["ImitationConfig", "imitate"]
+
+
+@dataclass(frozen=True)
+class ImitationConfig:
+    """Recipe of the imitation finetuning.
+
+    Args:
+        rounds: DAgger rounds (rollouts of the student, then updates).
+        episodes_per_round: fresh student episodes per round.
+        updates_per_round: gradient steps per round, each on ``batch_size`` full sequences.
+        lr, lr_min: Adam learning rate, cosine-decayed over all updates.
+        buffer_episodes: the replay buffer keeps this many of the latest episodes.
+        hidden_weight: weight of the GRU-state target against the action target.
+        train_quantizers: also update OQ/AQ/HQ (straight-through); by default only the net's
+            observer and head move and every quantizer stays the autoencoder it was trained as.
+    """
+
+    rounds: int = 20
+    episodes_per_round: int = 512
+    updates_per_round: int = 100
+    batch_size: int = 128
+    lr: float = 3e-4
+    lr_min: float = 1e-6
+    buffer_episodes: int = 2048
+    hidden_weight: float = 1.0
+    train_quantizers: bool = False
+    grad_clip: float = 1.0
+    eval_every: int = 5
+    eval_episodes: int = 200
+    eval_seed: int = 10_000
+    checkpoint_every: int = 5
+    seed: int = 0
+
+    def __post_init__(self):
+        require_positive(self, "rounds", "episodes_per_round", "updates_per_round", "batch_size", "buffer_episodes",
+                         "eval_every", "checkpoint_every")
+        if self.hidden_weight < 0:
+            raise ValueError(f"hidden_weight must be >= 0, got {self.hidden_weight}")
+
+
+def _trainable(student, train_quantizers: bool) -> list[torch.nn.Parameter]:
+    quantizers = [q for q in (student.oq, student.aq, student.hq) if q is not None]
+    frozen = set() if train_quantizers else {id(p) for q in quantizers for p in q.parameters()}
+    return [p for p in student.parameters() if id(p) not in frozen]
+
+
+def imitate(student, teacher: DOBNet, run_dir, config: ImitationConfig | None = None,
+            platform: PlatformConfig | None = None, logger: str | None = "csv", progress: bool = True,
+            resume: bool = True, name: str = "imitate") -> dict:
+    """Finetunes the quantized ``student`` in place to imitate ``teacher``; returns the last evaluation.
+
+    ``student`` is a :class:`~torchrl_a2.quantized.QuantizedDOBNet` (any of OQ/AQ/HQ inserted)
+    and ``teacher`` the continuous :class:`~torchrl_a2.modules.DOBNet` it was made from (left
+    unchanged). Writes ``run_dir/<name>_state.pt`` (resumable, atomic) and logs under ``run_dir/logs``.
+
+    Examples:
+        >>> import copy, tempfile
+        >>> from torchrl_a2.modules import DOBNetConfig, action_quantizer, observation_quantizer
+        >>> from torchrl_a2.quantized import QuantizedDOBNet
+        >>> net = DOBNet(DOBNetConfig(hidden_size=8, head_cells=(8,)))
+        >>> student = QuantizedDOBNet(copy.deepcopy(net), observation_quantizer(seed=0), action_quantizer(seed=0))
+        >>> cfg = ImitationConfig(rounds=1, episodes_per_round=4, updates_per_round=1, batch_size=2, eval_episodes=2)
+        >>> out = imitate(student, net, tempfile.mkdtemp(), cfg, logger=None, progress=False)
+        >>> sorted(out)[:2]
+        ['episodes', 'eval_R']
+    """
+    config = config if config is not None else ImitationConfig()
+    platform = platform if platform is not None else PlatformConfig()
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    steps = platform.max_steps
+    state = ResumableState(run_dir / f"{name}_state.pt", f"{name}_state",
+                           {name: asdict(config), "student": student.config.to_dict(), "platform": platform.to_dict()})
+    params = _trainable(student, config.train_quantizers)
+    optimizer = torch.optim.Adam(params, lr=config.lr)
+    torch.manual_seed(config.seed)
+    base_env = DisturbedPlatformEnv(config.episodes_per_round, platform, seed=config.seed)
+    policy = student.policy
+    env = make_policy_env(base_env, policy)
+    buffer = ReplayBuffer(storage=LazyTensorStorage(config.buffer_episodes), sampler=RandomSampler(),
+                          batch_size=config.batch_size)
+    start, frames, history, elapsed = 0, 0, [], 0.0
+    if resume and state.exists():
+        payload = state.load(student, optimizer)
+        start, frames, history, elapsed = payload["iteration"], payload["frames"], payload["history"], payload["elapsed"]
+        base_env._generator.set_state(payload["env_rng"])
+        buffer.extend(payload["buffer"])
+    log = make_logger(logger, run_dir / "logs", name)
+    summary = history[-1] if history else {}
+    total_updates = config.rounds * config.updates_per_round
+    bar = tqdm(range(start, config.rounds), desc=name, disable=not progress, initial=start, total=config.rounds)
+    t0 = time.perf_counter() - elapsed
+    for rnd in bar:
+        with torch.no_grad():
+            td = env.rollout(steps, policy, break_when_any_done=False)
+        frames += td.numel()
+        buffer.extend(TensorDict(observation=td["observation"], prev_action=td["prev_action"], batch_size=td.shape[:1]))
+        losses = []
+        for k in range(config.updates_per_round):
+            for group in optimizer.param_groups:
+                group["lr"] = cosine_lr(rnd * config.updates_per_round + k, total_updates, config.lr, config.lr_min)
+            batch = buffer.sample()
+            with torch.no_grad():  # the labels: what the continuous net does on these very inputs
+                target_features, _ = teacher.observe_sequence(batch["observation"], batch["prev_action"])
+                target_action = teacher.act(target_features)
+            features = student.observe_sequence(batch["observation"], batch["prev_action"])
+            loss = torch.nn.functional.mse_loss(student.act(features, quantize=False), target_action)
+            if config.hidden_weight > 0:
+                loss = loss + config.hidden_weight * torch.nn.functional.mse_loss(features, target_features)
+            optimizer.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
+            optimizer.step()
+            losses.append(loss.item())
+        wall = time.perf_counter() - t0
+        record = {"round": rnd + 1, "frames": frames, "wall_s": wall, "loss": sum(losses) / len(losses)}
+        if (rnd + 1) % config.eval_every == 0 or rnd + 1 == config.rounds:
+            record.update(evaluation_metrics(policy, platform, config.eval_episodes, config.eval_seed))
+            history.append(record)
+            summary = record
+        log_record(log, name, record, frames)
+        bar.set_postfix(loss=f"{record['loss']:.4f}", R=f"{summary.get('eval_R', float('nan')):.3f}")
+        if (rnd + 1) % config.checkpoint_every == 0 or rnd + 1 == config.rounds:
+            state.save(rnd + 1, student, optimizer, frames=frames, history=history, elapsed=wall,
+                       env_rng=base_env._generator.get_state(), buffer=buffer[:].clone())
+    return summary
