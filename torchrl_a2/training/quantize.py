@@ -29,6 +29,7 @@ QUANTIZE_DEFAULTS = {
     # OQ 128 wide: the observer differences velocities, so OQ's error reaches the disturbance estimate
     # amplified by 1/dt; 128 units halved the reconstruction error of 64 (benchmarks/oq_variants.py).
     "observation_code": 128, "action_code": 4, "hidden_code": 128,
+    "hidden_cells": [128, 96],  # HQ's encoder widths (its decoder mirrors them): hidden_quantizer's default
     "qbn_steps": 20000, "hidden_steps": 20000, "qbn_lr": 1e-3, "qbn_lr_min": 1e-5, "qbn_batch_size": 512,
     # Quantizers trained on standardized data (folded back in afterwards): OQ's velocities have the
     # smaller spread but matter most. AQ did better on raw actions.
@@ -98,7 +99,9 @@ def closed_loop_hidden(qnet: QuantizedDOBNet, episodes: int, seed: int, platform
 def _train_hidden_quantizer(qnet: QuantizedDOBNet, cfg: dict, loss: str, platform: PlatformConfig, progress: bool,
                             log) -> tuple[QBN, float]:
     """HQ on the OQ+AQ net's states, then on those plus the states the loop visits with this HQ inserted."""
-    hq = hidden_quantizer(qnet.net.config.hidden_size, cfg["hidden_code"], seed=cfg["seed"])
+    cells = tuple(cfg["hidden_cells"])
+    hq = hidden_quantizer(qnet.net.config.hidden_size, cfg["hidden_code"], encoder_cells=cells,
+                          decoder_cells=cells[::-1], seed=cfg["seed"])
     data = closed_loop_hidden(qnet, cfg["hidden_episodes"], cfg["collect_seed"] + 1, platform)
     mse = 0.0
     for r in range(cfg["hidden_rounds"]):
