@@ -77,17 +77,22 @@ class QuantizedDOBNet(nn.Module):
         """
         obs = observation if self.oq is None else self.oq(observation)[0]
         x = self.net.input_module.module(obs, prev_action)
-        h0 = None if state is None else state.transpose(0, 1).contiguous()
-        _, hn = self.net.observer.gru(x.unsqueeze(1), h0)
-        h = hn.transpose(0, 1)
+        raw, h = self._recur(x.unsqueeze(1), state)
         if record is not None:
-            record.append(h.flatten(-2).detach())
-        if self.hq is not None:
-            h = self.hq(h.flatten(-2))[0].unflatten(-1, h.shape[-2:])
+            record.append(raw.flatten(-2).detach())
         action = self.net.act(h[:, -1])
         if self.aq is not None:
             action = self.aq(action)[0]
         return action, h
+
+    def _recur(self, x: torch.Tensor, state: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """One GRU step on ``x`` [B, 1, in]: the state before HQ and the one passed on, both [B, L, H]."""
+        h0 = None if state is None else state.transpose(0, 1).contiguous()
+        _, hn = self.net.observer.gru(x, h0)
+        raw = hn.transpose(0, 1)
+        if self.hq is None:
+            return raw, raw
+        return raw, self.hq(raw.flatten(-2))[0].unflatten(-1, raw.shape[-2:])
 
     def observe_sequence(self, observation: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
         """GRU features ``[B, T, H]`` over ``[B, T]`` inputs from the zero state, OQ and HQ applied.
@@ -99,11 +104,10 @@ class QuantizedDOBNet(nn.Module):
         if self.hq is None:
             return self.net.observe_sequence(obs, prev_action)[0]
         x = self.net.input_module.module(obs, prev_action)
-        gru, h, out = self.net.observer.gru, None, []
+        h, out = None, []
         for t in range(x.shape[1]):
-            _, hn = gru(x[:, t:t + 1], h)
-            h = self.hq(hn.transpose(0, 1).flatten(-2))[0].unflatten(-1, (hn.shape[0], hn.shape[-1])).transpose(0, 1)
-            out.append(h[-1])
+            _, h = self._recur(x[:, t:t + 1], h)
+            out.append(h[:, -1])
         return torch.stack(out, 1)
 
     def act(self, features: torch.Tensor, quantize: bool = True) -> torch.Tensor:

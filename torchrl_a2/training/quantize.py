@@ -155,6 +155,7 @@ def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv
     platform = PlatformConfig.from_dict(config.get("platform", {}))
     log = make_logger(logger, out_dir / "logs", "quantize")
     net, _ = load_dobnet(checkpoint)
+    teacher, _ = load_dobnet(checkpoint)  # the continuous net the finetunings imitate; ``net`` is finetuned in place
     metrics_path = out_dir / "quantize_metrics.json"
     metrics = json.loads(metrics_path.read_text()) if metrics_path.exists() else {}
 
@@ -167,8 +168,10 @@ def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv
     # Step two: observations and actions of the continuous net, then OQ and AQ.
     finetuned_path = out_dir / "finetuned_oq_aq.pt"
     if not finetuned_path.exists():
-        data = collect_rollout_data(net.policy, cfg["collect_episodes"], cfg["collect_seed"], platform,
-                                    keys=("observation", "action"), progress=progress)
+        # Recorded only when a quantizer is still to train (a resumed run reloads both).
+        data = None if (out_dir / "oq.pt").exists() and (out_dir / "aq.pt").exists() else collect_rollout_data(
+            net.policy, cfg["collect_episodes"], cfg["collect_seed"], platform, keys=("observation", "action"),
+            progress=progress)
         oq, oq_mse = train_qbn_on(out_dir / "oq.pt", lambda: observation_quantizer(6, cfg["observation_code"],
                                   seed=cfg["seed"]), data, "observation", cfg, seed=cfg["seed"], progress=progress,
                                   logger=log)
@@ -179,7 +182,7 @@ def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv
         if "inserted_oq_aq" not in metrics:
             note("inserted_oq_aq", _summary(qnet.policy, platform, cfg))
         # Step three: finetune the whole quantized net (straight-through gradients through rounding).
-        _finetune(qnet, out_dir, cfg["finetune"], platform, logger, progress, "finetune", load_dobnet(checkpoint)[0])
+        _finetune(qnet, out_dir, cfg["finetune"], platform, logger, progress, "finetune", teacher)
         save_quantized(finetuned_path, qnet)
     qnet, _ = load_quantized(finetuned_path)
     if "finetuned_oq_aq" not in metrics:
@@ -204,8 +207,7 @@ def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv
     if cfg["finetune_full"]:
         full_path = out_dir / "finetuned_full.pt"
         if not full_path.exists():
-            _finetune(full, out_dir, cfg["finetune_full"], platform, logger, progress, "finetune_full",
-                      load_dobnet(checkpoint)[0])
+            _finetune(full, out_dir, cfg["finetune_full"], platform, logger, progress, "finetune_full", teacher)
             save_quantized(full_path, full)
         full, _ = load_quantized(full_path)
         if "full_finetuned" not in metrics:
