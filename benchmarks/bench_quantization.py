@@ -98,7 +98,9 @@ def main():
             if a.finetune:
                 with tempfile.TemporaryDirectory() as d:
                     # the quantize recipe's step three, with --finetune rounds
-                    recipe = {k: v for k, v in QUANTIZE_DEFAULTS["finetune"].items() if k != "method"}
+                    stages = QUANTIZE_DEFAULTS["finetune"]
+                    first = stages[0] if isinstance(stages, list) else stages
+                    recipe = {k: v for k, v in first.items() if k != "method"}
                     recipe.update(rounds=a.finetune, eval_every=a.finetune)
                     imitate(qn, teacher, d, ImitationConfig(**recipe), logger=None, progress=False, name="finetune")
                 row["finetuned"] = summary(qn.policy, a.episodes, a.seed)

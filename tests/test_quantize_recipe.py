@@ -48,3 +48,39 @@ def test_quantize_refuses_unknown_options(tmp_path, checkpoint):
     bad = {**CONFIG, "quantize": {**CONFIG["quantize"], "finetune": {"method": "sgd"}}}
     with pytest.raises(ValueError, match="imitate, backprop, a2c or ppo"):
         quantize_dobnet(checkpoint, tmp_path / "b", bad, logger=None, progress=False)
+    # A typo in a later stage is refused up front, before hours of the earlier stages.
+    typo = {**CONFIG, "quantize": {**CONFIG["quantize"],
+                                   "finetune_full": [TINY_IMITATION, {"method": "backprop", "iteratons": 5}]}}
+    with pytest.raises(ValueError, match=r"quantize.finetune_full\[1\] \(backprop\).*iteratons"):
+        quantize_dobnet(checkpoint, tmp_path / "c", typo, logger=None, progress=False)
+    assert not (tmp_path / "c" / "quantize_metrics.json").exists()
+
+
+def test_finetune_stages_run_in_order_and_backprop_keeps_the_quantizers(tmp_path):
+    import copy
+
+    import torch
+
+    from torchrl_a2.envs import PlatformConfig
+    from torchrl_a2.modules import action_quantizer, hidden_quantizer, observation_quantizer
+    from torchrl_a2.quantized import QuantizedDOBNet
+    from torchrl_a2.training.quantize import _finetune, _finetune_plan
+
+    net = DOBNet(DOBNetConfig(hidden_size=8, head_cells=(8,), critic_cells=(8,)), max_steps=20)
+    teacher = copy.deepcopy(net)
+    qnet = QuantizedDOBNet(net, observation_quantizer(6, 8, (16,), (16,), seed=0), action_quantizer(seed=0),
+                           hidden_quantizer(8, 6, (16,), (16,), seed=0))
+    quantizers = {k: v.clone() for k, v in qnet.state_dict().items() if not k.startswith("net.")}
+    head = {k: v.clone() for k, v in qnet.net.state_dict().items()}
+    stages = [{**TINY_IMITATION, "train_quantizers": False},
+              {"method": "backprop", "iterations": 2, "episodes": 4, "lr": 1e-3, "eval_episodes": 2,
+               "window": (10, 20)}]
+    _finetune(qnet, tmp_path, _finetune_plan(stages, "finetune_full"), PlatformConfig(max_steps=20), None, False,
+              teacher)
+    assert (tmp_path / "finetune_full_state.pt").is_file() and (tmp_path / "finetune_full_stage1_state.pt").is_file()
+    for k, v in qnet.state_dict().items():
+        if k in quantizers:
+            torch.testing.assert_close(v, quantizers[k])
+    assert any(not torch.equal(v, head[k]) for k, v in qnet.net.state_dict().items())
+    with pytest.raises(ValueError, match="quantize.finetune_full must be a dict"):
+        _finetune_plan("imitate", "finetune_full")

@@ -77,12 +77,13 @@ def _dobnet_step(net):
 
 
 def backprop_finetune(net, run_dir, config: BackpropConfig | None = None, platform: PlatformConfig | None = None,
-                      step_fn: Callable | None = None, policy=None, logger: str | None = "csv",
+                      step_fn: Callable | None = None, policy=None, params=None, logger: str | None = "csv",
                       progress: bool = True, resume: bool = True, name: str = "backprop") -> dict:
     """Finetunes ``net`` in place through the dynamics; returns the last evaluation summary.
 
     ``step_fn`` defaults to the DOB-net's own step (``net.observe_sequence`` + ``net.act``);
-    ``policy`` (the TensorDict policy evaluated periodically) defaults to ``net.policy``.
+    ``policy`` (the TensorDict policy evaluated periodically) defaults to ``net.policy``;
+    ``params``, the parameters updated, to every parameter of ``net`` that requires grad.
 
     Examples:
         >>> import tempfile
@@ -100,9 +101,14 @@ def backprop_finetune(net, run_dir, config: BackpropConfig | None = None, platfo
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     net_config = net.config.to_dict() if hasattr(net, "config") and hasattr(net.config, "to_dict") else {}
-    state = ResumableState(run_dir / f"{name}_state.pt", f"{name}_state",
-                           {name: asdict(config), "net": net_config, "platform": platform.to_dict()})
-    optimizer = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=config.lr)
+    state_config = {name: asdict(config), "net": net_config, "platform": platform.to_dict()}
+    if params is None:
+        params = [p for p in net.parameters() if p.requires_grad]
+    else:  # a state saved while other parameters were updated is not resumed
+        params = list(params)
+        state_config["updated_tensors"] = len(params)
+    state = ResumableState(run_dir / f"{name}_state.pt", f"{name}_state", state_config)
+    optimizer = torch.optim.Adam(params, lr=config.lr)
     torch.manual_seed(config.seed)
     env = DisturbedPlatformEnv(config.episodes, platform, seed=config.seed)
     start, history, elapsed, frames = 0, [], 0.0, 0
@@ -127,7 +133,7 @@ def backprop_finetune(net, run_dir, config: BackpropConfig | None = None, platfo
         loss = norms[:, 1:].mean() + config.max_weight * soft_max.mean()
         optimizer.zero_grad()
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(net.parameters(), config.grad_clip)
+        torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
         optimizer.step()
         record = {"iteration": it + 1, "frames": frames, "wall_s": time.perf_counter() - t0, "loss": loss.item(),
                   "train_R": window.max(1).values.mean().item()}

@@ -29,7 +29,7 @@ from torchrl_a2.modules import DOBNet
 from torchrl_a2.training.common import (ResumableState, cosine_lr, evaluation_metrics, log_record, make_logger,
                                         require_positive)
 
-__all__ = ["ImitationConfig", "imitate"]
+__all__ = ["ImitationConfig", "imitate", "trainable_parameters"]
 
 
 @dataclass(frozen=True)
@@ -43,8 +43,9 @@ class ImitationConfig:
         lr, lr_min: Adam learning rate, cosine-decayed over all updates.
         buffer_episodes: the replay buffer keeps this many of the latest episodes.
         hidden_weight: weight of the GRU-state target against the action target.
-        train_quantizers: also update OQ/AQ/HQ (straight-through); by default only the net's
+        train_quantizers: also update OQ and HQ (straight-through); by default only the net's
             observer and head move and every quantizer stays the autoencoder it was trained as.
+            AQ never moves here: the action target is fitted by the head's output before AQ.
     """
 
     rounds: int = 20
@@ -70,7 +71,8 @@ class ImitationConfig:
             raise ValueError(f"hidden_weight must be >= 0, got {self.hidden_weight}")
 
 
-def _trainable(student, train_quantizers: bool) -> list[torch.nn.Parameter]:
+def trainable_parameters(student, train_quantizers: bool) -> list[torch.nn.Parameter]:
+    """The quantized net's parameters a finetuning updates: all, or all but its quantizers'."""
     quantizers = [q for q in (student.oq, student.aq, student.hq) if q is not None]
     frozen = set() if train_quantizers else {id(p) for q in quantizers for p in q.parameters()}
     return [p for p in student.parameters() if id(p) not in frozen]
@@ -103,7 +105,7 @@ def imitate(student, teacher: DOBNet, run_dir, config: ImitationConfig | None = 
     steps = platform.max_steps
     state = ResumableState(run_dir / f"{name}_state.pt", f"{name}_state",
                            {name: asdict(config), "student": student.config.to_dict(), "platform": platform.to_dict()})
-    params = _trainable(student, config.train_quantizers)
+    params = trainable_parameters(student, config.train_quantizers)
     optimizer = torch.optim.Adam(params, lr=config.lr)
     torch.manual_seed(config.seed)
     base_env = DisturbedPlatformEnv(config.episodes_per_round, platform, seed=config.seed)

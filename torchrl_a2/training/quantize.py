@@ -19,7 +19,7 @@ from torchrl_a2.quantized import QuantizedDOBNet, load_quantized, save_quantized
 from torchrl_a2.training.a2c import ActorCriticConfig, train_actor_critic
 from torchrl_a2.training.backprop import BackpropConfig, backprop_finetune, closed_loop_norms
 from torchrl_a2.training.common import make_logger
-from torchrl_a2.training.imitate import ImitationConfig, imitate
+from torchrl_a2.training.imitate import ImitationConfig, trainable_parameters, imitate
 from torchrl_a2.training.qbn import collect_rollout_data, train_quantizer
 
 __all__ = ["QUANTIZE_DEFAULTS", "quantize_dobnet", "train_qbn_on"]
@@ -34,9 +34,9 @@ QUANTIZE_DEFAULTS = {
     # Quantizers trained on standardized data (folded back in afterwards): OQ's velocities have the
     # smaller spread but matter most. AQ did better on raw actions.
     "standardize": ["observation"],
-    # Step three: DAgger imitation of the continuous net (its own recipe, distillation), the quantizers
-    # trained with the net (straight-through); "backprop" through the dynamics and "a2c"/"ppo" are
-    # the alternatives (backprop gave less here).
+    # Step three: DAgger imitation of the continuous net (its own recipe, distillation), OQ trained with
+    # the net (straight-through); "backprop" through the dynamics and "a2c"/"ppo" are the alternatives.
+    # A list runs stages in order: the paper preset polishes the imitation with a short backprop.
     "finetune": {"method": "imitate", "rounds": 10, "train_quantizers": True},
     "hidden_loss": "recursive", "eta": 10.0,
     # HQ data: the paper recorded 1000 episodes. Later rounds add the states the loop visits with HQ
@@ -114,26 +114,57 @@ def _train_hidden_quantizer(qnet: QuantizedDOBNet, cfg: dict, loss: str, platfor
     return hq, mse
 
 
-def _finetune(qnet: QuantizedDOBNet, out_dir: Path, options: dict, platform: PlatformConfig, logger, progress: bool,
-              name: str, teacher) -> None:
-    """Finetunes a quantized net in place: ``imitate`` (DAgger on the continuous ``teacher``),
-    ``backprop`` (through the dynamics) or ``a2c``/``ppo`` (TorchRL RL)."""
-    ft = dict(options)
-    method = ft.pop("method", "imitate")
-    if method == "imitate":
-        imitate(qnet, teacher, out_dir, ImitationConfig(**ft), platform, logger=logger, progress=progress, name=name)
-    elif method == "backprop":
-        ft.setdefault("lr", 1e-4)
-        ft.setdefault("eval_every", max(1, ft.get("iterations", 300) // 3))
-        backprop_finetune(qnet, out_dir, BackpropConfig(**ft), platform, step_fn=qnet.step,
-                          policy=qnet.policy, logger=logger, progress=progress, name=name)
-    elif method in ("a2c", "ppo"):
-        ft.setdefault("algorithm", method)
-        train_actor_critic(qnet.actor, qnet.critic, out_dir, ActorCriticConfig(**ft), platform,
-                           eval_policy=qnet.policy, model=qnet, logger=logger, progress=progress,
-                           name=name, state_config={"net": qnet.net.config.to_dict()})
-    else:
-        raise ValueError(f"quantize finetune method must be imitate, backprop, a2c or ppo, got {method!r}")
+def _finetune_plan(options, name: str) -> list[tuple[str, str, object, dict]]:
+    """``quantize.<name>`` as ``(stage name, method, config, extra)`` per stage, every config built
+    up front so a bad option is refused before any training.
+
+    ``options`` is one method's options or a list of them, run in order; stage ``i > 0`` keeps
+    its resumable state under ``<name>_stage<i>``.
+    """
+    stages = [options] if isinstance(options, dict) else options
+    if not isinstance(stages, (list, tuple)) or not stages or not all(isinstance(s, dict) for s in stages):
+        raise ValueError(f"quantize.{name} must be a dict of options or a non-empty list of them, got {options!r}")
+    plan = []
+    for i, stage in enumerate(stages):
+        ft, extra = dict(stage), {}
+        method = ft.pop("method", "imitate")
+        where = f"quantize.{name}" + (f"[{i}]" if len(stages) > 1 else "")
+        try:
+            if method == "imitate":
+                config = ImitationConfig(**ft)
+            elif method == "backprop":
+                # The quantizers stay fixed by default: straight-through gradients through the rounding,
+                # compounded over the loop's 200 steps, made it diverge (docs/reproduction.md).
+                extra["train_quantizers"] = ft.pop("train_quantizers", False)
+                ft.setdefault("lr", 3e-5)
+                ft.setdefault("eval_every", max(1, ft.get("iterations", 300) // 3))
+                config = BackpropConfig(**ft)
+            elif method in ("a2c", "ppo"):
+                ft.setdefault("algorithm", method)
+                config = ActorCriticConfig(**ft)
+            else:
+                raise ValueError(f"{where}: finetune method must be imitate, backprop, a2c or ppo, got {method!r}")
+        except TypeError as err:  # an option the method's config does not have
+            raise ValueError(f"{where} ({method}): {err}") from err
+        plan.append((name if i == 0 else f"{name}_stage{i}", method, config, extra))
+    return plan
+
+
+def _finetune(qnet: QuantizedDOBNet, out_dir: Path, plan, platform: PlatformConfig, logger, progress: bool,
+              teacher) -> None:
+    """Finetunes a quantized net in place, stage by stage of a :func:`_finetune_plan`: ``imitate``
+    (DAgger on the continuous ``teacher``), ``backprop`` (through the dynamics) or ``a2c``/``ppo``."""
+    for name, method, config, extra in plan:
+        if method == "imitate":
+            imitate(qnet, teacher, out_dir, config, platform, logger=logger, progress=progress, name=name)
+        elif method == "backprop":
+            backprop_finetune(qnet, out_dir, config, platform, step_fn=qnet.step, policy=qnet.policy,
+                              params=trainable_parameters(qnet, extra["train_quantizers"]), logger=logger,
+                              progress=progress, name=name)
+        else:
+            train_actor_critic(qnet.actor, qnet.critic, out_dir, config, platform, eval_policy=qnet.policy,
+                               model=qnet, logger=logger, progress=progress, name=name,
+                               state_config={"net": qnet.net.config.to_dict()})
 
 
 def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv", progress: bool = True) -> dict:
@@ -152,6 +183,9 @@ def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv
         raise ValueError(f"quantize.standardize names unknown quantizer(s) {bad_roles}; choose from {list(_ROLES)}")
     if cfg["hidden_loss"] not in ("recursive", "mse", "best"):
         raise ValueError(f"quantize.hidden_loss must be 'recursive', 'mse' or 'best', got {cfg['hidden_loss']!r}")
+    plans = {name: _finetune_plan(cfg[name], name) if cfg[name] else None for name in ("finetune", "finetune_full")}
+    if plans["finetune"] is None:
+        raise ValueError("quantize.finetune must name step three's finetuning, got nothing")
     platform = PlatformConfig.from_dict(config.get("platform", {}))
     log = make_logger(logger, out_dir / "logs", "quantize")
     net, _ = load_dobnet(checkpoint)
@@ -182,7 +216,7 @@ def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv
         if "inserted_oq_aq" not in metrics:
             note("inserted_oq_aq", _summary(qnet.policy, platform, cfg))
         # Step three: finetune the whole quantized net (straight-through gradients through rounding).
-        _finetune(qnet, out_dir, cfg["finetune"], platform, logger, progress, "finetune", teacher)
+        _finetune(qnet, out_dir, plans["finetune"], platform, logger, progress, teacher)
         save_quantized(finetuned_path, qnet)
     qnet, _ = load_quantized(finetuned_path)
     if "finetuned_oq_aq" not in metrics:
@@ -207,7 +241,7 @@ def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv
     if cfg["finetune_full"]:
         full_path = out_dir / "finetuned_full.pt"
         if not full_path.exists():
-            _finetune(full, out_dir, cfg["finetune_full"], platform, logger, progress, "finetune_full", teacher)
+            _finetune(full, out_dir, plans["finetune_full"], platform, logger, progress, teacher)
             save_quantized(full_path, full)
         full, _ = load_quantized(full_path)
         if "full_finetuned" not in metrics:
