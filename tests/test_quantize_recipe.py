@@ -54,6 +54,9 @@ def test_quantize_refuses_unknown_options(tmp_path, checkpoint):
     with pytest.raises(ValueError, match=r"quantize.finetune_full\[1\] \(backprop\).*iteratons"):
         quantize_dobnet(checkpoint, tmp_path / "c", typo, logger=None, progress=False)
     assert not (tmp_path / "c" / "quantize_metrics.json").exists()
+    zero = {**CONFIG, "quantize": {**CONFIG["quantize"], "finetune": {**TINY_IMITATION, "rounds": 0}}}
+    with pytest.raises(ValueError, match=r"quantize.finetune \(imitate\): rounds"):
+        quantize_dobnet(checkpoint, tmp_path / "d", zero, logger=None, progress=False)
 
 
 def test_finetune_stages_run_in_order_and_backprop_keeps_the_quantizers(tmp_path):

@@ -129,6 +129,8 @@ def _finetune_plan(options, name: str) -> list[tuple[str, str, object, dict]]:
         ft, extra = dict(stage), {}
         method = ft.pop("method", "imitate")
         where = f"quantize.{name}" + (f"[{i}]" if len(stages) > 1 else "")
+        if method not in ("imitate", "backprop", "a2c", "ppo"):
+            raise ValueError(f"{where}: finetune method must be imitate, backprop, a2c or ppo, got {method!r}")
         try:
             if method == "imitate":
                 config = ImitationConfig(**ft)
@@ -139,12 +141,10 @@ def _finetune_plan(options, name: str) -> list[tuple[str, str, object, dict]]:
                 ft.setdefault("lr", 3e-5)
                 ft.setdefault("eval_every", max(1, ft.get("iterations", 300) // 3))
                 config = BackpropConfig(**ft)
-            elif method in ("a2c", "ppo"):
+            else:
                 ft.setdefault("algorithm", method)
                 config = ActorCriticConfig(**ft)
-            else:
-                raise ValueError(f"{where}: finetune method must be imitate, backprop, a2c or ppo, got {method!r}")
-        except TypeError as err:  # an option the method's config does not have
+        except (TypeError, ValueError) as err:  # an option the method's config lacks, or a bad value
             raise ValueError(f"{where} ({method}): {err}") from err
         plan.append((name if i == 0 else f"{name}_stage{i}", method, config, extra))
     return plan
