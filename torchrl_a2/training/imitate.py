@@ -9,7 +9,8 @@ the state target asks its observer, which now sees only OQ's reconstructions (an
 inserted, its own quantized state), to keep tracking what the continuous observer tracks.
 
 Quantization errors compound in closed loop, so these labels follow the student's own state
-distribution, which is where the gradient through the dynamics (``backprop``) gave little here.
+distribution. The gradient through the dynamics (``backprop``) does not replace this: with the
+quantizers trained it diverged, and with them fixed it only polishes an imitated net a little.
 """
 from __future__ import annotations
 

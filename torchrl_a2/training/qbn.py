@@ -236,6 +236,8 @@ def train_quantizer(qbn: QBN, data, key: str, steps: int | None = None, epochs: 
         if pos == 0:
             order = torch.randperm(n, generator=generator)
         if lr_min is not None:
+            # common.cosine_lr's formula with another operation order: switching to it moves the
+            # rate by 1e-19 and the shipped quantizers would no longer retrain bit for bit.
             for group in opt.param_groups:
                 group["lr"] = lr_min + 0.5 * (lr - lr_min) * (1 + math.cos(math.pi * step / total))
         batch = x[order[pos * batch_size:(pos + 1) * batch_size]]
