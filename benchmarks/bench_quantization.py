@@ -17,12 +17,13 @@ import torch
 
 from torchrl_a2.checkpoint import atomic_write_json
 from torchrl_a2.evaluation import evaluate
-from torchrl_a2.modules import action_quantizer, load_dobnet
+from torchrl_a2.modules import load_dobnet
+from torchrl_a2.presets import load_preset
 from torchrl_a2.pretrained import pretrained_path
 from torchrl_a2.quantized import QuantizedDOBNet, load_quantized
 from torchrl_a2.training import ImitationConfig, imitate
-from torchrl_a2.training.qbn import collect_rollout_data, train_quantizer
-from torchrl_a2.training.quantize import QUANTIZE_DEFAULTS, _load_qbn
+from torchrl_a2.training.qbn import collect_rollout_data
+from torchrl_a2.training.quantize import QUANTIZE_DEFAULTS, _load_qbn, make_action_quantizer, train_qbn_on
 
 
 def summary(policy, episodes, seed):
@@ -46,13 +47,15 @@ def main():
     p.add_argument("--finetune", type=int, default=0, help="imitation rounds per AQ width (0: inserted as-is only)")
     p.add_argument("--skip-nets", action="store_true", help="only the AQ width study (oq.pt of --quantize-dir, --source net)")
     p.add_argument("--source", help="the DOB-net checkpoint quantized (with --skip-nets)")
+    p.add_argument("--preset", default="paper", help="the quantize recipe of the width study's AQs (with --skip-nets; "
+                   "otherwise the run's own recipe)")
     p.add_argument("--json")
     a = p.parse_args()
     torch.set_num_threads(1)
     rows, t0 = {}, time.perf_counter()
     if a.quantize_dir and a.skip_nets:
         q = Path(a.quantize_dir)
-        payload = {"source_checkpoint": a.source}
+        payload = {"source_checkpoint": a.source, "recipe": load_preset(a.preset)["quantize"]}
         net, _ = load_dobnet(payload["source_checkpoint"])
         rows["continuous"] = summary(net.policy, a.episodes, a.seed)
         full = None
@@ -86,11 +89,12 @@ def main():
     print("distinct codes in 400 episodes:", codes)
     widths = {}
     if a.quantize_dir and a.widths:
-        data = collect_rollout_data(net.policy, 400, 20000, keys=("observation", "action"))
+        cfg = {**QUANTIZE_DEFAULTS, **payload["recipe"]}  # the AQ recipe of the run, at each code width
+        data = collect_rollout_data(net.policy, cfg["collect_episodes"], cfg["collect_seed"], keys=("action",))
         for e in a.widths:
-            aq_e = action_quantizer(3, e, seed=0)
-            mse = train_quantizer(aq_e, data, "action", steps=QUANTIZE_DEFAULTS["qbn_steps"], lr_min=1e-5,
-                                  batch_size=QUANTIZE_DEFAULTS["qbn_batch_size"], progress=False)
+            with tempfile.TemporaryDirectory() as d:
+                aq_e, mse = train_qbn_on(Path(d) / "aq.pt", lambda: make_action_quantizer(cfg, e), data, "action", cfg,
+                                         seed=cfg["seed"], progress=False, refine_rounds=cfg["action_refine_rounds"])
             base, _ = load_dobnet(payload["source_checkpoint"])
             teacher, _ = load_dobnet(payload["source_checkpoint"])
             qn = QuantizedDOBNet(base, _load_qbn(q / "oq.pt"), aq_e)
@@ -98,7 +102,7 @@ def main():
             if a.finetune:
                 with tempfile.TemporaryDirectory() as d:
                     # the quantize recipe's step three, with --finetune rounds
-                    stages = QUANTIZE_DEFAULTS["finetune"]
+                    stages = cfg["finetune"]
                     first = stages[0] if isinstance(stages, list) else stages
                     recipe = {k: v for k, v in first.items() if k != "method"}
                     recipe.update(rounds=a.finetune, eval_every=a.finetune)

@@ -1,4 +1,6 @@
 """Step two data (rollout samples in TorchRL storage) and supervised QBN training."""
+import itertools
+
 import pytest
 import torch
 from torchrl.data import ReplayBuffer
@@ -6,7 +8,8 @@ from torchrl.data import ReplayBuffer
 from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.graph import insert_quantizers
 from torchrl_a2.modules import DOBNet, DOBNetConfig, action_quantizer, hidden_quantizer, observation_quantizer
-from torchrl_a2.training.qbn import collect_rollout_data, load_rollout_data, recursive_loss, train_quantizer
+from torchrl_a2.training.qbn import (collect_rollout_data, load_rollout_data, recursive_loss, refine_codebook,
+                                    train_quantizer)
 
 torch.set_num_threads(1)
 CONFIG = PlatformConfig(max_steps=20)
@@ -67,6 +70,32 @@ def test_train_decreases_loss_and_is_deterministic(data):
     again = train_quantizer(action_quantizer(seed=0), data, "action", steps=150, lr=3e-3, batch_size=32, seed=0,
                             progress=False)
     assert mse == again
+
+
+def test_refine_codebook_finds_every_cluster():
+    # 27 tight clusters on a grid: the k-means optimum uses every code at the noise's MSE (0.0025).
+    g = torch.Generator().manual_seed(0)
+    centres = torch.tensor(list(itertools.product([-1.5, 0.0, 1.5], repeat=3)))
+    x = centres[torch.randint(27, (2000,), generator=g)] + 0.05 * torch.randn(2000, 3, generator=g)
+    aq = action_quantizer(3, 3, encoder_cells=(32, 32), decoder_cells=(32, 32), seed=0)
+    straight_through = train_quantizer(aq, x, "action", steps=300, lr=3e-3, batch_size=128, progress=False)
+    refined = refine_codebook(aq, x, "action", rounds=4, steps=200, lr=3e-3, batch_size=128, progress=False)
+    assert refined < 0.01 and refined < straight_through / 5
+    assert aq.encode(x).unique(dim=0).shape[0] == 27
+    assert refined == pytest.approx(_mse(aq, x))
+    # Same seed, same quantizer.
+    again = action_quantizer(3, 3, encoder_cells=(32, 32), decoder_cells=(32, 32), seed=0)
+    train_quantizer(again, x, "action", steps=300, lr=3e-3, batch_size=128, progress=False)
+    assert refine_codebook(again, x, "action", rounds=4, steps=200, lr=3e-3, batch_size=128, progress=False) == refined
+
+
+def test_refine_codebook_refuses_wide_codes_and_bad_data(data):
+    with pytest.raises(ValueError, match="3\\*\\*64 codes of the hidden quantizer"):
+        refine_codebook(hidden_quantizer(8, 64, seed=0), data, "hidden", progress=False)
+    with pytest.raises(ValueError, match="in_features=3 but 'observation' has width 6"):
+        refine_codebook(action_quantizer(seed=0), data, "observation", progress=False)
+    with pytest.raises(ValueError, match="rounds and steps must be positive"):
+        refine_codebook(action_quantizer(seed=0), data, "action", rounds=0, progress=False)
 
 
 def test_recursive_loss_and_options(data):

@@ -11,6 +11,7 @@ TINY_IMITATION = {"method": "imitate", "rounds": 1, "episodes_per_round": 4, "up
                   "eval_episodes": 2, "train_quantizers": True}
 CONFIG = {"platform": {"max_steps": 20},
           "quantize": {"collect_episodes": 4, "observation_code": 8, "hidden_code": 6, "qbn_steps": 20,
+                       "action_cells": [8], "action_refine_rounds": 1, "action_refine_steps": 5,
                        "hidden_steps": 20, "qbn_batch_size": 32, "hidden_episodes": 4, "hidden_rounds": 2,
                        "finetune": TINY_IMITATION, "finetune_full": TINY_IMITATION, "validation_episodes": 4}}
 
@@ -33,6 +34,7 @@ def test_quantize_writes_every_artifact_and_resumes(tmp_path, checkpoint):
     assert metrics["hidden_loss_used"] == "recursive"
     qnet, payload = load_quantized(out / "quantized_dobnet.pt")
     assert qnet.oq.code_width == 8 and qnet.hq.code_width == 6 and payload["recipe"]["finetune"] == TINY_IMITATION
+    assert qnet.aq.encoder_cells == (8,) and qnet.aq.decoder_cells == (8,)
     assert json.loads((out / "quantize_metrics.json").read_text()) == metrics
     # A second call finds every artifact and trains nothing again.
     stamps = {p.name: p.stat().st_mtime_ns for p in out.glob("*.pt") if p.name != "quantized_dobnet.pt"}
@@ -54,6 +56,15 @@ def test_quantize_refuses_unknown_options(tmp_path, checkpoint):
     with pytest.raises(ValueError, match=r"quantize.finetune_full\[1\] \(backprop\).*iteratons"):
         quantize_dobnet(checkpoint, tmp_path / "c", typo, logger=None, progress=False)
     assert not (tmp_path / "c" / "quantize_metrics.json").exists()
+    for option, value, match in (("action_refine_rounds", -1, "action_refine_rounds must be a non-negative int"),
+                                 ("action_refine_steps", 0, "action_refine_steps must be a positive int"),
+                                 ("action_code", 11, "action_code must be at most 10"),
+                                 ("action_cells", [], "action_cells must list at least one width"),
+                                 ("action_cells", [8, 0], "layer widths must be positive")):
+        bad = {**CONFIG, "quantize": {**CONFIG["quantize"], option: value}}
+        with pytest.raises(ValueError, match=match):
+            quantize_dobnet(checkpoint, tmp_path / "e", bad, logger=None, progress=False)
+    assert not (tmp_path / "e" / "quantize_metrics.json").exists()
     zero = {**CONFIG, "quantize": {**CONFIG["quantize"], "finetune": {**TINY_IMITATION, "rounds": 0}}}
     with pytest.raises(ValueError, match=r"quantize.finetune \(imitate\): rounds"):
         quantize_dobnet(checkpoint, tmp_path / "d", zero, logger=None, progress=False)

@@ -10,7 +10,8 @@ inserted, its own quantized state), to keep tracking what the continuous observe
 
 Quantization errors compound in closed loop, so these labels follow the student's own state
 distribution. The gradient through the dynamics (``backprop``) does not replace this: with the
-quantizers trained it diverged, and with them fixed it only polishes an imitated net a little.
+quantizers trained it diverged, and with them fixed it polished an imitated net a little at best
+(with the Lloyd-refined AQ it made it worse).
 """
 from __future__ import annotations
 

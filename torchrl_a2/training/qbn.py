@@ -4,10 +4,12 @@
 package's env and keeps flat samples ``[episodes * steps]`` in TorchRL storage: a ``ReplayBuffer``
 over ``LazyTensorStorage`` in memory, or over a TensorDict memmap on disk when ``path`` is given
 (reload it with :func:`load_rollout_data`). ``train_quantizer`` fits a QBN to one of those keys,
-with the plain reconstruction loss or the recursive loss of the paper's HQ.
+with the plain reconstruction loss or the recursive loss of the paper's HQ. ``refine_codebook``
+then moves a narrow-code QBN (AQ) towards the nearest-code quantizer of its data.
 """
 from __future__ import annotations
 
+import itertools
 import math
 from pathlib import Path
 from typing import Callable, Sequence
@@ -24,7 +26,8 @@ from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import make_policy_env
 from torchrl_a2.modules.quantization import QBN, QuantizedRNNModule
 
-__all__ = ["collect_rollout_data", "load_rollout_data", "train_quantizer", "recursive_loss", "rollout_keys"]
+__all__ = ["collect_rollout_data", "load_rollout_data", "train_quantizer", "refine_codebook", "recursive_loss",
+           "rollout_keys"]
 
 #: The sample names ``collect_rollout_data`` understands, and the rollout entries they come from.
 #: ``hidden`` is the RNN state the step produced (what HQ quantizes), flattened to ``[L * H]``.
@@ -260,3 +263,81 @@ def train_quantizer(qbn: QBN, data, key: str, steps: int | None = None, epochs: 
     if logger is not None:
         logger.log_scalar(f"qbn/{key}/final_mse", mse, step=total)
     return mse
+
+
+#: The most codes :func:`refine_codebook` enumerates (``3**10``): AQ-sized codes, not OQ/HQ ones.
+_MAX_ENUMERATED_CODES = 3 ** 10
+
+
+def refine_codebook(qbn: QBN, data, key: str, rounds: int = 10, steps: int = 2000, lr: float = 1e-3,
+                    batch_size: int = 512, seed: int = 0, progress: bool = True,
+                    logger: Logger | None = None) -> float:
+    """Lloyd refinement of a QBN whose ``3**code_width`` codes can be listed; returns the final MSE.
+
+    Each round runs k-means's two steps on the QBN's own layers: the decoder regresses every sample
+    from its (fixed) code, so each code decodes towards the mean of its samples; then the encoder
+    learns to give every sample the code whose decoding is nearest (its Tanh* output regressed on
+    that code). Straight-through training alone leaves codes unused and cells far from their
+    samples' mean: on the DOB-net's actions it ends at 4x the MSE of k-means with 81 centroids, and
+    the closed loop pays for it (``docs/reproduction.md``). Use it after :func:`train_quantizer`.
+
+    Args:
+        qbn: a trained QBN with ``3**code_width <= 3**10`` (refined in place).
+        data, key: as for :func:`train_quantizer` (raw units: the ones the policy reads and writes).
+        rounds: decoder-then-encoder rounds.
+        steps: Adam steps of each half-round.
+        lr, batch_size: of those steps.
+        seed: seeds the minibatches.
+        progress: show a tqdm bar over rounds.
+        logger: a TorchRL logger; ``qbn/<key>/refine_mse`` is logged after every round.
+
+    Examples:
+        >>> from torchrl_a2.modules import action_quantizer
+        >>> x = torch.rand(2048, 3, generator=torch.Generator().manual_seed(0)) * 4 - 2
+        >>> aq = action_quantizer(seed=0)
+        >>> st = train_quantizer(aq, x, "action", steps=300, lr=3e-3, progress=False)
+        >>> refine_codebook(aq, x, "action", rounds=3, steps=300, progress=False) < st
+        True
+    """
+    if 3 ** qbn.code_width > _MAX_ENUMERATED_CODES:
+        raise ValueError(f"refine_codebook lists all 3**{qbn.code_width} codes of the {qbn.role} quantizer; "
+                         f"it is meant for code widths up to 10 (AQ), not {qbn.code_width}")
+    if not isinstance(rounds, int) or rounds < 1 or not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"rounds and steps must be positive ints, got {rounds!r} and {steps!r}")
+    x = _as_tensor(data, key)
+    if x.shape[-1] != qbn.in_features:
+        raise ValueError(f"{qbn.role} quantizer has in_features={qbn.in_features} but {key!r} has width {x.shape[-1]}")
+    codes = torch.tensor(list(itertools.product((-1.0, 0.0, 1.0), repeat=qbn.code_width)))
+    generator = torch.Generator().manual_seed(seed)
+    batch_size = min(batch_size, x.shape[0])
+
+    def fit(module, inputs, targets):
+        opt = torch.optim.Adam(module.parameters(), lr=lr)
+        for _ in range(steps):
+            i = torch.randint(x.shape[0], (batch_size,), generator=generator)
+            loss = torch.nn.functional.mse_loss(module(inputs[i]), targets[i])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+
+    def mse() -> float:
+        return torch.cat([(qbn(c)[0] - c).pow(2).mean(1) for c in x.split(4096)]).mean().item()
+
+    qbn.train()
+    value = float("nan")
+    bar = tqdm(range(rounds), desc=f"refine {qbn.role} codebook", disable=not progress)
+    for r in bar:
+        with torch.no_grad():
+            code = torch.cat([qbn.encode(c) for c in x.split(4096)])
+        fit(qbn.decoder, code, x)
+        with torch.no_grad():
+            book = qbn.decode(codes)
+            nearest = codes[torch.cat([torch.cdist(c, book).argmin(-1) for c in x.split(4096)])]
+        fit(qbn.encoder, x, nearest)
+        with torch.no_grad():
+            value = mse()
+        bar.set_postfix(mse=f"{value:.3g}")
+        if logger is not None:
+            logger.log_scalar(f"qbn/{key}/refine_mse", value, step=r)
+    qbn.eval()
+    return value

@@ -20,9 +20,9 @@ from torchrl_a2.training.a2c import ActorCriticConfig, train_actor_critic
 from torchrl_a2.training.backprop import BackpropConfig, backprop_finetune, closed_loop_norms
 from torchrl_a2.training.common import make_logger
 from torchrl_a2.training.imitate import ImitationConfig, trainable_parameters, imitate
-from torchrl_a2.training.qbn import collect_rollout_data, train_quantizer
+from torchrl_a2.training.qbn import collect_rollout_data, refine_codebook, train_quantizer
 
-__all__ = ["QUANTIZE_DEFAULTS", "quantize_dobnet", "train_qbn_on"]
+__all__ = ["QUANTIZE_DEFAULTS", "quantize_dobnet", "train_qbn_on", "make_action_quantizer"]
 
 QUANTIZE_DEFAULTS = {
     "collect_episodes": 400, "collect_seed": 20000,
@@ -30,13 +30,19 @@ QUANTIZE_DEFAULTS = {
     # amplified by 1/dt; 128 units halved the reconstruction error of 64 (benchmarks/oq_variants.py).
     "observation_code": 128, "action_code": 4, "hidden_code": 128,
     "hidden_cells": [128, 96],  # HQ's encoder widths (its decoder mirrors them): hidden_quantizer's default
+    # AQ's encoder widths; its decoder mirrors them as HQ's does (one decoder layer, the paper's 5 linear
+    # layers, fitted the 81 centroids worse: R 0.784 against 0.767 with AQ alone). After straight-through
+    # training, Lloyd rounds (refine_codebook) move AQ's 81 decoded actions to the centroids of their
+    # cells: R with AQ alone went 0.865 -> 0.77 on validation (docs/reproduction.md).
+    "action_cells": [128, 128], "action_refine_rounds": 10, "action_refine_steps": 2000,
     "qbn_steps": 20000, "hidden_steps": 20000, "qbn_lr": 1e-3, "qbn_lr_min": 1e-5, "qbn_batch_size": 512,
     # Quantizers trained on standardized data (folded back in afterwards): OQ's velocities have the
     # smaller spread but matter most. AQ did better on raw actions.
     "standardize": ["observation"],
     # Step three: DAgger imitation of the continuous net (its own recipe, distillation), OQ trained with
     # the net (straight-through); "backprop" through the dynamics and "a2c"/"ppo" are the alternatives.
-    # A list runs stages in order: the paper preset polishes the imitation with a short backprop.
+    # A list runs stages in order (e.g. imitation, then a short backprop); with Lloyd-refined AQ a
+    # backprop polish made step three worse here (docs/reproduction.md).
     "finetune": {"method": "imitate", "rounds": 10, "train_quantizers": True},
     "hidden_loss": "recursive", "eta": 10.0,
     # HQ data: the paper recorded 1000 episodes. Later rounds add the states the loop visits with HQ
@@ -72,15 +78,32 @@ def _load_trained_qbn(path: Path) -> tuple[QBN, float]:
     return qbn, payload["train_mse"]
 
 
+def make_action_quantizer(cfg: dict, code_width: int | None = None) -> QBN:
+    """The untrained AQ of a quantize config (``code_width`` defaults to ``cfg["action_code"]``)."""
+    cells = tuple(cfg["action_cells"]) if isinstance(cfg["action_cells"], (list, tuple)) else ()
+    if not cells:
+        raise ValueError(f"quantize.action_cells must list at least one width, got {cfg['action_cells']!r}")
+    return action_quantizer(3, cfg["action_code"] if code_width is None else code_width, encoder_cells=cells,
+                            decoder_cells=cells[::-1], seed=cfg["seed"])
+
+
 def train_qbn_on(path: Path, make: callable, data, key: str, cfg: dict, seed: int = 0, progress: bool = True,
-                 logger=None) -> tuple[QBN, float]:
-    """Trains (or reloads, when ``path`` exists) one quantizer; returns it and its train MSE."""
+                 logger=None, refine_rounds: int = 0) -> tuple[QBN, float]:
+    """Trains (or reloads, when ``path`` exists) one quantizer; returns it and its train MSE.
+
+    ``refine_rounds > 0`` follows the training with that many :func:`refine_codebook` rounds of
+    ``cfg["action_refine_steps"]`` steps (AQ).
+    """
     if path.exists():
         return _load_trained_qbn(path)
     qbn = make()
     mse = train_quantizer(qbn, data, key, steps=cfg["qbn_steps"], lr=cfg["qbn_lr"], lr_min=cfg["qbn_lr_min"],
                           batch_size=cfg["qbn_batch_size"], standardize=key in cfg["standardize"], seed=seed,
                           progress=progress, logger=logger)
+    if refine_rounds:
+        mse = refine_codebook(qbn, data, key, rounds=refine_rounds, steps=cfg["action_refine_steps"],
+                              lr=cfg["qbn_lr"], batch_size=cfg["qbn_batch_size"], seed=seed, progress=progress,
+                              logger=logger)
     _save_qbn(path, qbn, train_mse=mse)
     return qbn, mse
 
@@ -183,6 +206,14 @@ def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv
         raise ValueError(f"quantize.standardize names unknown quantizer(s) {bad_roles}; choose from {list(_ROLES)}")
     if cfg["hidden_loss"] not in ("recursive", "mse", "best"):
         raise ValueError(f"quantize.hidden_loss must be 'recursive', 'mse' or 'best', got {cfg['hidden_loss']!r}")
+    for name in ("action_refine_rounds", "action_refine_steps"):
+        if not isinstance(cfg[name], int) or cfg[name] < 0 or (name.endswith("steps") and cfg[name] < 1):
+            raise ValueError(f"quantize.{name} must be a {'positive' if name.endswith('steps') else 'non-negative'} "
+                             f"int, got {cfg[name]!r}")
+    if cfg["action_refine_rounds"] and cfg["action_code"] > 10:
+        raise ValueError(f"quantize.action_refine_rounds lists all 3**action_code codes: action_code must be at "
+                         f"most 10 with it, got {cfg['action_code']}")
+    make_action_quantizer(cfg)  # refuses bad AQ widths before any training
     plans = {name: _finetune_plan(cfg[name], name) if cfg[name] else None for name in ("finetune", "finetune_full")}
     if plans["finetune"] is None:
         raise ValueError("quantize.finetune must name step three's finetuning, got nothing")
@@ -209,8 +240,9 @@ def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv
         oq, oq_mse = train_qbn_on(out_dir / "oq.pt", lambda: observation_quantizer(6, cfg["observation_code"],
                                   seed=cfg["seed"]), data, "observation", cfg, seed=cfg["seed"], progress=progress,
                                   logger=log)
-        aq, aq_mse = train_qbn_on(out_dir / "aq.pt", lambda: action_quantizer(3, cfg["action_code"], seed=cfg["seed"]),
-                                  data, "action", cfg, seed=cfg["seed"], progress=progress, logger=log)
+        aq, aq_mse = train_qbn_on(out_dir / "aq.pt", lambda: make_action_quantizer(cfg), data, "action", cfg,
+                                  seed=cfg["seed"], progress=progress, logger=log,
+                                  refine_rounds=cfg["action_refine_rounds"])
         note("train_mse", {"observation": oq_mse, "action": aq_mse})
         qnet = QuantizedDOBNet(net, oq, aq)
         if "inserted_oq_aq" not in metrics:
