@@ -23,8 +23,8 @@ from torchrl_a2.modules import load_dobnet
 from torchrl_a2.presets import load_preset
 from torchrl_a2.pretrained import pretrained_path
 from torchrl_a2.quantized import QuantizedDOBNet
-from torchrl_a2.training.qbn import collect_rollout_data, refine_codebook, train_quantizer
-from torchrl_a2.training.quantize import QUANTIZE_DEFAULTS, make_action_quantizer
+from torchrl_a2.training.qbn import collect_rollout_data, ternary_codes
+from torchrl_a2.training.quantize import QUANTIZE_DEFAULTS, make_action_quantizer, train_qbn
 from torchrl_a2.training.teacher import TeacherPolicy
 
 
@@ -59,9 +59,8 @@ def kmeans(x: torch.Tensor, k: int, iterations: int = 100, seed: int = 0) -> tor
 
 
 def decoded_codes(aq) -> torch.Tensor:
-    codes = torch.tensor(list(itertools.product((-1.0, 0.0, 1.0), repeat=aq.code_width)))
     with torch.no_grad():
-        return aq.decode(codes)
+        return aq.decode(ternary_codes(aq.code_width))
 
 
 def main():
@@ -80,13 +79,8 @@ def main():
     for refined in (False, True):
         aq = make_action_quantizer(cfg)
         name = "AQ, Lloyd rounds" if refined else "AQ, straight-through only"
-        mse[name] = train_quantizer(aq, data, "action", steps=cfg["qbn_steps"], lr=cfg["qbn_lr"],
-                                    lr_min=cfg["qbn_lr_min"], batch_size=cfg["qbn_batch_size"], seed=cfg["seed"],
-                                    progress=False)
-        if refined:
-            mse[name] = refine_codebook(aq, data, "action", rounds=cfg["action_refine_rounds"],
-                                        steps=cfg["action_refine_steps"], lr=cfg["qbn_lr"],
-                                        batch_size=cfg["qbn_batch_size"], seed=cfg["seed"], progress=False)
+        mse[name] = train_qbn(aq, data, "action", cfg, seed=cfg["seed"], progress=False,
+                              refine_rounds=cfg["action_refine_rounds"] if refined else 0)
         aqs[name] = aq
     books = {"grid 3 levels (27)": grid(3), "grid 4 levels (64)": grid(4), "grid 5 levels (125)": grid(5),
              "k-means (81)": kmeans(actions, 81), **{name: decoded_codes(aq) for name, aq in aqs.items()}}

@@ -23,7 +23,7 @@ from torchrl_a2.pretrained import pretrained_path
 from torchrl_a2.quantized import QuantizedDOBNet, load_quantized
 from torchrl_a2.training import ImitationConfig, imitate
 from torchrl_a2.training.qbn import collect_rollout_data
-from torchrl_a2.training.quantize import QUANTIZE_DEFAULTS, _load_qbn, make_action_quantizer, train_qbn_on
+from torchrl_a2.training.quantize import QUANTIZE_DEFAULTS, _load_qbn, make_action_quantizer, train_qbn
 
 
 def summary(policy, episodes, seed):
@@ -92,9 +92,9 @@ def main():
         cfg = {**QUANTIZE_DEFAULTS, **payload["recipe"]}  # the AQ recipe of the run, at each code width
         data = collect_rollout_data(net.policy, cfg["collect_episodes"], cfg["collect_seed"], keys=("action",))
         for e in a.widths:
-            with tempfile.TemporaryDirectory() as d:
-                aq_e, mse = train_qbn_on(Path(d) / "aq.pt", lambda: make_action_quantizer(cfg, e), data, "action", cfg,
-                                         seed=cfg["seed"], progress=False, refine_rounds=cfg["action_refine_rounds"])
+            aq_e = make_action_quantizer(cfg, e)
+            mse = train_qbn(aq_e, data, "action", cfg, seed=cfg["seed"], progress=False,
+                            refine_rounds=cfg["action_refine_rounds"])
             base, _ = load_dobnet(payload["source_checkpoint"])
             teacher, _ = load_dobnet(payload["source_checkpoint"])
             qn = QuantizedDOBNet(base, _load_qbn(q / "oq.pt"), aq_e)

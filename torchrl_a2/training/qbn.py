@@ -26,8 +26,8 @@ from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import make_policy_env
 from torchrl_a2.modules.quantization import QBN, QuantizedRNNModule
 
-__all__ = ["collect_rollout_data", "load_rollout_data", "train_quantizer", "refine_codebook", "recursive_loss",
-           "rollout_keys"]
+__all__ = ["collect_rollout_data", "load_rollout_data", "train_quantizer", "refine_codebook", "ternary_codes",
+           "recursive_loss", "rollout_keys", "MAX_LISTED_CODE_WIDTH"]
 
 #: The sample names ``collect_rollout_data`` understands, and the rollout entries they come from.
 #: ``hidden`` is the RNN state the step produced (what HQ quantizes), flattened to ``[L * H]``.
@@ -169,6 +169,20 @@ def _as_tensor(data, key: str) -> torch.Tensor:
     return data.reshape(data.shape[0], -1).float() if data.dim() != 2 else data.float()
 
 
+def _samples(qbn: QBN, data, key: str) -> torch.Tensor:
+    """``data[key]`` as ``[N, F]``, refused unless ``F`` is what ``qbn`` reads."""
+    x = _as_tensor(data, key)
+    if x.shape[-1] != qbn.in_features:
+        raise ValueError(f"{qbn.role} quantizer has in_features={qbn.in_features} but {key!r} has width {x.shape[-1]}")
+    return x
+
+
+@torch.no_grad()
+def _reconstruction_mse(qbn: QBN, x: torch.Tensor) -> float:
+    """``mse(x, QBN(x))`` over ``x [N, F]``, in chunks."""
+    return torch.cat([(qbn(chunk)[0] - chunk).pow(2).mean(1) for chunk in x.split(4096)]).mean().item()
+
+
 def _make_optimizer(optimizer, params, lr: float) -> torch.optim.Optimizer:
     if callable(optimizer) and not isinstance(optimizer, str):
         return optimizer(params, lr=lr)
@@ -217,9 +231,7 @@ def train_quantizer(qbn: QBN, data, key: str, steps: int | None = None, epochs: 
         raise ValueError(f"loss must be 'mse' or 'recursive', got {loss!r}")
     if steps is not None and epochs is not None:
         raise ValueError("pass steps or epochs, not both")
-    x = _as_tensor(data, key)
-    if x.shape[-1] != qbn.in_features:
-        raise ValueError(f"{qbn.role} quantizer has in_features={qbn.in_features} but {key!r} has width {x.shape[-1]}")
+    x = _samples(qbn, data, key)
     n = x.shape[0]
     batch_size = min(batch_size, n)
     per_epoch = math.ceil(n / batch_size)
@@ -258,15 +270,24 @@ def train_quantizer(qbn: QBN, data, key: str, steps: int | None = None, epochs: 
     qbn.eval()
     if standardize:
         qbn.fold_standardization(mean, std)
-    with torch.no_grad():
-        mse = torch.cat([(qbn(chunk)[0] - chunk).pow(2).flatten(1).mean(1) for chunk in raw.split(4096)]).mean().item()
+    mse = _reconstruction_mse(qbn, raw)
     if logger is not None:
         logger.log_scalar(f"qbn/{key}/final_mse", mse, step=total)
     return mse
 
 
-#: The most codes :func:`refine_codebook` enumerates (``3**10``): AQ-sized codes, not OQ/HQ ones.
-_MAX_ENUMERATED_CODES = 3 ** 10
+#: The widest code :func:`refine_codebook` lists all codes of (``3**10``): AQ-sized codes, not OQ/HQ ones.
+MAX_LISTED_CODE_WIDTH = 10
+
+
+def ternary_codes(width: int) -> torch.Tensor:
+    """Every ternary code of ``width`` units, ``[3**width, width]`` (values in ``{-1, 0, 1}``).
+
+    Examples:
+        >>> ternary_codes(2).shape
+        torch.Size([9, 2])
+    """
+    return torch.tensor(list(itertools.product((-1.0, 0.0, 1.0), repeat=width)))
 
 
 def refine_codebook(qbn: QBN, data, key: str, rounds: int = 10, steps: int = 2000, lr: float = 1e-3,
@@ -299,15 +320,13 @@ def refine_codebook(qbn: QBN, data, key: str, rounds: int = 10, steps: int = 200
         >>> refine_codebook(aq, x, "action", rounds=3, steps=300, progress=False) < st
         True
     """
-    if 3 ** qbn.code_width > _MAX_ENUMERATED_CODES:
+    if qbn.code_width > MAX_LISTED_CODE_WIDTH:
         raise ValueError(f"refine_codebook lists all 3**{qbn.code_width} codes of the {qbn.role} quantizer; "
-                         f"it is meant for code widths up to 10 (AQ), not {qbn.code_width}")
+                         f"it is meant for code widths up to {MAX_LISTED_CODE_WIDTH} (AQ), not {qbn.code_width}")
     if not isinstance(rounds, int) or rounds < 1 or not isinstance(steps, int) or steps < 1:
         raise ValueError(f"rounds and steps must be positive ints, got {rounds!r} and {steps!r}")
-    x = _as_tensor(data, key)
-    if x.shape[-1] != qbn.in_features:
-        raise ValueError(f"{qbn.role} quantizer has in_features={qbn.in_features} but {key!r} has width {x.shape[-1]}")
-    codes = torch.tensor(list(itertools.product((-1.0, 0.0, 1.0), repeat=qbn.code_width)))
+    x = _samples(qbn, data, key)
+    codes = ternary_codes(qbn.code_width)
     generator = torch.Generator().manual_seed(seed)
     batch_size = min(batch_size, x.shape[0])
 
@@ -320,9 +339,6 @@ def refine_codebook(qbn: QBN, data, key: str, rounds: int = 10, steps: int = 200
             loss.backward()
             opt.step()
 
-    def mse() -> float:
-        return torch.cat([(qbn(c)[0] - c).pow(2).mean(1) for c in x.split(4096)]).mean().item()
-
     qbn.train()
     value = float("nan")
     bar = tqdm(range(rounds), desc=f"refine {qbn.role} codebook", disable=not progress)
@@ -334,8 +350,7 @@ def refine_codebook(qbn: QBN, data, key: str, rounds: int = 10, steps: int = 200
             book = qbn.decode(codes)
             nearest = codes[torch.cat([torch.cdist(c, book).argmin(-1) for c in x.split(4096)])]
         fit(qbn.encoder, x, nearest)
-        with torch.no_grad():
-            value = mse()
+        value = _reconstruction_mse(qbn, x)
         bar.set_postfix(mse=f"{value:.3g}")
         if logger is not None:
             logger.log_scalar(f"qbn/{key}/refine_mse", value, step=r)

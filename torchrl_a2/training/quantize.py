@@ -20,9 +20,9 @@ from torchrl_a2.training.a2c import ActorCriticConfig, train_actor_critic
 from torchrl_a2.training.backprop import BackpropConfig, backprop_finetune, closed_loop_norms
 from torchrl_a2.training.common import make_logger
 from torchrl_a2.training.imitate import ImitationConfig, trainable_parameters, imitate
-from torchrl_a2.training.qbn import collect_rollout_data, refine_codebook, train_quantizer
+from torchrl_a2.training.qbn import MAX_LISTED_CODE_WIDTH, collect_rollout_data, refine_codebook, train_quantizer
 
-__all__ = ["QUANTIZE_DEFAULTS", "quantize_dobnet", "train_qbn_on", "make_action_quantizer"]
+__all__ = ["QUANTIZE_DEFAULTS", "quantize_dobnet", "train_qbn", "train_qbn_on", "make_action_quantizer"]
 
 QUANTIZE_DEFAULTS = {
     "collect_episodes": 400, "collect_seed": 20000,
@@ -87,16 +87,13 @@ def make_action_quantizer(cfg: dict, code_width: int | None = None) -> QBN:
                             decoder_cells=cells[::-1], seed=cfg["seed"])
 
 
-def train_qbn_on(path: Path, make: callable, data, key: str, cfg: dict, seed: int = 0, progress: bool = True,
-                 logger=None, refine_rounds: int = 0) -> tuple[QBN, float]:
-    """Trains (or reloads, when ``path`` exists) one quantizer; returns it and its train MSE.
+def train_qbn(qbn: QBN, data, key: str, cfg: dict, seed: int = 0, progress: bool = True, logger=None,
+              refine_rounds: int = 0) -> float:
+    """Trains ``qbn`` on ``data[key]`` with a quantize config's QBN settings; returns its train MSE.
 
     ``refine_rounds > 0`` follows the training with that many :func:`refine_codebook` rounds of
     ``cfg["action_refine_steps"]`` steps (AQ).
     """
-    if path.exists():
-        return _load_trained_qbn(path)
-    qbn = make()
     mse = train_quantizer(qbn, data, key, steps=cfg["qbn_steps"], lr=cfg["qbn_lr"], lr_min=cfg["qbn_lr_min"],
                           batch_size=cfg["qbn_batch_size"], standardize=key in cfg["standardize"], seed=seed,
                           progress=progress, logger=logger)
@@ -104,6 +101,16 @@ def train_qbn_on(path: Path, make: callable, data, key: str, cfg: dict, seed: in
         mse = refine_codebook(qbn, data, key, rounds=refine_rounds, steps=cfg["action_refine_steps"],
                               lr=cfg["qbn_lr"], batch_size=cfg["qbn_batch_size"], seed=seed, progress=progress,
                               logger=logger)
+    return mse
+
+
+def train_qbn_on(path: Path, make: callable, data, key: str, cfg: dict, seed: int = 0, progress: bool = True,
+                 logger=None, refine_rounds: int = 0) -> tuple[QBN, float]:
+    """:func:`train_qbn` on ``make()``, saved at ``path`` (or reloaded when ``path`` exists)."""
+    if path.exists():
+        return _load_trained_qbn(path)
+    qbn = make()
+    mse = train_qbn(qbn, data, key, cfg, seed, progress, logger, refine_rounds)
     _save_qbn(path, qbn, train_mse=mse)
     return qbn, mse
 
@@ -206,13 +213,14 @@ def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv
         raise ValueError(f"quantize.standardize names unknown quantizer(s) {bad_roles}; choose from {list(_ROLES)}")
     if cfg["hidden_loss"] not in ("recursive", "mse", "best"):
         raise ValueError(f"quantize.hidden_loss must be 'recursive', 'mse' or 'best', got {cfg['hidden_loss']!r}")
-    for name in ("action_refine_rounds", "action_refine_steps"):
-        if not isinstance(cfg[name], int) or cfg[name] < 0 or (name.endswith("steps") and cfg[name] < 1):
-            raise ValueError(f"quantize.{name} must be a {'positive' if name.endswith('steps') else 'non-negative'} "
-                             f"int, got {cfg[name]!r}")
-    if cfg["action_refine_rounds"] and cfg["action_code"] > 10:
+    if not isinstance(cfg["action_refine_rounds"], int) or cfg["action_refine_rounds"] < 0:
+        raise ValueError("quantize.action_refine_rounds must be a non-negative int, "
+                         f"got {cfg['action_refine_rounds']!r}")
+    if not isinstance(cfg["action_refine_steps"], int) or cfg["action_refine_steps"] < 1:
+        raise ValueError(f"quantize.action_refine_steps must be a positive int, got {cfg['action_refine_steps']!r}")
+    if cfg["action_refine_rounds"] and cfg["action_code"] > MAX_LISTED_CODE_WIDTH:
         raise ValueError(f"quantize.action_refine_rounds lists all 3**action_code codes: action_code must be at "
-                         f"most 10 with it, got {cfg['action_code']}")
+                         f"most {MAX_LISTED_CODE_WIDTH} with it, got {cfg['action_code']}")
     make_action_quantizer(cfg)  # refuses bad AQ widths before any training
     plans = {name: _finetune_plan(cfg[name], name) if cfg[name] else None for name in ("finetune", "finetune_full")}
     if plans["finetune"] is None:
