@@ -28,6 +28,9 @@ def test_quantize_example(tmp_path):
     out = run("quantize_dobnet.py", "--out", str(tmp_path / "q"), "--episodes", "4", "--steps", "5",
               "--rounds", "1", cwd=tmp_path)
     assert "fully quantized      R" in out and (tmp_path / "q" / "quantized_dobnet.pt").exists()
+    out = run("quantize_dobnet.py", "--out", str(tmp_path / "p"), "--episodes", "4", "--steps", "5",
+              "--rounds", "1", "--trained-oq-hq", cwd=tmp_path)
+    assert "fully quantized      R" in out and (tmp_path / "p" / "quantized_dobnet.pt").exists()
 
 
 def test_extract_example(tmp_path):

@@ -3,7 +3,7 @@ import json
 
 import pytest
 
-from torchrl_a2.modules import DOBNet, DOBNetConfig, save_dobnet
+from torchrl_a2.modules import BalancedTernaryQBN, DOBNet, DOBNetConfig, save_dobnet
 from torchrl_a2.quantized import load_quantized
 from torchrl_a2.training.quantize import quantize_dobnet
 
@@ -26,13 +26,14 @@ def checkpoint(tmp_path):
 def test_quantize_writes_every_artifact_and_resumes(tmp_path, checkpoint):
     out = tmp_path / "q"
     metrics = quantize_dobnet(checkpoint, out, CONFIG, logger=None, progress=False)
-    for name in ("oq.pt", "aq.pt", "finetuned_oq_aq.pt", "hq_recursive.pt", "hq_mse.pt", "finetuned_full.pt",
-                 "quantized_dobnet.pt"):
+    for name in ("oq.pt", "aq.pt", "finetuned_oq_aq.pt", "hq_recursive.pt", "hq_mse.pt", "hq_balanced_ternary.pt",
+                 "finetuned_full.pt", "quantized_dobnet.pt"):
         assert (out / name).is_file(), name
-    assert {"continuous", "inserted_oq_aq", "finetuned_oq_aq", "full_recursive", "full_mse",
+    assert {"continuous", "inserted_oq_aq", "finetuned_oq_aq", "full_recursive", "full_mse", "full_balanced_ternary",
             "full_finetuned"} <= set(metrics)
-    assert metrics["hidden_loss_used"] == "recursive"
+    assert metrics["hidden_quantizer_used"] == "balanced_ternary"
     qnet, payload = load_quantized(out / "quantized_dobnet.pt")
+    assert isinstance(qnet.oq, BalancedTernaryQBN) and isinstance(qnet.hq, BalancedTernaryQBN)
     assert qnet.oq.code_width == 8 and qnet.hq.code_width == 6 and payload["recipe"]["finetune"] == TINY_IMITATION
     assert qnet.aq.encoder_cells == (8,) and qnet.aq.decoder_cells == (8,)
     assert json.loads((out / "quantize_metrics.json").read_text()) == metrics
@@ -60,7 +61,13 @@ def test_quantize_refuses_unknown_options(tmp_path, checkpoint):
                                  ("action_refine_steps", 0, "action_refine_steps must be a positive int"),
                                  ("action_code", 11, "action_code must be at most 10"),
                                  ("action_cells", [], "action_cells must list at least one width"),
-                                 ("action_cells", [8, 0], "layer widths must be positive")):
+                                 ("action_cells", [8, 0], "layer widths must be positive"),
+                                 ("observation_quantizer", "pca", "observation_quantizer must be one of"),
+                                 ("hidden_quantizers", ["recursive", "pca"], "hidden_quantizers must list distinct"),
+                                 ("hidden_quantizers", ["mse", "mse"], "hidden_quantizers must list distinct"),
+                                 ("hidden_quantizers", ["mse"], "hidden_quantizer must be 'best' or one of"),
+                                 ("observation_code", 91, r"observation_code must be an int in \[1, 90\]"),
+                                 ("hidden_code", 121, r"hidden_code must be an int in \[1, 120\].*8 features")):
         bad = {**CONFIG, "quantize": {**CONFIG["quantize"], option: value}}
         with pytest.raises(ValueError, match=match):
             quantize_dobnet(checkpoint, tmp_path / "e", bad, logger=None, progress=False)
@@ -68,6 +75,18 @@ def test_quantize_refuses_unknown_options(tmp_path, checkpoint):
     zero = {**CONFIG, "quantize": {**CONFIG["quantize"], "finetune": {**TINY_IMITATION, "rounds": 0}}}
     with pytest.raises(ValueError, match=r"quantize.finetune \(imitate\): rounds"):
         quantize_dobnet(checkpoint, tmp_path / "d", zero, logger=None, progress=False)
+
+
+def test_quantize_with_the_papers_trained_oq_and_the_best_hq(tmp_path, checkpoint):
+    config = {**CONFIG, "quantize": {**CONFIG["quantize"], "observation_quantizer": "qbn", "finetune_full": None,
+                                     "hidden_quantizers": ["recursive", "mse"], "hidden_quantizer": "best"}}
+    metrics = quantize_dobnet(checkpoint, tmp_path / "q", config, logger=None, progress=False)
+    best = min(("recursive", "mse"), key=lambda k: metrics[f"full_{k}"]["R"])
+    assert metrics["hidden_quantizer_used"] == best and "full_balanced_ternary" not in metrics
+    assert not (tmp_path / "q" / "hq_balanced_ternary.pt").exists() and not (tmp_path / "q" / "finetuned_full.pt").exists()
+    qnet, _ = load_quantized(tmp_path / "q" / "quantized_dobnet.pt")
+    assert not isinstance(qnet.oq, BalancedTernaryQBN) and not isinstance(qnet.hq, BalancedTernaryQBN)
+    assert qnet.oq.encoder_cells == (128, 128)  # the paper's trained OQ shape
 
 
 def test_finetune_stages_run_in_order_and_backprop_keeps_the_quantizers(tmp_path):

@@ -4,6 +4,7 @@ from torchrl_a2.modules.dobnet import ActionScale, BoundedHead, DOBNet, DOBNetCo
 __all__ = ["DOBNet", "DOBNetConfig", "BoundedHead", "ActionScale", "save_dobnet", "load_dobnet"]
 from torchrl_a2.modules.quantization import (
     DEFAULT_CODE_KEYS,
+    BalancedTernaryQBN,
     QBN,
     QuantizedRNNModule,
     QuantizerModule,
@@ -18,5 +19,6 @@ from torchrl_a2.modules.quantization import (
 
 __all__ += [
     "tanh_star", "TanhStar", "ternary_round", "TernaryQuantize", "QBN", "QuantizerModule",
-    "QuantizedRNNModule", "observation_quantizer", "action_quantizer", "hidden_quantizer", "DEFAULT_CODE_KEYS",
+    "QuantizedRNNModule", "observation_quantizer", "action_quantizer", "hidden_quantizer", "BalancedTernaryQBN",
+    "DEFAULT_CODE_KEYS",
 ]

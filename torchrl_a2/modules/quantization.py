@@ -12,6 +12,8 @@ Pieces:
 - :class:`QBN`: ``encode(x) -> code``, ``decode(code) -> recon``, ``forward(x) -> (recon, code)``.
 - :func:`observation_quantizer`, :func:`action_quantizer`, :func:`hidden_quantizer`: the paper's
   shapes (OQ, AQ, HQ) with configurable widths.
+- :class:`BalancedTernaryQBN`: a fitted linear quantizer (principal axes, balanced-ternary digits)
+  with the QBN interface: near-lossless codes for OQ and HQ.
 - :class:`QuantizerModule`: the TensorDict wrapper (reads a key, writes the reconstruction and the
   code).
 
@@ -38,6 +40,7 @@ __all__ = [
     "observation_quantizer",
     "action_quantizer",
     "hidden_quantizer",
+    "BalancedTernaryQBN",
     "QuantizerModule",
     "QuantizedRNNModule",
     "DEFAULT_CODE_KEYS",
@@ -236,6 +239,12 @@ class QBN(nn.Module):
     @classmethod
     def from_config(cls, config: dict, seed: int | None = None) -> "QBN":
         """Rebuilds a QBN (fresh weights) from :meth:`to_config`; load the state dict after."""
+        kind = config.get("kind", "qbn")
+        if kind == "balanced_ternary":
+            return BalancedTernaryQBN.from_config(config)
+        if kind != "qbn":
+            raise ValueError(f"unknown quantizer kind {kind!r}; expected 'qbn' or 'balanced_ternary'")
+        config = {k: v for k, v in config.items() if k != "kind"}
         known = {"in_features", "code_width", "encoder_cells", "decoder_cells", "output_bound", "role"}
         unknown = set(config) - known
         if unknown:
@@ -282,6 +291,160 @@ def hidden_quantizer(in_features: int = 128, code_width: int = 64, encoder_cells
     ``num_layers * H`` (the stacked state is quantized as one vector).
     """
     return QBN(in_features, code_width, encoder_cells, decoder_cells, output_bound, "hidden", seed)
+
+
+class BalancedTernaryQBN(QBN):
+    """A linear quantizer that writes each principal coordinate of its input in balanced ternary.
+
+    ``encode``: centre, rotate onto the data's principal axes, scale each kept coordinate's range
+    onto ``3**b - 1`` uniform steps and write the step index as ``b`` balanced-ternary digits
+    (``{-1, 0, 1}``, most significant first). ``decode`` inverts this exactly, so the only error
+    is rounding to the grid, plus the variance of the dropped coordinates. :meth:`fit` spreads the
+    ``code_width`` digits over the coordinates greedily, each to the coordinate whose error it
+    cuts most. A QBN trained by straight-through gradients places its codes far less well (for
+    AQ, 4x the MSE of k-means); a closed loop through HQ is sensitive to every 1e-4 of MSE.
+
+    Nothing is trained: the axes, ranges and digit counts come from the data and are stored as
+    buffers. ``forward`` passes gradients straight through the whole quantizer (the identity), so
+    a net with it inserted finetunes as with a QBN. It is a :class:`QBN` for every consumer
+    (insertion, checkpoints, extraction) but has no ``encoder``/``decoder`` layers.
+
+    Args:
+        in_features: width of the quantized vector.
+        digits: balanced-ternary digits per kept coordinate, largest-variance first (their sum
+            is the code width; at most :attr:`max_digits` each).
+        role: as for :class:`QBN`.
+
+    Examples:
+        >>> data = torch.randn(1000, 3) * torch.tensor([1.0, 0.1, 0.01])
+        >>> q = BalancedTernaryQBN.fit(data, code_width=12, role="generic")
+        >>> q.digits, q.code_width
+        ((6, 4, 2), 12)
+        >>> recon, code = q(data)
+        >>> set(code.unique().tolist()) <= {-1.0, 0.0, 1.0}, bool((recon - data).pow(2).mean() < 1e-4)
+        (True, True)
+        >>> BalancedTernaryQBN.from_config(q.to_config()).digits
+        (6, 4, 2)
+    """
+
+    #: 3**15 steps keep every step index exact in float64 and far below float32 resolution of the input.
+    max_digits = 15
+
+    def __init__(self, in_features: int, digits: Sequence[int], role: str = "generic", seed: int | None = None):
+        digits = tuple(int(b) for b in digits)
+        if not isinstance(in_features, int) or in_features < 1:
+            raise ValueError(f"in_features must be a positive int, got {in_features!r}")
+        if not digits or len(digits) > in_features or any(not 1 <= b <= self.max_digits for b in digits):
+            raise ValueError(f"digits must list 1 to in_features={in_features} counts in [1, {self.max_digits}], "
+                             f"got {digits}")
+        nn.Module.__init__(self)
+        if role not in self.roles:
+            raise ValueError(f"role must be one of {self.roles}, got {role!r}")
+        self.in_features, self.code_width, self.role, self.digits = in_features, sum(digits), role, digits
+        self.encoder_cells, self.decoder_cells, self.output_bound = (), (), None
+        k = len(digits)
+        self.register_buffer("mean", torch.zeros(in_features, dtype=torch.float64))
+        self.register_buffer("axes", torch.eye(in_features, k, dtype=torch.float64))  # [in, k], orthonormal columns
+        self.register_buffer("low", torch.full((k,), -1.0, dtype=torch.float64))
+        self.register_buffer("high", torch.ones(k, dtype=torch.float64))
+        # Digit t belongs to coordinate coord[t] with place value 3**place[t] (most significant first).
+        coord = torch.repeat_interleave(torch.arange(k), torch.tensor(digits))
+        place = torch.cat([torch.arange(b - 1, -1, -1) for b in digits])
+        self.register_buffer("_coord", coord, persistent=False)
+        self.register_buffer("_place_value", torch.pow(3.0, place.double()), persistent=False)
+        self.register_buffer("_steps", torch.pow(3.0, torch.tensor(digits, dtype=torch.float64)) - 1, persistent=False)
+
+    @classmethod
+    def fit(cls, data: torch.Tensor, code_width: int, role: str = "generic", margin: float = 0.05) -> "BalancedTernaryQBN":
+        """The quantizer of ``data [N, in_features]`` with ``code_width`` digits.
+
+        Each kept coordinate's grid spans its data range widened by ``margin`` of it on both sides
+        (a closed loop strays a little past its recorded states; values beyond are clamped).
+        """
+        if not isinstance(data, torch.Tensor) or data.dim() != 2 or data.shape[0] < 2:
+            raise ValueError(f"data must be a [N >= 2, features] tensor, got "
+                             f"{tuple(data.shape) if isinstance(data, torch.Tensor) else type(data).__name__}")
+        if not bool(torch.isfinite(data).all()):
+            raise ValueError("data holds NaN or infinite values")
+        if not isinstance(code_width, int) or code_width < 1:
+            raise ValueError(f"code_width must be a positive int, got {code_width!r}")
+        if not margin >= 0:
+            raise ValueError(f"margin must be >= 0, got {margin!r}")
+        n, width = data.shape
+        if code_width > cls.max_digits * width:
+            raise ValueError(f"code_width {code_width} is more than {cls.max_digits} digits for each of the "
+                             f"{width} features (at most {cls.max_digits * width})")
+        x = data.double()
+        mean = x.mean(0)
+        centred = x - mean
+        eigvals, eigvecs = torch.linalg.eigh(centred.T @ centred / n)
+        axes = eigvecs.flip(-1)  # largest variance first
+        axes = axes * torch.where(axes.sum(0) < 0, -1.0, 1.0)  # a fixed sign per axis: the same data, the same code
+        z = centred @ axes
+        low, high = z.min(0).values, z.max(0).values
+        pad = margin * (high - low) + 1e-12
+        low, high = low - pad, high + pad
+        variance = z.var(0)
+        digits = [0] * width
+
+        def error(i: int) -> float:  # expected squared error of coordinate i with its current digits
+            if digits[i] == 0:
+                return variance[i].item()
+            if digits[i] == cls.max_digits:
+                return -1.0
+            return ((high[i] - low[i]).item() / (3 ** digits[i] - 1)) ** 2 / 12
+
+        for _ in range(code_width):
+            digits[max(range(width), key=error)] += 1
+        kept = [i for i in range(width) if digits[i]]
+        kept.sort(key=lambda i: -variance[i].item())
+        q = cls(width, [digits[i] for i in kept], role)
+        q.mean.copy_(mean)
+        q.axes.copy_(axes[:, kept])
+        q.low.copy_(low[kept])
+        q.high.copy_(high[kept])
+        return q
+
+    def _step_index(self, x: torch.Tensor) -> torch.Tensor:
+        z = (x.double() - self.mean) @ self.axes
+        return ((z - self.low) / (self.high - self.low)).clamp(0, 1).mul(self._steps).round()
+
+    def encode(self, x: torch.Tensor) -> torch.Tensor:
+        """Balanced-ternary code ``[..., code_width]`` of ``x [..., in_features]``."""
+        self._check(x, self.in_features, "inputs")
+        index = self._step_index(x).index_select(-1, self._coord)
+        return (torch.floor(index / self._place_value) % 3 - 1).to(x.dtype)
+
+    def decode(self, code: torch.Tensor) -> torch.Tensor:
+        """Reconstruction ``[..., in_features]`` of a code ``[..., code_width]`` (any ternary code is valid)."""
+        self._check(code, self.code_width, "codes")
+        weighted = (code.double() + 1) * self._place_value
+        index = torch.zeros(*code.shape[:-1], len(self.digits), dtype=torch.float64, device=code.device)
+        index.index_add_(-1, self._coord, weighted)
+        z = self.low + index / self._steps * (self.high - self.low)
+        return (z @ self.axes.T + self.mean).to(code.dtype)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        code = self.encode(x)
+        return x + (self.decode(code) - x).detach(), code  # straight through the whole quantizer
+
+    def fold_standardization(self, mean, std, inverse: bool = False) -> None:
+        raise NotImplementedError("a BalancedTernaryQBN is fitted on raw values; it has nothing to fold")
+
+    def to_config(self) -> dict:
+        return {"kind": "balanced_ternary", "in_features": self.in_features, "digits": list(self.digits),
+                "role": self.role}
+
+    @classmethod
+    def from_config(cls, config: dict, seed: int | None = None) -> "BalancedTernaryQBN":
+        known = {"kind", "in_features", "digits", "role"}
+        unknown = set(config) - known
+        if unknown:
+            raise ValueError(f"unknown BalancedTernaryQBN config entries {sorted(unknown)}; expected {sorted(known)}")
+        return cls(config["in_features"], config["digits"], config.get("role", "generic"))
+
+    def extra_repr(self) -> str:
+        return f"role={self.role!r}, in_features={self.in_features}, code_width={self.code_width}, digits={self.digits}"
 
 
 # --- TensorDict wrappers -----------------------------------------------------------------------

@@ -24,10 +24,10 @@ from tqdm.auto import tqdm
 
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import make_policy_env
-from torchrl_a2.modules.quantization import QBN, QuantizedRNNModule
+from torchrl_a2.modules.quantization import QBN, BalancedTernaryQBN, QuantizedRNNModule
 
-__all__ = ["collect_rollout_data", "load_rollout_data", "train_quantizer", "refine_codebook", "ternary_codes",
-           "recursive_loss", "rollout_keys", "MAX_LISTED_CODE_WIDTH"]
+__all__ = ["collect_rollout_data", "load_rollout_data", "train_quantizer", "refine_codebook", "fit_balanced_ternary",
+           "ternary_codes", "recursive_loss", "rollout_keys", "MAX_LISTED_CODE_WIDTH"]
 
 #: The sample names ``collect_rollout_data`` understands, and the rollout entries they come from.
 #: ``hidden`` is the RNN state the step produced (what HQ quantizes), flattened to ``[L * H]``.
@@ -170,7 +170,10 @@ def _as_tensor(data, key: str) -> torch.Tensor:
 
 
 def _samples(qbn: QBN, data, key: str) -> torch.Tensor:
-    """``data[key]`` as ``[N, F]``, refused unless ``F`` is what ``qbn`` reads."""
+    """``data[key]`` as ``[N, F]``, refused unless ``F`` is what ``qbn`` reads (and ``qbn`` trains)."""
+    if isinstance(qbn, BalancedTernaryQBN):
+        raise ValueError(f"the {qbn.role} quantizer is a BalancedTernaryQBN: it is fitted (fit_balanced_ternary), "
+                         "not trained")
     x = _as_tensor(data, key)
     if x.shape[-1] != qbn.in_features:
         raise ValueError(f"{qbn.role} quantizer has in_features={qbn.in_features} but {key!r} has width {x.shape[-1]}")
@@ -278,6 +281,23 @@ def train_quantizer(qbn: QBN, data, key: str, steps: int | None = None, epochs: 
 
 #: The widest code :func:`refine_codebook` lists all codes of (``3**10``): AQ-sized codes, not OQ/HQ ones.
 MAX_LISTED_CODE_WIDTH = 10
+
+
+def fit_balanced_ternary(data, key: str, code_width: int, role: str = "generic") -> tuple[BalancedTernaryQBN, float]:
+    """:meth:`BalancedTernaryQBN.fit <torchrl_a2.modules.quantization.BalancedTernaryQBN.fit>` on ``data[key]``:
+    ``(quantizer, its MSE on the data)``.
+
+    ``data`` is what :func:`train_quantizer` reads (a replay buffer, a TensorDict or a tensor).
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> q, mse = fit_balanced_ternary(TensorDict(action=torch.rand(500, 3)), "action", 24, "action")
+        >>> q.code_width, mse < 1e-5
+        (24, True)
+    """
+    x = _as_tensor(data, key)
+    qbn = BalancedTernaryQBN.fit(x, code_width, role)
+    return qbn, _reconstruction_mse(qbn, x)
 
 
 def ternary_codes(width: int) -> torch.Tensor:

@@ -1,4 +1,4 @@
-"""Steps two to four of A²: train OQ and AQ, finetune the quantized net, train HQ, assemble.
+"""Steps two to four of A²: fit (or train) OQ, train AQ, finetune the quantized net, make HQ, assemble.
 
 Each sub-step leaves an artifact in the output directory (written atomically) and is skipped when
 that artifact exists, so an interrupted ``quantize`` resumes where it stopped.
@@ -14,21 +14,28 @@ from torchrl_a2.checkpoint import atomic_write_json, load_checkpoint, save_check
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import evaluate
 from torchrl_a2.modules import load_dobnet
-from torchrl_a2.modules.quantization import QBN, action_quantizer, hidden_quantizer, observation_quantizer
+from torchrl_a2.modules.quantization import (QBN, BalancedTernaryQBN, action_quantizer, hidden_quantizer,
+                                             observation_quantizer)
 from torchrl_a2.quantized import QuantizedDOBNet, load_quantized, save_quantized
 from torchrl_a2.training.a2c import ActorCriticConfig, train_actor_critic
 from torchrl_a2.training.backprop import BackpropConfig, backprop_finetune, closed_loop_norms
 from torchrl_a2.training.common import make_logger
 from torchrl_a2.training.imitate import ImitationConfig, trainable_parameters, imitate
-from torchrl_a2.training.qbn import MAX_LISTED_CODE_WIDTH, collect_rollout_data, refine_codebook, train_quantizer
+from torchrl_a2.training.qbn import (MAX_LISTED_CODE_WIDTH, collect_rollout_data, fit_balanced_ternary, refine_codebook,
+                                    train_quantizer)
 
-__all__ = ["QUANTIZE_DEFAULTS", "quantize_dobnet", "train_qbn", "train_qbn_on", "make_action_quantizer"]
+__all__ = ["QUANTIZE_DEFAULTS", "quantize_dobnet", "train_qbn", "train_qbn_on", "fit_qbn_on", "make_action_quantizer"]
 
 QUANTIZE_DEFAULTS = {
     "collect_episodes": 400, "collect_seed": 20000,
-    # OQ 128 wide: the observer differences velocities, so OQ's error reaches the disturbance estimate
-    # amplified by 1/dt; 128 units halved the reconstruction error of 64 (benchmarks/oq_variants.py).
-    "observation_code": 128, "action_code": 4, "hidden_code": 128,
+    # OQ and HQ: "balanced_ternary" (BalancedTernaryQBN, fitted: principal axes written in balanced-ternary
+    # digits) or "qbn" / the QBN losses (the paper's trained autoencoders). The closed loop is sensitive to
+    # every 1e-4 of HQ's MSE, and the observer differences velocities (OQ's error reaches the disturbance
+    # estimate amplified by 1/dt); the fitted codes are near lossless where the trained QBNs cost R +18% (OQ)
+    # and +78% to +142% (HQ as-is) (docs/reproduction.md). A QBN OQ did best 128 wide (benchmarks/oq_variants.py).
+    # HQ: 640 digits are 5 per unit of a 128-unit GRU (243 levels per principal axis; benchmarks/hq_sensitivity.py).
+    "observation_quantizer": "balanced_ternary",
+    "observation_code": 64, "action_code": 4, "hidden_code": 640,
     "hidden_cells": [128, 96],  # HQ's encoder widths (its decoder mirrors them): hidden_quantizer's default
     # AQ's encoder widths; its decoder mirrors them as HQ's does (one decoder layer, the paper's 5 linear
     # layers, fitted the 81 centroids worse: R 0.784 against 0.767 with AQ alone). After straight-through
@@ -44,17 +51,23 @@ QUANTIZE_DEFAULTS = {
     # A list runs stages in order (e.g. imitation, then a short backprop); with Lloyd-refined AQ a
     # backprop polish made step three worse here (docs/reproduction.md).
     "finetune": {"method": "imitate", "rounds": 10, "train_quantizers": True},
-    "hidden_loss": "recursive", "eta": 10.0,
+    # HQs made and evaluated as-is (the paper's recursive loss, the plain loss for comparison, the fitted
+    # quantizer), and the one the net keeps ("best": the most stable as-is on the validation episodes).
+    "hidden_quantizers": ["balanced_ternary", "recursive", "mse"], "hidden_quantizer": "balanced_ternary",
+    "eta": 10.0,
     # HQ data: the paper recorded 1000 episodes. Later rounds add the states the loop visits with HQ
     # inserted (quantization errors move the closed loop off the data HQ was trained on).
     "hidden_episodes": 1000, "hidden_rounds": 3,
-    # Beyond the paper (which inserts HQ as-is): finetune the fully quantized net the same way, HQ
-    # inside the recurrence; None inserts HQ as-is.
-    "finetune_full": {"method": "imitate", "rounds": 12, "updates_per_round": 50, "batch_size": 64,
-                      "train_quantizers": True},
+    # Beyond the paper (which inserts HQ as-is): finetune the fully quantized net the same way, HQ inside the
+    # recurrence; None inserts HQ as-is. With the fitted HQ the net is already where step three left it
+    # (12 imitation rounds: validation R 0.769 -> 0.772); a trained QBN HQ needs it (e.g. {"method":
+    # "imitate", "rounds": 12, "updates_per_round": 50, "batch_size": 64, "train_quantizers": True}: 1.78 -> 1.06).
+    "finetune_full": None,
     "validation_episodes": 200, "validation_seed": 10_000, "seed": 0,
 }
 _ROLES = ("observation", "action", "hidden")
+_OBSERVATION_KINDS = ("balanced_ternary", "qbn")
+_HIDDEN_KINDS = ("balanced_ternary", "recursive", "mse")
 
 
 def _summary(policy, platform, cfg) -> dict:
@@ -124,6 +137,24 @@ def closed_loop_hidden(qnet: QuantizedDOBNet, episodes: int, seed: int, platform
         closed_loop_norms(lambda o, p, s: qnet.step(o, p, s, record=states), td["observation"],
                           env.disturbance_params, platform)
     return torch.cat(states)
+
+
+def fit_qbn_on(path: Path, data, key: str, code_width: int, role: str) -> tuple[QBN, float]:
+    """:func:`~torchrl_a2.training.qbn.fit_balanced_ternary` on ``data[key]``, saved at ``path`` (or reloaded)."""
+    if path.exists():
+        return _load_trained_qbn(path)
+    qbn, mse = fit_balanced_ternary(data, key, code_width, role)
+    _save_qbn(path, qbn, train_mse=mse)
+    return qbn, mse
+
+
+def _make_hidden_quantizer(qnet: QuantizedDOBNet, cfg: dict, kind: str, platform: PlatformConfig, progress: bool,
+                           log) -> tuple[QBN, float]:
+    """HQ of one ``kind``: fitted on the OQ+AQ net's closed-loop states, or a QBN trained with that loss."""
+    if kind == "balanced_ternary":
+        data = closed_loop_hidden(qnet, cfg["hidden_episodes"], cfg["collect_seed"] + 1, platform)
+        return fit_balanced_ternary(data, "hidden", cfg["hidden_code"], "hidden")
+    return _train_hidden_quantizer(qnet, cfg, kind, platform, progress, log)
 
 
 def _train_hidden_quantizer(qnet: QuantizedDOBNet, cfg: dict, loss: str, platform: PlatformConfig, progress: bool,
@@ -211,8 +242,16 @@ def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv
     bad_roles = [r for r in cfg["standardize"] if r not in _ROLES]
     if bad_roles:
         raise ValueError(f"quantize.standardize names unknown quantizer(s) {bad_roles}; choose from {list(_ROLES)}")
-    if cfg["hidden_loss"] not in ("recursive", "mse", "best"):
-        raise ValueError(f"quantize.hidden_loss must be 'recursive', 'mse' or 'best', got {cfg['hidden_loss']!r}")
+    if cfg["observation_quantizer"] not in _OBSERVATION_KINDS:
+        raise ValueError(f"quantize.observation_quantizer must be one of {list(_OBSERVATION_KINDS)}, "
+                         f"got {cfg['observation_quantizer']!r}")
+    kinds = cfg["hidden_quantizers"]
+    if (not isinstance(kinds, (list, tuple)) or not kinds or any(k not in _HIDDEN_KINDS for k in kinds)
+            or len(set(kinds)) != len(kinds)):
+        raise ValueError(f"quantize.hidden_quantizers must list distinct kinds among {list(_HIDDEN_KINDS)}, got {kinds!r}")
+    if cfg["hidden_quantizer"] != "best" and cfg["hidden_quantizer"] not in kinds:
+        raise ValueError(f"quantize.hidden_quantizer must be 'best' or one of quantize.hidden_quantizers {list(kinds)}, "
+                         f"got {cfg['hidden_quantizer']!r}")
     if not isinstance(cfg["action_refine_rounds"], int) or cfg["action_refine_rounds"] < 0:
         raise ValueError("quantize.action_refine_rounds must be a non-negative int, "
                          f"got {cfg['action_refine_rounds']!r}")
@@ -229,6 +268,14 @@ def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv
     log = make_logger(logger, out_dir / "logs", "quantize")
     net, _ = load_dobnet(checkpoint)
     teacher, _ = load_dobnet(checkpoint)  # the continuous net the finetunings imitate; ``net`` is finetuned in place
+    fitted = [(role, width, code) for role, width, code, used in (
+        ("observation", 6, "observation_code", cfg["observation_quantizer"] == "balanced_ternary"),
+        ("hidden", net.config.hidden_size, "hidden_code", "balanced_ternary" in kinds)) if used]
+    for role, width, code in fitted:  # before any training: a fitted code has at most max_digits per feature
+        if not isinstance(cfg[code], int) or not 1 <= cfg[code] <= BalancedTernaryQBN.max_digits * width:
+            raise ValueError(f"quantize.{code} must be an int in [1, {BalancedTernaryQBN.max_digits * width}] for the "
+                             f"balanced-ternary {role} quantizer ({BalancedTernaryQBN.max_digits} digits for each of "
+                             f"{width} features), got {cfg[code]!r}")
     metrics_path = out_dir / "quantize_metrics.json"
     metrics = json.loads(metrics_path.read_text()) if metrics_path.exists() else {}
 
@@ -245,9 +292,12 @@ def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv
         data = None if (out_dir / "oq.pt").exists() and (out_dir / "aq.pt").exists() else collect_rollout_data(
             net.policy, cfg["collect_episodes"], cfg["collect_seed"], platform, keys=("observation", "action"),
             progress=progress)
-        oq, oq_mse = train_qbn_on(out_dir / "oq.pt", lambda: observation_quantizer(6, cfg["observation_code"],
-                                  seed=cfg["seed"]), data, "observation", cfg, seed=cfg["seed"], progress=progress,
-                                  logger=log)
+        if cfg["observation_quantizer"] == "balanced_ternary":
+            oq, oq_mse = fit_qbn_on(out_dir / "oq.pt", data, "observation", cfg["observation_code"], "observation")
+        else:
+            oq, oq_mse = train_qbn_on(out_dir / "oq.pt", lambda: observation_quantizer(6, cfg["observation_code"],
+                                      seed=cfg["seed"]), data, "observation", cfg, seed=cfg["seed"],
+                                      progress=progress, logger=log)
         aq, aq_mse = train_qbn_on(out_dir / "aq.pt", lambda: make_action_quantizer(cfg), data, "action", cfg,
                                   seed=cfg["seed"], progress=progress, logger=log,
                                   refine_rounds=cfg["action_refine_rounds"])
@@ -261,22 +311,22 @@ def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv
     qnet, _ = load_quantized(finetuned_path)
     if "finetuned_oq_aq" not in metrics:
         note("finetuned_oq_aq", _summary(qnet.policy, platform, cfg))
-    # Step four: hidden states of the finetuned quantized net, then HQ (recursive and plain losses).
-    hq_paths = {"recursive": out_dir / "hq_recursive.pt", "mse": out_dir / "hq_mse.pt"}
+    # Step four: hidden states of the finetuned quantized net, then each HQ kind, inserted as-is.
     hidden = {}
-    for loss, path in hq_paths.items():
+    for kind in kinds:
+        path = out_dir / f"hq_{kind}.pt"
         if path.exists():
             hq, mse = _load_trained_qbn(path)
         else:
-            hq, mse = _train_hidden_quantizer(qnet, cfg, loss, platform, progress, log)
+            hq, mse = _make_hidden_quantizer(qnet, cfg, kind, platform, progress, log)
             _save_qbn(path, hq, train_mse=mse)
-        hidden[loss] = hq
-        if f"full_{loss}" not in metrics:
-            note(f"full_{loss}", {**_summary(qnet.with_hidden(hq).policy, platform, cfg), "train_mse": mse})
-    choice = cfg["hidden_loss"]
+        hidden[kind] = hq
+        if f"full_{kind}" not in metrics:
+            note(f"full_{kind}", {**_summary(qnet.with_hidden(hq).policy, platform, cfg), "train_mse": mse})
+    choice = cfg["hidden_quantizer"]
     if choice == "best":
         choice = min(hidden, key=lambda k: metrics[f"full_{k}"]["R"])
-    note("hidden_loss_used", choice)
+    note("hidden_quantizer_used", choice)
     full = qnet.with_hidden(hidden[choice])
     if cfg["finetune_full"]:
         full_path = out_dir / "finetuned_full.pt"
