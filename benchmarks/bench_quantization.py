@@ -70,8 +70,8 @@ def main():
         rows["AQ only, inserted"] = summary(QuantizedDOBNet(net, None, aq).policy, a.episodes, a.seed)
         rows["OQ+AQ inserted (before finetuning)"] = summary(QuantizedDOBNet(net, oq, aq).policy, a.episodes, a.seed)
         rows["OQ+AQ finetuned"] = summary(finetuned.policy, a.episodes, a.seed)
-        recipe = {**QUANTIZE_DEFAULTS, **payload["recipe"]}
-        for kind in recipe["hidden_quantizers"]:
+        # runs made before the fitted HQ recorded hidden_loss and trained the two QBN HQs
+        for kind in payload["recipe"].get("hidden_quantizers", ["recursive", "mse"]):
             hq = _load_qbn(q / f"hq_{kind}.pt")
             label = "balanced ternary" if kind == "balanced_ternary" else f"QBN, {kind} loss"
             rows[f"HQ ({label}) inserted as-is"] = summary(finetuned.with_hidden(hq).policy, a.episodes, a.seed)

@@ -52,7 +52,7 @@ def main():
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--noise", type=float, nargs="*", default=[0.003, 0.01, 0.02, 0.05])
-    p.add_argument("--widths", type=int, nargs="*", default=[128, 256, 384, 512])
+    p.add_argument("--widths", type=int, nargs="*", default=[128, 256, 384, 512, 640, 768])
     p.add_argument("--json")
     a = p.parse_args()
     torch.set_num_threads(1)

@@ -1,6 +1,6 @@
 """Steps two to four on the shipped DOB-net: OQ fitted and AQ trained on its rollouts, inserted, the
 quantized net finetuned by imitating the continuous net on its own trajectories (DAgger), then HQ
-inside the recurrence and the same finetuning once more.
+inside the recurrence (with the paper's trained HQ, the same finetuning once more).
 
     python examples/quantize_dobnet.py --episodes 50 --steps 300 --rounds 3
     python examples/quantize_dobnet.py --trained-oq-hq   # the paper's trained QBNs for OQ and HQ
@@ -21,7 +21,7 @@ parser = argparse.ArgumentParser()
 parser.add_argument("--out", default="runs/example_quantize")
 parser.add_argument("--episodes", type=int, default=50, help="episodes recorded for the quantizers (paper: 400)")
 parser.add_argument("--steps", type=int, default=300, help="gradient steps per quantizer")
-parser.add_argument("--rounds", type=int, default=3, help="imitation rounds (the preset: 10, then 12)")
+parser.add_argument("--rounds", type=int, default=3, help="imitation rounds (the preset: 10)")
 parser.add_argument("--trained-oq-hq", action="store_true", help="QBNs trained by straight-through gradients for OQ "
                     "and HQ (the paper's) instead of the fitted balanced-ternary quantizers")
 args = parser.parse_args()
@@ -53,15 +53,16 @@ imitate(qnet, teacher, args.out, finetune, name="finetune")
 show("OQ + AQ finetuned    R", qnet.policy)
 
 # Step four: hidden states of the quantized net, HQ inserted in the recurrence (the closed loop needs
-# its MSE below about 1e-5: 512 fitted digits for the 128 GRU units).
+# its MSE below about 1e-5: 5 fitted digits per GRU unit, 640 for the shipped net's 128).
 hidden = collect_rollout_data(qnet.policy, args.episodes, seed=2, keys=("hidden",))
 if args.trained_oq_hq:  # the paper's recursive loss
     hq = hidden_quantizer(net.config.hidden_size, 256, encoder_cells=(256, 256), decoder_cells=(256, 256), seed=0)
     train_quantizer(hq, hidden, "hidden", steps=args.steps, lr_min=1e-5, loss="recursive", eta=10.0)
 else:
-    hq, _ = fit_balanced_ternary(hidden, "hidden", 4 * net.config.hidden_size, "hidden")
+    hq, _ = fit_balanced_ternary(hidden, "hidden", 5 * net.config.hidden_size, "hidden")
 full = qnet.with_hidden(hq)
 show("HQ inserted          R", full.policy)
-imitate(full, teacher, args.out, finetune, name="finetune_full")  # HQ inside the recurrence now
+if args.trained_oq_hq:  # a trained HQ needs the net to adapt to it; the fitted one does not
+    imitate(full, teacher, args.out, finetune, name="finetune_full")  # HQ inside the recurrence now
 show("fully quantized      R", full.policy)
 save_quantized(f"{args.out}/quantized_dobnet.pt", full)

@@ -23,7 +23,9 @@ def test_codes_are_ternary_and_the_error_is_the_grid_rounding():
     q = BalancedTernaryQBN.fit(x, 20, "generic")
     recon, code = q(x)
     assert code.shape == (2000, 20) and set(code.unique().tolist()) <= {-1.0, 0.0, 1.0}
-    assert sum(q.digits) == 20 and list(q.digits) == sorted(q.digits, reverse=True)
+    assert sum(q.digits) == 20
+    spread = ((x.double() - q.mean) @ q.axes).var(0)
+    assert bool((spread[:-1] >= spread[1:]).all())  # kept axes come largest variance first
     # Along each kept axis the error is at most half a grid step; the dropped axes keep their spread.
     z_err = ((recon - x).double() @ q.axes).abs()
     half_step = (q.high - q.low) / q._steps / 2
@@ -50,11 +52,21 @@ def test_fit_is_deterministic_and_a_checkpoint_restores_the_same_codes():
     assert torch.equal(restored.encode(x), a.encode(x)) and torch.equal(restored(x)[0], a(x)[0])
 
 
-def test_gradient_passes_straight_through():
+def test_forward_is_the_decoded_code_and_the_gradient_passes_straight_through():
     q = BalancedTernaryQBN.fit(_data(), 10)
     x = _data(7, seed=1).requires_grad_()
-    q(x)[0].sum().backward()
+    recon, code = q(x)
+    assert torch.equal(recon, q.decode(code))  # what the next step gets depends on the code alone
+    recon.sum().backward()
     assert torch.equal(x.grad, torch.ones_like(x))
+
+
+def test_casting_the_module_keeps_the_codes():
+    x = _data()
+    q = BalancedTernaryQBN.fit(x, 16)
+    code = q.encode(x)
+    q.float()  # e.g. a parent module cast to float32: the grid is still used in float64
+    assert torch.equal(q.encode(x), code) and q(x)[0].dtype == torch.float32
 
 
 def test_values_beyond_the_range_clamp_to_the_extreme_codes():
@@ -73,6 +85,8 @@ def test_inserted_into_a_dobnet_policy_observation_and_hidden():
         td = env.rollout(5, policy, break_when_any_done=False)
     assert td["observation_code"].shape == (2, 5, 30) and td["hidden_code"].shape == (2, 5, 40)
     assert set(td["hidden_code"].unique().tolist()) <= {-1.0, 0.0, 1.0}
+    # The state the next step receives is the decoded code, not the GRU's own output.
+    assert torch.allclose(td["next", "recurrent_state"].flatten(-2), hq.decode(td["hidden_code"]), atol=1e-6)
 
 
 def test_bad_input_is_refused_with_what_is_wrong():
@@ -90,11 +104,15 @@ def test_bad_input_is_refused_with_what_is_wrong():
         q.encode(torch.zeros(3, 4))
     with pytest.raises(ValueError, match="expects codes of width 8"):
         q.decode(torch.zeros(3, 7))
+    with pytest.raises(ValueError, match="NaN or infinite inputs"):
+        q.encode(torch.full((1, 5), float("nan")))
     with pytest.raises(ValueError, match="digits must list"):
         BalancedTernaryQBN(3, [16])
     with pytest.raises(ValueError, match="unknown quantizer kind 'pca'"):
         QBN.from_config({**q.to_config(), "kind": "pca"})
-    for train in (lambda: train_quantizer(q, x, "x", steps=1), lambda: refine_codebook(q, x, "x", rounds=1, steps=1)):
+    wide = BalancedTernaryQBN.fit(x, 12)  # wider than refine_codebook lists: still named as fitted
+    for train in (lambda: train_quantizer(q, x, "x", steps=1), lambda: refine_codebook(q, x, "x", rounds=1, steps=1),
+                  lambda: refine_codebook(wide, x, "x", rounds=1, steps=1)):
         with pytest.raises(ValueError, match="fitted.*not trained"):
             train()
     with pytest.raises(ValueError, match="no 'observation' in the data"):

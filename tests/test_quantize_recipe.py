@@ -2,7 +2,9 @@
 import json
 
 import pytest
+import torch
 
+from torchrl_a2.checkpoint import load_checkpoint
 from torchrl_a2.modules import BalancedTernaryQBN, DOBNet, DOBNetConfig, save_dobnet
 from torchrl_a2.quantized import load_quantized
 from torchrl_a2.training.quantize import quantize_dobnet
@@ -85,6 +87,8 @@ def test_quantize_with_the_papers_trained_oq_and_the_best_hq(tmp_path, checkpoin
     assert metrics["hidden_quantizer_used"] == best and "full_balanced_ternary" not in metrics
     assert not (tmp_path / "q" / "hq_balanced_ternary.pt").exists() and not (tmp_path / "q" / "finetuned_full.pt").exists()
     qnet, _ = load_quantized(tmp_path / "q" / "quantized_dobnet.pt")
+    kept = load_checkpoint(tmp_path / "q" / f"hq_{best}.pt", "qbn")["state_dict"]
+    assert all(torch.equal(qnet.hq.state_dict()[k], v) for k, v in kept.items())  # the net carries that HQ
     assert not isinstance(qnet.oq, BalancedTernaryQBN) and not isinstance(qnet.hq, BalancedTernaryQBN)
     assert qnet.oq.encoder_cells == (128, 128)  # the paper's trained OQ shape
 

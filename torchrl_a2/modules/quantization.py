@@ -299,15 +299,18 @@ class BalancedTernaryQBN(QBN):
     ``encode``: centre, rotate onto the data's principal axes, scale each kept coordinate's range
     onto ``3**b - 1`` uniform steps and write the step index as ``b`` balanced-ternary digits
     (``{-1, 0, 1}``, most significant first). ``decode`` inverts this exactly, so the only error
-    is rounding to the grid, plus the variance of the dropped coordinates. :meth:`fit` spreads the
-    ``code_width`` digits over the coordinates greedily, each to the coordinate whose error it
-    cuts most. A QBN trained by straight-through gradients places its codes far less well (for
-    AQ, 4x the MSE of k-means); a closed loop through HQ is sensitive to every 1e-4 of MSE.
+    is rounding to the grid, plus the variance of the dropped coordinates. :meth:`fit` hands out
+    the ``code_width`` digits one at a time, each to the coordinate whose expected error is then
+    largest (its variance while it has no digit, then ``step**2 / 12``), as reverse water-filling
+    does. A QBN trained by straight-through gradients places its codes far less well (for AQ, 4x
+    the MSE of k-means); a closed loop through HQ is sensitive to every 1e-5 of MSE.
 
     Nothing is trained: the axes, ranges and digit counts come from the data and are stored as
-    buffers. ``forward`` passes gradients straight through the whole quantizer (the identity), so
-    a net with it inserted finetunes as with a QBN. It is a :class:`QBN` for every consumer
-    (insertion, checkpoints, extraction) but has no ``encoder``/``decoder`` layers.
+    float64 buffers (kept float64 in use whatever ``.to()`` did to them). ``forward`` returns
+    exactly ``decode(code)``, so what the next step receives is a function of the code, and passes
+    gradients straight through the whole quantizer (the identity), so a net with it inserted
+    finetunes as with a QBN. It is a :class:`QBN` for every consumer (insertion, checkpoints,
+    extraction) but has no ``encoder``/``decoder`` layers.
 
     Args:
         in_features: width of the quantized vector.
@@ -405,28 +408,33 @@ class BalancedTernaryQBN(QBN):
         q.high.copy_(high[kept])
         return q
 
-    def _step_index(self, x: torch.Tensor) -> torch.Tensor:
-        z = (x.double() - self.mean) @ self.axes
-        return ((z - self.low) / (self.high - self.low)).clamp(0, 1).mul(self._steps).round()
+    def _grid(self) -> tuple[torch.Tensor, ...]:
+        """mean, axes, low, high, place values, steps in float64 (``.float()`` on a parent casts buffers)."""
+        return tuple(t.double() for t in (self.mean, self.axes, self.low, self.high, self._place_value, self._steps))
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         """Balanced-ternary code ``[..., code_width]`` of ``x [..., in_features]``."""
         self._check(x, self.in_features, "inputs")
-        index = self._step_index(x).index_select(-1, self._coord)
-        return (torch.floor(index / self._place_value) % 3 - 1).to(x.dtype)
+        if not bool(torch.isfinite(x).all()):
+            raise ValueError(f"{self.role} quantizer got NaN or infinite inputs")
+        mean, axes, low, high, place_value, steps = self._grid()
+        z = (x.detach().double() - mean) @ axes
+        index = ((z - low) / (high - low)).clamp(0, 1).mul(steps).round().index_select(-1, self._coord)
+        return (torch.floor(index / place_value) % 3 - 1).to(x.dtype)
 
     def decode(self, code: torch.Tensor) -> torch.Tensor:
         """Reconstruction ``[..., in_features]`` of a code ``[..., code_width]`` (any ternary code is valid)."""
         self._check(code, self.code_width, "codes")
-        weighted = (code.double() + 1) * self._place_value
+        mean, axes, low, high, place_value, steps = self._grid()
+        weighted = (code.detach().double() + 1) * place_value
         index = torch.zeros(*code.shape[:-1], len(self.digits), dtype=torch.float64, device=code.device)
         index.index_add_(-1, self._coord, weighted)
-        z = self.low + index / self._steps * (self.high - self.low)
-        return (z @ self.axes.T + self.mean).to(code.dtype)
+        z = low + index / steps * (high - low)
+        return (z @ axes.T + mean).to(code.dtype)
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         code = self.encode(x)
-        return x + (self.decode(code) - x).detach(), code  # straight through the whole quantizer
+        return self.decode(code) + (x - x.detach()), code  # decode(code) exactly, identity gradient
 
     def fold_standardization(self, mean, std, inverse: bool = False) -> None:
         raise NotImplementedError("a BalancedTernaryQBN is fitted on raw values; it has nothing to fold")

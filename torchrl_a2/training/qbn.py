@@ -169,11 +169,15 @@ def _as_tensor(data, key: str) -> torch.Tensor:
     return data.reshape(data.shape[0], -1).float() if data.dim() != 2 else data.float()
 
 
-def _samples(qbn: QBN, data, key: str) -> torch.Tensor:
-    """``data[key]`` as ``[N, F]``, refused unless ``F`` is what ``qbn`` reads (and ``qbn`` trains)."""
+def _require_trained_kind(qbn: QBN) -> None:
     if isinstance(qbn, BalancedTernaryQBN):
         raise ValueError(f"the {qbn.role} quantizer is a BalancedTernaryQBN: it is fitted (fit_balanced_ternary), "
                          "not trained")
+
+
+def _samples(qbn: QBN, data, key: str) -> torch.Tensor:
+    """``data[key]`` as ``[N, F]``, refused unless ``F`` is what ``qbn`` reads (and ``qbn`` trains)."""
+    _require_trained_kind(qbn)
     x = _as_tensor(data, key)
     if x.shape[-1] != qbn.in_features:
         raise ValueError(f"{qbn.role} quantizer has in_features={qbn.in_features} but {key!r} has width {x.shape[-1]}")
@@ -340,6 +344,7 @@ def refine_codebook(qbn: QBN, data, key: str, rounds: int = 10, steps: int = 200
         >>> refine_codebook(aq, x, "action", rounds=3, steps=300, progress=False) < st
         True
     """
+    _require_trained_kind(qbn)
     if qbn.code_width > MAX_LISTED_CODE_WIDTH:
         raise ValueError(f"refine_codebook lists all 3**{qbn.code_width} codes of the {qbn.role} quantizer; "
                          f"it is meant for code widths up to {MAX_LISTED_CODE_WIDTH} (AQ), not {qbn.code_width}")

@@ -32,7 +32,8 @@ QUANTIZE_DEFAULTS = {
     # digits) or "qbn" / the QBN losses (the paper's trained autoencoders). The closed loop is sensitive to
     # every 1e-4 of HQ's MSE, and the observer differences velocities (OQ's error reaches the disturbance
     # estimate amplified by 1/dt); the fitted codes are near lossless where the trained QBNs cost R +18% (OQ)
-    # and +78% to +142% (HQ as-is) (docs/reproduction.md). A QBN OQ did best 128 wide (benchmarks/oq_variants.py).
+    # and +78% to +86% (HQ as-is) (docs/reproduction.md). The widths are shared by both kinds: a QBN OQ did
+    # best 128 wide (benchmarks/oq_variants.py), so set observation_code 128 with observation_quantizer "qbn".
     # HQ: 640 digits are 5 per unit of a 128-unit GRU (243 levels per principal axis; benchmarks/hq_sensitivity.py).
     "observation_quantizer": "balanced_ternary",
     "observation_code": 64, "action_code": 4, "hidden_code": 640,
