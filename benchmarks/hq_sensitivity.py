@@ -7,9 +7,8 @@ The OQ + AQ net after step three (``finetuned_oq_aq.pt``) runs the differentiabl
 (``closed_loop_norms``, the dynamics of the env) on fixed-seed episodes, its GRU state replaced
 at every step by (a) the state plus Gaussian noise of a given std, (b) a BalancedTernaryQBN fitted
 to the net's closed-loop states at several code widths, (c) the run's trained HQs. The rows give
-mean R over t = 150..200 and the MSE of each replacement on the fitted states, all on the same
-episodes (this harness's R indexes the states x(150)..x(200), so it differs slightly from
-``evaluate``'s).
+mean R over t = 150..200 and the MSE of each replacement on the fitted states, all on
+``evaluate``'s episodes (its first chunk: up to 1000 episodes).
 """
 import argparse
 import json
@@ -20,7 +19,8 @@ import torch
 from torch import nn
 
 from torchrl_a2.checkpoint import atomic_write_json
-from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
+from torchrl_a2.envs import PlatformConfig
+from torchrl_a2.evaluation import evaluation_episodes
 from torchrl_a2.modules import BalancedTernaryQBN
 from torchrl_a2.quantized import load_quantized
 from torchrl_a2.training.backprop import closed_loop_norms
@@ -39,7 +39,7 @@ class GaussianNoise(nn.Module):
 
 
 def regulation(qnet, episodes: int, seed: int, platform: PlatformConfig) -> dict:
-    env = DisturbedPlatformEnv(episodes, platform, seed=seed)
+    env = evaluation_episodes(episodes, seed, platform)
     td = env.reset()
     with torch.no_grad():
         norms = closed_loop_norms(lambda o, p, s: qnet.step(o, p, s), td["observation"], env.disturbance_params, platform)
@@ -49,12 +49,14 @@ def regulation(qnet, episodes: int, seed: int, platform: PlatformConfig) -> dict
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--quantize-dir", required=True)
-    p.add_argument("--episodes", type=int, default=1000)
+    p.add_argument("--episodes", type=int, default=1000, help="at most 1000: evaluate's first chunk")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--noise", type=float, nargs="*", default=[0.003, 0.01, 0.02, 0.05])
     p.add_argument("--widths", type=int, nargs="*", default=[128, 256, 384, 512, 640, 768])
     p.add_argument("--json")
     a = p.parse_args()
+    if not 1 <= a.episodes <= 1000:
+        p.error(f"--episodes must be in [1, 1000] (the episodes of evaluate's first chunk), got {a.episodes}")
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     q = Path(a.quantize_dir)

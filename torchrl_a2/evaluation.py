@@ -12,7 +12,8 @@ from torchrl.modules.utils import get_primers_from_module
 
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 
-__all__ = ["EvaluationResult", "evaluate", "regulation_error", "make_policy_env", "state_trajectory"]
+__all__ = ["EvaluationResult", "evaluate", "evaluation_episodes", "regulation_error", "make_policy_env",
+           "state_trajectory"]
 
 
 def make_policy_env(env: EnvBase, policy) -> TransformedEnv:
@@ -34,6 +35,21 @@ def regulation_error(states: torch.Tensor, start: int = 150, stop: int = 200) ->
     if states.shape[1] <= stop:
         raise ValueError(f"states cover t = 0..{states.shape[1] - 1}, need t up to {stop}")
     return states[:, start:stop + 1].norm(dim=-1).max(1).values
+
+
+def evaluation_episodes(episodes: int, seed: int = 0, config: PlatformConfig | None = None,
+                        chunk: int = 0) -> DisturbedPlatformEnv:
+    """The env of :func:`evaluate`'s chunk ``chunk`` of fixed-seed episodes (``episodes`` of them).
+
+    Chunk ``i`` gets its own seed, so a chunk's episodes do not depend on the chunk size before it;
+    code that runs a policy outside ``evaluate`` (e.g. through the differentiable step) uses this
+    to get the same episodes.
+
+    Examples:
+        >>> evaluation_episodes(4, seed=0).batch_size
+        torch.Size([4])
+    """
+    return DisturbedPlatformEnv(episodes, config, seed=seed * 1_000_003 + chunk)
 
 
 @dataclass
@@ -112,8 +128,7 @@ def evaluate(
         if not isinstance(config, PlatformConfig):
             raise ValueError(f"env_or_config must be an EnvBase or a PlatformConfig, got {type(config).__name__}")
         chunk = min(batch_size, episodes)
-        # Chunk i gets its own seed so a chunk's episodes do not depend on the chunk size before it.
-        make = lambda i, n: DisturbedPlatformEnv(n, config, seed=seed * 1_000_003 + i)  # noqa: E731
+        make = lambda i, n: evaluation_episodes(n, seed, config, i)  # noqa: E731
     rewards, errors, saturation, rollouts = [], [], [], []
     exploration = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
     for i in range(math.ceil(episodes / chunk)):

@@ -107,6 +107,11 @@ def _mlp(widths: Sequence[int]) -> list[nn.Module]:
     return layers
 
 
+def _require_positive_int(name: str, value) -> None:
+    if not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be a positive int, got {value!r}")
+
+
 class _Bound(nn.Module):
     def __init__(self, bound: float):
         super().__init__()
@@ -152,14 +157,12 @@ class QBN(nn.Module):
                  decoder_cells: Sequence[int] = (16,), output_bound: float | None = None,
                  role: str = "generic", seed: int | None = None):
         super().__init__()
-        for name, value in (("in_features", in_features), ("code_width", code_width)):
-            if not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        _require_positive_int("in_features", in_features)
+        _require_positive_int("code_width", code_width)
         encoder_cells, decoder_cells = tuple(int(c) for c in encoder_cells), tuple(int(c) for c in decoder_cells)
         if any(c < 1 for c in encoder_cells + decoder_cells):
             raise ValueError(f"layer widths must be positive, got {encoder_cells} / {decoder_cells}")
-        if role not in self.roles:
-            raise ValueError(f"role must be one of {self.roles}, got {role!r}")
+        self._check_role(role)
         if output_bound is not None and not output_bound > 0:
             raise ValueError(f"output_bound must be > 0 or None, got {output_bound!r}")
         self.in_features, self.code_width, self.role = in_features, code_width, role
@@ -174,6 +177,11 @@ class QBN(nn.Module):
                 decoder.append(_Bound(self.output_bound))
             self.decoder = nn.Sequential(*decoder)
         self.quantize = TernaryQuantize()
+
+    @classmethod
+    def _check_role(cls, role: str) -> None:
+        if role not in cls.roles:
+            raise ValueError(f"role must be one of {cls.roles}, got {role!r}")
 
     def _check(self, x: torch.Tensor, width: int, what: str) -> None:
         if x.shape[-1] != width:
@@ -335,14 +343,12 @@ class BalancedTernaryQBN(QBN):
 
     def __init__(self, in_features: int, digits: Sequence[int], role: str = "generic", seed: int | None = None):
         digits = tuple(int(b) for b in digits)
-        if not isinstance(in_features, int) or in_features < 1:
-            raise ValueError(f"in_features must be a positive int, got {in_features!r}")
+        _require_positive_int("in_features", in_features)
         if not digits or len(digits) > in_features or any(not 1 <= b <= self.max_digits for b in digits):
             raise ValueError(f"digits must list 1 to in_features={in_features} counts in [1, {self.max_digits}], "
                              f"got {digits}")
-        nn.Module.__init__(self)
-        if role not in self.roles:
-            raise ValueError(f"role must be one of {self.roles}, got {role!r}")
+        self._check_role(role)
+        nn.Module.__init__(self)  # QBN's layers are not built: nothing here is trained
         self.in_features, self.code_width, self.role, self.digits = in_features, sum(digits), role, digits
         self.encoder_cells, self.decoder_cells, self.output_bound = (), (), None
         k = len(digits)
@@ -369,8 +375,7 @@ class BalancedTernaryQBN(QBN):
                              f"{tuple(data.shape) if isinstance(data, torch.Tensor) else type(data).__name__}")
         if not bool(torch.isfinite(data).all()):
             raise ValueError("data holds NaN or infinite values")
-        if not isinstance(code_width, int) or code_width < 1:
-            raise ValueError(f"code_width must be a positive int, got {code_width!r}")
+        _require_positive_int("code_width", code_width)
         if not margin >= 0:
             raise ValueError(f"margin must be >= 0, got {margin!r}")
         n, width = data.shape
@@ -380,7 +385,7 @@ class BalancedTernaryQBN(QBN):
         x = data.double()
         mean = x.mean(0)
         centred = x - mean
-        eigvals, eigvecs = torch.linalg.eigh(centred.T @ centred / n)
+        _, eigvecs = torch.linalg.eigh(centred.T @ centred / n)
         axes = eigvecs.flip(-1)  # largest variance first
         axes = axes * torch.where(axes.sum(0) < 0, -1.0, 1.0)  # a fixed sign per axis: the same data, the same code
         z = centred @ axes

@@ -24,7 +24,7 @@ from torchrl_a2.training.imitate import ImitationConfig, trainable_parameters, i
 from torchrl_a2.training.qbn import (MAX_LISTED_CODE_WIDTH, collect_rollout_data, fit_balanced_ternary, refine_codebook,
                                     train_quantizer)
 
-__all__ = ["QUANTIZE_DEFAULTS", "quantize_dobnet", "train_qbn", "train_qbn_on", "fit_qbn_on", "make_action_quantizer"]
+__all__ = ["QUANTIZE_DEFAULTS", "quantize_dobnet", "train_qbn", "train_qbn_on", "make_action_quantizer"]
 
 QUANTIZE_DEFAULTS = {
     "collect_episodes": 400, "collect_seed": 20000,
@@ -118,15 +118,22 @@ def train_qbn(qbn: QBN, data, key: str, cfg: dict, seed: int = 0, progress: bool
     return mse
 
 
+def _qbn_artifact(path: Path, make: callable) -> tuple[QBN, float]:
+    """The quantizer saved at ``path`` and its train MSE, or ``make() -> (qbn, mse)`` saved there first."""
+    if path.exists():
+        return _load_trained_qbn(path)
+    qbn, mse = make()
+    _save_qbn(path, qbn, train_mse=mse)
+    return qbn, mse
+
+
 def train_qbn_on(path: Path, make: callable, data, key: str, cfg: dict, seed: int = 0, progress: bool = True,
                  logger=None, refine_rounds: int = 0) -> tuple[QBN, float]:
     """:func:`train_qbn` on ``make()``, saved at ``path`` (or reloaded when ``path`` exists)."""
-    if path.exists():
-        return _load_trained_qbn(path)
-    qbn = make()
-    mse = train_qbn(qbn, data, key, cfg, seed, progress, logger, refine_rounds)
-    _save_qbn(path, qbn, train_mse=mse)
-    return qbn, mse
+    def trained():
+        qbn = make()
+        return qbn, train_qbn(qbn, data, key, cfg, seed, progress, logger, refine_rounds)
+    return _qbn_artifact(path, trained)
 
 
 def closed_loop_hidden(qnet: QuantizedDOBNet, episodes: int, seed: int, platform: PlatformConfig) -> torch.Tensor:
@@ -138,15 +145,6 @@ def closed_loop_hidden(qnet: QuantizedDOBNet, episodes: int, seed: int, platform
         closed_loop_norms(lambda o, p, s: qnet.step(o, p, s, record=states), td["observation"],
                           env.disturbance_params, platform)
     return torch.cat(states)
-
-
-def fit_qbn_on(path: Path, data, key: str, code_width: int, role: str) -> tuple[QBN, float]:
-    """:func:`~torchrl_a2.training.qbn.fit_balanced_ternary` on ``data[key]``, saved at ``path`` (or reloaded)."""
-    if path.exists():
-        return _load_trained_qbn(path)
-    qbn, mse = fit_balanced_ternary(data, key, code_width, role)
-    _save_qbn(path, qbn, train_mse=mse)
-    return qbn, mse
 
 
 def _make_hidden_quantizer(qnet: QuantizedDOBNet, cfg: dict, kind: str, platform: PlatformConfig, progress: bool,
@@ -294,7 +292,8 @@ def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv
             net.policy, cfg["collect_episodes"], cfg["collect_seed"], platform, keys=("observation", "action"),
             progress=progress)
         if cfg["observation_quantizer"] == "balanced_ternary":
-            oq, oq_mse = fit_qbn_on(out_dir / "oq.pt", data, "observation", cfg["observation_code"], "observation")
+            oq, oq_mse = _qbn_artifact(out_dir / "oq.pt", lambda: fit_balanced_ternary(
+                data, "observation", cfg["observation_code"], "observation"))
         else:
             oq, oq_mse = train_qbn_on(out_dir / "oq.pt", lambda: observation_quantizer(6, cfg["observation_code"],
                                       seed=cfg["seed"]), data, "observation", cfg, seed=cfg["seed"],
@@ -315,12 +314,8 @@ def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv
     # Step four: hidden states of the finetuned quantized net, then each HQ kind, inserted as-is.
     hidden = {}
     for kind in kinds:
-        path = out_dir / f"hq_{kind}.pt"
-        if path.exists():
-            hq, mse = _load_trained_qbn(path)
-        else:
-            hq, mse = _make_hidden_quantizer(qnet, cfg, kind, platform, progress, log)
-            _save_qbn(path, hq, train_mse=mse)
+        hq, mse = _qbn_artifact(out_dir / f"hq_{kind}.pt",
+                                lambda: _make_hidden_quantizer(qnet, cfg, kind, platform, progress, log))
         hidden[kind] = hq
         if f"full_{kind}" not in metrics:
             note(f"full_{kind}", {**_summary(qnet.with_hidden(hq).policy, platform, cfg), "train_mse": mse})
