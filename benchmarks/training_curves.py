@@ -10,8 +10,7 @@ import argparse
 import json
 from pathlib import Path
 
-import torch
-
+from torchrl_a2.artifacts import load_torch
 from torchrl_a2.report.figures import learning_curve_figure
 
 STAGE_FILES = ("distill", "backprop", "a2c", "ppo")
@@ -23,7 +22,7 @@ def curve(run_dir: Path) -> tuple[list[tuple[float, float]], dict]:
         path = run_dir / f"{stage}_state.pt"
         if not path.exists():
             continue
-        payload = torch.load(path, weights_only=False, map_location="cpu")
+        payload = load_torch(path)  # weights_only: a state file never runs code
         for rec in payload["history"]:
             if "eval_R" in rec:
                 points.append(((offset + rec["wall_s"]) / 60.0, rec["eval_R"]))

@@ -34,7 +34,7 @@ def test_weights_of_other_architecture_refused(tmp_path):
     net = DOBNet(DOBNetConfig(hidden_size=8, head_cells=(8,), critic_cells=(8,)))
     path = tmp_path / "net.pt"
     save_dobnet(path, net)
-    payload = torch.load(path, weights_only=False)
+    payload = torch.load(path, weights_only=True)
     payload["config"]["net"]["hidden_size"] = 12
     torch.save(payload, path)
     with pytest.raises(CheckpointError, match="do not match"):

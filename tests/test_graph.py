@@ -256,12 +256,19 @@ def test_errors_name_the_keys():
                              ValueOperator(nn.Linear(4, 1), in_keys=["z"]))
     with pytest.raises(ValueError, match="unsupported policy container"):
         insert_quantizers(avo, action=action_quantizer())
-    # Widths the structure cannot tell: checked by a dry run, or at the first call, naming the key.
+    # The DOB-net's input module declares its widths: a wrong OQ is refused at insertion.
     bad_oq = observation_quantizer(in_features=5, code_width=8)
+    with pytest.raises(ValueError, match="in_features=5.*'observation' with width 6"):
+        insert_quantizers(net.policy, observation=bad_oq)
+    # Widths the structure cannot tell (a plain concatenation): checked by a dry run, or at the first
+    # call, naming the key.
+    cat = TensorDictModule(lambda o, p: torch.cat([o, p], -1), in_keys=["observation", "prev_action"],
+                           out_keys=["observer_input"])
+    opaque = TensorDictSequential(cat, *list(net.policy.module)[1:])
     example = make_policy_env(DisturbedPlatformEnv(2, seed=0), net.policy).reset()
     with pytest.raises(ValueError, match="'observation'"):
-        insert_quantizers(net.policy, observation=bad_oq, example_input=example)
-    lazy = insert_quantizers(net.policy, observation=bad_oq)
+        insert_quantizers(opaque, observation=bad_oq, example_input=example)
+    lazy = insert_quantizers(opaque, observation=bad_oq)
     with pytest.raises(ValueError, match="'observation'"):
         lazy(example)
 

@@ -2,44 +2,18 @@
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
-import torch
+from torchrl_a2.artifacts import ArtifactError, atomic_write_json, atomic_write_text, load_torch, save_torch
 
 __all__ = ["save_checkpoint", "load_checkpoint", "atomic_write_text", "atomic_write_json", "CheckpointError"]
 
 FORMAT = "torchrl_a2"
 
 
-class CheckpointError(ValueError):
-    """A checkpoint is missing, corrupt, or belongs to another kind or config."""
-
-
-def _atomic(path: Path, write) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)  # atomic on POSIX: readers see the old or the new file, never half
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
-def atomic_write_text(path, text: str) -> None:
-    def write(tmp):
-        with open(tmp, "w") as f:
-            f.write(text)
-    _atomic(Path(path), write)
-
-
-def atomic_write_json(path, obj: Any) -> None:
-    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n")
+class CheckpointError(ArtifactError):
+    """A checkpoint is missing, corrupt, unsafe to load, or belongs to another kind or config."""
 
 
 def save_checkpoint(path, kind: str, config: dict, state: dict, **extra) -> None:
@@ -53,7 +27,7 @@ def save_checkpoint(path, kind: str, config: dict, state: dict, **extra) -> None
         {'width': 2}
     """
     payload = {"format": FORMAT, "kind": kind, "config": config, **state, **extra}
-    _atomic(Path(path), lambda tmp: torch.save(payload, tmp))
+    save_torch(path, payload)
 
 
 def _diff(expected: dict, found: dict, prefix: str = "") -> list[str]:
@@ -72,14 +46,15 @@ def _norm(v):
 
 
 def load_checkpoint(path, kind: str | None = None, expect_config: dict | None = None) -> dict:
-    """Loads a checkpoint; raises :class:`CheckpointError` naming the file and the mismatch."""
+    """Loads a checkpoint (tensors and plain containers only); raises :class:`CheckpointError` naming
+    the file and the mismatch."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint file not found: {path}")
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as err:  # noqa: BLE001 - any unpickling failure means a corrupt file
-        raise CheckpointError(f"checkpoint {path} is corrupt or not a torch file: {err}") from err
+        payload = load_torch(path)  # weights_only=True: a crafted pickle is refused, never run
+    except ArtifactError as err:
+        raise CheckpointError(f"checkpoint {err}") from err
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not a torchrl_a2 checkpoint")
     if kind is not None and payload.get("kind") != kind:

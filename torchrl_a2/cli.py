@@ -78,8 +78,13 @@ def _cmd_train(args) -> int:
     from torchrl_a2.training.recipes import train_dobnet
 
     torch.set_num_threads(1)
+    from torchrl_a2.pipeline import apply_run_seed, validate_config
+
     preset = _load_config(args)
-    _, metrics = train_dobnet(preset, args.out, logger=args.logger, progress=not args.no_progress)
+    if args.seed is not None:
+        preset["seed"] = args.seed
+    validate_config({**preset, "source": "cli"})  # a bad option is refused before anything is written
+    _, metrics = train_dobnet(apply_run_seed(preset), args.out, logger=args.logger, progress=not args.no_progress)
     ev = metrics["evaluation"]
     print(f"wrote {Path(args.out) / 'dobnet.pt'}: mean R {ev['regulation_error']['mean']:.3f}, "
           f"mean reward {ev['reward']['mean']:.1f} on {ev['episodes']} episodes")
@@ -114,6 +119,12 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--config", help="a JSON config file (replaces --preset)")
         p.add_argument("--logger", default="csv", choices=["csv", "tensorboard", "none"])
         p.add_argument("--no-progress", action="store_true")
+        seed_option(p)
+
+    def seed_option(p):
+        p.add_argument("--seed", type=int, default=None,
+                       help="run seed (default: the config's, 0): shifts every training and recording seed; "
+                            "the evaluation episodes stay fixed")
 
     p = sub.add_parser("train", help="train a DOB-net (step one)")
     p.add_argument("--out", required=True, help="run directory")
@@ -146,6 +157,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--logger", default="csv", choices=["csv", "tensorboard", "none"])
     p.add_argument("--force", action="store_true", help="redo stages whose artifacts exist")
     p.add_argument("--no-progress", action="store_true")
+    seed_option(p)
     p.set_defaults(func=_cmd_stage("pipeline"))
     return parser
 
@@ -153,8 +165,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        if getattr(args, "logger", None):
+            from torchrl_a2.training.common import check_logger
+            check_logger(args.logger)  # a missing extra is named before any work
         return args.func(args)
-    except (ValueError, FileNotFoundError) as err:
+    except (ValueError, FileNotFoundError, ImportError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
 

@@ -208,15 +208,51 @@ def _quantized_key(key: NestedKey) -> NestedKey:
     return f"{key}_quantized" if isinstance(key, str) else (*key[:-1], f"{key[-1]}_quantized")
 
 
+def _first_linear(module) -> nn.Linear | None:
+    if isinstance(module, nn.Linear):
+        return module
+    if isinstance(module, nn.Sequential) and len(module):
+        return _first_linear(module[0])
+    return None
+
+
+def _last_linear(module) -> nn.Linear | None:
+    if isinstance(module, nn.Linear):
+        return module
+    if isinstance(module, nn.Sequential) and len(module):
+        return _last_linear(module[-1])
+    return None
+
+
 def _static_width(leaf, key) -> int | None:
-    """The width a leaf expects for ``key`` when its structure tells (RNN input, plain Linear)."""
+    """The width a leaf expects for input ``key`` when its structure tells: an RNN's input, a Linear
+    (or a Sequential / torchrl MLP starting with one) reading only ``key``, or a module declaring
+    ``in_widths`` (one width per in_key, as the DOB-net's input module does)."""
     if isinstance(leaf, QuantizedRNNModule):
         leaf = leaf.rnn
     if isinstance(leaf, _RNN_TYPES) and leaf.in_keys[0] == key:
         return QuantizedRNNModule._net(leaf).input_size
-    if isinstance(leaf, TensorDictModule) and isinstance(leaf.module, nn.Linear) and list(leaf.in_keys) == [key]:
-        return leaf.module.in_features
+    if not isinstance(leaf, TensorDictModule) or key not in leaf.in_keys:
+        return None
+    declared = getattr(leaf.module, "in_widths", None)
+    if declared is not None:
+        return int(declared[list(leaf.in_keys).index(key)])
+    linear = _first_linear(leaf.module)
+    if linear is not None and list(leaf.in_keys) == [key]:
+        return linear.in_features
     return None
+
+
+def _static_out_width(leaf, key) -> int | None:
+    """The width a leaf writes for ``key`` when its structure tells: a Linear (or a Sequential /
+    torchrl MLP ending with one) writing only ``key``, or a module declaring ``out_features``."""
+    if not isinstance(leaf, TensorDictModule) or list(leaf.out_keys) != [key]:
+        return None
+    declared = getattr(leaf.module, "out_features", None)
+    if isinstance(declared, int):
+        return declared
+    linear = _last_linear(leaf.module)
+    return None if linear is None else linear.out_features
 
 
 def _apply(root, replacements: dict):
@@ -237,6 +273,10 @@ def _insert_on_key(root, key: NestedKey, quantizer: QBN, code_key: NestedKey):
         if isinstance(anchor, ProbabilisticTensorDictModule):
             raise ValueError(f"{key!r} is sampled by the distribution module; quantize its deterministic "
                              f"input instead (e.g. action_key='loc'); the policy's keys are {policy_keys(root)}")
+        width = _static_out_width(anchor, key)
+        if width is not None and width != quantizer.in_features:
+            raise ValueError(f"{quantizer.role} quantizer has in_features={quantizer.in_features} but "
+                             f"{type(anchor).__name__} writes {key!r} with width {width}")
         replacements = {id(anchor): [anchor, QuantizerModule(quantizer, key, None, code_key)]}
         return _apply(root, replacements), replacements
     if not readers:
@@ -336,8 +376,10 @@ def insert_quantizers(policy: TensorDictSequential, observation: QBN | None = No
         action_key: the deterministic action key quantized by AQ (default: found, see above).
         hidden_key: the hidden-state key of the RNN to quantize, when the policy has several.
         code_keys: overrides of the code keys ``{"observation": ..., "action": ..., "hidden": ...}``.
-        example_input: optional tensordict for a dry run that checks the quantizer widths now
-            (else widths the structure cannot tell are checked at the first call).
+        example_input: optional tensordict for a dry run that checks the quantizer widths now.
+            Without it, widths are checked here wherever the structure tells them (an RNN's input,
+            a first or last ``Linear``, a module declaring ``in_widths`` or ``out_features``, as
+            the DOB-net's do) and otherwise at the first call.
 
     Returns:
         the new policy, or ``(policy, critic)`` when ``critic`` is given.

@@ -14,11 +14,15 @@ import time
 from pathlib import Path
 
 
-from torchrl_a2.checkpoint import atomic_write_json, load_checkpoint
+from torchrl_a2.artifacts import atomic_write_json, file_digest
+from torchrl_a2.checkpoint import load_checkpoint
 
-__all__ = ["Run", "StageMismatch", "load_config", "default_config", "run_pipeline", "run_cli_stage", "STAGES"]
+__all__ = ["Run", "StageMismatch", "load_config", "default_config", "validate_config", "apply_run_seed",
+           "run_pipeline", "run_cli_stage", "STAGES"]
 
 STAGES = ("train", "quantize", "evaluate", "extract", "report")
+# The folder of each stage's artifacts: every file in it is checksummed in the stage's record.
+STAGE_DIRS = {"train": "train", "quantize": "quantize", "evaluate": "evaluation", "extract": "machine"}
 
 
 class StageMismatch(ValueError):
@@ -26,11 +30,7 @@ class StageMismatch(ValueError):
 
 
 def _file_digest(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()[:16]
+    return file_digest(path)[:16]
 
 
 def _fingerprint(obj) -> str:
@@ -63,8 +63,71 @@ def default_config() -> dict:
     return config
 
 
+def apply_run_seed(config: dict) -> dict:
+    """The run config with its top-level ``seed`` applied: a copy whose stage seeds are shifted by it.
+
+    ``seed`` (default 0, which changes nothing) is added to every seed that draws training or
+    recorded data: each training stage's ``seed``, ``quantize.seed`` and ``quantize.collect_seed``,
+    and ``extract.seed``; the DOB-net's initial weights are drawn from it too (``train``). The
+    evaluation episodes (``evaluate.seed`` and the recipes' validation seeds) stay fixed, so runs
+    with different seeds are compared on the same episodes.
+    """
+    seed = config.get("seed", 0)
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise ValueError(f"seed must be a non-negative int, got {seed!r}")
+    out = json.loads(json.dumps(config))
+    if not seed:
+        return out
+    from torchrl_a2.training.a2c import ActorCriticConfig
+    from torchrl_a2.training.backprop import BackpropConfig
+    from torchrl_a2.training.distill import DistillConfig
+    from torchrl_a2.training.quantize import QUANTIZE_DEFAULTS
+    from torchrl_a2.report.extraction import EXTRACT_DEFAULTS
+
+    defaults = {"distill": DistillConfig.seed, "backprop": BackpropConfig.seed, "a2c": ActorCriticConfig.seed,
+                "ppo": ActorCriticConfig.seed}
+    train = out.setdefault("train", {})
+    for stage in train.get("stages", []):
+        section = train.setdefault(stage, {})
+        section["seed"] = section.get("seed", defaults.get(stage, 0)) + seed
+    quantize = out.setdefault("quantize", {})
+    for key in ("seed", "collect_seed"):
+        quantize[key] = quantize.get(key, QUANTIZE_DEFAULTS[key]) + seed
+    extract = out.setdefault("extract", {})
+    extract["seed"] = extract.get("seed", EXTRACT_DEFAULTS["seed"]) + seed
+    return out
+
+
+def validate_config(config: dict) -> None:
+    """Checks every stage section of a run config (``ValueError`` naming the option); writes nothing."""
+    from torchrl_a2.report.extraction import resolve_extract_config
+    from torchrl_a2.training.quantize import resolve_quantize_config
+    from torchrl_a2.training.recipes import resolve_training_plan
+
+    if not isinstance(config, dict):
+        raise ValueError(f"a run config must be a JSON object, got {type(config).__name__}")
+    apply_run_seed(config)
+    from torchrl_a2.envs import PlatformConfig
+    PlatformConfig.from_dict(config.get("platform", {}))
+    if config.get("source") != "shipped":
+        resolve_training_plan(config)
+    resolve_quantize_config(config)
+    resolve_extract_config(config.get("extract", {}))
+    ev = config.get("evaluate", {})
+    for name in ("episodes", "seed"):
+        value = ev.get(name, 1 if name == "episodes" else 0)
+        if not isinstance(value, int) or isinstance(value, bool) or value < (1 if name == "episodes" else 0):
+            raise ValueError(f"evaluate.{name} must be a {'positive' if name == 'episodes' else 'non-negative'} "
+                             f"int, got {value!r}")
+
+
 class Run:
     """A run directory: its resolved config, stage records and artifact paths.
+
+    Nothing is written until a stage starts: a run refused at its config, or at a wrong input
+    file, leaves the directory as it was. Each stage record lists the SHA-256 of every file the
+    stage wrote; a file that no longer matches (truncated, corrupted, edited) makes the stage
+    run again, and a stage reading it refuses it by name.
 
     Examples:
         >>> import tempfile
@@ -75,7 +138,7 @@ class Run:
 
     def __init__(self, root, config: dict, force: bool = False):
         self.root, self.config, self.force = Path(root), config, force
-        self.root.mkdir(parents=True, exist_ok=True)
+        self._claimed = False
         path = self.root / "config.json"
         if path.exists():
             try:
@@ -86,7 +149,12 @@ class Run:
                 raise StageMismatch(
                     f"{self.root} holds a run with another config ({path}: name {old.get('name')!r}); "
                     f"use --force to replace its artifacts or choose another --out")
-        atomic_write_json(path, config)
+
+    def _claim(self) -> None:
+        """Writes ``config.json`` when the first stage starts (not before: a refused run writes nothing)."""
+        if not self._claimed:
+            atomic_write_json(self.root / "config.json", self.config)
+            self._claimed = True
 
     def path(self, *parts) -> Path:
         return self.root.joinpath(*parts)
@@ -99,7 +167,10 @@ class Run:
         return json.loads(p.read_text()) if p.exists() else None
 
     def is_done(self, stage: str, inputs: dict, outputs: list[str] = ()) -> bool:
-        """Whether ``stage`` ran with these inputs and its outputs exist; refuses a mismatch."""
+        """Whether ``stage`` ran with these inputs and its outputs exist and match their checksums.
+
+        A record of other inputs is refused (``StageMismatch``) unless ``force``.
+        """
         rec = self.record(stage)
         if rec is None:
             return False
@@ -108,11 +179,36 @@ class Run:
                 return False
             raise StageMismatch(f"{self._record_path(stage)}: stage {stage!r} was run with other inputs; "
                                 f"use --force to redo it")
-        return all(self.path(o).exists() for o in outputs)
+        if not all(self.path(o).exists() for o in outputs):
+            return False
+        bad = self.damaged(stage)
+        if bad:
+            _progress(f"{stage}: {', '.join(bad)} no longer match the checksums in {self._record_path(stage)}; "
+                      f"redoing the stage")
+            return False
+        return True
+
+    def damaged(self, stage: str) -> list[str]:
+        """The files of ``stage``'s record that are missing or differ from their recorded checksum."""
+        rec = self.record(stage) or {}
+        return [rel for rel, digest in rec.get("outputs", {}).items()
+                if not self.path(rel).is_file() or file_digest(self.path(rel)) != digest]
+
+    def verified(self, stage: str, *parts) -> Path:
+        """The path of an artifact of ``stage``, refused (naming it) if missing or not what the stage wrote."""
+        path = self.require(stage, self.path(*parts))
+        rel = str(Path(*parts))
+        digest = (self.record(stage) or {}).get("outputs", {}).get(rel)
+        if digest is not None and file_digest(path) != digest:
+            raise ValueError(f"{path} does not match the checksum recorded in {self._record_path(stage)} "
+                             f"(truncated or modified); rerun the {stage!r} stage (torchrl-a2 pipeline --out "
+                             f"{self.root} redoes it)")
+        return path
 
     def fresh(self, *parts) -> Path:
         """The directory of a stage about to run: emptied first under ``force`` (nothing of the old
         config is reused), else kept so an interrupted stage resumes from what it left."""
+        self._claim()
         path = self.path(*parts)
         if self.force and path.exists():
             shutil.rmtree(path)
@@ -120,8 +216,17 @@ class Run:
         return path
 
     def mark_done(self, stage: str, inputs: dict, seconds: float, **info) -> None:
+        """Records ``stage`` with its inputs' fingerprint and the checksum of every file in its folder."""
+        self._claim()
+        folder = STAGE_DIRS.get(stage)
+        outputs = {}
+        if folder is not None and self.path(folder).is_dir():
+            for f in sorted(self.path(folder).rglob("*")):
+                if f.is_file() and not f.name.startswith("."):
+                    outputs[str(f.relative_to(self.root))] = file_digest(f)
         atomic_write_json(self._record_path(stage), {"stage": stage, "fingerprint": _fingerprint(inputs),
-                                                     "inputs": inputs, "seconds": seconds, **info})
+                                                     "inputs": inputs, "seconds": seconds, "outputs": outputs,
+                                                     **info})
 
     def require(self, stage: str, path: Path) -> Path:
         if not path.exists():
@@ -135,71 +240,78 @@ def _progress(msg: str) -> None:
 
 
 # --- stages ---------------------------------------------------------------------------------
+def _stage(run: Run, stage: str, inputs: dict, outputs: list[str], work) -> Path:
+    """Skips ``stage`` when its record and outputs are intact, else runs ``work(folder) -> info`` in
+    its (kept or, under ``force``, emptied) folder and records it; returns its first output."""
+    out = run.path(outputs[0])
+    if run.is_done(stage, inputs, outputs):
+        _progress(f"{stage}: up to date ({out})")
+        return out
+    t = time.perf_counter()
+    info = work(run.fresh(STAGE_DIRS[stage]))
+    run.mark_done(stage, inputs, time.perf_counter() - t, **(info or {}))
+    return out
+
+
 def stage_train(run: Run, logger="csv", progress=True) -> Path:
     from torchrl_a2.training.recipes import train_dobnet
 
-    out = run.path("train", "dobnet.pt")
-    inputs = {"net": run.config.get("net"), "train": run.config.get("train"), "platform": run.config.get("platform")}
-    if run.is_done("train", inputs, ["train/dobnet.pt"]):
-        _progress(f"train: up to date ({out})")
-        return out
-    t = time.perf_counter()
-    _, metrics = train_dobnet(run.config, run.fresh("train"), logger=logger, progress=progress, resume=True)
-    run.mark_done("train", inputs, time.perf_counter() - t, evaluation=metrics["evaluation"])
-    return out
+    config = apply_run_seed(run.config)
+    inputs = {"net": config.get("net"), "train": config.get("train"), "platform": config.get("platform")}
+    if config.get("seed", 0):
+        inputs["seed"] = config["seed"]  # the initial weights' seed (seed 0 keeps older records valid)
+
+    def work(folder):
+        _, metrics = train_dobnet(config, folder, logger=logger, progress=progress, resume=True)
+        return {"evaluation": metrics["evaluation"]}
+    return _stage(run, "train", inputs, ["train/dobnet.pt"], work)
 
 
 def stage_quantize(run: Run, checkpoint: Path, logger="csv", progress=True) -> Path:
     from torchrl_a2.training.quantize import quantize_dobnet
 
-    out = run.path("quantize", "quantized_dobnet.pt")
-    inputs = {"quantize": run.config.get("quantize"), "platform": run.config.get("platform"),
+    config = apply_run_seed(run.config)
+    inputs = {"quantize": config.get("quantize"), "platform": config.get("platform"),
               "checkpoint": _file_digest(checkpoint)}
-    if run.is_done("quantize", inputs, ["quantize/quantized_dobnet.pt"]):
-        _progress(f"quantize: up to date ({out})")
-        return out
-    t = time.perf_counter()
-    metrics = quantize_dobnet(checkpoint, run.fresh("quantize"), run.config, logger=logger, progress=progress)
-    run.mark_done("quantize", inputs, time.perf_counter() - t, metrics=metrics)
-    return out
+
+    def work(folder):
+        return {"metrics": quantize_dobnet(checkpoint, folder, config, logger=logger, progress=progress)}
+    return _stage(run, "quantize", inputs, ["quantize/quantized_dobnet.pt"], work)
 
 
 def stage_evaluate(run: Run, dobnet: Path, quantized: Path, progress=True) -> Path:
     from torchrl_a2.report.evaluation import evaluate_run
 
-    out = run.path("evaluation", "metrics.json")
     cfg = run.config.get("evaluate", {})
     inputs = {"evaluate": cfg, "platform": run.config.get("platform"), "dobnet": _file_digest(dobnet),
               "quantized": _file_digest(quantized)}
-    if run.is_done("evaluate", inputs, ["evaluation/metrics.json", "evaluation/episodes.pt"]):
-        _progress(f"evaluate: up to date ({out})")
-        return out
-    t = time.perf_counter()
-    evaluate_run(run.fresh("evaluation"), dobnet, quantized, cfg, run.config.get("platform", {}), progress=progress)
-    run.mark_done("evaluate", inputs, time.perf_counter() - t)
-    return out
+
+    def work(folder):
+        evaluate_run(folder, dobnet, quantized, cfg, run.config.get("platform", {}), progress=progress)
+    return _stage(run, "evaluate", inputs, ["evaluation/metrics.json", "evaluation/episodes.pt"], work)
 
 
 def stage_extract(run: Run, quantized: Path, progress=True) -> Path:
     from torchrl_a2.report.extraction import extract_machine
 
-    out = run.path("machine", "summary.json")
-    cfg = run.config.get("extract", {})
+    cfg = apply_run_seed(run.config).get("extract", {})
     inputs = {"extract": cfg, "platform": run.config.get("platform"), "quantized": _file_digest(quantized)}
-    if run.is_done("extract", inputs, ["machine/summary.json", "machine/kmmn.json"]):
-        _progress(f"extract: up to date ({out})")
-        return out
-    t = time.perf_counter()
-    summary = extract_machine(quantized, run.fresh("machine"), cfg, run.config.get("platform", {}), progress=progress)
-    run.mark_done("extract", inputs, time.perf_counter() - t, summary=summary)
-    return out
+
+    def work(folder):
+        summary = extract_machine(quantized, folder, cfg, run.config.get("platform", {}), progress=progress)
+        return {"summary": summary}
+    return _stage(run, "extract", inputs, ["machine/summary.json", "machine/kmmn.json"], work)
 
 
 def stage_report(run: Run) -> Path:
     from torchrl_a2.report import build_report
 
-    run.require("evaluate", run.path("evaluation", "metrics.json"))
-    run.require("extract", run.path("machine", "summary.json"))
+    # Every artifact the report reads, checked against the checksums its stage recorded.
+    for stage, parts in (("evaluate", ("evaluation", "metrics.json")), ("evaluate", ("evaluation", "episodes.pt")),
+                         ("extract", ("machine", "summary.json"))):
+        run.verified(stage, *parts)
+    if run.path("machine", "synchronisation.pt").exists():
+        run.verified("extract", "machine", "synchronisation.pt")
     t = time.perf_counter()
     path = build_report(run.root)
     run.mark_done("report", {"time": time.time()}, time.perf_counter() - t)
@@ -215,9 +327,11 @@ def run_pipeline(out, config: dict | None = None, force: bool = False, logger="c
     """Runs every stage the config asks for; returns the path of ``report.md``.
 
     ``config["source"] == "shipped"`` (the default) starts from the shipped checkpoints; any other
-    config trains the DOB-net (``train``) and quantizes it (``quantize``) first.
+    config trains the DOB-net (``train``) and quantizes it (``quantize``) first. The config is
+    checked whole before anything is written.
     """
     config = config if config is not None else default_config()
+    validate_config(config)
     run = Run(out, config, force=force)
     t0 = time.perf_counter()
     if config.get("source") == "shipped":
@@ -236,6 +350,7 @@ def run_cli_stage(stage: str, args, preset: dict | None) -> int:
     """Entry of the ``quantize``, ``extract``, ``report`` and ``pipeline`` commands."""
     logger = None if getattr(args, "logger", "csv") == "none" else getattr(args, "logger", "csv")
     progress = not getattr(args, "no_progress", False)
+    seed = getattr(args, "seed", None)
     if stage == "report":
         root = Path(args.run_dir)
         if not (root / "config.json").exists():
@@ -248,21 +363,28 @@ def run_cli_stage(stage: str, args, preset: dict | None) -> int:
             config = load_config(args.preset, args.config)
         else:
             config = default_config()
+        if seed is not None:
+            config["seed"] = seed
         run_pipeline(args.out, config, force=args.force, logger=logger, progress=progress)
         return 0
     config = dict(preset)
     config["source"] = "cli"
+    if seed is not None:
+        config["seed"] = seed
+    kind, default = {"quantize": ("dobnet", "dobnet"), "extract": ("quantized_dobnet", "quantized")}[stage]
+    checkpoint = Path(args.checkpoint) if args.checkpoint else _shipped(default)
+    # Refuse a wrong file or option before the run directory is touched.
+    load_checkpoint(checkpoint, kind)
+    if stage == "quantize":
+        from torchrl_a2.training.quantize import resolve_quantize_config
+        resolve_quantize_config(apply_run_seed(config))
+    else:
+        from torchrl_a2.report.extraction import resolve_extract_config
+        resolve_extract_config(apply_run_seed(config).get("extract", {}))
     run = Run(args.out, config, force=args.force)
     if stage == "quantize":
-        checkpoint = Path(args.checkpoint) if args.checkpoint else _shipped("dobnet")
-        load_checkpoint(checkpoint, "dobnet")  # refuse a wrong file before any work
-        out = stage_quantize(run, checkpoint, logger, progress)
-        print(f"wrote {out}")
+        print(f"wrote {stage_quantize(run, checkpoint, logger, progress)}")
         return 0
-    if stage == "extract":
-        checkpoint = Path(args.checkpoint) if args.checkpoint else _shipped("quantized")
-        load_checkpoint(checkpoint, "quantized_dobnet")
-        out = stage_extract(run, checkpoint, progress)
-        print(json.dumps(json.loads(out.read_text()).get("sizes", {}), indent=2))
-        return 0
-    raise ValueError(f"unknown stage {stage!r}")
+    out = stage_extract(run, checkpoint, progress)
+    print(json.dumps(json.loads(out.read_text()).get("sizes", {}), indent=2))
+    return 0

@@ -27,7 +27,9 @@ import networkx as nx
 import numpy as np
 import pydot
 
-from .keymachine import KeyMooreMachine, KeyState, _write_atomic
+from torchrl_a2.artifacts import atomic_write_bytes
+
+from .keymachine import KeyMooreMachine, KeyState
 from .moore import MooreMachine
 from .reduced import ReducedMooreMachine
 from .switching import canonical_cycle, converged_cycle
@@ -136,7 +138,7 @@ def episode_to_dot(key_machine: KeyMooreMachine, episode: int, cycle: Sequence[i
 def write_dot(dot: pydot.Dot, path: str | Path) -> Path:
     """Writes the DOT source of ``dot`` to ``path`` (atomically); needs no Graphviz."""
     path = Path(path)
-    _write_atomic(path, dot.to_string().encode())
+    atomic_write_bytes(path, dot.to_string().encode())
     return path
 
 
@@ -177,7 +179,7 @@ def render(dot: pydot.Dot, path: str | Path, format: str = "svg", prog: str | No
         message = done.stderr.decode(errors="replace")[:500]
         raise RuntimeError(f"Graphviz '{prog}' failed (exit {done.returncode}): {message}")
     path = Path(path)
-    _write_atomic(path, done.stdout)
+    atomic_write_bytes(path, done.stdout)
     return path
 
 

@@ -12,14 +12,14 @@ state sequence read as its sequence of groups).
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from collections import deque
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Iterable, Sequence
 
 import numpy as np
+
+from torchrl_a2.artifacts import atomic_write_text
 
 from ._codes import codes_to_strs
 from .moore import MooreMachine
@@ -420,7 +420,7 @@ class KeyMooreMachine:
         """JSON text of the KMMN; also written (atomically) to ``path`` when given."""
         text = json.dumps(self.to_dict(), separators=(",", ":"))
         if path is not None:
-            _write_atomic(Path(path), text.encode())
+            atomic_write_text(path, text)
         return text
 
     @classmethod
@@ -465,18 +465,3 @@ def _collapse(visits, collapse: bool) -> list[int]:
 
 def _short(items: list, n: int = 10) -> str:
     return ", ".join(map(str, items[:n])) + (", ..." if len(items) > n else "")
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    """Writes ``data`` to ``path`` through a temporary file in the same folder and os.replace."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.chmod(tmp, 0o644)  # mkstemp makes the file private; results are meant to be shared
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise

@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 from tensordict import TensorDictBase
 
+from torchrl_a2.artifacts import atomic_write_text
+
 from ._codes import codes_to_strs, strs_to_codes, unique_int, unique_inverse, unique_rows
 from ._data import Rollouts, read_rollouts
 
@@ -343,7 +345,7 @@ def _check_type(d: dict, name: str) -> None:
 def _dump(d: dict, path) -> str:
     text = json.dumps(d, separators=(",", ":"))
     if path is not None:
-        Path(path).write_text(text)
+        atomic_write_text(path, text)
     return text
 
 

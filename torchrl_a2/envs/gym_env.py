@@ -19,7 +19,8 @@ class DisturbedPlatformGymEnv(gym.Env):
     Observations are a ``Dict`` with ``observation`` (6,) and ``prev_action`` (3,), the names the
     TorchRL env uses, so ``torchrl.envs.GymWrapper`` yields the same keys. ``info`` carries the true
     ``disturbance`` and the episode's ``disturbance_params``. ``reset(seed=s)`` draws the same episode
-    as ``DisturbedPlatformEnv(batch_size=1, seed=s)``'s first reset; ``options`` may fix
+    as ``DisturbedPlatformEnv(batch_size=1, seed=s)``'s first reset, and an unseeded instance follows
+    gymnasium's ``np_random`` (seeded from the OS: two instances, or ``make_vec`` copies, differ); ``options`` may fix
     ``initial_state`` (6,) and ``disturbance_params`` (dict of [3, l] arrays).
 
     Examples:
@@ -42,7 +43,7 @@ class DisturbedPlatformGymEnv(gym.Env):
         self._bound = self.config.bound_tensor()
         self._inverse_mass = self.config.inverse_mass()
         self._gravity = torch.as_tensor(self.config.gravity, dtype=torch.float32)
-        self._generator = torch.Generator().manual_seed(0)
+        self._generator: torch.Generator | None = None  # seeded at the first reset
         self._step_index = 0
         self._position = self._velocity = self._prev_action = None
         self.disturbance_params = None
@@ -66,8 +67,12 @@ class DisturbedPlatformGymEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
+        # gymnasium's convention: reset(seed=s) reproduces an episode stream; an instance never seeded
+        # draws its stream from self.np_random, which gymnasium seeds from the OS (so instances differ).
         if seed is not None:
-            self._generator.manual_seed(int(seed) % (2**63))
+            self._generator = torch.Generator().manual_seed(int(seed) % (2**63))
+        elif self._generator is None:
+            self._generator = torch.Generator().manual_seed(int(self.np_random.integers(0, 2**62)))
         cfg = self.config
         # Same draw order as DisturbedPlatformEnv._reset: initial state, then the pattern.
         u = torch.rand(2, 1, 3, generator=self._generator)

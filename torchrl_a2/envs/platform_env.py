@@ -1,6 +1,8 @@
 """Batched TorchRL environment of the disturbed free-floating platform."""
 from __future__ import annotations
 
+import secrets
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded, Categorical
@@ -56,7 +58,8 @@ class DisturbedPlatformEnv(EnvBase):
         self._steps = torch.zeros(n, 1, dtype=torch.int64, device=self.device)
         self.disturbance_params = self.config.disturbance.sample(n, torch.Generator().manual_seed(0), self.device)
         self._generator = torch.Generator()
-        self._set_seed(seed if seed is not None else torch.seed() % (2**62))
+        # Unseeded: a seed of its own from the OS, leaving torch's global generator untouched.
+        self._set_seed(seed if seed is not None else secrets.randbits(62))
 
     def _make_specs(self) -> None:
         n = self.batch_size

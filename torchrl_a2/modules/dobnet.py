@@ -57,7 +57,7 @@ class BoundedHead(nn.Module):
         super().__init__()
         self.mlp = MLP(in_features=in_features, out_features=out_features, num_cells=list(cells),
                        activation_class=nn.Tanh)
-        self.bound = bound
+        self.bound, self.out_features = bound, out_features
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         return self.bound * torch.tanh(self.mlp(features))
@@ -75,6 +75,8 @@ class ActionScale(nn.Module):
 
 
 class _ObserverInput(nn.Module):
+    in_widths = (6, 3)  # observation, prev_action: lets insert_quantizers check an OQ's width up front
+
     def __init__(self, observation_scale: float, action_bound: float):
         super().__init__()
         self.observation_scale, self.action_bound = observation_scale, action_bound

@@ -4,9 +4,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import torch
 
-from torchrl_a2.checkpoint import atomic_write_text
+from torchrl_a2.artifacts import atomic_write_text, load_torch
 from torchrl_a2.report.figures import comparison_figure, synchronisation_figure, trajectory_figure
 
 __all__ = ["build_report", "PAPER"]
@@ -119,7 +118,7 @@ def build_report(run_dir) -> Path:
     """Writes ``figures/*.png`` and ``report.md`` of ``run_dir`` from its artifacts."""
     run_dir = Path(run_dir)
     metrics = json.loads((run_dir / "evaluation" / "metrics.json").read_text())
-    episodes = torch.load(run_dir / "evaluation" / "episodes.pt", weights_only=False)
+    episodes = load_torch(run_dir / "evaluation" / "episodes.pt")
     labels = {k: v["label"] for k, v in metrics["policies"].items()}
     figs = run_dir / "figures"
     comparison_figure(episodes["per_episode"], "reward", figs / "reward_comparison.png", labels)
@@ -128,7 +127,7 @@ def build_report(run_dir) -> Path:
     machine_dir = run_dir / "machine"
     sync = machine_dir / "synchronisation.pt"
     if sync.exists():
-        synchronisation_figure(torch.load(sync, weights_only=False), figs / "synchronisation.png")
+        synchronisation_figure(load_torch(sync), figs / "synchronisation.png")
     config = json.loads((run_dir / "config.json").read_text())
     lines = [
         f"# A² run report: {config.get('name', run_dir.name)}", "",

@@ -3,10 +3,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import torch
 from tqdm.auto import tqdm
 
-from torchrl_a2.checkpoint import atomic_write_json
+from torchrl_a2.artifacts import atomic_write_json, save_torch
 from torchrl_a2.controllers import make_reference
 from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.evaluation import evaluate, state_trajectory
@@ -50,8 +49,7 @@ def evaluate_run(out_dir, dobnet_path, quantized_path, config: dict, platform: d
             td = res.rollout[:example_episodes]
             examples[name] = {"states": state_trajectory(td), "action": td["action"], "disturbance": td["disturbance"]}
     out_dir.mkdir(parents=True, exist_ok=True)
-    tmp = out_dir / ".episodes.pt.tmp"
-    torch.save({"per_episode": per_episode, "examples": examples, "episodes": episodes, "seed": seed}, tmp)
-    tmp.replace(out_dir / "episodes.pt")
+    save_torch(out_dir / "episodes.pt",
+               {"per_episode": per_episode, "examples": examples, "episodes": episodes, "seed": seed})
     atomic_write_json(out_dir / "metrics.json", {"episodes": episodes, "seed": seed, "policies": summaries})
     return summaries

@@ -13,16 +13,38 @@ from torchrl_a2.analysis.diagrams import episode_to_dot, kmmn_to_dot, render, wr
 from torchrl_a2.analysis.keymachine import KeyMooreMachine
 from torchrl_a2.analysis.machine_policy import MachinePolicy, action_agreement
 from torchrl_a2.analysis.switching import analyse_cycles
-from torchrl_a2.checkpoint import atomic_write_json, atomic_write_text
+from torchrl_a2.artifacts import atomic_write_json, atomic_write_text, save_torch
 from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.evaluation import evaluate
 from torchrl_a2.quantized import QuantizedDOBNet, load_quantized
 
-__all__ = ["EXTRACT_DEFAULTS", "record_codes", "extract_machine"]
+__all__ = ["EXTRACT_DEFAULTS", "resolve_extract_config", "record_codes", "extract_machine"]
 
 EXTRACT_DEFAULTS = {"episodes": 400, "key_episodes": 20, "threshold": 0.85, "seed": 30000,
                     "minimize_time_limit": 20.0, "diagram_episodes": 8, "policy_episodes": 100,
                     "sweep": [0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 1.0]}
+
+
+def resolve_extract_config(config: dict | None) -> dict:
+    """An ``extract`` section over :data:`EXTRACT_DEFAULTS`, every option checked (``ValueError`` naming it)."""
+    cfg = {**EXTRACT_DEFAULTS, **(config or {})}
+    unknown = set(cfg) - set(EXTRACT_DEFAULTS)
+    if unknown:
+        raise ValueError(f"unknown extract option(s) {sorted(unknown)}; known: {sorted(EXTRACT_DEFAULTS)}")
+    for name in ("episodes", "key_episodes", "policy_episodes"):
+        if not isinstance(cfg[name], int) or isinstance(cfg[name], bool) or cfg[name] < 1:
+            raise ValueError(f"extract.{name} must be a positive int, got {cfg[name]!r}")
+    for name in ("seed", "diagram_episodes"):
+        if not isinstance(cfg[name], int) or isinstance(cfg[name], bool) or cfg[name] < 0:
+            raise ValueError(f"extract.{name} must be a non-negative int, got {cfg[name]!r}")
+    if cfg["key_episodes"] > cfg["episodes"]:
+        raise ValueError(f"extract.key_episodes ({cfg['key_episodes']}) must be at most extract.episodes "
+                         f"({cfg['episodes']})")
+    if not 0 < float(cfg["threshold"]) <= 1:
+        raise ValueError(f"extract.threshold must be in (0, 1], got {cfg['threshold']!r}")
+    if not float(cfg["minimize_time_limit"]) > 0:
+        raise ValueError(f"extract.minimize_time_limit must be > 0 seconds, got {cfg['minimize_time_limit']!r}")
+    return cfg
 
 
 def record_codes(qnet: QuantizedDOBNet, episodes: int, seed: int, platform: PlatformConfig | None = None) -> TensorDict:
@@ -75,10 +97,7 @@ def extract_machine(quantized_path, out_dir, config: dict, platform: dict | None
     ``kmmn.dot`` (+ ``.svg`` with Graphviz), ``episodes/*.dot|svg``, ``key_states.md``,
     ``synchronisation.pt`` and ``summary.json`` (last).
     """
-    cfg = {**EXTRACT_DEFAULTS, **(config or {})}
-    unknown = set(cfg) - set(EXTRACT_DEFAULTS)
-    if unknown:
-        raise ValueError(f"unknown extract option(s) {sorted(unknown)}; known: {sorted(EXTRACT_DEFAULTS)}")
+    cfg = resolve_extract_config(config)
     out = Path(out_dir)
     (out / "episodes").mkdir(parents=True, exist_ok=True)
     platform_cfg = PlatformConfig.from_dict(platform or {})
@@ -87,9 +106,7 @@ def extract_machine(quantized_path, out_dir, config: dict, platform: dict | None
     t = time.perf_counter()
     data = record_codes(qnet, cfg["episodes"], cfg["seed"], platform_cfg)
     timing["record_s"] = time.perf_counter() - t
-    tmp = out / ".records.pt.tmp"
-    torch.save(data, tmp)
-    tmp.replace(out / "records.pt")
+    save_torch(out / "records.pt", data)
 
     t = time.perf_counter()
     mmn = MooreMachine.from_rollouts(data, on_conflict="majority")
@@ -117,12 +134,10 @@ def extract_machine(quantized_path, out_dir, config: dict, platform: dict | None
     # Synchronisation: disturbances and controls of the diagrammed episodes, key-state firings marked.
     sync = []
     for e in range(min(cfg["diagram_episodes"], cfg["key_episodes"])):
-        sync.append({"episode": e, "disturbance": data["disturbance"][e].numpy(), "action": data["action"][e].numpy(),
+        sync.append({"episode": e, "disturbance": data["disturbance"][e], "action": data["action"][e],
                      # positions in the state sequence: 0 is the initial state, k is step k - 1
                      "key_steps": [int(k) - 1 for k in key.key_steps(e) if k >= 1]})
-    tmp = out / ".synchronisation.pt.tmp"
-    torch.save(sync, tmp)
-    tmp.replace(out / "synchronisation.pt")
+    save_torch(out / "synchronisation.pt", sync)
 
     policy_stats = _machine_as_policy(qnet, reduced, cfg, platform_cfg)
     codes = {k: int(torch.unique(data[k].flatten(0, 1), dim=0).shape[0])

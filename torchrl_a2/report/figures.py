@@ -9,16 +9,18 @@ matplotlib.use("Agg")  # headless: figures are files
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from torchrl_a2.artifacts import atomic_write  # noqa: E402
+
 
 __all__ = ["comparison_figure", "trajectory_figure", "synchronisation_figure", "learning_curve_figure"]
 
 
 def _save(fig, path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    tmp.replace(path)
+    try:
+        atomic_write(path, lambda f: fig.savefig(f, format=path.suffix.lstrip(".") or "png", dpi=110,
+                                                bbox_inches="tight"))
+    finally:
+        plt.close(fig)
     return path
 
 
@@ -40,8 +42,11 @@ def comparison_figure(per_episode: dict, metric: str, path: Path, labels: dict, 
     return _save(fig, path)
 
 
-def trajectory_figure(examples: dict, path: Path, episodes: int = 4, start: int = 150) -> Path:
-    """Example 3-D position trajectories, continuous vs quantized, with their regulation-error spheres."""
+def trajectory_figure(examples: dict, path: Path, episodes: int = 4, start: int | None = None) -> Path:
+    """Example 3-D position trajectories, continuous vs quantized, with their regulation-error spheres.
+
+    ``start``: the first step of R's window (default: the evaluation's, step 150 of 200, scaled to the
+    episode length)."""
     fig = plt.figure(figsize=(4 * episodes, 4))
     u, v = np.mgrid[0:2 * np.pi:24j, 0:np.pi:12j]
     for k in range(episodes):
@@ -52,7 +57,8 @@ def trajectory_figure(examples: dict, path: Path, episodes: int = 4, start: int 
             states = examples[name]["states"][k].numpy()
             q = states[:, :3]
             ax.plot(q[:, 0], q[:, 1], q[:, 2], color=color, lw=0.8, label=name)
-            r = np.linalg.norm(states[start:], axis=-1).max()
+            lo = 150 * (len(states) - 1) // 200 if start is None else start
+            r = np.linalg.norm(states[lo:], axis=-1).max()
             ax.plot_wireframe(r * np.cos(u) * np.sin(v), r * np.sin(u) * np.sin(v), r * np.cos(v), color=color,
                               lw=0.2, alpha=0.3)
         ax.set_title(f"episode {k}", fontsize=8)

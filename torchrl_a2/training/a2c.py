@@ -20,7 +20,8 @@ from torchrl.objectives.value import GAE
 from tqdm.auto import tqdm
 
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
-from torchrl_a2.training.common import ResumableState, evaluation_metrics, log_record, make_logger, require_positive
+from torchrl_a2.training.common import (ResumableState, evaluation_metrics, isolated_rng, log_record, make_logger,
+                                       require_positive)
 
 __all__ = ["ActorCriticConfig", "train_actor_critic"]
 
@@ -67,6 +68,7 @@ def _training_env(config: ActorCriticConfig, platform: PlatformConfig, actor, se
     return TransformedEnv(DisturbedPlatformEnv(config.envs, platform, seed=seed), Compose(*transforms))
 
 
+@isolated_rng
 def train_actor_critic(actor, critic, run_dir, config: ActorCriticConfig | None = None,
                        platform: PlatformConfig | None = None, eval_policy=None, model: torch.nn.Module | None = None,
                        logger: str | None = "csv", progress: bool = True, resume: bool = True,

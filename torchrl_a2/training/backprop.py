@@ -15,7 +15,8 @@ import torch
 from tqdm.auto import tqdm
 
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig, platform_step
-from torchrl_a2.training.common import (ResumableState, cosine_lr, evaluation_metrics, log_record, make_logger,
+from torchrl_a2.training.common import (ResumableState, cosine_lr, evaluation_metrics, isolated_rng, log_record,
+                                        make_logger,
                                         require_positive)
 
 __all__ = ["BackpropConfig", "closed_loop_norms", "backprop_finetune"]
@@ -76,6 +77,7 @@ def _dobnet_step(net):
     return step
 
 
+@isolated_rng
 def backprop_finetune(net, run_dir, config: BackpropConfig | None = None, platform: PlatformConfig | None = None,
                       step_fn: Callable | None = None, policy=None, params=None, logger: str | None = "csv",
                       progress: bool = True, resume: bool = True, name: str = "backprop") -> dict:

@@ -1,6 +1,8 @@
 """Pieces every training recipe shares: loggers, progress, evaluation hooks, resumable state."""
 from __future__ import annotations
 
+import functools
+import importlib.util
 import math
 from pathlib import Path
 
@@ -10,7 +12,18 @@ from torchrl.record.loggers import CSVLogger, Logger
 from torchrl_a2.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from torchrl_a2.evaluation import evaluate
 
-__all__ = ["make_logger", "log_record", "evaluation_metrics", "cosine_lr", "require_positive", "ResumableState"]
+__all__ = ["isolated_rng", "make_logger", "check_logger", "log_record", "evaluation_metrics", "cosine_lr", "require_positive", "ResumableState"]
+
+
+def isolated_rng(recipe):
+    """Runs ``recipe`` inside ``torch.random.fork_rng``: the recipe seeds torch's global generator for
+    its own reproducibility (module init, dropout, sampling), and the caller's generator is left
+    exactly as it was, so a user's ``torch.manual_seed`` still governs their script."""
+    @functools.wraps(recipe)
+    def wrapper(*args, **kwargs):
+        with torch.random.fork_rng(devices=[]):
+            return recipe(*args, **kwargs)
+    return wrapper
 
 
 def make_logger(kind: str | None, log_dir, name: str) -> Logger | None:
@@ -20,9 +33,21 @@ def make_logger(kind: str | None, log_dir, name: str) -> Logger | None:
     if kind == "csv":
         return CSVLogger(exp_name=name, log_dir=str(log_dir))
     if kind == "tensorboard":
+        check_logger(kind)
         from torchrl.record.loggers import TensorboardLogger
         return TensorboardLogger(exp_name=name, log_dir=str(log_dir))
     raise ValueError(f"unknown logger {kind!r}; choose csv, tensorboard or none")
+
+
+def check_logger(kind: str | None) -> None:
+    """Refuses an unknown logger, or one whose optional extra is not installed (naming the extra)."""
+    if kind in (None, "none", "", "csv"):
+        return
+    if kind != "tensorboard":
+        raise ValueError(f"unknown logger {kind!r}; choose csv, tensorboard or none")
+    if importlib.util.find_spec("tensorboard") is None:
+        raise ModuleNotFoundError("the tensorboard logger needs the 'tensorboard' extra: "
+                                  "pip install 'torchrl-a2[tensorboard]'")
 
 
 def log_record(logger: Logger | None, prefix: str, record: dict, step: int) -> None:

@@ -22,7 +22,8 @@ from tqdm.auto import tqdm
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import make_policy_env
 from torchrl_a2.modules import DOBNet
-from torchrl_a2.training.common import (ResumableState, cosine_lr, evaluation_metrics, log_record, make_logger,
+from torchrl_a2.training.common import (ResumableState, cosine_lr, evaluation_metrics, isolated_rng, log_record,
+                                        make_logger,
                                         require_positive)
 from torchrl_a2.training.teacher import RecedingHorizonTeacher
 
@@ -86,6 +87,7 @@ def _aux_targets(env: DisturbedPlatformEnv, horizons, steps: int) -> torch.Tenso
     return env.config.disturbance.value(params, times).view(E, steps, len(horizons), 3)
 
 
+@isolated_rng
 def distill(net: DOBNet, run_dir, config: DistillConfig | None = None, platform: PlatformConfig | None = None,
             logger: str | None = "csv", progress: bool = True, resume: bool = True) -> dict:
     """Trains ``net`` in place by DAgger; returns the last evaluation summary.

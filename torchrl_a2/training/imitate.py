@@ -28,7 +28,8 @@ from tqdm.auto import tqdm
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import make_policy_env
 from torchrl_a2.modules import DOBNet
-from torchrl_a2.training.common import (ResumableState, cosine_lr, evaluation_metrics, log_record, make_logger,
+from torchrl_a2.training.common import (ResumableState, cosine_lr, evaluation_metrics, isolated_rng, log_record,
+                                        make_logger,
                                         require_positive)
 
 __all__ = ["ImitationConfig", "imitate", "trainable_parameters"]
@@ -80,6 +81,7 @@ def trainable_parameters(student, train_quantizers: bool) -> list[torch.nn.Param
     return [p for p in student.parameters() if id(p) not in frozen]
 
 
+@isolated_rng
 def imitate(student, teacher: DOBNet, run_dir, config: ImitationConfig | None = None,
             platform: PlatformConfig | None = None, logger: str | None = "csv", progress: bool = True,
             resume: bool = True, name: str = "imitate") -> dict:

@@ -24,7 +24,7 @@ from torchrl_a2.training.imitate import ImitationConfig, trainable_parameters, i
 from torchrl_a2.training.qbn import (MAX_LISTED_CODE_WIDTH, collect_rollout_data, fit_balanced_ternary, refine_codebook,
                                     train_quantizer)
 
-__all__ = ["QUANTIZE_DEFAULTS", "quantize_dobnet", "train_qbn", "train_qbn_on", "make_action_quantizer"]
+__all__ = ["QUANTIZE_DEFAULTS", "resolve_quantize_config", "quantize_dobnet", "train_qbn", "train_qbn_on", "make_action_quantizer"]
 
 QUANTIZE_DEFAULTS = {
     "collect_episodes": 400, "collect_seed": 20000,
@@ -118,10 +118,24 @@ def train_qbn(qbn: QBN, data, key: str, cfg: dict, seed: int = 0, progress: bool
     return mse
 
 
-def _qbn_artifact(path: Path, make: callable) -> tuple[QBN, float]:
-    """The quantizer saved at ``path`` and its train MSE, or ``make() -> (qbn, mse)`` saved there first."""
+def _check_quantizer(qbn: QBN, kind: str, code_width: int, where) -> None:
+    """Refuses a reloaded quantizer whose kind or code width is not the config's (a resumed run)."""
+    found = "balanced_ternary" if isinstance(qbn, BalancedTernaryQBN) else "qbn"
+    if found != kind or qbn.code_width != code_width:
+        raise ValueError(f"{where}: holds a {found} {qbn.role} quantizer of code width {qbn.code_width}, but the "
+                         f"config asks for a {kind} one of code width {code_width}; remove the file or use "
+                         f"another output directory (--force redoes the stage)")
+
+
+def _qbn_artifact(path: Path, make: callable, kind: str, code_width: int) -> tuple[QBN, float]:
+    """The quantizer saved at ``path`` and its train MSE, or ``make() -> (qbn, mse)`` saved there first.
+
+    A reloaded quantizer must be of the config's ``kind`` and ``code_width`` (else ``ValueError``).
+    """
     if path.exists():
-        return _load_trained_qbn(path)
+        qbn, mse = _load_trained_qbn(path)
+        _check_quantizer(qbn, kind, code_width, path)
+        return qbn, mse
     qbn, mse = make()
     _save_qbn(path, qbn, train_mse=mse)
     return qbn, mse
@@ -133,7 +147,7 @@ def train_qbn_on(path: Path, make: callable, data, key: str, cfg: dict, seed: in
     def trained():
         qbn = make()
         return qbn, train_qbn(qbn, data, key, cfg, seed, progress, logger, refine_rounds)
-    return _qbn_artifact(path, trained)
+    return _qbn_artifact(path, trained, "qbn", cfg[f"{key}_code"])
 
 
 def closed_loop_hidden(qnet: QuantizedDOBNet, episodes: int, seed: int, platform: PlatformConfig) -> torch.Tensor:
@@ -227,17 +241,19 @@ def _finetune(qnet: QuantizedDOBNet, out_dir: Path, plan, platform: PlatformConf
                                state_config={"net": qnet.net.config.to_dict()})
 
 
-def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv", progress: bool = True) -> dict:
-    """Runs steps two to four from a DOB-net checkpoint; writes ``quantized_dobnet.pt`` and metrics.
+def resolve_quantize_config(config: dict) -> dict:
+    """A run config's ``quantize`` section over :data:`QUANTIZE_DEFAULTS`, every option checked.
 
-    ``config`` is a run config (its ``quantize`` and ``platform`` sections are used).
+    Raises ``ValueError`` naming the option; nothing is trained or written. (The fitted widths that
+    depend on the DOB-net's size are checked by :func:`quantize_dobnet` once it has the net.)
     """
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     cfg = {**QUANTIZE_DEFAULTS, **config.get("quantize", {})}
     unknown = set(cfg) - set(QUANTIZE_DEFAULTS)
     if unknown:
         raise ValueError(f"unknown quantize option(s) {sorted(unknown)}; known: {sorted(QUANTIZE_DEFAULTS)}")
+    for code in ("observation_code", "action_code", "hidden_code"):
+        if not isinstance(cfg[code], int) or isinstance(cfg[code], bool) or cfg[code] < 1:
+            raise ValueError(f"quantize.{code} must be a positive int, got {cfg[code]!r}")
     bad_roles = [r for r in cfg["standardize"] if r not in _ROLES]
     if bad_roles:
         raise ValueError(f"quantize.standardize names unknown quantizer(s) {bad_roles}; choose from {list(_ROLES)}")
@@ -260,9 +276,24 @@ def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv
         raise ValueError(f"quantize.action_refine_rounds lists all 3**action_code codes: action_code must be at "
                          f"most {MAX_LISTED_CODE_WIDTH} with it, got {cfg['action_code']}")
     make_action_quantizer(cfg)  # refuses bad AQ widths before any training
-    plans = {name: _finetune_plan(cfg[name], name) if cfg[name] else None for name in ("finetune", "finetune_full")}
-    if plans["finetune"] is None:
+    if not cfg["finetune"]:
         raise ValueError("quantize.finetune must name step three's finetuning, got nothing")
+    for name in ("finetune", "finetune_full"):
+        if cfg[name]:
+            _finetune_plan(cfg[name], name)
+    return cfg
+
+
+def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv", progress: bool = True) -> dict:
+    """Runs steps two to four from a DOB-net checkpoint; writes ``quantized_dobnet.pt`` and metrics.
+
+    ``config`` is a run config (its ``quantize`` and ``platform`` sections are used).
+    """
+    out_dir = Path(out_dir)
+    cfg = resolve_quantize_config(config)
+    kinds = cfg["hidden_quantizers"]
+    plans = {name: _finetune_plan(cfg[name], name) if cfg[name] else None for name in ("finetune", "finetune_full")}
+    out_dir.mkdir(parents=True, exist_ok=True)
     platform = PlatformConfig.from_dict(config.get("platform", {}))
     log = make_logger(logger, out_dir / "logs", "quantize")
     net, _ = load_dobnet(checkpoint)
@@ -293,7 +324,8 @@ def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv
             progress=progress)
         if cfg["observation_quantizer"] == "balanced_ternary":
             oq, oq_mse = _qbn_artifact(out_dir / "oq.pt", lambda: fit_balanced_ternary(
-                data, "observation", cfg["observation_code"], "observation"))
+                data, "observation", cfg["observation_code"], "observation"), "balanced_ternary",
+                cfg["observation_code"])
         else:
             oq, oq_mse = train_qbn_on(out_dir / "oq.pt", lambda: observation_quantizer(6, cfg["observation_code"],
                                       seed=cfg["seed"]), data, "observation", cfg, seed=cfg["seed"],
@@ -309,13 +341,16 @@ def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv
         _finetune(qnet, out_dir, plans["finetune"], platform, logger, progress, teacher)
         save_quantized(finetuned_path, qnet)
     qnet, _ = load_quantized(finetuned_path)
+    _check_quantizer(qnet.oq, cfg["observation_quantizer"], cfg["observation_code"], finetuned_path)
+    _check_quantizer(qnet.aq, "qbn", cfg["action_code"], finetuned_path)
     if "finetuned_oq_aq" not in metrics:
         note("finetuned_oq_aq", _summary(qnet.policy, platform, cfg))
     # Step four: hidden states of the finetuned quantized net, then each HQ kind, inserted as-is.
     hidden = {}
     for kind in kinds:
         hq, mse = _qbn_artifact(out_dir / f"hq_{kind}.pt",
-                                lambda: _make_hidden_quantizer(qnet, cfg, kind, platform, progress, log))
+                                lambda: _make_hidden_quantizer(qnet, cfg, kind, platform, progress, log),
+                                "balanced_ternary" if kind == "balanced_ternary" else "qbn", cfg["hidden_code"])
         hidden[kind] = hq
         if f"full_{kind}" not in metrics:
             note(f"full_{kind}", {**_summary(qnet.with_hidden(hq).policy, platform, cfg), "train_mse": mse})
@@ -330,6 +365,8 @@ def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv
             _finetune(full, out_dir, plans["finetune_full"], platform, logger, progress, teacher)
             save_quantized(full_path, full)
         full, _ = load_quantized(full_path)
+        _check_quantizer(full.hq, "balanced_ternary" if choice == "balanced_ternary" else "qbn", cfg["hidden_code"],
+                         full_path)
         if "full_finetuned" not in metrics:
             note("full_finetuned", _summary(full.policy, platform, cfg))
     save_quantized(out_dir / "quantized_dobnet.pt", full, metrics=metrics, recipe=cfg,
