@@ -24,7 +24,7 @@ from torchrl_a2.presets import load_preset
 from torchrl_a2.pretrained import pretrained_path
 from torchrl_a2.quantized import QuantizedDOBNet
 from torchrl_a2.training.qbn import collect_rollout_data, ternary_codes
-from torchrl_a2.training.quantize import QUANTIZE_DEFAULTS, make_action_quantizer, train_qbn
+from torchrl_a2.training.quantize import QuantizeConfig, make_action_quantizer, train_qbn
 from torchrl_a2.training.teacher import TeacherPolicy
 
 
@@ -72,15 +72,15 @@ def main():
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     net, _ = load_dobnet(pretrained_path("dobnet"))
-    cfg = {**QUANTIZE_DEFAULTS, **load_preset("paper")["quantize"]}
-    data = collect_rollout_data(net.policy, cfg["collect_episodes"], cfg["collect_seed"], keys=("action",))
+    cfg = QuantizeConfig.from_dict(load_preset("paper")["quantize"])
+    data = collect_rollout_data(net.policy, cfg.collect_episodes, cfg.collect_seed, keys=("action",))
     actions = data[:]["action"]
     aqs, mse = {}, {}
     for refined in (False, True):
         aq = make_action_quantizer(cfg)
         name = "AQ, Lloyd rounds" if refined else "AQ, straight-through only"
-        mse[name] = train_qbn(aq, data, "action", cfg, seed=cfg["seed"], progress=False,
-                              refine_rounds=cfg["action_refine_rounds"] if refined else 0)
+        mse[name] = train_qbn(aq, data, "action", cfg, seed=cfg.seed, progress=False,
+                              refine_rounds=cfg.action_refine_rounds if refined else 0)
         aqs[name] = aq
     books = {"grid 3 levels (27)": grid(3), "grid 4 levels (64)": grid(4), "grid 5 levels (125)": grid(5),
              "k-means (81)": kmeans(actions, 81), **{name: decoded_codes(aq) for name, aq in aqs.items()}}

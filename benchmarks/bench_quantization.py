@@ -23,7 +23,8 @@ from torchrl_a2.pretrained import pretrained_path
 from torchrl_a2.quantized import QuantizedDOBNet, load_quantized
 from torchrl_a2.training import ImitationConfig, imitate
 from torchrl_a2.training.qbn import collect_rollout_data
-from torchrl_a2.training.quantize import QUANTIZE_DEFAULTS, _load_qbn, make_action_quantizer, train_qbn
+from torchrl_a2.modules import load_quantizer
+from torchrl_a2.training.quantize import QuantizeConfig, make_action_quantizer, train_qbn
 
 
 def summary(policy, episodes, seed):
@@ -63,7 +64,7 @@ def main():
         q = Path(a.quantize_dir)
         full, payload = load_quantized(q / "quantized_dobnet.pt")
         net, _ = load_dobnet(payload["source_checkpoint"])
-        oq, aq = _load_qbn(q / "oq.pt"), _load_qbn(q / "aq.pt")
+        oq, aq = load_quantizer(q / "oq.pt")[0], load_quantizer(q / "aq.pt")[0]
         finetuned, _ = load_quantized(q / "finetuned_oq_aq.pt")
         rows["continuous"] = summary(net.policy, a.episodes, a.seed)
         rows["OQ only, inserted"] = summary(QuantizedDOBNet(net, oq, None).policy, a.episodes, a.seed)
@@ -72,7 +73,7 @@ def main():
         rows["OQ+AQ finetuned"] = summary(finetuned.policy, a.episodes, a.seed)
         # runs made before the fitted HQ recorded hidden_loss and trained the two QBN HQs
         for kind in payload["recipe"].get("hidden_quantizers", ["recursive", "mse"]):
-            hq = _load_qbn(q / f"hq_{kind}.pt")
+            hq = load_quantizer(q / f"hq_{kind}.pt")[0]
             label = "balanced ternary" if kind == "balanced_ternary" else f"QBN, {kind} loss"
             rows[f"HQ ({label}) inserted as-is"] = summary(finetuned.with_hidden(hq).policy, a.episodes, a.seed)
         rows["fully quantized (shipped)"] = summary(full.policy, a.episodes, a.seed)
@@ -91,20 +92,20 @@ def main():
     print("distinct codes in 400 episodes:", codes)
     widths = {}
     if a.quantize_dir and a.widths:
-        cfg = {**QUANTIZE_DEFAULTS, **payload["recipe"]}  # the AQ recipe of the run, at each code width
-        data = collect_rollout_data(net.policy, cfg["collect_episodes"], cfg["collect_seed"], keys=("action",))
+        cfg = QuantizeConfig.from_dict(payload["recipe"])  # the AQ recipe of the run, at each code width
+        data = collect_rollout_data(net.policy, cfg.collect_episodes, cfg.collect_seed, keys=("action",))
         for e in a.widths:
             aq_e = make_action_quantizer(cfg, e)
-            mse = train_qbn(aq_e, data, "action", cfg, seed=cfg["seed"], progress=False,
-                            refine_rounds=cfg["action_refine_rounds"])
+            mse = train_qbn(aq_e, data, "action", cfg, seed=cfg.seed, progress=False,
+                            refine_rounds=cfg.action_refine_rounds)
             base, _ = load_dobnet(payload["source_checkpoint"])
             teacher, _ = load_dobnet(payload["source_checkpoint"])
-            qn = QuantizedDOBNet(base, _load_qbn(q / "oq.pt"), aq_e)
+            qn = QuantizedDOBNet(base, load_quantizer(q / "oq.pt")[0], aq_e)
             row = {"code_width": e, "actions": 3 ** e, "train_mse": mse, "inserted": summary(qn.policy, a.episodes, a.seed)}
             if a.finetune:
                 with tempfile.TemporaryDirectory() as d:
                     # the quantize recipe's step three, with --finetune rounds
-                    stages = cfg["finetune"]
+                    stages = cfg.finetune
                     first = stages[0] if isinstance(stages, list) else stages
                     recipe = {k: v for k, v in first.items() if k != "method"}
                     recipe.update(rounds=a.finetune, eval_every=a.finetune)

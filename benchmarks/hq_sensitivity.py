@@ -5,7 +5,7 @@
 
 The OQ + AQ net after step three (``finetuned_oq_aq.pt``) runs the differentiable closed loop
 (``closed_loop_norms``, the dynamics of the env) on fixed-seed episodes, its GRU state replaced
-at every step by (a) the state plus Gaussian noise of a given std, (b) a BalancedTernaryQBN fitted
+at every step by (a) the state plus Gaussian noise of a given std, (b) a BalancedTernaryQuantizer fitted
 to the net's closed-loop states at several code widths, (c) the run's trained HQs. The rows give
 mean R over t = 150..200 and the MSE of each replacement on the fitted states, all on
 ``evaluate``'s episodes (its first chunk: up to 1000 episodes).
@@ -21,10 +21,11 @@ from torch import nn
 from torchrl_a2.checkpoint import atomic_write_json
 from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.evaluation import evaluation_episodes
-from torchrl_a2.modules import BalancedTernaryQBN
+from torchrl_a2.modules import BalancedTernaryQuantizer
 from torchrl_a2.quantized import load_quantized
 from torchrl_a2.training.backprop import closed_loop_norms
-from torchrl_a2.training.quantize import _load_qbn, closed_loop_hidden
+from torchrl_a2.modules import load_quantizer
+from torchrl_a2.training.quantize import closed_loop_hidden
 
 
 class GaussianNoise(nn.Module):
@@ -69,13 +70,13 @@ def main():
         rows[f"Gaussian noise, std {std}"] = {**regulation(net.with_hidden(GaussianNoise(std)), a.episodes, a.seed,
                                                            platform), "mse": std ** 2}
     for width in a.widths:
-        hq = BalancedTernaryQBN.fit(states, width, "hidden")
+        hq = BalancedTernaryQuantizer.fit(states, width, "hidden")
         with torch.no_grad():
             mse = (hq(states)[0] - states).pow(2).mean().item()
         rows[f"balanced ternary, {width} digits ({len(hq.digits)} axes kept)"] = {
             **regulation(net.with_hidden(hq), a.episodes, a.seed, platform), "mse": mse}
     for path in sorted(q.glob("hq_*.pt")):
-        hq = _load_qbn(path)
+        hq = load_quantizer(path)[0]
         with torch.no_grad():
             mse = (hq(states)[0] - states).pow(2).mean().item()
         rows[f"{path.name} ({type(hq).__name__}, code {hq.code_width})"] = {

@@ -10,8 +10,8 @@ One file, top to bottom, nothing of the package's own training or env code: only
 3. Rollouts of the deterministic policy; an observation QBN (OQ) trained on them and inserted, then
    a hidden-state QBN (HQ) trained on the hidden states of that policy and inserted in the
    recurrence. The action is discrete: its code is the one-hot action itself, no AQ.
-4. Codes of the quantized policy over N episodes as an ``[E, T]`` TensorDict (padded, ``mask``),
-   the Moore machine, its minimization and verification, the key machine, cycles and a DOT file,
+4. Codes of the quantized policy over N episodes (``record_codes``: an ``[E, T]`` TensorDict with a
+   ``mask``), the Moore machine, its minimization and verification, the key machine, cycles and a DOT file,
    and the reduced machine run closed-loop in CartPole in place of the network.
 
     python examples/analyze_other_policy.py              # about 1.5 minutes of one CPU core
@@ -25,7 +25,6 @@ import time
 from pathlib import Path
 
 import torch
-from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.collectors import Collector
@@ -35,7 +34,7 @@ from torchrl.modules import MLP, GRUModule, OneHotCategorical, ProbabilisticActo
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from torchrl_a2.analysis import MooreMachine, minimize
+from torchrl_a2.analysis import MooreMachine, minimize, record_codes
 from torchrl_a2.graph import insert_quantizers
 from torchrl_a2.modules import hidden_quantizer, observation_quantizer
 from torchrl_a2.training.qbn import train_quantizer
@@ -61,7 +60,7 @@ parser.add_argument("--out", default="runs/example_other_policy", help="where th
 parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest for these small nets)")
 args = parser.parse_args()
 
-torch.set_num_threads(args.threads)  # TORCHRL_NOTES.md: 1 thread is ~10x faster than 2 here
+torch.set_num_threads(args.threads)  # 1 thread is ~10x faster than 2 for these small nets
 torch.set_flush_denormal(True)  # denormal floats slowed training by ~25% here
 torch.manual_seed(args.seed)
 start = time.perf_counter()
@@ -179,20 +178,13 @@ quantized = insert_quantizers(actor, observation=oq, hidden=hq)
 show("GRU policy + OQ + HQ (quantized)", run_episodes(quantized, args.eval_episodes, args.seed + 1)[2])
 
 # --- 4. the Moore machine of the quantized policy ---------------------------------------------------
-td, mask, returns = run_episodes(quantized, args.episodes, args.seed + 4)
-E, T = mask.shape
-# Every episode starts from the all-zero GRU state, which is no decoded hidden code: a state of its
-# own, marked by an extra code unit (1 for the initial state, 0 for every recorded one).
-hidden_code = torch.cat([td["hidden_code"], torch.zeros(E, T, 1)], -1)
-with torch.no_grad():
-    initial = torch.cat([hq.encode(torch.zeros(E, args.hidden)), torch.ones(E, 1)], -1)
-records = TensorDict(
-    observation_code=td["observation_code"], hidden_code=hidden_code,
-    action_code=td["action"],  # the one-hot action is its own ternary code
-    action=td["action"].float(), observation=td["observation"], mask=mask,
-    initial_hidden_code=initial.unsqueeze(1).expand(E, T, -1),  # [E, D] read at step 0
-    batch_size=[E, T])
-print(f"recorded {E} episodes, {int(mask.sum())} steps (mean return {returns.mean():.1f})")
+# record_codes rolls the quantized policy out (one episode per env, until all have ended) and returns the
+# [E, T] TensorDict the analysis reads: codes, the valid-step mask, and the initial state (the all-zero GRU
+# state, which is no decoded hidden code: a state of its own). The one-hot action is its own code (no AQ).
+env = make_env(args.episodes, args.seed + 4)
+records = record_codes(quantized, env, max_steps=args.max_steps, action_code_key="action")
+close(env)
+print(f"recorded {records.shape[0]} episodes, {int(records['mask'].sum())} steps")
 
 machine = MooreMachine.from_rollouts(records)
 print(f"raw machine:     {machine.n_states} states, {machine.n_observations} observations, {machine.n_actions} actions")

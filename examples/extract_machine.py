@@ -8,12 +8,12 @@ from pathlib import Path
 
 import torch
 
-from torchrl_a2.analysis import MooreMachine, minimize
+from torchrl_a2.analysis import MooreMachine, minimize, record_codes
 from torchrl_a2.analysis.diagrams import kmmn_to_dot, render, write_dot
 from torchrl_a2.analysis.keymachine import KeyMooreMachine
 from torchrl_a2.analysis.switching import analyse_cycles
+from torchrl_a2.envs import DisturbedPlatformEnv
 from torchrl_a2.pretrained import load_pretrained
-from torchrl_a2.report.extraction import record_codes
 
 parser = argparse.ArgumentParser()
 parser.add_argument("--episodes", type=int, default=400, help="recorded episodes (paper: 400)")
@@ -27,7 +27,7 @@ out.mkdir(parents=True, exist_ok=True)
 
 # 1. Record observation, hidden and action codes of the fully quantized net ([episodes, 200] TensorDict).
 qnet, _ = load_pretrained("quantized")
-data = record_codes(qnet, args.episodes, seed=30000)
+data = record_codes(qnet.policy, DisturbedPlatformEnv(args.episodes), seed=30000, max_steps=200)
 
 # 2. The Moore machine network: unique codes, each state's action, observed transitions.
 mmn = MooreMachine.from_rollouts(data, on_conflict="majority")

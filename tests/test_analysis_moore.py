@@ -175,6 +175,6 @@ def test_docstring_examples_run():
 
     import importlib
 
-    for name in ("_codes", "moore", "reduced", "minimize", "synthetic"):
+    for name in ("_codes", "moore", "reduced", "minimize", "synthetic", "recording"):
         module = importlib.import_module(f"torchrl_a2.analysis.{name}")
         assert doctest.testmod(module).failed == 0, name

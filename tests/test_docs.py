@@ -46,3 +46,17 @@ def test_heavy_commands_parse():
             for line in code.strip().splitlines() if lang == "bash" else []:
                 if line.startswith("torchrl-a2"):
                     parser.parse_args(shlex.split(line, comments=True)[1:])  # SystemExit on a wrong flag
+
+
+def test_sources_cite_only_files_in_the_repository():
+    root = DOCS.parent
+    cited = {}
+    for path in [*root.joinpath("torchrl_a2").rglob("*.py"), *root.joinpath("examples").glob("*.py"),
+                 *root.joinpath("benchmarks").glob("*.py")]:
+        for name in re.findall(r"[\w./-]+\.md\b", path.read_text()):
+            cited.setdefault(name, path.relative_to(root))
+    written = {"report.md", "key_states.md"}  # files a run writes, not citations
+    missing = {name: str(where) for name, where in cited.items()
+               if name not in written and not (root / name).exists() and not (DOCS / name).exists()}
+    assert not missing, f"cited but not in the repository: {missing}"
+    assert cited  # the check sees the citations that are there

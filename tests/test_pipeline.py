@@ -5,7 +5,7 @@ import pytest
 from torchrl_a2.modules import DOBNet, DOBNetConfig, action_quantizer, hidden_quantizer, observation_quantizer, save_dobnet
 from torchrl_a2.pipeline import Run, StageMismatch, run_pipeline
 from torchrl_a2.quantized import QuantizedDOBNet, load_quantized, save_quantized
-from torchrl_a2.report.extraction import extract_machine, record_codes
+from torchrl_a2.extraction import extract_machine, record_quantized_codes
 
 TINY_NET = {"hidden_size": 8, "head_cells": [8], "critic_cells": [8], "aux_horizons": [0]}
 
@@ -22,11 +22,12 @@ def _tiny_checkpoints(tmp_path):
 def test_record_codes_layout(tmp_path):
     _, qpath = _tiny_checkpoints(tmp_path)
     qnet, _ = load_quantized(qpath)
-    data = record_codes(qnet, episodes=3, seed=0)
+    data = record_quantized_codes(qnet, episodes=3, seed=0)
     assert data.shape == (3, 200)
     assert data["hidden_code"].shape[-1] == 7 and (data["hidden_code"][..., -1] == 0).all()
     assert (data["initial_hidden_code"][..., -1] == 1).all()
     assert set(data["observation_code"].unique().tolist()) <= {-1.0, 0.0, 1.0}
+    assert data["mask"].all() and "initial_action_code" in data.keys()
 
 
 def test_extract_machine_artifacts(tmp_path):

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from torchrl_a2.checkpoint import load_checkpoint
-from torchrl_a2.modules import BalancedTernaryQBN, DOBNet, DOBNetConfig, save_dobnet
+from torchrl_a2.modules import BalancedTernaryQuantizer, DOBNet, DOBNetConfig, save_dobnet
 from torchrl_a2.quantized import load_quantized
 from torchrl_a2.training.quantize import quantize_dobnet
 
@@ -35,7 +35,7 @@ def test_quantize_writes_every_artifact_and_resumes(tmp_path, checkpoint):
             "full_finetuned"} <= set(metrics)
     assert metrics["hidden_quantizer_used"] == "balanced_ternary"
     qnet, payload = load_quantized(out / "quantized_dobnet.pt")
-    assert isinstance(qnet.oq, BalancedTernaryQBN) and isinstance(qnet.hq, BalancedTernaryQBN)
+    assert isinstance(qnet.oq, BalancedTernaryQuantizer) and isinstance(qnet.hq, BalancedTernaryQuantizer)
     assert qnet.oq.code_width == 8 and qnet.hq.code_width == 6 and payload["recipe"]["finetune"] == TINY_IMITATION
     assert qnet.aq.encoder_cells == (8,) and qnet.aq.decoder_cells == (8,)
     assert json.loads((out / "quantize_metrics.json").read_text()) == metrics
@@ -89,7 +89,7 @@ def test_quantize_with_the_papers_trained_oq_and_the_best_hq(tmp_path, checkpoin
     qnet, _ = load_quantized(tmp_path / "q" / "quantized_dobnet.pt")
     kept = load_checkpoint(tmp_path / "q" / f"hq_{best}.pt", "qbn")["state_dict"]
     assert all(torch.equal(qnet.hq.state_dict()[k], v) for k, v in kept.items())  # the net carries that HQ
-    assert not isinstance(qnet.oq, BalancedTernaryQBN) and not isinstance(qnet.hq, BalancedTernaryQBN)
+    assert not isinstance(qnet.oq, BalancedTernaryQuantizer) and not isinstance(qnet.hq, BalancedTernaryQuantizer)
     assert qnet.oq.encoder_cells == (128, 128)  # the paper's trained OQ shape
 
 

@@ -24,7 +24,7 @@ from torchrl_a2.artifacts import ArtifactError, atomic_write_json, atomic_write_
 from torchrl_a2.checkpoint import CheckpointError, save_checkpoint
 from torchrl_a2.envs import DisturbedPlatformEnv
 from torchrl_a2.modules import DOBNet, DOBNetConfig, QBN, action_quantizer, hidden_quantizer, save_dobnet
-from torchrl_a2.modules.quantization import BalancedTernaryQBN
+from torchrl_a2.modules.quantization import BalancedTernaryQuantizer
 from torchrl_a2.quantized import QuantizedDOBNet, load_quantized, save_quantized
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -208,7 +208,7 @@ def test_resumed_quantize_refuses_a_quantizer_of_another_kind_or_width(tmp_path)
     out = tmp_path / "q"
     out.mkdir()
     # An oq.pt left by a run with a 5-digit fitted OQ; this config asks for 8 digits.
-    fitted = BalancedTernaryQBN.fit(torch.randn(64, 6), 5, "observation")
+    fitted = BalancedTernaryQuantizer.fit(torch.randn(64, 6), 5, "observation")
     save_checkpoint(out / "oq.pt", "qbn", fitted.to_config(), {"state_dict": fitted.state_dict()}, train_mse=0.0)
     with pytest.raises(ValueError, match="oq.pt.*balanced_ternary observation quantizer of code width 5.*code width 8"):
         quantize_dobnet(checkpoint, out, CONFIG, logger=None, progress=False)
@@ -321,7 +321,7 @@ def test_same_seed_same_artifacts_and_another_seed_differs(tmp_path):
 def _tiny_checkpoints(tmp_path):
     net = DOBNet(DOBNetConfig(hidden_size=8, head_cells=(8,), critic_cells=(8,), aux_horizons=(0,)))
     save_dobnet(tmp_path / "dobnet.pt", net)
-    q = QuantizedDOBNet(net, BalancedTernaryQBN.fit(torch.randn(256, 6), 8, "observation"),
+    q = QuantizedDOBNet(net, BalancedTernaryQuantizer.fit(torch.randn(256, 6), 8, "observation"),
                         action_quantizer(3, 2, seed=0), hidden_quantizer(8, 6, (16,), (16,), seed=0))
     save_quantized(tmp_path / "quantized.pt", q)
     return tmp_path / "dobnet.pt", tmp_path / "quantized.pt"

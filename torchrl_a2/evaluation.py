@@ -29,7 +29,7 @@ def state_trajectory(rollout: TensorDictBase) -> torch.Tensor:
 
 
 def regulation_error(states: torch.Tensor, start: int = 150, stop: int = 200) -> torch.Tensor:
-    """``R = max ||x(t)||`` over ``start <= t <= stop`` from states [E, T + 1, 6] (PAPER.md)."""
+    """``R = max ||x(t)||`` over ``start <= t <= stop`` from states [E, T + 1, 6] (the paper's regulation error)."""
     if states.dim() != 3 or states.shape[-1] != 6:
         raise ValueError(f"states must have shape [episodes, steps + 1, 6], got {tuple(states.shape)}")
     if states.shape[1] <= stop:

@@ -3,7 +3,7 @@
 A policy here is a ``TensorDictSequential`` tree (``ProbabilisticActor`` and nested sequences
 included) whose leaves are TensorDict modules. :func:`insert_quantizers` returns a NEW tree: the
 containers on the way to a change are rebuilt (mutating ``.module`` in place leaves ``out_keys``
-and the probabilistic part stale, TORCHRL_NOTES.md), every other module is the same object, so
+and the probabilistic part stale, measured with torchrl 0.14), every other module is the same object, so
 all parameters are shared with the original policy. The result plugs into collectors, ``env.rollout``
 and ``A2CLoss`` unchanged.
 
@@ -50,7 +50,7 @@ from torchrl.modules import GRUModule, LSTMModule, ProbabilisticActor
 from torchrl.modules.tensordict_module.probabilistic import SafeProbabilisticTensorDictSequential
 from torchrl.modules.tensordict_module.sequence import SafeSequential
 
-from torchrl_a2.modules.quantization import DEFAULT_CODE_KEYS, QBN, QuantizedRNNModule, QuantizerModule
+from torchrl_a2.modules.quantization import DEFAULT_CODE_KEYS, QuantizedRNNModule, Quantizer, QuantizerModule
 
 __all__ = ["insert_quantizers", "strip_quantizers", "find_quantizers", "policy_keys"]
 
@@ -193,10 +193,11 @@ def _missing(what: str, key, root) -> ValueError:
 
 # --- the three insertions ---------------------------------------------------------------------
 def _check_role(qbn, expected: str) -> None:
-    if not isinstance(qbn, QBN):
-        raise ValueError(f"the {expected} quantizer must be a QBN, got {type(qbn).__name__}")
+    if not isinstance(qbn, Quantizer):
+        raise ValueError(f"the {expected} quantizer must be a Quantizer (QBN or BalancedTernaryQuantizer), got "
+                         f"{type(qbn).__name__}")
     if qbn.role not in (expected, "generic"):
-        raise ValueError(f"a QBN with role {qbn.role!r} was passed as the {expected} quantizer")
+        raise ValueError(f"a quantizer with role {qbn.role!r} was passed as the {expected} quantizer")
 
 
 def _check_not_quantized(root, code_key) -> None:
@@ -260,7 +261,7 @@ def _apply(root, replacements: dict):
     return _rebuild_root(root, lambda leaf: replacements.get(id(leaf), [leaf]))
 
 
-def _insert_on_key(root, key: NestedKey, quantizer: QBN, code_key: NestedKey):
+def _insert_on_key(root, key: NestedKey, quantizer: Quantizer, code_key: NestedKey):
     """Inserts ``quantizer`` on ``key``: after its last writer (in place) or before its first reader.
 
     Returns ``(new_root, replacements)`` with ``replacements = {id(old leaf): [new modules]}``.
@@ -359,8 +360,8 @@ def _insert_hidden(root, hq, hidden_key, code_key):
 
 
 # --- public API -----------------------------------------------------------------------------------
-def insert_quantizers(policy: TensorDictSequential, observation: QBN | None = None, action: QBN | None = None,
-                      hidden: QBN | None = None, *, critic: TensorDictModuleBase | None = None,
+def insert_quantizers(policy: TensorDictSequential, observation: Quantizer | None = None, action: Quantizer | None = None,
+                      hidden: Quantizer | None = None, *, critic: TensorDictModuleBase | None = None,
                       observation_key: NestedKey = "observation", action_key: NestedKey | None = None,
                       hidden_key: NestedKey | None = None, code_keys: dict | None = None,
                       example_input: TensorDictBase | None = None):
@@ -466,9 +467,9 @@ def strip_quantizers(policy: TensorDictSequential) -> TensorDictSequential:
     return _rebuild_root(policy, fn)
 
 
-def find_quantizers(policy) -> dict[NestedKey, QBN]:
+def find_quantizers(policy) -> dict[NestedKey, Quantizer]:
     """The QBNs inside ``policy`` by code key (``{"observation_code": OQ, "hidden_code": HQ, ...}``)."""
-    found: dict[NestedKey, QBN] = {}
+    found: dict[NestedKey, Quantizer] = {}
     for leaf in _leaves(policy):
         if isinstance(leaf, QuantizerModule):
             found[leaf.code_key] = leaf.qbn

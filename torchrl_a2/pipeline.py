@@ -81,8 +81,8 @@ def apply_run_seed(config: dict) -> dict:
     from torchrl_a2.training.a2c import ActorCriticConfig
     from torchrl_a2.training.backprop import BackpropConfig
     from torchrl_a2.training.distill import DistillConfig
-    from torchrl_a2.training.quantize import QUANTIZE_DEFAULTS
-    from torchrl_a2.report.extraction import EXTRACT_DEFAULTS
+    from torchrl_a2.training.quantize import QuantizeConfig
+    from torchrl_a2.extraction import ExtractConfig
 
     defaults = {"distill": DistillConfig.seed, "backprop": BackpropConfig.seed, "a2c": ActorCriticConfig.seed,
                 "ppo": ActorCriticConfig.seed}
@@ -92,15 +92,15 @@ def apply_run_seed(config: dict) -> dict:
         section["seed"] = section.get("seed", defaults.get(stage, 0)) + seed
     quantize = out.setdefault("quantize", {})
     for key in ("seed", "collect_seed"):
-        quantize[key] = quantize.get(key, QUANTIZE_DEFAULTS[key]) + seed
+        quantize[key] = quantize.get(key, getattr(QuantizeConfig, key)) + seed
     extract = out.setdefault("extract", {})
-    extract["seed"] = extract.get("seed", EXTRACT_DEFAULTS["seed"]) + seed
+    extract["seed"] = extract.get("seed", ExtractConfig.seed) + seed
     return out
 
 
 def validate_config(config: dict) -> None:
     """Checks every stage section of a run config (``ValueError`` naming the option); writes nothing."""
-    from torchrl_a2.report.extraction import resolve_extract_config
+    from torchrl_a2.extraction import resolve_extract_config
     from torchrl_a2.training.quantize import resolve_quantize_config
     from torchrl_a2.training.recipes import resolve_training_plan
 
@@ -280,19 +280,19 @@ def stage_quantize(run: Run, checkpoint: Path, logger="csv", progress=True) -> P
 
 
 def stage_evaluate(run: Run, dobnet: Path, quantized: Path, progress=True) -> Path:
-    from torchrl_a2.report.evaluation import evaluate_run
+    from torchrl_a2.comparison import compare_policies
 
     cfg = run.config.get("evaluate", {})
     inputs = {"evaluate": cfg, "platform": run.config.get("platform"), "dobnet": _file_digest(dobnet),
               "quantized": _file_digest(quantized)}
 
     def work(folder):
-        evaluate_run(folder, dobnet, quantized, cfg, run.config.get("platform", {}), progress=progress)
+        compare_policies(folder, dobnet, quantized, cfg, run.config.get("platform", {}), progress=progress)
     return _stage(run, "evaluate", inputs, ["evaluation/metrics.json", "evaluation/episodes.pt"], work)
 
 
 def stage_extract(run: Run, quantized: Path, progress=True) -> Path:
-    from torchrl_a2.report.extraction import extract_machine
+    from torchrl_a2.extraction import extract_machine
 
     cfg = apply_run_seed(run.config).get("extract", {})
     inputs = {"extract": cfg, "platform": run.config.get("platform"), "quantized": _file_digest(quantized)}
@@ -379,7 +379,7 @@ def run_cli_stage(stage: str, args, preset: dict | None) -> int:
         from torchrl_a2.training.quantize import resolve_quantize_config
         resolve_quantize_config(apply_run_seed(config))
     else:
-        from torchrl_a2.report.extraction import resolve_extract_config
+        from torchrl_a2.extraction import resolve_extract_config
         resolve_extract_config(apply_run_seed(config).get("extract", {}))
     run = Run(args.out, config, force=args.force)
     if stage == "quantize":

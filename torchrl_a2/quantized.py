@@ -4,12 +4,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import torch
+from tensordict import TensorDict
 from torch import nn
+from torchrl.modules import set_recurrent_mode
 
 from torchrl_a2.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from torchrl_a2.graph import insert_quantizers
 from torchrl_a2.modules import DOBNet, DOBNetConfig
-from torchrl_a2.modules.quantization import QBN
+from torchrl_a2.modules.quantization import Quantizer
 
 __all__ = ["QuantizedDOBNet", "QuantizedDOBNetConfig", "save_quantized", "load_quantized"]
 
@@ -32,8 +34,9 @@ class QuantizedDOBNet(nn.Module):
     """A DOB-net with OQ (on ``observation``), AQ (on ``action_mean``) and HQ (inside the GRU).
 
     ``policy``/``actor`` are the DOB-net's with the quantizers inserted by
-    :func:`~torchrl_a2.graph.insert_quantizers` (parameters shared); ``step`` is the same computation
-    on tensors (straight-through gradients), used to finetune through the dynamics.
+    :func:`~torchrl_a2.graph.insert_quantizers` (parameters shared); ``step`` and
+    ``observe_sequence`` run that same policy on tensors (straight-through gradients), for the
+    recipes that finetune by imitation or through the dynamics.
 
     Examples:
         >>> from torchrl_a2.modules import DOBNetConfig, action_quantizer, observation_quantizer
@@ -43,8 +46,8 @@ class QuantizedDOBNet(nn.Module):
         ['action_code', 'observation_code']
     """
 
-    def __init__(self, net: DOBNet, observation: QBN | None = None, action: QBN | None = None,
-                 hidden: QBN | None = None):
+    def __init__(self, net: DOBNet, observation: Quantizer | None = None, action: Quantizer | None = None,
+                 hidden: Quantizer | None = None):
         super().__init__()
         self.net, self.oq, self.aq, self.hq = net, observation, action, hidden
 
@@ -53,7 +56,7 @@ class QuantizedDOBNet(nn.Module):
         cfg = lambda q: None if q is None else q.to_config()  # noqa: E731
         return QuantizedDOBNetConfig(self.net.config.to_dict(), cfg(self.oq), cfg(self.aq), cfg(self.hq))
 
-    def with_hidden(self, hidden: QBN | None) -> "QuantizedDOBNet":
+    def with_hidden(self, hidden: Quantizer | None) -> "QuantizedDOBNet":
         """The same net and OQ/AQ with another HQ (parameters shared)."""
         return QuantizedDOBNet(self.net, self.oq, self.aq, hidden)
 
@@ -69,46 +72,48 @@ class QuantizedDOBNet(nn.Module):
     def critic(self):
         return self.net.critic
 
-    def step(self, observation: torch.Tensor, prev_action: torch.Tensor, state: torch.Tensor | None,
-             record: list | None = None):
+    def _graph(self):
+        """:attr:`policy`, built once per set of quantizers (the tensor API runs it every step)."""
+        key = (id(self.oq), id(self.aq), id(self.hq))
+        cached = self.__dict__.get("_graph_cache")
+        if cached is None or cached[0] != key:
+            cached = (key, self.policy)
+            self.__dict__["_graph_cache"] = cached
+        return cached[1]
+
+    def _inputs(self, observation: torch.Tensor, prev_action: torch.Tensor, state: torch.Tensor | None,
+                batch_dims: int) -> TensorDict:
+        batch = observation.shape[:batch_dims]
+        is_init = torch.zeros(*batch, 1, dtype=torch.bool, device=observation.device)
+        if state is None:  # the episode starts here: every row of one step, column 0 of a sequence
+            is_init[(slice(None), 0) if batch_dims == 2 else slice(None)] = True
+            layers = self.net.observer.gru.num_layers
+            state = observation.new_zeros(*batch, layers, self.net.config.hidden_size)
+        return TensorDict(observation=observation, prev_action=prev_action, recurrent_state=state, is_init=is_init,
+                          batch_size=batch)
+
+    def step(self, observation: torch.Tensor, prev_action: torch.Tensor, state: torch.Tensor | None):
         """One policy step on tensors: ``(action [B, 3], state [B, 1, H])``; ``state`` None at t = 0.
 
-        ``record``, when given, receives the GRU state before HQ (``[B, L * H]``): the data HQ learns.
+        It runs :attr:`policy` itself (the TensorDict graph that rollouts, evaluation and extraction
+        run), so the training recipes and the analysis see one quantized step; gradients pass
+        straight through the quantizers.
         """
-        obs = observation if self.oq is None else self.oq(observation)[0]
-        x = self.net.input_module.module(obs, prev_action)
-        raw, h = self._recur(x.unsqueeze(1), state)
-        if record is not None:
-            record.append(raw.flatten(-2).detach())
-        action = self.net.act(h[:, -1])
-        if self.aq is not None:
-            action = self.aq(action)[0]
-        return action, h
-
-    def _recur(self, x: torch.Tensor, state: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
-        """One GRU step on ``x`` [B, 1, in]: the state before HQ and the one passed on, both [B, L, H]."""
-        h0 = None if state is None else state.transpose(0, 1).contiguous()
-        _, hn = self.net.observer.gru(x, h0)
-        raw = hn.transpose(0, 1)
-        if self.hq is None:
-            return raw, raw
-        return raw, self.hq(raw.flatten(-2))[0].unflatten(-1, raw.shape[-2:])
+        td = self._graph()(self._inputs(observation, prev_action, state, 1))
+        return td["action"], td["next", "recurrent_state"]
 
     def observe_sequence(self, observation: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
         """GRU features ``[B, T, H]`` over ``[B, T]`` inputs from the zero state, OQ and HQ applied.
 
-        With HQ the recurrence is unrolled step by step (the quantized state is what the next step
-        receives); without it the GRU runs over the whole sequence at once.
+        :attr:`policy` in recurrent mode: with HQ the recurrence is unrolled step by step (the
+        quantized state is what the next step receives); without it the GRU runs over the whole
+        sequence at once.
         """
-        obs = observation if self.oq is None else self.oq(observation)[0]
-        if self.hq is None:
-            return self.net.observe_sequence(obs, prev_action)[0]
-        x = self.net.input_module.module(obs, prev_action)
-        h, out = None, []
-        for t in range(x.shape[1]):
-            _, h = self._recur(x[:, t:t + 1], h)
-            out.append(h[:, -1])
-        return torch.stack(out, 1)
+        state = None
+        td = self._inputs(observation, prev_action, state, 2)
+        with set_recurrent_mode(True):
+            td = self._graph()(td)
+        return td[self.net.observer.out_keys[0]]
 
     def act(self, features: torch.Tensor, quantize: bool = True) -> torch.Tensor:
         """The head's action on ``features``, through AQ when ``quantize`` (and AQ is inserted)."""
@@ -134,7 +139,7 @@ def load_quantized(path) -> tuple[QuantizedDOBNet, dict]:
     cfg = payload["config"]
     try:
         net = DOBNet(DOBNetConfig(**cfg["net"]))
-        build = lambda c: None if c is None else QBN.from_config(c)  # noqa: E731
+        build = lambda c: None if c is None else Quantizer.from_config(c)  # noqa: E731
         qnet = QuantizedDOBNet(net, build(cfg.get("observation")), build(cfg.get("action")), build(cfg.get("hidden")))
         qnet.load_state_dict(payload["state_dict"])
     except (TypeError, KeyError, RuntimeError, ValueError) as err:

@@ -9,6 +9,7 @@ From rollouts of a quantized recurrent policy (a TensorDict ``[E, T]`` of
 - :class:`KeyMooreMachine` — key states by attention, transitions through relay states;
 - :mod:`~torchrl_a2.analysis.switching` — converged and recurring cycles of key states;
 - :mod:`~torchrl_a2.analysis.diagrams` — DOT / SVG / PNG, networkx;
+- :func:`record_codes` — the codes of any quantized TorchRL policy in an env, as the above read them;
 - :class:`MachinePolicy` — the reduced machine run as a TorchRL policy;
 - :func:`synthetic_machine_data` — planted machines for tests and benchmarks.
 
@@ -34,6 +35,7 @@ from .switching import (
 )
 from .diagrams import episode_to_dot, kmmn_to_dot, render, to_networkx, write_dot
 from .machine_policy import MachinePolicy, action_agreement
+from .recording import record_codes
 
 __all__ = [
     "Conflict", "MooreMachine", "ReducedMooreMachine", "VerificationReport",
@@ -42,5 +44,5 @@ __all__ = [
     "KeyMooreMachine", "KeyState", "KeyTransition", "DEFAULT_THRESHOLD", "DEFAULT_EPISODES",
     "CycleReport", "analyse_cycles", "canonical_cycle", "converged_cycle", "periodic_tail", "simple_cycles_in",
     "kmmn_to_dot", "episode_to_dot", "render", "write_dot", "to_networkx",
-    "MachinePolicy", "action_agreement",
+    "MachinePolicy", "action_agreement", "record_codes",
 ]

@@ -19,7 +19,7 @@ __all__ = ["PlatformConfig", "platform_step", "state_norm"]
 
 @dataclass(frozen=True)
 class PlatformConfig:
-    """Physical and episode parameters of the disturbed platform (PAPER.md defaults).
+    """Physical and episode parameters of the disturbed platform (the paper's defaults).
 
     Args:
         dt: step length in s.

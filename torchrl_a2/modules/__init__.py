@@ -4,8 +4,9 @@ from torchrl_a2.modules.dobnet import ActionScale, BoundedHead, DOBNet, DOBNetCo
 __all__ = ["DOBNet", "DOBNetConfig", "BoundedHead", "ActionScale", "save_dobnet", "load_dobnet"]
 from torchrl_a2.modules.quantization import (
     DEFAULT_CODE_KEYS,
-    BalancedTernaryQBN,
+    BalancedTernaryQuantizer,
     QBN,
+    Quantizer,
     QuantizedRNNModule,
     QuantizerModule,
     TanhStar,
@@ -14,11 +15,13 @@ from torchrl_a2.modules.quantization import (
     hidden_quantizer,
     observation_quantizer,
     tanh_star,
+    load_quantizer,
+    save_quantizer,
     ternary_round,
 )
 
 __all__ += [
-    "tanh_star", "TanhStar", "ternary_round", "TernaryQuantize", "QBN", "QuantizerModule",
-    "QuantizedRNNModule", "observation_quantizer", "action_quantizer", "hidden_quantizer", "BalancedTernaryQBN",
-    "DEFAULT_CODE_KEYS",
+    "tanh_star", "TanhStar", "ternary_round", "TernaryQuantize", "Quantizer", "QBN", "QuantizerModule",
+    "QuantizedRNNModule", "observation_quantizer", "action_quantizer", "hidden_quantizer", "BalancedTernaryQuantizer",
+    "DEFAULT_CODE_KEYS", "save_quantizer", "load_quantizer",
 ]

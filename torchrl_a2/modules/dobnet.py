@@ -90,7 +90,7 @@ class DOBNet(nn.Module):
 
     ``policy`` (deterministic mean action, for evaluation and analysis) and ``actor`` (a
     ``ProbabilisticActor`` with a Normal around it, for A2C/PPO) share the observer and head;
-    ``critic`` is separate (sharing the GRU with the critic made A2C diverge, TRAINING_NOTES.md).
+    ``critic`` is separate (sharing the GRU with the critic made A2C diverge in our trials).
     Keys: ``observation``, ``prev_action`` -> ``observer_input`` -> GRU (``recurrent_state`` [*B, 1, H],
     ``is_init``) -> ``features`` -> ``action_mean`` [-bound, bound] -> ``action``.
 

@@ -12,7 +12,7 @@ Pieces:
 - :class:`QBN`: ``encode(x) -> code``, ``decode(code) -> recon``, ``forward(x) -> (recon, code)``.
 - :func:`observation_quantizer`, :func:`action_quantizer`, :func:`hidden_quantizer`: the paper's
   shapes (OQ, AQ, HQ) with configurable widths.
-- :class:`BalancedTernaryQBN`: a fitted linear quantizer (principal axes, balanced-ternary digits)
+- :class:`BalancedTernaryQuantizer`: a fitted linear quantizer (principal axes, balanced-ternary digits)
   with the QBN interface: near-lossless codes for OQ and HQ.
 - :class:`QuantizerModule`: the TensorDict wrapper (reads a key, writes the reconstruction and the
   code).
@@ -36,17 +36,20 @@ __all__ = [
     "TanhStar",
     "ternary_round",
     "TernaryQuantize",
+    "Quantizer",
     "QBN",
     "observation_quantizer",
     "action_quantizer",
     "hidden_quantizer",
-    "BalancedTernaryQBN",
+    "BalancedTernaryQuantizer",
     "QuantizerModule",
     "QuantizedRNNModule",
     "DEFAULT_CODE_KEYS",
+    "save_quantizer",
+    "load_quantizer",
 ]
 
-#: Code key written for each quantizer role (one vocabulary across the package, DESIGN.md).
+#: Code key written for each quantizer role (one vocabulary across the package, docs/guide.md).
 DEFAULT_CODE_KEYS = {"observation": "observation_code", "action": "action_code", "hidden": "hidden_code"}
 
 
@@ -124,7 +127,76 @@ class _Bound(nn.Module):
         return f"bound={self.bound}"
 
 
-class QBN(nn.Module):
+class Quantizer(nn.Module):
+    """Base of the quantizers OQ, AQ and HQ: ``x [..., in_features] -> code [..., code_width]`` with
+    values in ``{-1, 0, 1}``, and back to a reconstruction.
+
+    Subclasses implement :meth:`encode`, :meth:`decode`, :meth:`forward` (``(reconstruction, code)``,
+    with the gradient a policy trains through) and :meth:`to_config` (``kind`` included), and set
+    :attr:`kind`. :meth:`Quantizer.from_config` rebuilds any kind; :func:`save_quantizer` and
+    :func:`load_quantizer` write and read one as a checkpoint.
+
+    Args:
+        in_features: width of the quantized vector.
+        code_width: number of ternary code units.
+        role: ``"observation"``, ``"action"``, ``"hidden"`` or ``"generic"``; names the default
+            code key and is kept in the config so a checkpoint can be rebuilt.
+    """
+
+    roles = ("observation", "action", "hidden", "generic")
+    kind = ""
+    _kinds: dict = {}
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if cls.kind:
+            Quantizer._kinds[cls.kind] = cls
+
+    def __init__(self, in_features: int, code_width: int, role: str = "generic"):
+        super().__init__()
+        _require_positive_int("in_features", in_features)
+        _require_positive_int("code_width", code_width)
+        self._check_role(role)
+        self.in_features, self.code_width, self.role = in_features, code_width, role
+
+    @classmethod
+    def _check_role(cls, role: str) -> None:
+        if role not in cls.roles:
+            raise ValueError(f"role must be one of {cls.roles}, got {role!r}")
+
+    def _check(self, x: torch.Tensor, width: int, what: str) -> None:
+        if x.shape[-1] != width:
+            raise ValueError(f"{self.role} quantizer expects {what} of width {width}, got shape {tuple(x.shape)}")
+
+    def encode(self, x: torch.Tensor) -> torch.Tensor:
+        """Ternary code ``[..., code_width]`` of ``x [..., in_features]``."""
+        raise NotImplementedError
+
+    def decode(self, code: torch.Tensor) -> torch.Tensor:
+        """Reconstruction ``[..., in_features]`` of a code ``[..., code_width]``."""
+        raise NotImplementedError
+
+    def to_config(self) -> dict:
+        raise NotImplementedError
+
+    @staticmethod
+    def from_config(config: dict, seed: int | None = None) -> "Quantizer":
+        """Rebuilds a quantizer of any kind from its :meth:`to_config` (load the state dict after).
+
+        Examples:
+            >>> Quantizer.from_config(QBN(3, 4, seed=0).to_config()).code_width
+            4
+        """
+        kind = config.get("kind", "qbn")  # QBN configs written before kinds existed have none
+        if kind not in Quantizer._kinds:
+            raise ValueError(f"unknown quantizer kind {kind!r}; expected one of {sorted(Quantizer._kinds)}")
+        return Quantizer._kinds[kind].from_config(config, seed=seed)
+
+    def extra_repr(self) -> str:
+        return f"role={self.role!r}, in_features={self.in_features}, code_width={self.code_width}"
+
+
+class QBN(Quantizer):
     """A quantized bottleneck autoencoder: ``x -> [encoder] -> Tanh* -> round -> code -> [decoder] -> x̂``.
 
     Layers: ``Linear(in, c_1), tanh, ..., Linear(c_k, code_width), Tanh*, round`` for the encoder
@@ -151,21 +223,17 @@ class QBN(nn.Module):
         4
     """
 
-    roles = ("observation", "action", "hidden", "generic")
+    kind = "qbn"
 
     def __init__(self, in_features: int, code_width: int, encoder_cells: Sequence[int] = (16,),
                  decoder_cells: Sequence[int] = (16,), output_bound: float | None = None,
                  role: str = "generic", seed: int | None = None):
-        super().__init__()
-        _require_positive_int("in_features", in_features)
-        _require_positive_int("code_width", code_width)
+        super().__init__(in_features, code_width, role)
         encoder_cells, decoder_cells = tuple(int(c) for c in encoder_cells), tuple(int(c) for c in decoder_cells)
         if any(c < 1 for c in encoder_cells + decoder_cells):
             raise ValueError(f"layer widths must be positive, got {encoder_cells} / {decoder_cells}")
-        self._check_role(role)
         if output_bound is not None and not output_bound > 0:
             raise ValueError(f"output_bound must be > 0 or None, got {output_bound!r}")
-        self.in_features, self.code_width, self.role = in_features, code_width, role
         self.encoder_cells, self.decoder_cells = encoder_cells, decoder_cells
         self.output_bound = None if output_bound is None else float(output_bound)
         with torch.random.fork_rng(devices=[]):
@@ -177,15 +245,6 @@ class QBN(nn.Module):
                 decoder.append(_Bound(self.output_bound))
             self.decoder = nn.Sequential(*decoder)
         self.quantize = TernaryQuantize()
-
-    @classmethod
-    def _check_role(cls, role: str) -> None:
-        if role not in cls.roles:
-            raise ValueError(f"role must be one of {cls.roles}, got {role!r}")
-
-    def _check(self, x: torch.Tensor, width: int, what: str) -> None:
-        if x.shape[-1] != width:
-            raise ValueError(f"{self.role} quantizer expects {what} of width {width}, got shape {tuple(x.shape)}")
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         """Ternary code ``[..., code_width]`` of ``x [..., in_features]``."""
@@ -247,20 +306,14 @@ class QBN(nn.Module):
     @classmethod
     def from_config(cls, config: dict, seed: int | None = None) -> "QBN":
         """Rebuilds a QBN (fresh weights) from :meth:`to_config`; load the state dict after."""
-        kind = config.get("kind", "qbn")
-        if kind == "balanced_ternary":
-            return BalancedTernaryQBN.from_config(config)
-        if kind != "qbn":
-            raise ValueError(f"unknown quantizer kind {kind!r}; expected 'qbn' or 'balanced_ternary'")
+        if config.get("kind", "qbn") != "qbn":
+            raise ValueError(f"a {config.get('kind')!r} quantizer config is no QBN's: use Quantizer.from_config")
         config = {k: v for k, v in config.items() if k != "kind"}
         known = {"in_features", "code_width", "encoder_cells", "decoder_cells", "output_bound", "role"}
         unknown = set(config) - known
         if unknown:
             raise ValueError(f"unknown QBN config entries {sorted(unknown)}; expected {sorted(known)}")
         return cls(**config, seed=seed)
-
-    def extra_repr(self) -> str:
-        return f"role={self.role!r}, in_features={self.in_features}, code_width={self.code_width}"
 
 
 def observation_quantizer(in_features: int = 6, code_width: int = 64, encoder_cells: Sequence[int] = (128, 128),
@@ -301,7 +354,7 @@ def hidden_quantizer(in_features: int = 128, code_width: int = 64, encoder_cells
     return QBN(in_features, code_width, encoder_cells, decoder_cells, output_bound, "hidden", seed)
 
 
-class BalancedTernaryQBN(QBN):
+class BalancedTernaryQuantizer(Quantizer):
     """A linear quantizer that writes each principal coordinate of its input in balanced ternary.
 
     ``encode``: centre, rotate onto the data's principal axes, scale each kept coordinate's range
@@ -317,8 +370,8 @@ class BalancedTernaryQBN(QBN):
     float64 buffers (kept float64 in use whatever ``.to()`` did to them). ``forward`` returns
     exactly ``decode(code)``, so what the next step receives is a function of the code, and passes
     gradients straight through the whole quantizer (the identity), so a net with it inserted
-    finetunes as with a QBN. It is a :class:`QBN` for every consumer (insertion, checkpoints,
-    extraction) but has no ``encoder``/``decoder`` layers.
+    finetunes as with a QBN. A sibling of :class:`QBN` under :class:`Quantizer`: insertion,
+    checkpoints and extraction take either.
 
     Args:
         in_features: width of the quantized vector.
@@ -328,16 +381,17 @@ class BalancedTernaryQBN(QBN):
 
     Examples:
         >>> data = torch.randn(1000, 3) * torch.tensor([1.0, 0.1, 0.01])
-        >>> q = BalancedTernaryQBN.fit(data, code_width=12, role="generic")
+        >>> q = BalancedTernaryQuantizer.fit(data, code_width=12, role="generic")
         >>> q.digits, q.code_width
         ((6, 4, 2), 12)
         >>> recon, code = q(data)
         >>> set(code.unique().tolist()) <= {-1.0, 0.0, 1.0}, bool((recon - data).pow(2).mean() < 1e-4)
         (True, True)
-        >>> BalancedTernaryQBN.from_config(q.to_config()).digits
+        >>> BalancedTernaryQuantizer.from_config(q.to_config()).digits
         (6, 4, 2)
     """
 
+    kind = "balanced_ternary"
     #: 3**15 steps keep every step index exact in float64 and far below float32 resolution of the input.
     max_digits = 15
 
@@ -347,10 +401,8 @@ class BalancedTernaryQBN(QBN):
         if not digits or len(digits) > in_features or any(not 1 <= b <= self.max_digits for b in digits):
             raise ValueError(f"digits must list 1 to in_features={in_features} counts in [1, {self.max_digits}], "
                              f"got {digits}")
-        self._check_role(role)
-        nn.Module.__init__(self)  # QBN's layers are not built: nothing here is trained
-        self.in_features, self.code_width, self.role, self.digits = in_features, sum(digits), role, digits
-        self.encoder_cells, self.decoder_cells, self.output_bound = (), (), None
+        super().__init__(in_features, sum(digits), role)
+        self.digits = digits
         k = len(digits)
         self.register_buffer("mean", torch.zeros(in_features, dtype=torch.float64))
         self.register_buffer("axes", torch.eye(in_features, k, dtype=torch.float64))  # [in, k], orthonormal columns
@@ -364,7 +416,7 @@ class BalancedTernaryQBN(QBN):
         self.register_buffer("_steps", torch.pow(3.0, torch.tensor(digits, dtype=torch.float64)) - 1, persistent=False)
 
     @classmethod
-    def fit(cls, data: torch.Tensor, code_width: int, role: str = "generic", margin: float = 0.05) -> "BalancedTernaryQBN":
+    def fit(cls, data: torch.Tensor, code_width: int, role: str = "generic", margin: float = 0.05) -> "BalancedTernaryQuantizer":
         """The quantizer of ``data [N, in_features]`` with ``code_width`` digits.
 
         Each kept coordinate's grid spans its data range widened by ``margin`` of it on both sides
@@ -441,19 +493,16 @@ class BalancedTernaryQBN(QBN):
         code = self.encode(x)
         return self.decode(code) + (x - x.detach()), code  # decode(code) exactly, identity gradient
 
-    def fold_standardization(self, mean, std, inverse: bool = False) -> None:
-        raise NotImplementedError("a BalancedTernaryQBN is fitted on raw values; it has nothing to fold")
-
     def to_config(self) -> dict:
         return {"kind": "balanced_ternary", "in_features": self.in_features, "digits": list(self.digits),
                 "role": self.role}
 
     @classmethod
-    def from_config(cls, config: dict, seed: int | None = None) -> "BalancedTernaryQBN":
+    def from_config(cls, config: dict, seed: int | None = None) -> "BalancedTernaryQuantizer":
         known = {"kind", "in_features", "digits", "role"}
         unknown = set(config) - known
         if unknown:
-            raise ValueError(f"unknown BalancedTernaryQBN config entries {sorted(unknown)}; expected {sorted(known)}")
+            raise ValueError(f"unknown BalancedTernaryQuantizer config entries {sorted(unknown)}; expected {sorted(known)}")
         return cls(config["in_features"], config["digits"], config.get("role", "generic"))
 
     def extra_repr(self) -> str:
@@ -485,10 +534,11 @@ class QuantizerModule(TensorDictModule):
         (torch.Size([4, 4]), True)
     """
 
-    def __init__(self, qbn: QBN, in_key: NestedKey, out_key: NestedKey | None = None,
+    def __init__(self, qbn: Quantizer, in_key: NestedKey, out_key: NestedKey | None = None,
                  code_key: NestedKey | None = None):
-        if not isinstance(qbn, QBN):
-            raise ValueError(f"QuantizerModule needs a QBN, got {type(qbn).__name__}")
+        if not isinstance(qbn, Quantizer):
+            raise ValueError(f"QuantizerModule needs a Quantizer (QBN or BalancedTernaryQuantizer), got "
+                             f"{type(qbn).__name__}")
         if code_key is None:
             code_key = DEFAULT_CODE_KEYS.get(qbn.role)
             if code_key is None:
@@ -497,7 +547,7 @@ class QuantizerModule(TensorDictModule):
         super().__init__(qbn, in_keys=[in_key], out_keys=[in_key if out_key is None else out_key, code_key])
 
     @property
-    def qbn(self) -> QBN:
+    def qbn(self) -> Quantizer:
         return self.module
 
     @property
@@ -544,12 +594,12 @@ class QuantizedRNNModule(TensorDictModuleBase):
         (torch.Size([3, 6]), True)
     """
 
-    def __init__(self, rnn: GRUModule | LSTMModule, hq: QBN, code_key: NestedKey = "hidden_code"):
+    def __init__(self, rnn: GRUModule | LSTMModule, hq: Quantizer, code_key: NestedKey = "hidden_code"):
         super().__init__()
         if not isinstance(rnn, (GRUModule, LSTMModule)):
             raise ValueError(f"QuantizedRNNModule wraps a torchrl GRUModule or LSTMModule, got {type(rnn).__name__}")
-        if not isinstance(hq, QBN):
-            raise ValueError(f"QuantizedRNNModule needs a QBN as hidden quantizer, got {type(hq).__name__}")
+        if not isinstance(hq, Quantizer):
+            raise ValueError(f"QuantizedRNNModule needs a Quantizer as hidden quantizer, got {type(hq).__name__}")
         net = self._net(rnn)
         if net.bidirectional:
             raise ValueError("QuantizedRNNModule does not support bidirectional RNNs")
@@ -584,11 +634,11 @@ class QuantizedRNNModule(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self.recurrent_mode:
             return self._forward_sequence(tensordict)
-        tensordict = self.rnn(tensordict)
-        recon, code = self._quantize(tensordict.get(self.rnn.out_keys[1]))
-        tensordict.set(self.rnn.out_keys[1], recon)
-        tensordict.set(self.rnn.out_keys[0], recon[..., -1, :])
-        tensordict.set(self.code_key, code)
+        # Sequential mode is the same loop as recurrent mode, one step long: one implementation of
+        # the quantized step serves rollouts, losses and the tensor API.
+        stepped = self._forward_sequence(tensordict.unsqueeze(-1))
+        for key in self.out_keys:
+            tensordict.set(key, stepped.get(key).squeeze(tensordict.ndim))
         return tensordict
 
     def run_sequence(self, x: torch.Tensor, hidden: torch.Tensor | tuple[torch.Tensor, torch.Tensor] | None = None,
@@ -660,3 +710,34 @@ class QuantizedRNNModule(TensorDictModuleBase):
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(\n    rnn={self.rnn},\n    hq={self.hq},\n    in_keys={self.in_keys},"
                 f"\n    out_keys={self.out_keys})")
+
+
+# --- files -------------------------------------------------------------------------------------
+def save_quantizer(path, quantizer: Quantizer, **extra) -> None:
+    """Writes ``quantizer`` (config and weights, any kind) as a checkpoint, atomically; ``extra``
+    (e.g. ``train_mse``) is stored alongside."""
+    from torchrl_a2.checkpoint import save_checkpoint
+
+    save_checkpoint(path, "qbn", quantizer.to_config(), {"state_dict": quantizer.state_dict()}, **extra)
+
+
+def load_quantizer(path) -> tuple[Quantizer, dict]:
+    """Reads :func:`save_quantizer`'s file: ``(quantizer, payload)``; refuses other kinds of file by name.
+
+    Examples:
+        >>> import os, tempfile
+        >>> path = os.path.join(tempfile.mkdtemp(), "aq.pt")
+        >>> save_quantizer(path, action_quantizer(seed=0), train_mse=0.1)
+        >>> q, payload = load_quantizer(path)
+        >>> type(q).__name__, q.code_width, payload["train_mse"]
+        ('QBN', 4, 0.1)
+    """
+    from torchrl_a2.checkpoint import CheckpointError, load_checkpoint
+
+    payload = load_checkpoint(path, "qbn")
+    try:
+        quantizer = Quantizer.from_config(payload["config"])
+        quantizer.load_state_dict(payload["state_dict"])
+    except (TypeError, KeyError, RuntimeError, ValueError) as err:
+        raise CheckpointError(f"{path}: the quantizer's weights do not match its config: {err}") from err
+    return quantizer, payload

@@ -10,7 +10,7 @@ from torchrl_a2.report.figures import comparison_figure, synchronisation_figure,
 
 __all__ = ["build_report", "PAPER"]
 
-#: The paper's numbers (PAPER.md), shown beside ours.
+#: The paper's numbers (Lu & Liu, A²), shown beside ours.
 PAPER = {
     "reward_change": "-12%", "R_change": "+8%", "oq_aq_reward_change": "about -10%",
     "raw_states": 16931, "raw_observations": 15619, "actions_used": "80 of 81",

@@ -32,7 +32,7 @@ __all__ = ["DistillConfig", "DAggerPolicy", "distill"]
 
 @dataclass(frozen=True)
 class DistillConfig:
-    """DAgger recipe (TRAINING_NOTES.md)."""
+    """DAgger recipe (its measured settings: docs/reproduction.md)."""
 
     rounds: int = 150
     episodes_per_round: int = 512

@@ -24,7 +24,7 @@ from tqdm.auto import tqdm
 
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import make_policy_env
-from torchrl_a2.modules.quantization import QBN, BalancedTernaryQBN, QuantizedRNNModule
+from torchrl_a2.modules.quantization import QBN, BalancedTernaryQuantizer, QuantizedRNNModule
 
 __all__ = ["collect_rollout_data", "load_rollout_data", "train_quantizer", "refine_codebook", "fit_balanced_ternary",
            "ternary_codes", "recursive_loss", "rollout_keys", "MAX_LISTED_CODE_WIDTH"]
@@ -170,9 +170,11 @@ def _as_tensor(data, key: str) -> torch.Tensor:
 
 
 def _require_trained_kind(qbn: QBN) -> None:
-    if isinstance(qbn, BalancedTernaryQBN):
-        raise ValueError(f"the {qbn.role} quantizer is a BalancedTernaryQBN: it is fitted (fit_balanced_ternary), "
+    if isinstance(qbn, BalancedTernaryQuantizer):
+        raise ValueError(f"the {qbn.role} quantizer is a BalancedTernaryQuantizer: it is fitted (fit_balanced_ternary), "
                          "not trained")
+    if not isinstance(qbn, QBN):
+        raise ValueError(f"only a QBN is trained here, got {type(qbn).__name__}")
 
 
 def _samples(qbn: QBN, data, key: str) -> torch.Tensor:
@@ -287,8 +289,8 @@ def train_quantizer(qbn: QBN, data, key: str, steps: int | None = None, epochs: 
 MAX_LISTED_CODE_WIDTH = 10
 
 
-def fit_balanced_ternary(data, key: str, code_width: int, role: str = "generic") -> tuple[BalancedTernaryQBN, float]:
-    """:meth:`BalancedTernaryQBN.fit <torchrl_a2.modules.quantization.BalancedTernaryQBN.fit>` on ``data[key]``:
+def fit_balanced_ternary(data, key: str, code_width: int, role: str = "generic") -> tuple[BalancedTernaryQuantizer, float]:
+    """:meth:`BalancedTernaryQuantizer.fit <torchrl_a2.modules.quantization.BalancedTernaryQuantizer.fit>` on ``data[key]``:
     ``(quantizer, its MSE on the data)``.
 
     ``data`` is what :func:`train_quantizer` reads (a replay buffer, a TensorDict or a tensor).
@@ -300,7 +302,7 @@ def fit_balanced_ternary(data, key: str, code_width: int, role: str = "generic")
         (24, True)
     """
     x = _as_tensor(data, key)
-    qbn = BalancedTernaryQBN.fit(x, code_width, role)
+    qbn = BalancedTernaryQuantizer.fit(x, code_width, role)
     return qbn, _reconstruction_mse(qbn, x)
 
 

@@ -1,4 +1,4 @@
-"""The run's evaluation stage: every policy on the same fixed-seed episodes."""
+"""The run's evaluation stage: the references and both DOB-nets on the same fixed-seed episodes."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -13,7 +13,7 @@ from torchrl_a2.modules import load_dobnet
 from torchrl_a2.quantized import load_quantized
 from torchrl_a2.training.teacher import TeacherPolicy
 
-__all__ = ["evaluate_run", "POLICY_LABELS"]
+__all__ = ["compare_policies", "POLICY_LABELS"]
 
 POLICY_LABELS = {
     "pd": "saturated PD", "dob-pd": "DOB + PD", "teacher": "teacher (knows the future disturbance)",
@@ -22,7 +22,7 @@ POLICY_LABELS = {
 }
 
 
-def evaluate_run(out_dir, dobnet_path, quantized_path, config: dict, platform: dict, progress: bool = True,
+def compare_policies(out_dir, dobnet_path, quantized_path, config: dict, platform: dict, progress: bool = True,
                  example_episodes: int = 8) -> dict:
     """Evaluates the references, the DOB-net and the quantized DOB-net on the same episodes.
 

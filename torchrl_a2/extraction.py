@@ -1,79 +1,103 @@
-"""The run's extraction stage: record codes of the quantized DOB-net, build and reduce its machines."""
+"""The run's extraction stage: record codes of the quantized DOB-net, build and reduce its machines,
+run the machine as a policy beside the network, write the machine files (``machine/``)."""
 from __future__ import annotations
 
+import math
 import time
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import torch
 from tensordict import TensorDict
 from torchrl.modules import set_recurrent_mode
 
-from torchrl_a2.analysis import MooreMachine, minimize
+from torchrl_a2.analysis import MooreMachine, minimize, record_codes
 from torchrl_a2.analysis.diagrams import episode_to_dot, kmmn_to_dot, render, write_dot
 from torchrl_a2.analysis.keymachine import KeyMooreMachine
 from torchrl_a2.analysis.machine_policy import MachinePolicy, action_agreement
 from torchrl_a2.analysis.switching import analyse_cycles
 from torchrl_a2.artifacts import atomic_write_json, atomic_write_text, save_torch
 from torchrl_a2.envs import PlatformConfig
-from torchrl_a2.evaluation import evaluate
+from torchrl_a2.evaluation import evaluate, evaluation_episodes
 from torchrl_a2.quantized import QuantizedDOBNet, load_quantized
 
-__all__ = ["EXTRACT_DEFAULTS", "resolve_extract_config", "record_codes", "extract_machine"]
+__all__ = ["ExtractConfig", "resolve_extract_config", "record_quantized_codes", "extract_machine"]
 
-EXTRACT_DEFAULTS = {"episodes": 400, "key_episodes": 20, "threshold": 0.85, "seed": 30000,
-                    "minimize_time_limit": 20.0, "diagram_episodes": 8, "policy_episodes": 100,
-                    "sweep": [0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 1.0]}
+@dataclass(frozen=True)
+class ExtractConfig:
+    """The extraction stage's settings (a run config's ``extract`` section), checked once.
 
+    Args:
+        episodes: episodes of codes recorded (the paper: 400), from ``seed``.
+        key_episodes: episodes studied for the key states (the paper: 20).
+        threshold: attention fraction a key state must reach (the paper: 85%).
+        seed: the recorded episodes' seed; the machine runs as a policy on ``seed + 1``'s episodes.
+        minimize_time_limit: seconds for the minimization's exact search.
+        diagram_episodes: per-episode diagrams drawn.
+        policy_episodes: episodes the reduced machine runs closed-loop beside the network.
+        sweep: thresholds of the key-state count sweep.
 
-def resolve_extract_config(config: dict | None) -> dict:
-    """An ``extract`` section over :data:`EXTRACT_DEFAULTS`, every option checked (``ValueError`` naming it)."""
-    cfg = {**EXTRACT_DEFAULTS, **(config or {})}
-    unknown = set(cfg) - set(EXTRACT_DEFAULTS)
-    if unknown:
-        raise ValueError(f"unknown extract option(s) {sorted(unknown)}; known: {sorted(EXTRACT_DEFAULTS)}")
-    for name in ("episodes", "key_episodes", "policy_episodes"):
-        if not isinstance(cfg[name], int) or isinstance(cfg[name], bool) or cfg[name] < 1:
-            raise ValueError(f"extract.{name} must be a positive int, got {cfg[name]!r}")
-    for name in ("seed", "diagram_episodes"):
-        if not isinstance(cfg[name], int) or isinstance(cfg[name], bool) or cfg[name] < 0:
-            raise ValueError(f"extract.{name} must be a non-negative int, got {cfg[name]!r}")
-    if cfg["key_episodes"] > cfg["episodes"]:
-        raise ValueError(f"extract.key_episodes ({cfg['key_episodes']}) must be at most extract.episodes "
-                         f"({cfg['episodes']})")
-    if not 0 < float(cfg["threshold"]) <= 1:
-        raise ValueError(f"extract.threshold must be in (0, 1], got {cfg['threshold']!r}")
-    if not float(cfg["minimize_time_limit"]) > 0:
-        raise ValueError(f"extract.minimize_time_limit must be > 0 seconds, got {cfg['minimize_time_limit']!r}")
-    return cfg
-
-
-def record_codes(qnet: QuantizedDOBNet, episodes: int, seed: int, platform: PlatformConfig | None = None) -> TensorDict:
-    """Rollouts of the fully quantized net as the analysis reads them: a TensorDict [E, T].
-
-    Holds ``observation_code``, ``hidden_code``, ``action_code`` per step, the decoded ``action``, the
-    true ``disturbance`` and ``observation``. Every episode starts from the all-zero GRU state, which
-    is no decoded hidden code and sees ``prev_action = 0``: it is a state of its own, marked by an
-    extra code unit (1 for the initial state, 0 for every recorded state), and emits the code of the
-    zero action (the control applied before the first step is zero).
+    Examples:
+        >>> ExtractConfig.from_dict({"episodes": 100}).key_episodes
+        20
     """
+
+    episodes: int = 400
+    key_episodes: int = 20
+    threshold: float = 0.85
+    seed: int = 30000
+    minimize_time_limit: float = 20.0
+    diagram_episodes: int = 8
+    policy_episodes: int = 100
+    sweep: tuple = (0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 1.0)
+
+    @classmethod
+    def from_dict(cls, section: dict | None) -> "ExtractConfig":
+        """A config from an ``extract`` section (missing keys take the defaults); unknown keys refused."""
+        section = dict(section or {})
+        known = {f.name for f in fields(cls)}
+        unknown = set(section) - known
+        if unknown:
+            raise ValueError(f"unknown extract option(s) {sorted(unknown)}; known: {sorted(known)}")
+        if isinstance(section.get("sweep"), list):
+            section["sweep"] = tuple(section["sweep"])
+        return cls(**section)
+
+    def __post_init__(self):
+        for name in ("episodes", "key_episodes", "policy_episodes"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"extract.{name} must be a positive int, got {value!r}")
+        for name in ("seed", "diagram_episodes"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                raise ValueError(f"extract.{name} must be a non-negative int, got {value!r}")
+        if self.key_episodes > self.episodes:
+            raise ValueError(f"extract.key_episodes ({self.key_episodes}) must be at most extract.episodes "
+                             f"({self.episodes})")
+        if not 0 < float(self.threshold) <= 1:
+            raise ValueError(f"extract.threshold must be in (0, 1], got {self.threshold!r}")
+        if not float(self.minimize_time_limit) > 0:
+            raise ValueError(f"extract.minimize_time_limit must be > 0 seconds, got {self.minimize_time_limit!r}")
+
+
+def resolve_extract_config(config: dict | None) -> ExtractConfig:
+    """An ``extract`` section as a checked :class:`ExtractConfig` (``ValueError`` naming the option)."""
+    return ExtractConfig.from_dict(config)
+
+
+def record_quantized_codes(qnet: QuantizedDOBNet, episodes: int, seed: int,
+                           platform: PlatformConfig | None = None) -> TensorDict:
+    """:func:`~torchrl_a2.analysis.record_codes` of the fully quantized DOB-net on :func:`evaluate`'s
+    fixed-seed episodes of ``seed`` (chunks of 1000, each chunk's own seed): ``[E, T]``."""
     if qnet.hq is None or qnet.oq is None or qnet.aq is None:
-        raise ValueError("record_codes needs a fully quantized net (OQ, AQ and HQ inserted)")
-    res = evaluate(qnet.policy, platform, episodes=episodes, seed=seed, return_trajectories=True)
-    td = res.rollout
-    E, T = td.shape
-    hidden = td["hidden_code"]
-    flag = hidden.new_zeros(E, T, 1)
-    with torch.no_grad():
-        zero_action_code = qnet.aq.encode(torch.zeros(1, 3)).expand(E, -1)
-    initial = torch.cat([qnet.initial_hidden_code(E), hidden.new_ones(E, 1)], -1)
-    return TensorDict(
-        observation_code=td["observation_code"], hidden_code=torch.cat([hidden, flag], -1),
-        action_code=td["action_code"], action=td["action"], disturbance=td["disturbance"],
-        observation=td["observation"],
-        # per-episode codes, repeated along time to live in the [E, T] TensorDict
-        initial_hidden_code=initial.unsqueeze(1).expand(E, T, -1),
-        initial_action_code=zero_action_code.unsqueeze(1).expand(E, T, -1),
-        batch_size=[E, T])
+        raise ValueError("record_quantized_codes needs a fully quantized net (OQ, AQ and HQ inserted)")
+    platform = platform if platform is not None else PlatformConfig()
+    policy, chunk = qnet.policy, min(1000, episodes)
+    parts = [record_codes(policy, evaluation_episodes(min(chunk, episodes - i * chunk), seed, platform, i),
+                          max_steps=platform.max_steps)
+             for i in range(math.ceil(episodes / chunk))]
+    return torch.cat(parts, 0) if len(parts) > 1 else parts[0]
 
 
 def _decoder(qnet):
@@ -104,7 +128,7 @@ def extract_machine(quantized_path, out_dir, config: dict, platform: dict | None
     qnet, _ = load_quantized(quantized_path)
     timing = {}
     t = time.perf_counter()
-    data = record_codes(qnet, cfg["episodes"], cfg["seed"], platform_cfg)
+    data = record_quantized_codes(qnet, cfg.episodes, cfg.seed, platform_cfg)
     timing["record_s"] = time.perf_counter() - t
     save_torch(out / "records.pt", data)
 
@@ -112,20 +136,20 @@ def extract_machine(quantized_path, out_dir, config: dict, platform: dict | None
     mmn = MooreMachine.from_rollouts(data, on_conflict="majority")
     timing["build_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    reduced = minimize(mmn, time_limit=cfg["minimize_time_limit"])
+    reduced = minimize(mmn, time_limit=cfg.minimize_time_limit)
     timing["minimize_s"] = time.perf_counter() - t
     report = reduced.verify(data)
     mmn.to_json(out / "mmn.json")
     reduced.to_json(out / "reduced.json")
 
-    key = KeyMooreMachine.from_machine(reduced, episodes=cfg["key_episodes"], threshold=cfg["threshold"])
+    key = KeyMooreMachine.from_machine(reduced, episodes=cfg.key_episodes, threshold=cfg.threshold)
     key.to_json(out / "kmmn.json")
     cycles = analyse_cycles(key)
     atomic_write_text(out / "key_states.md", key.key_state_table(markdown=True) + "\n")
     dot = kmmn_to_dot(key, title="KMMN of the quantized DOB-net")
     write_dot(dot, out / "kmmn.dot")
     rendered = _try_render(dot, out / "kmmn.svg")
-    for e in range(min(cfg["diagram_episodes"], cfg["key_episodes"])):
+    for e in range(min(cfg.diagram_episodes, cfg.key_episodes)):
         ep = episode_to_dot(key, e, cycle=cycles.cycle_of(e))
         write_dot(ep, out / "episodes" / f"episode_{e:02d}.dot")
         if rendered:
@@ -133,7 +157,7 @@ def extract_machine(quantized_path, out_dir, config: dict, platform: dict | None
 
     # Synchronisation: disturbances and controls of the diagrammed episodes, key-state firings marked.
     sync = []
-    for e in range(min(cfg["diagram_episodes"], cfg["key_episodes"])):
+    for e in range(min(cfg.diagram_episodes, cfg.key_episodes)):
         sync.append({"episode": e, "disturbance": data["disturbance"][e], "action": data["action"][e],
                      # positions in the state sequence: 0 is the initial state, k is step k - 1
                      "key_steps": [int(k) - 1 for k in key.key_steps(e) if k >= 1]})
@@ -143,7 +167,7 @@ def extract_machine(quantized_path, out_dir, config: dict, platform: dict | None
     codes = {k: int(torch.unique(data[k].flatten(0, 1), dim=0).shape[0])
              for k in ("observation_code", "hidden_code", "action_code")}
     summary = {
-        "episodes": cfg["episodes"], "steps": int(data.shape[1]),
+        "episodes": cfg.episodes, "steps": int(data.shape[1]),
         "sizes": {
             "raw_states": int(mmn.n_states), "raw_observations": int(mmn.n_observations),
             "actions_used": int(mmn.n_actions), "action_code_space": 3 ** int(qnet.aq.code_width),
@@ -154,9 +178,9 @@ def extract_machine(quantized_path, out_dir, config: dict, platform: dict | None
             "verified": bool(report.ok), "conflicts": len(mmn.conflicts), "minimize_seconds": timing["minimize_s"],
         },
         "distinct_codes": codes,
-        "key": {"threshold": cfg["threshold"], "episodes": cfg["key_episodes"],
+        "key": {"threshold": cfg.threshold, "episodes": cfg.key_episodes,
                 "states": key.to_dict()["key_states"],
-                "sweep": {str(k): int(v) for k, v in key.threshold_sweep(cfg["sweep"]).items()}},
+                "sweep": {str(k): int(v) for k, v in key.threshold_sweep(cfg.sweep).items()}},
         "cycles": {**cycles.to_dict(), "episodes": cycles.n_episodes},
         "machine_policy": policy_stats,
         "timing": timing,
@@ -177,7 +201,7 @@ def _try_render(dot, path: Path) -> bool:
 
 
 def _machine_as_policy(qnet, reduced, cfg, platform_cfg) -> dict:
-    episodes, seed = cfg["policy_episodes"], cfg["seed"] + 1
+    episodes, seed = cfg.policy_episodes, cfg.seed + 1
     machine = MachinePolicy(reduced, _encoder(qnet), _decoder(qnet))
     mres = evaluate(machine, platform_cfg, episodes=episodes, seed=seed, return_trajectories=True)
     nres = evaluate(qnet.policy, platform_cfg, episodes=episodes, seed=seed, return_trajectories=True)
