@@ -20,6 +20,9 @@ from torchrl_a2.training.qbn import collect_rollout_data, fit_balanced_ternary, 
 parser = argparse.ArgumentParser()
 parser.add_argument("--out", default="runs/example_quantize")
 parser.add_argument("--episodes", type=int, default=50, help="episodes recorded for the quantizers (paper: 400)")
+parser.add_argument("--eval-episodes", type=int, default=100, help="fixed-seed episodes each net is measured on")
+parser.add_argument("--imitation-episodes", type=int, default=64, help="closed-loop episodes per imitation round")
+parser.add_argument("--updates", type=int, default=20, help="gradient updates per imitation round")
 parser.add_argument("--steps", type=int, default=300, help="gradient steps per quantizer")
 parser.add_argument("--rounds", type=int, default=3, help="imitation rounds (the preset: 10)")
 parser.add_argument("--trained-oq-hq", action="store_true", help="QBNs trained by straight-through gradients for OQ "
@@ -29,7 +32,7 @@ torch.set_num_threads(1)
 
 net, info = load_pretrained("dobnet")
 teacher = copy.deepcopy(net)  # the continuous net, kept as it is: the finetuning imitates it
-show = lambda name, policy: print(name, evaluate(policy, episodes=100, seed=0).summary()["regulation_error"]["mean"])  # noqa: E731
+show = lambda name, policy: print(name, evaluate(policy, episodes=args.eval_episodes, seed=0).summary()["regulation_error"]["mean"])  # noqa: E731
 show("continuous DOB-net   R", net.policy)
 
 # Step two: observations and actions of the continuous net, then the two autoencoders.
@@ -47,8 +50,9 @@ show("OQ + AQ inserted     R", qnet.policy)
 
 # Step three: finetune the quantized net to act (and keep the GRU state) as the continuous net would,
 # on the quantized net's own closed-loop trajectories.
-finetune = ImitationConfig(rounds=args.rounds, episodes_per_round=64, updates_per_round=20, batch_size=32,
-                           eval_every=args.rounds, eval_episodes=50)
+finetune = ImitationConfig(rounds=args.rounds, episodes_per_round=args.imitation_episodes,
+                           updates_per_round=args.updates, batch_size=min(32, args.imitation_episodes),
+                           eval_every=args.rounds, eval_episodes=min(50, args.eval_episodes))
 imitate(qnet, teacher, args.out, finetune, name="finetune")
 show("OQ + AQ finetuned    R", qnet.policy)
 

@@ -164,8 +164,11 @@ def _random_machine(rng, n_states, n_obs, n_actions, n_transitions, dont_care):
     src, obs = pairs // n_obs, pairs % n_obs
     dst = rng.integers(0, n_states, len(src))
     eye = lambda k: np.eye(k, dtype=np.int8)  # noqa: E731
-    return MooreMachine(eye(n_states), eye(n_obs), eye(n_actions), act, np.ones(n_states), src, obs, dst,
-                        np.ones(len(src)), np.arange(n_states), np.zeros(n_states - 1), [0, n_states])
+    return MooreMachine(hidden_codes=eye(n_states), observation_codes=eye(n_obs), action_codes=eye(n_actions),
+                        state_action=act, state_count=np.ones(n_states), transition_state=src,
+                        transition_observation=obs, transition_next=dst, transition_count=np.ones(len(src)),
+                        episode_state_index=np.arange(n_states), episode_observation_index=np.zeros(n_states - 1),
+                        episode_offsets=[0, n_states])
 
 
 def test_exact_on_small_random_machines():

@@ -178,3 +178,36 @@ def test_docstring_examples_run():
     for name in ("_codes", "moore", "reduced", "minimize", "synthetic", "recording"):
         module = importlib.import_module(f"torchrl_a2.analysis.{name}")
         assert doctest.testmod(module).failed == 0, name
+
+
+def test_every_machine_offers_the_same_read_only_interface():
+    from torchrl_a2.analysis import KeyMooreMachine, MachineGraph, analyse_cycles, load_machine, minimize, save_machine
+    from torchrl_a2.analysis import synthetic_machine_data
+    from torchrl_a2.analysis.diagrams import to_networkx
+    synth = synthetic_machine_data(n_states=6, n_actions=4, n_symbols=4, n_episodes=30, n_steps=30,
+                                   hidden_codes_per_state=5, observation_codes_per_symbol=5, seed=0)
+    raw = MooreMachine.from_rollouts(synth.data)
+    reduced = minimize(raw)
+    key = KeyMooreMachine.from_machine(reduced, threshold=0.85)
+    for m in (raw, reduced, key):
+        assert isinstance(m, MachineGraph)
+        edges = m.edges()
+        assert len(edges.source) == len(edges.target) == len(edges.count) > 0
+        assert ((edges.source >= 0) & (edges.source < m.n_states) & (edges.target < m.n_states)).all()
+        acts = m.state_actions
+        assert len(acts) == m.n_states and acts.max() < len(m.action_codes)
+        assert set(m.initial_states.tolist()) <= set(range(m.n_states)) and len(m.initial_states)
+        paths = m.state_sequences()
+        assert len(paths) == m.n_episodes and all(p[0] in m.initial_states for p in paths)
+        graph = to_networkx(m)
+        assert graph.number_of_nodes() == m.n_states
+    # The key machine's paths are its key-state visits; cycles read them through the interface.
+    assert [list(p) for p in key.state_sequences()] == key.key_sequences(collapse=False)
+    assert analyse_cycles(key).n_episodes == key.n_episodes
+    # One I/O module reads every machine file back as the machine it was.
+    import tempfile
+    for m in (raw, reduced, key):
+        path = f"{tempfile.mkdtemp()}/m.json"
+        save_machine(m, path)
+        back = load_machine(path)
+        assert type(back) is type(m) and back.to_dict() == m.to_dict()

@@ -123,7 +123,8 @@ def dense_kmmn(n_keys):
     """A KMMN whose key states are all connected: a hard layout for Graphviz 'dot'."""
     keys = [KeyState(i, i, 1, i == 0, (1, 0), (2.0, 0.0)) for i in range(n_keys)]
     transitions = [KeyTransition(i, j, 1 + (i * j) % 5, 1, 0) for i in range(n_keys) for j in range(n_keys)]
-    return KeyMooreMachine(keys, [1] * n_keys, [0], [0], 1.0, [[0]], [[0]], transitions)
+    return KeyMooreMachine(keys, attention=[1] * n_keys, initial_states=[0], episodes=[0], threshold=1.0,
+                           episode_key_visits=[[0]], episode_key_steps=[[0]], observed_transitions=transitions)
 
 
 @pytest.mark.skipif(not HAS_DOT or shutil.which("sfdp") is None, reason="Graphviz is not installed")

@@ -177,7 +177,7 @@ def test_reduced_machine_uses_groups():
     machine = MooreMachine.from_rollouts(synth.data)
     reduced = minimize(machine)
     kmmn = KeyMooreMachine.from_machine(reduced, structural=True)
-    assert kmmn.n_episodes == 20 and kmmn.n_states == reduced.n_states
+    assert kmmn.n_episodes == 20 and kmmn.n_machine_states == reduced.n_states
     groups = [set(machine.episode_states(e).tolist()) for e in range(20)]
     groups = [{int(reduced.state_group[s]) for s in g} for g in groups]
     for group in range(reduced.n_states):
@@ -220,7 +220,8 @@ def test_key_state_table(hand_built):
     plain = kmmn.key_state_table(markdown=False)
     assert "|" not in plain and plain.splitlines()[0].split() == ["key", "initial", "attention", "action", "code",
                                                                   "action"]
-    manual = KeyMooreMachine([KeyState(0, 0, 1, True, None, None)], [1], [0], [0], 1.0, [[0]], [[0]], [])
+    manual = KeyMooreMachine([KeyState(0, 0, 1, True, None, None)], attention=[1], initial_states=[0], episodes=[0],
+                             threshold=1.0, episode_key_visits=[[0]], episode_key_steps=[[0]], observed_transitions=[])
     assert manual.key_state_table().splitlines()[2] == "| 0 | yes | 1/1 | - | - |"
 
 

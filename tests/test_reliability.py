@@ -146,7 +146,6 @@ def test_training_recipes_leave_the_global_generator(tmp_path):
 
 
 def test_gymnasium_twin_follows_np_random_seeding():
-    register = DisturbedPlatformEnv  # noqa: F841 - importing torchrl_a2.envs registers the id
     env = gym.make("torchrl_a2/DisturbedPlatform-v0")
     first = env.reset(seed=7)[0]["observation"]
     assert np.array_equal(env.reset(seed=7)[0]["observation"], first)

@@ -26,6 +26,7 @@ import hashlib
 import json
 import os
 import pickle
+import re
 import tempfile
 import threading
 from pathlib import Path
@@ -139,8 +140,10 @@ def load_torch(path, map_location="cpu") -> Any:
     try:
         obj = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as err:
-        raise ArtifactError(f"{path} holds objects other than tensors and plain containers; refused without "
-                            f"running them (torch.load weights_only=True): {str(err).splitlines()[0]}") from err
+        found = re.search(r"(?:unsupported|Unsupported global:) GLOBAL ([\w.]+)", str(err))
+        what = f" (it would call {found.group(1)})" if found else ""
+        raise ArtifactError(f"{path} holds objects other than tensors and plain containers{what}; refused "
+                            f"without running them (torch.load weights_only=True)") from err
     except Exception as err:  # noqa: BLE001 - any other failure means a truncated or corrupt file
         raise ArtifactError(f"{path} is truncated, corrupt or not a torch file: {err}") from err
     return _from_plain(obj)

@@ -93,12 +93,30 @@ def _cmd_train(args) -> int:
 
 def _cmd_stage(stage: str):
     def run(args) -> int:
+        import json
+
         import torch
         from torchrl_a2 import pipeline
 
         torch.set_num_threads(1)
-        preset = _load_config(args) if stage in ("quantize", "extract") else None
-        return pipeline.run_cli_stage(stage, args, preset)
+        if stage == "report":
+            print(f"wrote {pipeline.rebuild_report(args.run_dir)}")
+            return 0
+        logger = None if args.logger == "none" else args.logger
+        if stage == "pipeline":
+            config = _load_config(args) if (args.config or args.preset) else pipeline.default_config()
+        else:
+            config = {**_load_config(args), "source": "cli"}
+        if args.seed is not None:
+            config["seed"] = args.seed
+        if stage == "pipeline":
+            pipeline.run_pipeline(args.out, config, force=args.force, logger=logger, progress=not args.no_progress)
+            return 0
+        out = pipeline.run_stage(stage, config, args.out, args.checkpoint, force=args.force, logger=logger,
+                                 progress=not args.no_progress)
+        print(f"wrote {out}" if stage == "quantize" else json.dumps(json.loads(out.read_text()).get("sizes", {}),
+                                                                    indent=2))
+        return 0
     return run
 
 

@@ -18,7 +18,7 @@ from torchrl_a2.artifacts import atomic_write_json, file_digest
 from torchrl_a2.checkpoint import load_checkpoint
 
 __all__ = ["Run", "StageMismatch", "load_config", "default_config", "validate_config", "apply_run_seed",
-           "run_pipeline", "run_cli_stage", "STAGES"]
+           "run_pipeline", "run_stage", "rebuild_report", "STAGES"]
 
 STAGES = ("train", "quantize", "evaluate", "extract", "report")
 # The folder of each stage's artifacts: every file in it is checksummed in the stage's record.
@@ -346,34 +346,25 @@ def run_pipeline(out, config: dict | None = None, force: bool = False, logger="c
     return report
 
 
-def run_cli_stage(stage: str, args, preset: dict | None) -> int:
-    """Entry of the ``quantize``, ``extract``, ``report`` and ``pipeline`` commands."""
-    logger = None if getattr(args, "logger", "csv") == "none" else getattr(args, "logger", "csv")
-    progress = not getattr(args, "no_progress", False)
-    seed = getattr(args, "seed", None)
-    if stage == "report":
-        root = Path(args.run_dir)
-        if not (root / "config.json").exists():
-            raise FileNotFoundError(f"{root} is not a torchrl-a2 run directory (no config.json)")
-        run = Run(root, json.loads((root / "config.json").read_text()))
-        print(f"wrote {stage_report(run)}")
-        return 0
-    if stage == "pipeline":
-        if args.config or args.preset:
-            config = load_config(args.preset, args.config)
-        else:
-            config = default_config()
-        if seed is not None:
-            config["seed"] = seed
-        run_pipeline(args.out, config, force=args.force, logger=logger, progress=progress)
-        return 0
-    config = dict(preset)
-    config["source"] = "cli"
-    if seed is not None:
-        config["seed"] = seed
+def rebuild_report(run_dir) -> Path:
+    """``report.md`` of an existing run directory, drawn again from its (checksum-verified) artifacts."""
+    root = Path(run_dir)
+    if not (root / "config.json").exists():
+        raise FileNotFoundError(f"{root} is not a torchrl-a2 run directory (no config.json)")
+    return stage_report(Run(root, json.loads((root / "config.json").read_text())))
+
+
+def run_stage(stage: str, config: dict, out, checkpoint=None, force: bool = False, logger="csv",
+              progress: bool = True) -> Path:
+    """The ``quantize`` or ``extract`` stage alone over the run directory ``out``, from ``checkpoint``
+    (default: the shipped DOB-net, or the shipped quantized net); returns the stage's main output.
+
+    A wrong checkpoint or option is refused before the run directory is touched.
+    """
+    if stage not in ("quantize", "extract"):
+        raise ValueError(f"unknown stage {stage!r}; run_stage runs 'quantize' or 'extract'")
     kind, default = {"quantize": ("dobnet", "dobnet"), "extract": ("quantized_dobnet", "quantized")}[stage]
-    checkpoint = Path(args.checkpoint) if args.checkpoint else _shipped(default)
-    # Refuse a wrong file or option before the run directory is touched.
+    checkpoint = Path(checkpoint) if checkpoint else _shipped(default)
     load_checkpoint(checkpoint, kind)
     if stage == "quantize":
         from torchrl_a2.training.quantize import resolve_quantize_config
@@ -381,10 +372,7 @@ def run_cli_stage(stage: str, args, preset: dict | None) -> int:
     else:
         from torchrl_a2.extraction import resolve_extract_config
         resolve_extract_config(apply_run_seed(config).get("extract", {}))
-    run = Run(args.out, config, force=args.force)
+    run = Run(out, config, force=force)
     if stage == "quantize":
-        print(f"wrote {stage_quantize(run, checkpoint, logger, progress)}")
-        return 0
-    out = stage_extract(run, checkpoint, progress)
-    print(json.dumps(json.loads(out.read_text()).get("sizes", {}), indent=2))
-    return 0
+        return stage_quantize(run, checkpoint, logger, progress)
+    return stage_extract(run, checkpoint, progress)

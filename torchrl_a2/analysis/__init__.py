@@ -3,6 +3,8 @@
 From rollouts of a quantized recurrent policy (a TensorDict ``[E, T]`` of
 ``observation_code``, ``hidden_code``, ``action_code``):
 
+- :class:`MachineGraph` — the read-only interface of both machines below (states, actions,
+  edges, initial states, per-episode paths), which the rest reads them through;
 - :class:`MooreMachine` — the recorded machine (raw codes indexed, transitions as seen);
 - :func:`minimize` -> :class:`ReducedMooreMachine` — a closed cover with proven bounds,
   state and observation groups, ``verify(data)``;
@@ -11,6 +13,7 @@ From rollouts of a quantized recurrent policy (a TensorDict ``[E, T]`` of
 - :mod:`~torchrl_a2.analysis.diagrams` — DOT / SVG / PNG, networkx;
 - :func:`record_codes` — the codes of any quantized TorchRL policy in an env, as the above read them;
 - :class:`MachinePolicy` — the reduced machine run as a TorchRL policy;
+- :func:`save_machine` / :func:`load_machine` — every machine's JSON file (:mod:`~torchrl_a2.analysis.io`);
 - :func:`synthetic_machine_data` — planted machines for tests and benchmarks.
 
 Examples:
@@ -20,29 +23,25 @@ Examples:
     >>> reduced.n_states, reduced.proven_minimal, reduced.verify(synth.data).ok
     (8, True, True)
 """
+from .machine import Edges, MachineGraph
 from .moore import Conflict, MooreMachine
 from .reduced import ReducedMooreMachine, VerificationReport
-from .minimize import closed_partition_is_valid, incompatible_pairs, minimize, state_lower_bound
+from .minimize import minimize
+from .minimize import closed_partition_is_valid, incompatible_pairs, state_lower_bound  # noqa: F401 - building blocks
 from .synthetic import SyntheticMachine, synthetic_machine_data
-from .keymachine import DEFAULT_EPISODES, DEFAULT_THRESHOLD, KeyMooreMachine, KeyState, KeyTransition
-from .switching import (
-    CycleReport,
-    analyse_cycles,
-    canonical_cycle,
-    converged_cycle,
-    periodic_tail,
-    simple_cycles_in,
-)
+from .keymachine import DEFAULT_EPISODES, DEFAULT_THRESHOLD, KeyMooreMachine, KeyState, KeyTransition  # noqa: F401
+from .switching import CycleReport, analyse_cycles
+from .switching import canonical_cycle, converged_cycle, periodic_tail, simple_cycles_in  # noqa: F401 - primitives
 from .diagrams import episode_to_dot, kmmn_to_dot, render, to_networkx, write_dot
+from .io import load_machine, save_machine
 from .machine_policy import MachinePolicy, action_agreement
 from .recording import record_codes
 
+# What users call; the building blocks (the minimization's bounds, the cycle primitives, the default
+# threshold) stay importable from their modules.
 __all__ = [
-    "Conflict", "MooreMachine", "ReducedMooreMachine", "VerificationReport",
-    "minimize", "incompatible_pairs", "state_lower_bound", "closed_partition_is_valid",
-    "SyntheticMachine", "synthetic_machine_data",
-    "KeyMooreMachine", "KeyState", "KeyTransition", "DEFAULT_THRESHOLD", "DEFAULT_EPISODES",
-    "CycleReport", "analyse_cycles", "canonical_cycle", "converged_cycle", "periodic_tail", "simple_cycles_in",
-    "kmmn_to_dot", "episode_to_dot", "render", "write_dot", "to_networkx",
-    "MachinePolicy", "action_agreement", "record_codes",
+    "MachineGraph", "Edges", "MooreMachine", "Conflict", "ReducedMooreMachine", "VerificationReport", "minimize",
+    "KeyMooreMachine", "KeyState", "KeyTransition", "CycleReport", "analyse_cycles",
+    "kmmn_to_dot", "episode_to_dot", "render", "write_dot", "to_networkx", "save_machine", "load_machine",
+    "record_codes", "MachinePolicy", "action_agreement", "SyntheticMachine", "synthetic_machine_data",
 ]

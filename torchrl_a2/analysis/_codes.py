@@ -11,16 +11,7 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = [
-    "as_code_array",
-    "pack_codes",
-    "unique_int",
-    "unique_inverse",
-    "unique_rows",
-    "CodeIndex",
-    "code_to_str",
-    "str_to_code",
-]
+# A private module: the package imports its names explicitly; users call the analysis subpackage.
 
 
 def as_code_array(value: Any, name: str, ndim: int | None = None) -> np.ndarray:

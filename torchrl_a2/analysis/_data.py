@@ -9,7 +9,7 @@ from tensordict import TensorDictBase
 
 from ._codes import as_code_array, unique_inverse
 
-__all__ = ["Rollouts", "read_rollouts", "CODE_KEYS", "EXTRA_KEYS"]
+# A private module: the package imports its names explicitly; users call the analysis subpackage.
 
 CODE_KEYS = ("observation_code", "hidden_code", "action_code")
 EXTRA_KEYS = ("action", "disturbance", "observation")

@@ -30,8 +30,7 @@ import pydot
 from torchrl_a2.artifacts import atomic_write_bytes
 
 from .keymachine import KeyMooreMachine, KeyState
-from .moore import MooreMachine
-from .reduced import ReducedMooreMachine
+from .machine import MachineGraph
 from .switching import canonical_cycle, converged_cycle
 
 __all__ = ["kmmn_to_dot", "episode_to_dot", "render", "write_dot", "to_networkx", "HIGHLIGHT", "RENDER_FORMATS"]
@@ -203,17 +202,11 @@ def to_networkx(machine) -> nx.Graph:
         for t in machine.transitions:
             graph.add_edge(t.source, t.target, count=t.count, n_episodes=t.n_episodes, min_relays=t.min_relays)
         return graph
-    if isinstance(machine, ReducedMooreMachine):
-        g, x = np.nonzero(machine.transition >= 0)
-        src, obs, dst, count = g, x, machine.transition[g, x], machine.transition_count[g, x]
-        action, visits, initial = machine.group_action, machine.group_count, machine.initial_groups
-    elif isinstance(machine, MooreMachine):
-        src, obs, dst = machine.transition_state, machine.transition_observation, machine.transition_next
-        count, action, visits = machine.transition_count, machine.state_action, machine.state_count
-        initial = machine.initial_states
-    else:
+    if not isinstance(machine, MachineGraph):
         raise TypeError(f"to_networkx() takes a MooreMachine, ReducedMooreMachine or KeyMooreMachine, "
                         f"got {type(machine).__name__}")
+    src, obs, dst, count = machine.edges()
+    action, visits, initial = machine.state_actions, machine.state_counts, machine.initial_states
     graph = nx.MultiDiGraph()
     is_initial = np.zeros(len(action), dtype=bool)
     is_initial[initial] = True

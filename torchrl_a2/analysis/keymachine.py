@@ -11,7 +11,6 @@ state sequence read as its sequence of groups).
 """
 from __future__ import annotations
 
-import json
 from collections import deque
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -19,9 +18,10 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from torchrl_a2.artifacts import atomic_write_text
 
-from ._codes import codes_to_strs
+from .io import check_type, dump_json, load_json
+from ._codes import str_to_code
+from .machine import Edges, MachineGraph
 from .moore import MooreMachine
 from .reduced import ReducedMooreMachine
 
@@ -109,24 +109,13 @@ def _studied_episodes(episodes, n_available: int) -> list[int]:
 
 
 def _machine_view(machine):
-    """What the KMMN needs of either machine kind: per-state actions and the transition graph."""
-    if isinstance(machine, ReducedMooreMachine):
-        n_states = machine.n_states
-        action_index = machine.group_action
-        mean_action = machine.group_mean_action
-        g, x = np.nonzero(machine.transition >= 0)
-        src, dst = g, machine.transition[g, x]
-        hidden = codes_to_strs(np.stack([machine.representative_hidden_code(s) for s in range(n_states)])) \
-            if n_states and len(machine.hidden_codes) else [None] * n_states
-    elif isinstance(machine, MooreMachine):
-        n_states = machine.n_states
-        action_index = machine.state_action
-        mean_action = machine.state_mean_action
-        src, dst = machine.transition_state, machine.transition_next
-        hidden = codes_to_strs(machine.hidden_codes)
-    else:
+    """What the KMMN needs of a machine: per-state actions and the transition graph."""
+    if not isinstance(machine, MachineGraph) or isinstance(machine, KeyMooreMachine):
         raise TypeError(f"a KMMN is built from a MooreMachine or a ReducedMooreMachine, got {type(machine).__name__}")
-    return n_states, action_index, machine.action_codes, mean_action, src, dst, hidden
+    edges = machine.edges()
+    hidden = machine.hidden_code_strings() if len(machine.hidden_codes) else [None] * machine.n_states
+    return (machine.n_states, machine.state_actions, machine.action_codes, machine.state_mean_actions,
+            edges.source, edges.target, hidden)
 
 
 def _successor_lists(n_states: int, src: np.ndarray, dst: np.ndarray) -> list[np.ndarray]:
@@ -165,7 +154,7 @@ def _structural_links(key_states: np.ndarray, is_key: np.ndarray, successors) ->
     return links
 
 
-class KeyMooreMachine:
+class KeyMooreMachine(MachineGraph):
     """The key Moore machine network: key states and the transitions between them.
 
     Build it with :meth:`from_machine`. Two kinds of KMMN transition:
@@ -196,14 +185,14 @@ class KeyMooreMachine:
         True
     """
 
-    def __init__(self, key_states: Sequence[KeyState], attention, initial_states, episodes: Sequence[int],
+    def __init__(self, key_states: Sequence[KeyState], *, attention, initial_states, episodes: Sequence[int],
                  threshold: float, episode_key_visits: Sequence[Sequence[int]],
                  episode_key_steps: Sequence[Sequence[int]], observed_transitions: Sequence[KeyTransition],
                  structural_transitions: Sequence[KeyTransition] | None = None,
                  machine_type: str = "MooreMachine"):
         self.key_states = list(key_states)
         self.attention = np.asarray(attention, dtype=np.int64)
-        self.initial_states = np.asarray(initial_states, dtype=np.int64)
+        self.machine_initial_states = np.asarray(initial_states, dtype=np.int64)
         self.episodes = [int(e) for e in episodes]
         self.threshold = _check_threshold(threshold)
         # Per studied episode: the key index of every key-state visit, in order, uncollapsed,
@@ -269,8 +258,10 @@ class KeyMooreMachine:
                 seen = by_pair.get((ks, kd))
                 structural_list.append(KeyTransition(ks, kd, seen.count if seen else 0,
                                                      seen.n_episodes if seen else 0, int(relays)))
-        return cls(key_states, attention, initial_states, studied, threshold, visits, steps, observed,
-                   structural_list, type(machine).__name__)
+        return cls(key_states, attention=attention, initial_states=initial_states, episodes=studied,
+                   threshold=threshold, episode_key_visits=visits, episode_key_steps=steps,
+                   observed_transitions=observed, structural_transitions=structural_list,
+                   machine_type=type(machine).__name__)
 
     # ------------------------------------------------------------------ views
     @property
@@ -283,9 +274,59 @@ class KeyMooreMachine:
         return len(self.episodes)
 
     @property
-    def n_states(self) -> int:
+    def n_machine_states(self) -> int:
         """Number of states of the underlying machine."""
         return len(self.attention)
+
+    # ------------------------------------------------------------------ MachineGraph (over key states)
+    @property
+    def n_states(self) -> int:
+        """Number of key states (the states of this machine; :attr:`n_machine_states` for the underlying one)."""
+        return len(self.key_states)
+
+    n_observations = 0  # key transitions pass through relay states: they carry no observation
+
+    @property
+    def action_codes(self) -> np.ndarray:
+        """The distinct action codes of the key states, in order of first appearance."""
+        codes = list(dict.fromkeys(k.action_code for k in self.key_states if k.action_code is not None))
+        width = len(codes[0]) if codes else 0
+        return np.asarray(codes, dtype=np.int8).reshape(len(codes), width)
+
+    @property
+    def state_actions(self) -> np.ndarray:
+        index = {code: i for i, code in enumerate(dict.fromkeys(
+            k.action_code for k in self.key_states if k.action_code is not None))}
+        return np.asarray([index.get(k.action_code, -1) for k in self.key_states], dtype=np.int64)
+
+    @property
+    def state_counts(self) -> np.ndarray:
+        """Attention of each key state: the studied episodes that visit it."""
+        return np.asarray([k.attention for k in self.key_states], dtype=np.int64)
+
+    @property
+    def state_mean_actions(self) -> np.ndarray:
+        width = max((len(k.action) for k in self.key_states if k.action is not None), default=0)
+        return np.asarray([k.action if k.action is not None else (np.nan,) * width for k in self.key_states],
+                          dtype=np.float64).reshape(len(self.key_states), width)
+
+    @property
+    def initial_states(self) -> np.ndarray:
+        """Key indices of the initial key states (:attr:`machine_initial_states` for the underlying ids)."""
+        return np.asarray([k.index for k in self.key_states if k.initial], dtype=np.int64)
+
+    def edges(self) -> Edges:
+        t = self.transitions
+        return Edges(np.asarray([x.source for x in t], dtype=np.int64), np.full(len(t), -1, dtype=np.int64),
+                     np.asarray([x.target for x in t], dtype=np.int64), np.asarray([x.count for x in t], dtype=np.int64))
+
+    def episode_states(self, episode: int) -> np.ndarray:
+        """Key indices visited by the ``episode``-th studied episode, in order (uncollapsed)."""
+        return self.episode_key_visits[episode]
+
+    def state_hidden_code(self, state: int) -> np.ndarray:
+        code = self.key_states[state].hidden_code
+        return np.zeros(0, dtype=np.int8) if code is None else str_to_code(code)
 
     @property
     def structural(self) -> bool:
@@ -321,7 +362,7 @@ class KeyMooreMachine:
             return {}
         t = np.asarray(thresholds, dtype=np.float64)
         above = self.attention[None, :] >= t[:, None] * self.n_episodes - _TOLERANCE
-        above[:, self.initial_states] = True
+        above[:, self.machine_initial_states] = True
         return dict(zip(thresholds, above.sum(1).tolist()))
 
     def _position(self, episode: int) -> int:
@@ -375,7 +416,7 @@ class KeyMooreMachine:
 
     def summary(self) -> str:
         kind = "structural" if self.structural else "observed"
-        return (f"KeyMooreMachine: {self.n_key_states} key states of {self.n_states} "
+        return (f"KeyMooreMachine: {self.n_key_states} key states of {self.n_machine_states} "
                 f"({len(self.relay_states)} relay states visited), {len(self.transitions)} {kind} transitions, "
                 f"threshold {self.threshold:g} of {self.n_episodes} episodes")
 
@@ -391,7 +432,7 @@ class KeyMooreMachine:
         return {
             "type": "KeyMooreMachine", "version": 1, "machine_type": self.machine_type,
             "threshold": self.threshold, "episodes": list(self.episodes),
-            "attention": self.attention.tolist(), "initial_states": self.initial_states.tolist(),
+            "attention": self.attention.tolist(), "initial_states": self.machine_initial_states.tolist(),
             "key_states": [{**asdict(k), "action_code": None if k.action_code is None else list(k.action_code),
                             "action": None if k.action is None else list(k.action)} for k in self.key_states],
             "episode_key_visits": [v.tolist() for v in self.episode_key_visits],
@@ -402,33 +443,27 @@ class KeyMooreMachine:
 
     @classmethod
     def from_dict(cls, d: dict) -> "KeyMooreMachine":
-        if not isinstance(d, dict) or d.get("type") != "KeyMooreMachine":
-            found = d.get("type") if isinstance(d, dict) else type(d).__name__
-            raise ValueError(f"expected JSON of a KeyMooreMachine, found type {found!r}")
+        check_type(d, "KeyMooreMachine")
         keys = [KeyState(k["index"], k["state"], k["attention"], k["initial"],
                          None if k["action_code"] is None else tuple(k["action_code"]),
                          None if k["action"] is None else tuple(float(v) for v in k["action"]),
                          k.get("hidden_code")) for k in d["key_states"]]
         structural = d.get("structural_transitions")
-        return cls(keys, d["attention"], d["initial_states"], d["episodes"], d["threshold"],
-                   d["episode_key_visits"], d["episode_key_steps"],
-                   [KeyTransition(**t) for t in d["observed_transitions"]],
-                   None if structural is None else [KeyTransition(**t) for t in structural],
-                   d.get("machine_type", "MooreMachine"))
+        return cls(keys, attention=d["attention"], initial_states=d["initial_states"], episodes=d["episodes"],
+                   threshold=d["threshold"], episode_key_visits=d["episode_key_visits"],
+                   episode_key_steps=d["episode_key_steps"],
+                   observed_transitions=[KeyTransition(**t) for t in d["observed_transitions"]],
+                   structural_transitions=None if structural is None else [KeyTransition(**t) for t in structural],
+                   machine_type=d.get("machine_type", "MooreMachine"))
 
     def to_json(self, path: str | Path | None = None) -> str:
         """JSON text of the KMMN; also written (atomically) to ``path`` when given."""
-        text = json.dumps(self.to_dict(), separators=(",", ":"))
-        if path is not None:
-            atomic_write_text(path, text)
-        return text
+        return dump_json(self.to_dict(), path)
 
     @classmethod
     def from_json(cls, text_or_path: str | Path) -> "KeyMooreMachine":
         """Reads :meth:`to_json` output: JSON text or the path of a file holding it."""
-        if isinstance(text_or_path, Path) or not str(text_or_path).lstrip().startswith("{"):
-            text_or_path = Path(text_or_path).read_text()
-        return cls.from_dict(json.loads(text_or_path))
+        return cls.from_dict(load_json(text_or_path))
 
     def __eq__(self, other) -> bool:
         if type(other) is not type(self):

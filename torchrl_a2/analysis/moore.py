@@ -1,17 +1,17 @@
 """The Moore machine network (MMN) recorded from the codes of a quantized recurrent policy."""
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from tensordict import TensorDictBase
 
-from torchrl_a2.artifacts import atomic_write_text
 
 from ._codes import codes_to_strs, strs_to_codes, unique_int, unique_inverse, unique_rows
 from ._data import Rollouts, read_rollouts
+from .io import check_type, dump_json, load_json
+from .machine import Edges, MachineGraph
 
 __all__ = ["MooreMachine", "Conflict", "recorded_transitions"]
 
@@ -84,7 +84,7 @@ def _group_conflicts(key_a: np.ndarray, key_b: np.ndarray, value: np.ndarray, n_
     return ukey[head] // n_b, ukey[head] % n_b, uval[head], total, conflicts
 
 
-class MooreMachine:
+class MooreMachine(MachineGraph):
     """A Moore machine recorded from rollouts: raw codes indexed, transitions as observed.
 
     States are the unique hidden codes, observations the unique observation codes, actions
@@ -105,7 +105,7 @@ class MooreMachine:
         True
     """
 
-    def __init__(self, hidden_codes, observation_codes, action_codes, state_action, state_count,
+    def __init__(self, *, hidden_codes, observation_codes, action_codes, state_action, state_count,
                  transition_state, transition_observation, transition_next, transition_count,
                  episode_state_index, episode_observation_index, episode_offsets,
                  has_initial=False, conflicts=(), state_mean_action=None):
@@ -215,10 +215,12 @@ class MooreMachine:
             counts = np.bincount(hidden_index, minlength=n_states)
             mean_action[counts > 0] /= counts[counts > 0, None]
             mean_action[counts == 0] = np.nan
-        return cls(hidden_codes, observation_codes, action_codes.reshape(-1, rollouts.action_code.shape[1]),
-                   state_action, state_count, t_state, t_obs, t_next, t_count,
-                   episode_states, episode_obs, ep_offsets, has_initial=init_index is not None,
-                   conflicts=conflicts, state_mean_action=mean_action)
+        return cls(hidden_codes=hidden_codes, observation_codes=observation_codes,
+                   action_codes=action_codes.reshape(-1, rollouts.action_code.shape[1]), state_action=state_action,
+                   state_count=state_count, transition_state=t_state, transition_observation=t_obs,
+                   transition_next=t_next, transition_count=t_count, episode_state_index=episode_states,
+                   episode_observation_index=episode_obs, episode_offsets=ep_offsets,
+                   has_initial=init_index is not None, conflicts=conflicts, state_mean_action=mean_action)
 
     # ------------------------------------------------------------------ views
     @property
@@ -255,9 +257,24 @@ class MooreMachine:
         stop = self.episode_offsets[episode + 1] - episode - 1
         return self.episode_observation_index[start:stop]
 
-    def state_sequences(self, n_episodes: int | None = None) -> list[np.ndarray]:
-        n = self.n_episodes if n_episodes is None else min(n_episodes, self.n_episodes)
-        return [self.episode_states(e) for e in range(n)]
+    # ------------------------------------------------------------------ MachineGraph
+    @property
+    def state_actions(self) -> np.ndarray:
+        return self.state_action
+
+    @property
+    def state_counts(self) -> np.ndarray:
+        return self.state_count
+
+    @property
+    def state_mean_actions(self) -> np.ndarray | None:
+        return self.state_mean_action
+
+    def edges(self) -> Edges:
+        return Edges(self.transition_state, self.transition_observation, self.transition_next, self.transition_count)
+
+    def state_hidden_code(self, state: int) -> np.ndarray:
+        return self.hidden_codes[state]
 
     def successor(self, state: int, observation: int) -> int:
         """Recorded successor of (state, observation), -1 if never recorded."""
@@ -316,7 +333,7 @@ class MooreMachine:
 
     @classmethod
     def from_dict(cls, d: dict) -> "MooreMachine":
-        _check_type(d, "MooreMachine")
+        check_type(d, "MooreMachine")
         codes = {k: strs_to_codes(d[k]["codes"], d[k]["width"])
                  for k in ("hidden_codes", "observation_codes", "action_codes")}
         arrays = {k: np.asarray(d[k], dtype=np.int64) for k in cls._ARRAYS[3:]}
@@ -329,27 +346,8 @@ class MooreMachine:
 
     def to_json(self, path: str | Path | None = None) -> str:
         """JSON text of the machine; also written to ``path`` when given."""
-        return _dump(self.to_dict(), path)
+        return dump_json(self.to_dict(), path)
 
     @classmethod
     def from_json(cls, text_or_path: str | Path) -> "MooreMachine":
-        return cls.from_dict(_load(text_or_path))
-
-
-def _check_type(d: dict, name: str) -> None:
-    if not isinstance(d, dict) or d.get("type") != name:
-        found = d.get("type") if isinstance(d, dict) else type(d).__name__
-        raise ValueError(f"expected JSON of a {name}, found type {found!r}")
-
-
-def _dump(d: dict, path) -> str:
-    text = json.dumps(d, separators=(",", ":"))
-    if path is not None:
-        atomic_write_text(path, text)
-    return text
-
-
-def _load(text_or_path) -> dict:
-    if isinstance(text_or_path, Path) or (isinstance(text_or_path, str) and not text_or_path.lstrip().startswith("{")):
-        return json.loads(Path(text_or_path).read_text())
-    return json.loads(text_or_path)
+        return cls.from_dict(load_json(text_or_path))

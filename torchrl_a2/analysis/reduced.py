@@ -10,7 +10,9 @@ from tensordict import TensorDictBase
 
 from ._codes import CodeIndex, codes_to_strs, strs_to_codes
 from ._data import read_rollouts
-from .moore import MooreMachine, _check_type, _dump, _load, recorded_transitions
+from .machine import Edges, MachineGraph
+from .io import check_type, dump_json, load_json
+from .moore import MooreMachine, recorded_transitions
 
 __all__ = ["ReducedMooreMachine", "VerificationReport"]
 
@@ -54,7 +56,7 @@ def _map_codes(index: CodeIndex, codes, name: str):
     return torch.from_numpy(out) if is_tensor else out
 
 
-class ReducedMooreMachine:
+class ReducedMooreMachine(MachineGraph):
     """A minimized Moore machine: state groups, observation groups and their transitions.
 
     Every recorded raw hidden code belongs to one state group (:meth:`state_group_of`),
@@ -76,7 +78,7 @@ class ReducedMooreMachine:
         (True, True)
     """
 
-    def __init__(self, hidden_codes, state_group, observation_codes, observation_group, action_codes,
+    def __init__(self, *, hidden_codes, state_group, observation_codes, observation_group, action_codes,
                  group_action, transition, transition_count, group_count, episode_group_index,
                  episode_offsets, has_initial, lower_bound, observation_lower_bound,
                  group_mean_action=None, stats=None, source: MooreMachine | None = None):
@@ -100,6 +102,38 @@ class ReducedMooreMachine:
         self._hidden_index: CodeIndex | None = None
         self._observation_index: CodeIndex | None = None
         self._action_index: CodeIndex | None = None
+
+    @classmethod
+    def from_partition(cls, machine: MooreMachine, state_group: np.ndarray, observation_group: np.ndarray,
+                       lower_bound: int, observation_lower_bound: int, stats: dict | None = None
+                       ) -> "ReducedMooreMachine":
+        """The machine ``machine`` reduces to under a closed cover: raw state ``s`` in group
+        ``state_group[s]``, raw observation ``o`` in ``observation_group[o]`` (both numbered from 0).
+
+        Group transitions, actions, counts and mean actions are read off the raw machine; the
+        bounds are what the caller proved. :meth:`verify` checks the result against the data.
+        """
+        state_group = np.asarray(state_group, dtype=np.int64)
+        observation_group = np.asarray(observation_group, dtype=np.int64)
+        n_groups, n_obs_groups = int(state_group.max()) + 1, int(observation_group.max()) + 1
+        g_src, g_dst = state_group[machine.transition_state], state_group[machine.transition_next]
+        x = observation_group[machine.transition_observation]
+        transition = np.full((n_groups, n_obs_groups), -1, dtype=np.int64)
+        count = np.zeros((n_groups, n_obs_groups), dtype=np.int64)
+        transition[g_src, x] = g_dst
+        np.add.at(count, (g_src, x), machine.transition_count)
+        group_action = np.full(n_groups, -1, dtype=np.int64)
+        defined = machine.state_action >= 0
+        group_action[state_group[defined]] = machine.state_action[defined]
+        group_count = np.bincount(state_group, weights=machine.state_count, minlength=n_groups).astype(np.int64)
+        return cls(hidden_codes=machine.hidden_codes, state_group=state_group,
+                   observation_codes=machine.observation_codes, observation_group=observation_group,
+                   action_codes=machine.action_codes, group_action=group_action, transition=transition,
+                   transition_count=count, group_count=group_count,
+                   episode_group_index=state_group[machine.episode_state_index],
+                   episode_offsets=machine.episode_offsets, has_initial=machine.has_initial, lower_bound=lower_bound,
+                   observation_lower_bound=observation_lower_bound,
+                   group_mean_action=_group_mean_action(machine, state_group), stats=stats, source=machine)
 
     # ------------------------------------------------------------------ sizes and bounds
     @property
@@ -191,9 +225,29 @@ class ReducedMooreMachine:
         """Group sequence of a recorded episode (initial state first when recorded)."""
         return self.episode_group_index[self.episode_offsets[episode]:self.episode_offsets[episode + 1]]
 
-    def state_sequences(self, n_episodes: int | None = None) -> list[np.ndarray]:
-        n = self.n_episodes if n_episodes is None else min(n_episodes, self.n_episodes)
-        return [self.episode_states(e) for e in range(n)]
+    # ------------------------------------------------------------------ MachineGraph
+    @property
+    def state_actions(self) -> np.ndarray:
+        return self.group_action
+
+    @property
+    def state_counts(self) -> np.ndarray:
+        return self.group_count
+
+    @property
+    def state_mean_actions(self) -> np.ndarray | None:
+        return self.group_mean_action
+
+    @property
+    def initial_states(self) -> np.ndarray:
+        return self.initial_groups
+
+    def edges(self) -> Edges:
+        g, x = np.nonzero(self.transition >= 0)
+        return Edges(g, x, self.transition[g, x], self.transition_count[g, x])
+
+    def state_hidden_code(self, state: int) -> np.ndarray:
+        return self.representative_hidden_code(state)
 
     def group_sequences(self, data: TensorDictBase) -> list[np.ndarray]:
         """Group sequences of the episodes of other recorded ``data`` (-1 for unknown codes)."""
@@ -321,7 +375,7 @@ class ReducedMooreMachine:
 
     @classmethod
     def from_dict(cls, d: dict) -> "ReducedMooreMachine":
-        _check_type(d, "ReducedMooreMachine")
+        check_type(d, "ReducedMooreMachine")
         codes = {k: strs_to_codes(d[k]["codes"], d[k]["width"]) for k in ("hidden_codes", "observation_codes", "action_codes")}
         shape = tuple(d["transition_shape"])
         transition = np.full(shape, -1, dtype=np.int64)
@@ -333,18 +387,36 @@ class ReducedMooreMachine:
         gma = d.get("group_mean_action")
         if gma is not None:
             gma = np.array([[np.nan if v is None else v for v in row] for row in gma], dtype=np.float64)
-        return cls(codes["hidden_codes"], d["state_group"], codes["observation_codes"], d["observation_group"],
-                   codes["action_codes"], d["group_action"], transition, count, d["group_count"],
-                   d["episode_group_index"], d["episode_offsets"], d["has_initial"], d["lower_bound"],
-                   d["observation_lower_bound"], group_mean_action=gma, stats=d.get("stats"))
+        return cls(hidden_codes=codes["hidden_codes"], state_group=d["state_group"],
+                   observation_codes=codes["observation_codes"], observation_group=d["observation_group"],
+                   action_codes=codes["action_codes"], group_action=d["group_action"], transition=transition,
+                   transition_count=count, group_count=d["group_count"], episode_group_index=d["episode_group_index"],
+                   episode_offsets=d["episode_offsets"], has_initial=d["has_initial"], lower_bound=d["lower_bound"],
+                   observation_lower_bound=d["observation_lower_bound"], group_mean_action=gma, stats=d.get("stats"))
 
     def to_json(self, path: str | Path | None = None) -> str:
         """JSON text of the machine (without its source); also written to ``path`` when given."""
-        return _dump(self.to_dict(), path)
+        return dump_json(self.to_dict(), path)
 
     @classmethod
     def from_json(cls, text_or_path: str | Path) -> "ReducedMooreMachine":
-        return cls.from_dict(_load(text_or_path))
+        return cls.from_dict(load_json(text_or_path))
+
+
+def _group_mean_action(machine: MooreMachine, state_group: np.ndarray) -> np.ndarray | None:
+    """The count-weighted mean decoded action of each group (NaN where none was recorded)."""
+    if machine.state_mean_action is None:
+        return None
+    sma = machine.state_mean_action
+    n_groups = int(state_group.max()) + 1
+    ok = ~np.isnan(sma).any(1) & (machine.state_count > 0)
+    w = machine.state_count[ok].astype(np.float64)
+    mean_action = np.zeros((n_groups, sma.shape[1]))
+    np.add.at(mean_action, state_group[ok], sma[ok] * w[:, None])
+    weight = np.bincount(state_group[ok], weights=w, minlength=n_groups)
+    mean_action[weight > 0] /= weight[weight > 0, None]
+    mean_action[weight == 0] = np.nan
+    return mean_action
 
 
 def _gather(table, raw):

@@ -207,8 +207,8 @@ class CycleReport:
 def analyse_cycles(key_machine, min_repeats: int = 2) -> CycleReport:
     """Converged cycles and recurring simple cycles of a KMMN's studied episodes.
 
-    Reads the collapsed key sequences (:meth:`KeyMooreMachine.key_sequences`), see the
-    module notes.
+    Reads the machine's state paths (:meth:`~torchrl_a2.analysis.machine.MachineGraph.state_sequences`;
+    for a KMMN its key-state visits), consecutive repeats collapsed, see the module notes.
 
     Examples:
         >>> from torchrl_a2.analysis.keymachine import KeyMooreMachine
@@ -218,4 +218,11 @@ def analyse_cycles(key_machine, min_repeats: int = 2) -> CycleReport:
         >>> analyse_cycles(kmmn).converged
         [(1, 2), None]
     """
-    return CycleReport.from_sequences(key_machine.key_sequences(collapse=True), key_machine.episodes, min_repeats)
+    sequences = [_switchings(path) for path in key_machine.state_sequences()]
+    return CycleReport.from_sequences(sequences, key_machine.episodes, min_repeats)
+
+
+def _switchings(path) -> list[int]:
+    """A state path with consecutive repeats merged: the switchings between states."""
+    v = np.asarray(path, dtype=np.int64)
+    return (v[np.concatenate([[True], v[1:] != v[:-1]])] if len(v) else v).tolist()

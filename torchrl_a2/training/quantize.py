@@ -11,7 +11,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_a2.checkpoint import atomic_write_json, load_checkpoint, save_checkpoint
+from torchrl_a2.artifacts import atomic_write_json
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import evaluate
 from torchrl_a2.modules import load_dobnet
