@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -19,6 +19,7 @@ from torchrl_a2.analysis.switching import analyse_cycles
 from torchrl_a2.artifacts import atomic_write_json, atomic_write_text, save_torch
 from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.evaluation import evaluate, evaluation_episodes
+from torchrl_a2.presets import config_from_section
 from torchrl_a2.quantized import QuantizedDOBNet, load_quantized
 
 __all__ = ["ExtractConfig", "resolve_extract_config", "record_quantized_codes", "extract_machine"]
@@ -54,14 +55,7 @@ class ExtractConfig:
     @classmethod
     def from_dict(cls, section: dict | None) -> "ExtractConfig":
         """A config from an ``extract`` section (missing keys take the defaults); unknown keys refused."""
-        section = dict(section or {})
-        known = {f.name for f in fields(cls)}
-        unknown = set(section) - known
-        if unknown:
-            raise ValueError(f"unknown extract option(s) {sorted(unknown)}; known: {sorted(known)}")
-        if isinstance(section.get("sweep"), list):
-            section["sweep"] = tuple(section["sweep"])
-        return cls(**section)
+        return config_from_section(cls, section, "extract")
 
     def __post_init__(self):
         for name in ("episodes", "key_episodes", "policy_episodes"):

@@ -7,10 +7,11 @@ Examples:
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 from importlib import resources
 
-__all__ = ["load_preset", "available_presets"]
+__all__ = ["load_preset", "available_presets", "config_from_section"]
 
 
 def available_presets() -> list[str]:
@@ -23,3 +24,24 @@ def load_preset(name: str) -> dict:
     if name not in names:
         raise ValueError(f"unknown preset {name!r}; available: {names}")
     return copy.deepcopy(json.loads(resources.files(__name__).joinpath(f"{name}.json").read_text()))
+
+
+def config_from_section(cls, section: dict | None, name: str):
+    """The dataclass ``cls`` built from a run config's ``name`` section: missing keys take the
+    defaults, unknown keys are refused (naming them and the known ones), JSON lists become the
+    tuples the tuple-typed fields hold.
+
+    Examples:
+        >>> from torchrl_a2.extraction import ExtractConfig
+        >>> config_from_section(ExtractConfig, {"sweep": [0.5, 1.0]}, "extract").sweep
+        (0.5, 1.0)
+    """
+    section = dict(section or {})
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(section) - set(fields)
+    if unknown:
+        raise ValueError(f"unknown {name} option(s) {sorted(unknown)}; known: {sorted(fields)}")
+    for key, value in section.items():
+        if isinstance(value, list) and fields[key].type in ("tuple", tuple):
+            section[key] = tuple(value)
+    return cls(**section)

@@ -6,7 +6,7 @@ that artifact exists, so an interrupted ``quantize`` resumes where it stopped.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
@@ -17,6 +17,7 @@ from torchrl_a2.evaluation import evaluate
 from torchrl_a2.modules import load_dobnet
 from torchrl_a2.modules.quantization import (QBN, BalancedTernaryQuantizer, Quantizer, action_quantizer,
                                              hidden_quantizer, load_quantizer, observation_quantizer, save_quantizer)
+from torchrl_a2.presets import config_from_section
 from torchrl_a2.quantized import QuantizedDOBNet, load_quantized, save_quantized
 from torchrl_a2.training.a2c import ActorCriticConfig, train_actor_critic
 from torchrl_a2.training.backprop import BackpropConfig, backprop_finetune, closed_loop_norms
@@ -94,15 +95,7 @@ class QuantizeConfig:
     @classmethod
     def from_dict(cls, section: dict | None) -> "QuantizeConfig":
         """A config from a ``quantize`` section (missing keys take the defaults); unknown keys refused."""
-        section = dict(section or {})
-        known = {f.name for f in fields(cls)}
-        unknown = set(section) - known
-        if unknown:
-            raise ValueError(f"unknown quantize option(s) {sorted(unknown)}; known: {sorted(known)}")
-        for name in ("hidden_cells", "action_cells", "standardize", "hidden_quantizers"):
-            if isinstance(section.get(name), list):
-                section[name] = tuple(section[name])
-        return cls(**section)
+        return config_from_section(cls, section, "quantize")
 
     def to_dict(self) -> dict:
         return asdict(self)
