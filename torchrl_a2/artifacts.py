@@ -37,7 +37,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 __all__ = ["ArtifactError", "atomic_write", "atomic_write_bytes", "atomic_write_text", "atomic_write_json",
-           "save_torch", "load_torch", "file_digest"]
+           "read_json", "save_torch", "load_torch", "file_digest"]
 
 _TENSORDICT, _NDARRAY = "__tensordict__", "__ndarray__"
 _umask_lock = threading.Lock()
@@ -86,6 +86,17 @@ def atomic_write_text(path, text: str) -> Path:
 
 def atomic_write_json(path, obj: Any) -> Path:
     return atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n")
+
+
+def read_json(path, what: str = "file"):
+    """The JSON value in ``path``; ``FileNotFoundError`` / ``ValueError`` name ``what`` and the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} not found: {path}")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{what} {path} is not valid JSON: {err}") from err
 
 
 def file_digest(path) -> str:

@@ -48,8 +48,6 @@ def load_checkpoint(path, kind: str | None = None, expect_config: dict | None = 
     """Loads a checkpoint (tensors and plain containers only); raises :class:`CheckpointError` naming
     the file and the mismatch."""
     path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint file not found: {path}")
     try:
         payload = load_torch(path)  # weights_only=True: a crafted pickle is refused, never run
     except ArtifactError as err:

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 
-from torchrl_a2.artifacts import atomic_write_json, file_digest
+from torchrl_a2.artifacts import atomic_write_json, file_digest, read_json
 from torchrl_a2.checkpoint import load_checkpoint
 
 __all__ = ["Run", "StageMismatch", "load_config", "default_config", "validate_config", "apply_run_seed",
@@ -42,13 +42,7 @@ def load_config(preset: str | None, config_file: str | None = None) -> dict:
     from torchrl_a2.presets import load_preset
 
     if config_file:
-        path = Path(config_file)
-        if not path.is_file():
-            raise FileNotFoundError(f"config file not found: {path}")
-        try:
-            return json.loads(path.read_text())
-        except json.JSONDecodeError as err:
-            raise ValueError(f"config file {path} is not valid JSON: {err}") from err
+        return read_json(config_file, "config file")
     return load_preset(preset)
 
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from torchrl_a2.artifacts import atomic_write_text
+from torchrl_a2.artifacts import atomic_write_text, read_json
 
 __all__ = ["save_machine", "load_machine", "dump_json", "load_json", "check_type"]
 
@@ -30,13 +30,7 @@ def dump_json(d: dict, path=None) -> str:
 def load_json(text_or_path) -> dict:
     """A dict from JSON text or from the path of a file holding it."""
     if isinstance(text_or_path, Path) or (isinstance(text_or_path, str) and not text_or_path.lstrip().startswith("{")):
-        path = Path(text_or_path)
-        if not path.is_file():
-            raise FileNotFoundError(f"machine file not found: {path}")
-        try:
-            return json.loads(path.read_text())
-        except json.JSONDecodeError as err:
-            raise ValueError(f"{path} is not valid JSON (truncated or another kind of file): {err}") from err
+        return read_json(text_or_path, "machine file")
     return json.loads(text_or_path)
 
 

@@ -286,17 +286,18 @@ class KeyMooreMachine(MachineGraph):
 
     n_observations = 0  # key transitions pass through relay states: they carry no observation
 
+    def _distinct_action_codes(self) -> list[tuple]:
+        return list(dict.fromkeys(k.action_code for k in self.key_states if k.action_code is not None))
+
     @property
     def action_codes(self) -> np.ndarray:
         """The distinct action codes of the key states, in order of first appearance."""
-        codes = list(dict.fromkeys(k.action_code for k in self.key_states if k.action_code is not None))
-        width = len(codes[0]) if codes else 0
-        return np.asarray(codes, dtype=np.int8).reshape(len(codes), width)
+        codes = self._distinct_action_codes()
+        return np.asarray(codes, dtype=np.int8).reshape(len(codes), len(codes[0]) if codes else 0)
 
     @property
     def state_actions(self) -> np.ndarray:
-        index = {code: i for i, code in enumerate(dict.fromkeys(
-            k.action_code for k in self.key_states if k.action_code is not None))}
+        index = {code: i for i, code in enumerate(self._distinct_action_codes())}
         return np.asarray([index.get(k.action_code, -1) for k in self.key_states], dtype=np.int64)
 
     @property

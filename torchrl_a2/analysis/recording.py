@@ -117,8 +117,8 @@ def record_codes(policy, env: EnvBase, episodes: int | None = None, seed: int | 
 def _pad(td: TensorDictBase, steps: int) -> TensorDictBase:
     """``td [N, T']`` padded to ``[N, steps]`` by repeating its last step, marked invalid."""
     extra = steps - td.shape[-1]
-    if not extra:
-        return td.set("_valid", torch.ones(td.shape, dtype=torch.bool))
     td = td.set("_valid", torch.ones(td.shape, dtype=torch.bool))
+    if not extra:
+        return td
     tail = td[:, -1:].expand(td.shape[0], extra).clone().set("_valid", torch.zeros(td.shape[0], extra, dtype=torch.bool))
     return torch.cat([td, tail], 1)

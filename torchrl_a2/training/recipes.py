@@ -40,7 +40,7 @@ def resolve_training_plan(preset: dict) -> list[tuple[str, object]]:
     if unknown:
         raise ValueError(f"unknown training stage(s) {unknown}; choose from {list(TRAINING_STAGES)}")
     try:
-        DOBNetConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in preset.get("net", {}).items()})
+        DOBNetConfig(**preset.get("net", {}))  # its own checks (sizes, bound) refuse bad values
     except TypeError as err:
         raise ValueError(f"preset 'net' section has an unknown field: {err}") from err
     plan = []
