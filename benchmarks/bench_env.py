@@ -34,11 +34,13 @@ def batched_raw_steps_per_s(n: int, steps: int = 200) -> float:
     return n * steps / (time.perf_counter() - t)
 
 
-def gym_steps_per_s(steps: int = 400) -> float:
-    env = gym.make("torchrl_a2/DisturbedPlatform-v0")
+def gym_steps_per_s(steps: int = 4000, env_id: str = "torchrl_a2/DisturbedPlatform-v0") -> float:
+    """gymnasium loop, resets included (episodes of 200 steps); ``Pendulum-v1`` is the yardstick."""
+    env = gym.make(env_id)
     env.reset(seed=0)
     rng = np.random.default_rng(0)
-    actions = rng.uniform(-2, 2, size=(steps, 3)).astype(np.float32)
+    low, high = env.action_space.low, env.action_space.high
+    actions = rng.uniform(low, high, size=(steps, len(low))).astype(np.float32)
     t = time.perf_counter()
     for k in range(steps):
         _, _, _, trunc, _ = env.step(actions[k])
@@ -54,11 +56,12 @@ def main():
     torch.set_num_threads(1)
     rows = {}
     for name, fn in [("gymnasium loop (N=1)", gym_steps_per_s),
+                     ("gymnasium Pendulum-v1 loop (reference ODE)", lambda: gym_steps_per_s(env_id="Pendulum-v1")),
                      ("TorchRL rollout N=1", lambda: batched_steps_per_s(1)),
                      ("TorchRL rollout N=256", lambda: batched_steps_per_s(256)),
                      ("TorchRL rollout N=4096", lambda: batched_steps_per_s(4096)),
                      ("TorchRL env.step N=4096", lambda: batched_raw_steps_per_s(4096))]:
-        rows[name] = statistics.median(fn() for _ in range(args.repeats))
+        rows[name] = statistics.median(fn() for _ in range(args.repeats))  # medians: the machines are shared
     gym_rate = rows["gymnasium loop (N=1)"]
     print("| env | env-steps/s (median) | ratio vs gymnasium |\n| --- | ---: | ---: |")
     for name, rate in rows.items():

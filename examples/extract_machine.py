@@ -26,7 +26,7 @@ out = Path(args.out)
 out.mkdir(parents=True, exist_ok=True)
 
 # 1. Record observation, hidden and action codes of the fully quantized net ([episodes, 200] TensorDict).
-qnet, _ = load_pretrained("quantized")
+qnet = load_pretrained("quantized")
 data = record_codes(qnet.policy, DisturbedPlatformEnv(args.episodes), seed=30000, max_steps=200)
 
 # 2. The Moore machine network: unique codes, each state's action, observed transitions.

@@ -30,7 +30,7 @@ parser.add_argument("--trained-oq-hq", action="store_true", help="QBNs trained b
 args = parser.parse_args()
 torch.set_num_threads(1)
 
-net, info = load_pretrained("dobnet")
+net = load_pretrained("dobnet")
 teacher = copy.deepcopy(net)  # the continuous net, kept as it is: the finetuning imitates it
 show = lambda name, policy: print(name, evaluate(policy, episodes=args.eval_episodes, seed=0).summary()["regulation_error"]["mean"])  # noqa: E731
 show("continuous DOB-net   R", net.policy)

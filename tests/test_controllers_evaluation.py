@@ -81,3 +81,24 @@ def test_cli_evaluate_json(tmp_path, capsys):
 def test_custom_platform_config_evaluates():
     res = evaluate(SaturatedPD(bound=3.0), PlatformConfig(action_bound=3.0, max_steps=200), episodes=4, seed=0)
     assert res.summary()["episodes"] == 4
+
+
+def test_lead_dob_pd_extrapolates_and_beats_the_default():
+    from torchrl_a2.controllers import TUNED_LEAD_DOB_PD, lead_dob_pd
+
+    td = make_policy_env(DisturbedPlatformEnv(2, seed=3), lead_dob_pd()).rollout(6, lead_dob_pd())
+    est = td["disturbance_estimate"][0]
+    # step 3 acts on d_hat_3 + L (d_hat_3 - d_hat_2); steps 0-1 without lead (two estimates needed)
+    q, v = td["observation"][0, 3, :3], td["observation"][0, 3, 3:]
+    target = est[3] + TUNED_LEAD_DOB_PD["lead"] * (est[3] - est[2])
+    ctrl = lead_dob_pd()
+    assert torch.allclose(td["action"][0, 3], (-target - ctrl.kp * q - ctrl.kd * v).clamp(-2, 2), atol=1e-5)
+    # lead 0 is the default controller exactly
+    runs = [make_policy_env(DisturbedPlatformEnv(4, seed=5), c).rollout(20, c)["action"]
+            for c in (DisturbanceObserverPD(lead=0.0), DisturbanceObserverPD())]
+    assert torch.equal(*runs)
+    lead = evaluate(make_reference("dob-pd-lead"), episodes=100, seed=0).summary()["regulation_error"]["mean"]
+    default = evaluate(make_reference("dob-pd"), episodes=100, seed=0).summary()["regulation_error"]["mean"]
+    assert lead < 0.85 * default
+    with pytest.raises(ValueError, match="lead must be >= 0"):
+        DisturbanceObserverPD(lead=-1.0)

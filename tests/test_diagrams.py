@@ -179,7 +179,7 @@ def test_networkx_of_kmmn(kmmn, machines):
     assert isinstance(graph, nx.DiGraph) and not graph.is_multigraph()
     assert graph.number_of_nodes() == 4 and graph.number_of_edges() == len(kmmn.structural_transitions)
     assert graph.edges[1, 2]["count"] == 3 and graph.edges[3, 0]["min_relays"] == 4
-    assert graph.nodes[0]["initial"] and graph.nodes[2]["action_code"] == (-1, -1, -1, -1)
+    assert graph.nodes[0]["initial"] and graph.nodes[2]["action_code"] == "-1,-1,-1,-1"
     _, reduced = machines
     built = KeyMooreMachine.from_machine(reduced)
     built_graph = to_networkx(built)
@@ -188,3 +188,81 @@ def test_networkx_of_kmmn(kmmn, machines):
     assert set(built_graph.edges) == {(t.source, t.target) for t in built.observed_transitions}
     with pytest.raises(TypeError, match="to_networkx"):
         to_networkx("not a machine")
+
+
+def test_graphml_round_trip_of_every_machine(kmmn, machines, tmp_path):
+    machine, reduced = machines
+    for name, m in (("raw", machine), ("reduced", reduced), ("key", kmmn)):
+        graph = to_networkx(m)
+        path = tmp_path / f"{name}.graphml"
+        nx.write_graphml(graph, path)
+        back = nx.read_graphml(path, node_type=int)
+        assert back.number_of_nodes() == graph.number_of_nodes()
+        assert back.number_of_edges() == graph.number_of_edges()
+    assert nx.read_graphml(tmp_path / "key.graphml", node_type=int).nodes[2]["action_code"] == "-1,-1,-1,-1"
+
+
+def test_dot_of_raw_and_reduced_machines_and_its_cap(kmmn, machines):
+    from torchrl_a2.analysis.diagrams import machine_to_dot
+
+    machine, reduced = machines
+    for m in (machine, reduced):
+        dot = machine_to_dot(m, title="machine")
+        assert len(dot.get_nodes()) == len(m.state_actions)
+        total = sum(int(e.get("label")) for e in dot.get_edges())
+        assert total == int(m.edges().count.sum())
+    with pytest.raises(ValueError, match=rf"has {machine.n_states} states, more than max_states=2"):
+        machine_to_dot(machine, max_states=2)
+    with pytest.raises(TypeError, match="machine_to_dot"):
+        kmmn_to_dot(reduced)
+    with pytest.raises(TypeError, match="kmmn_to_dot"):
+        machine_to_dot(kmmn)
+
+
+def test_aalpy_round_trip(machines):
+    pytest.importorskip("aalpy")
+    from aalpy.automata import MooreMachine as AalpyMooreMachine
+
+    from torchrl_a2.analysis import MooreMachine, from_aalpy, to_aalpy
+
+    machine, reduced = machines
+    for m in (machine, reduced):
+        automaton = to_aalpy(m)
+        assert isinstance(automaton, AalpyMooreMachine) and automaton.size == len(m.state_actions)
+        back = from_aalpy(automaton)
+        assert isinstance(back, MooreMachine) and back.n_states == len(m.state_actions)
+        assert back.n_transitions == len(m.edges().count)
+        # The same machine: every state's output and successors agree with the original's (initial first).
+        again = to_aalpy(back)
+        setup, setup_again = automaton.to_state_setup(), again.to_state_setup()
+        assert sorted(map(str, (out for out, _ in setup.values()))) == sorted(map(str, (out for out, _ in setup_again.values())))
+        assert sum(len(t) for _, t in setup.values()) == sum(len(t) for _, t in setup_again.values())
+    # the raw machine keeps its codes: every recorded transition and action is there, under the same codes
+    back = from_aalpy(to_aalpy(machine))
+    state_of = {tuple(c): i for i, c in enumerate(back.hidden_codes)}
+    obs_of = {tuple(c): j for j, c in enumerate(back.observation_codes)}
+    src, obs, dst, _ = machine.edges()
+    for s_, o_, d_ in zip(src, obs, dst):
+        s2 = state_of[tuple(machine.hidden_codes[s_])]
+        assert back.successor(s2, obs_of[tuple(machine.observation_codes[o_])]) == state_of[tuple(machine.hidden_codes[d_])]
+    for s_ in range(machine.n_states):
+        a, b = machine.state_action_code(s_), back.state_action_code(state_of[tuple(machine.hidden_codes[s_])])
+        assert (a is None and b is None) or np.array_equal(a, b)
+    assert back.initial_states.tolist() == [state_of[tuple(machine.hidden_codes[machine.initial_states[0]])]]
+
+
+def test_missing_aalpy_names_the_extra(machines, monkeypatch):
+    import builtins
+
+    from torchrl_a2.analysis import to_aalpy
+
+    real_import = builtins.__import__
+
+    def no_aalpy(name, *args, **kwargs):
+        if name.startswith("aalpy"):
+            raise ImportError("No module named 'aalpy'")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_aalpy)
+    with pytest.raises(ImportError, match=r"pip install 'torchrl-a2\[aalpy\]'"):
+        to_aalpy(machines[1])

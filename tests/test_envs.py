@@ -161,3 +161,16 @@ def test_disturbance_value_over_a_time_grid_matches_pointwise():
     assert grid.shape == (5, 7, 3)
     for k in range(7):
         torch.testing.assert_close(grid[:, k], s.value(p, t[:, k]))
+
+
+@pytest.mark.parametrize("size", [3, [3], (3,), torch.Size([3])])
+def test_batch_size_as_torchrl_envs_take_it(size):
+    env = DisturbedPlatformEnv(size, seed=0)
+    assert env.batch_size == torch.Size([3]) and env.rollout(2).shape == (3, 2)
+
+
+@pytest.mark.parametrize("size, match", [(0, "positive int"), ([2, 2], "one-dimensional"), (True, "positive int"),
+                                         ("4", "positive int"), ([0], "positive int")])
+def test_bad_batch_size_refused(size, match):
+    with pytest.raises(ValueError, match=match):
+        DisturbedPlatformEnv(size)

@@ -228,3 +228,76 @@ def test_action_agreement():
         action_agreement(a, b[:2])
     with pytest.raises(ValueError, match="no steps"):
         action_agreement(a, b, mask=torch.zeros(4, dtype=torch.bool))
+
+
+def test_observation_width_and_nan_refused(setup):
+    synth, reduced = setup
+    width = synth.data["observation_code"].shape[-1]
+    policy = MachinePolicy(reduced, identity_encoder, synth.decode_action, observation_width=width)
+    is_init = torch.ones(2, 1, dtype=torch.bool)
+    with pytest.raises(ValueError, match=rf"'observation' must have width {width}.*\[2, {width + 1}\]"):
+        policy(TensorDict(observation=torch.zeros(2, width + 1), is_init=is_init, batch_size=[2]))
+    bad = torch.zeros(2, width)
+    bad[1, 0] = float("nan")
+    with pytest.raises(ValueError, match="'observation' holds NaN"):
+        policy(TensorDict(observation=bad, is_init=is_init, batch_size=[2]))
+
+
+def test_decoded_value_fallback_picks_nearest_decoded_code(setup):
+    synth, reduced = setup
+    known = reduced.observation_index.codes
+    # A decoder under which the recorded code known[3] is the nearest to an unseen code of all zeros... by fiat:
+    target = torch.as_tensor(known[3], dtype=torch.float32)
+
+    def decode(code):
+        code = torch.as_tensor(code, dtype=torch.float32)
+        unseen = (code == 0).all(-1, keepdim=True)
+        far = code + 10.0
+        return torch.where(unseen, target.expand_as(code), torch.where((code == target).all(-1, keepdim=True), target, far))
+
+    if (known == 0).all(1).any():
+        pytest.skip("the all-zero code was recorded")
+    policy = MachinePolicy(reduced, identity_encoder, synth.decode_action, observation_decoder=decode)
+    td = TensorDict(observation=torch.zeros(1, known.shape[1]), is_init=torch.ones(1, 1, dtype=torch.bool),
+                    batch_size=[1])
+    policy(td)
+    assert policy.stats()["observation_fallbacks"] == 1
+    # the same step taken with the code it fell back to gives the same next group
+    ref = make_policy(setup)
+    td_ref = TensorDict(observation=target[None], is_init=torch.ones(1, 1, dtype=torch.bool), batch_size=[1])
+    if reduced.transition[ref.initial_group, reduced.observation_group[reduced.observation_index.lookup(known[3:4])[0]]] >= 0:
+        assert torch.equal(ref(td_ref)["next", "machine_state"], td["next", "machine_state"])
+
+
+def test_from_quantized_refuses_other_code_widths(setup):
+    from torchrl_a2.modules import action_quantizer, observation_quantizer
+    from torchrl_a2.modules import DOBNet, DOBNetConfig
+    from torchrl_a2.quantized import QuantizedDOBNet
+
+    synth, reduced = setup
+    width = reduced.observation_index.width
+    net = DOBNet(DOBNetConfig(hidden_size=4, head_cells=(4,)))
+    qnet = QuantizedDOBNet(net, observation_quantizer(code_width=width + 2, seed=0),
+                           action_quantizer(code_width=reduced.action_codes.shape[1], seed=0))
+    with pytest.raises(ValueError, match=rf"observation codes have width {width} but .* width {width + 2}"):
+        MachinePolicy.from_quantized(reduced, qnet)
+
+
+def test_decoded_fallback_equals_the_exhaustive_search(setup):
+    synth, reduced = setup
+    width = reduced.observation_index.width
+    weights = torch.randn(width, 3, generator=torch.Generator().manual_seed(0))
+    policy = MachinePolicy(reduced, identity_encoder, synth.decode_action, observation_decoder=lambda c: c @ weights)
+    rng = np.random.default_rng(1)
+    codes = rng.integers(-1, 2, (200, width)).astype(np.int8)
+    groups = rng.integers(0, reduced.n_states, 200)
+    fast = policy._nearest_decoded(codes, groups, k=4)  # a small k also exercises the exhaustive rows
+    known = (torch.as_tensor(reduced.observation_index.codes, dtype=torch.float32) @ weights).double().numpy()
+    query = (torch.as_tensor(codes, dtype=torch.float32) @ weights).double().numpy()
+    dist = ((query[:, None] - known[None]) ** 2).sum(-1)
+    allowed = (reduced.transition[groups] >= 0)[:, reduced.observation_group]
+    best = np.where(allowed, dist, np.inf).min(1)
+    none = ~allowed.any(1)
+    best[none] = dist[none].min(1)
+    np.testing.assert_allclose(dist[np.arange(200), fast], best)
+    assert allowed[np.arange(200), fast][~none].all()

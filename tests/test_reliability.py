@@ -73,8 +73,25 @@ def test_missing_logger_extra_is_named(monkeypatch):
     monkeypatch.setattr(common.importlib.util, "find_spec", lambda name: None)
     with pytest.raises(ModuleNotFoundError, match=r"torchrl-a2\[tensorboard\]"):
         common.check_logger("tensorboard")
+    with pytest.raises(ModuleNotFoundError, match=r"wandb logger needs the 'wandb' package: pip install wandb"):
+        common.make_logger("wandb", ".", "demo")
     with pytest.raises(ValueError, match="unknown logger 'wandbb'"):
         common.check_logger("wandbb")
+
+
+def test_a_users_logger_instance_receives_the_records(tmp_path):
+    from torchrl.record.loggers import CSVLogger
+
+    from torchrl_a2.modules import DOBNet, DOBNetConfig
+    from torchrl_a2.training import BackpropConfig, backprop_finetune
+
+    logger = CSVLogger(exp_name="mine", log_dir=str(tmp_path / "my_logs"))
+    net = DOBNet(DOBNetConfig(hidden_size=4, head_cells=(4,)))
+    backprop_finetune(net, tmp_path / "run", BackpropConfig(iterations=1, episodes=2, eval_episodes=2), logger=logger,
+                      progress=False)
+    logged = {p.name for p in (tmp_path / "my_logs").rglob("*.csv")}
+    assert "backprop_loss.csv" in logged or any("loss" in n for n in logged)
+    assert not (tmp_path / "run" / "logs").exists()  # nothing logged elsewhere
 
 
 # --- checkpoints that cannot run code -----------------------------------------------------------
@@ -103,7 +120,7 @@ def test_crafted_checkpoint_is_refused_and_runs_nothing(tmp_path, capsys):
     assert not marker.exists()
     # The CLI's door: `torchrl-a2 evaluate --policy some.pt`.
     from torchrl_a2.cli import main
-    assert main(["evaluate", "--policy", str(path), "--episodes", "2"]) == 2
+    assert main(["evaluate", "--policy", str(path), "--episodes", "2"]) == 1  # the file cannot be used
     assert "evil.pt" in capsys.readouterr().err
     assert not marker.exists()
     # Unpickled without the guard, the same file does create the marker: the test can fail.
@@ -114,8 +131,8 @@ def test_crafted_checkpoint_is_refused_and_runs_nothing(tmp_path, capsys):
 def test_shipped_checkpoints_and_payloads_round_trip_safely(tmp_path):
     from tensordict import TensorDict
     from torchrl_a2.pretrained import load_pretrained
-    assert type(load_pretrained("dobnet")[0]).__name__ == "DOBNet"
-    assert type(load_pretrained("quantized")[0]).__name__ == "QuantizedDOBNet"
+    assert type(load_pretrained("dobnet")).__name__ == "DOBNet"
+    assert type(load_pretrained("quantized")).__name__ == "QuantizedDOBNet"
     td = TensorDict(a=torch.arange(6.).view(2, 3), nested=TensorDict(b=torch.ones(2, 1), batch_size=[2]), batch_size=[2])
     save_torch(tmp_path / "x.pt", {"td": td, "array": np.arange(3), "items": [1, (2.5, "s")]})
     back = load_torch(tmp_path / "x.pt")
@@ -222,7 +239,7 @@ def test_refused_stage_leaves_the_run_directory_untouched(tmp_path, capsys):
     out = tmp_path / "run"
     dobnet = tmp_path / "dobnet.pt"
     save_dobnet(dobnet, DOBNet(DOBNetConfig(hidden_size=8, head_cells=(8,))))
-    assert main(["extract", "--out", str(out), "--checkpoint", str(dobnet), "--no-progress"]) == 2
+    assert main(["extract", "--out", str(out), "--checkpoint", str(dobnet), "--no-progress"]) == 1
     assert "'dobnet' checkpoint, expected 'quantized_dobnet'" in capsys.readouterr().err
     assert not out.exists()
     bad = tmp_path / "bad.json"
@@ -394,7 +411,7 @@ def test_corrupted_artifact_is_detected_and_the_stage_redone_or_refused(tmp_path
     with pytest.raises(ValueError, match="episodes.pt does not match the checksum"):
         pipeline.stage_report(pipeline.Run(out, json.loads((out / "config.json").read_text())))
     from torchrl_a2.cli import main
-    assert main(["report", str(out)]) == 2
+    assert main(["report", str(out)]) == 1
     assert "episodes.pt does not match" in capsys.readouterr().err
 
 
@@ -417,3 +434,53 @@ def test_a_write_that_fails_midway_leaves_the_previous_file(tmp_path, monkeypatc
     assert json.loads(path.read_text()) == {"old": True}
     assert (tmp_path / "net.pt").read_bytes() == old_bytes
     assert sorted(p.name for p in tmp_path.iterdir()) == ["metrics.json", "net.pt"]  # no temporary file left
+
+
+def test_figures_choose_no_backend_and_draw_into_given_axes(tmp_path):
+    import subprocess
+    import sys
+
+    code = ("import matplotlib, torchrl_a2.report.figures, torchrl_a2.report; "
+            "import sys; print('pyplot' in sys.modules)")
+    env = {**__import__("os").environ, "MPLBACKEND": ""}
+    env.pop("MPLBACKEND")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
+    assert out.stdout.strip() == "False"  # importing the report selects no backend and loads no pyplot
+    from matplotlib.figure import Figure
+
+    from torchrl_a2.report.figures import comparison_figure, synchronisation_figure
+
+    fig = Figure()
+    ax = fig.add_subplot(2, 1, 2)
+    per_episode = {"dobnet": {"reward": torch.tensor([-200.0, -190.0])}, "pd": {"reward": torch.tensor([-500.0, -520.0])}}
+    assert comparison_figure(per_episode, "reward", ax=ax) is fig and len(ax.lines) == 2
+    ep = {"disturbance": torch.zeros(10, 3), "action": torch.ones(10, 3), "key_steps": [2, 5]}
+    saved = synchronisation_figure([ep], tmp_path / "sync.png")
+    assert isinstance(saved, Figure) and (tmp_path / "sync.png").stat().st_size > 0
+
+
+def test_exit_codes_are_the_same_for_the_same_kind_of_error_in_every_command(tmp_path, capsys):
+    from torchrl_a2.cli import main
+
+    missing = str(tmp_path / "missing.pt")
+    out = str(tmp_path / "run")
+    # a path that does not exist: the command line is wrong (2), whichever command reads it
+    assert main(["evaluate", "--policy", missing, "--episodes", "2"]) == 2
+    assert main(["extract", "--out", out, "--checkpoint", missing, "--no-progress"]) == 2
+    assert main(["quantize", "--out", out, "--checkpoint", missing, "--no-progress"]) == 2
+    assert main(["pipeline", "--out", out, "--config", str(tmp_path / "missing.json"), "--no-progress"]) == 2
+    # a file that exists but cannot be used (1)
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    assert main(["evaluate", "--policy", str(junk), "--episodes", "2"]) == 1
+    assert main(["extract", "--out", out, "--checkpoint", str(junk), "--no-progress"]) == 1
+    # not a run directory: the command line is wrong (2); a run whose earlier stage has not run (1)
+    (tmp_path / "empty").mkdir()
+    assert main(["report", str(tmp_path / "empty")]) == 2
+    (tmp_path / "empty" / "config.json").write_text(json.dumps({"name": "empty"}))
+    assert main(["report", str(tmp_path / "empty")]) == 1
+    # argparse's usage errors (2)
+    with pytest.raises(SystemExit) as exc:
+        main(["train", "--out", out, "--preset", "nope"])
+    assert exc.value.code == 2
+    capsys.readouterr()

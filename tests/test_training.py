@@ -122,3 +122,39 @@ def test_train_recipe_writes_checkpoint(tmp_path):
     loaded, payload = load_dobnet(tmp_path / "dobnet.pt")
     assert payload["metrics"]["evaluation"]["episodes"] == 8
     assert payload["recipe"]["stages"] == ["distill", "backprop"]
+
+
+def test_coarse_codes_resume_to_the_same_net_and_refuse_bad_budgets(tmp_path, monkeypatch):
+    from torchrl_a2.modules import action_quantizer
+    from torchrl_a2.training import CoarseCodeConfig, train_coarse_codes
+    from torchrl_a2.training import coarse
+
+    cfg = CoarseCodeConfig(observation_code=3, hidden_code=4, pretrain_episodes=4, pretrain_steps=20, iterations=4,
+                           ramp=2, episodes=4, eval_every=4, eval_episodes=4, checkpoint_every=2)
+
+    def run(where):
+        torch.manual_seed(0)
+        return train_coarse_codes(DOBNet(TINY), action_quantizer(seed=0), where, cfg, logger=None, progress=False)
+
+    straight, summary = run(tmp_path / "a")
+    assert straight.hq.code_width == 4 and straight.oq.code_width == 3 and "eval_R" in summary
+    original, calls = coarse.closed_loop_norms, {"n": 0}
+
+    def interrupt(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 4:  # the pretraining recording, then iterations 1 and 2 (saved), then stop in 3
+            raise KeyboardInterrupt
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(coarse, "closed_loop_norms", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        run(tmp_path / "b")
+    monkeypatch.setattr(coarse, "closed_loop_norms", original)
+    resumed, _ = run(tmp_path / "b")
+    for (name, p), q in zip(straight.named_parameters(), resumed.parameters()):
+        torch.testing.assert_close(p, q, msg=name)
+    for bad, match in (({"hidden_code": 0}, "coarse.hidden_code must be a positive int"),
+                       ({"observation_code": 2.5}, "coarse.observation_code must be a positive int"),
+                       ({"ramp": -1}, "coarse.ramp must be a non-negative int")):
+        with pytest.raises(ValueError, match=match):
+            CoarseCodeConfig(**bad)

@@ -1,2 +1,45 @@
-"""torchrl_a2: explain recurrent RL control policies by extracting their cyclic switchings (A²)."""
-__version__ = "0.1.0"
+"""torchrl_a2: explain recurrent RL control policies by extracting their cyclic switchings (A²).
+
+The main pieces are importable from the top level (loaded on first use, so ``import torchrl_a2``
+stays light):
+
+    >>> from torchrl_a2 import DisturbedPlatformEnv, DOBNet, insert_quantizers, MooreMachine, minimize
+    >>> from torchrl_a2 import KeyMooreMachine, evaluate, load_pretrained
+"""
+from __future__ import annotations
+
+import importlib
+
+__version__ = "0.1.0"  # the one source of the version (pyproject reads it)
+
+#: Top-level name -> the module that defines it.
+_EXPORTS = {
+    "DisturbedPlatformEnv": "torchrl_a2.envs", "PlatformConfig": "torchrl_a2.envs",
+    "DisturbedPlatformGymEnv": "torchrl_a2.envs",
+    "DOBNet": "torchrl_a2.modules", "DOBNetConfig": "torchrl_a2.modules",
+    "QBN": "torchrl_a2.modules", "BalancedTernaryQuantizer": "torchrl_a2.modules",
+    "insert_quantizers": "torchrl_a2.graph",
+    "QuantizedDOBNet": "torchrl_a2.quantized", "load_quantized": "torchrl_a2.quantized",
+    "save_quantized": "torchrl_a2.quantized",
+    "MooreMachine": "torchrl_a2.analysis", "ReducedMooreMachine": "torchrl_a2.analysis",
+    "KeyMooreMachine": "torchrl_a2.analysis", "minimize": "torchrl_a2.analysis",
+    "record_codes": "torchrl_a2.analysis", "MachinePolicy": "torchrl_a2.analysis",
+    "evaluate": "torchrl_a2.evaluation",
+    "load_pretrained": "torchrl_a2.pretrained",
+    "DisturbanceObserverPD": "torchrl_a2.controllers", "SaturatedPD": "torchrl_a2.controllers",
+}
+
+__all__ = ["__version__", *_EXPORTS]
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'torchrl_a2' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_EXPORTS))

@@ -47,6 +47,10 @@ class ArtifactError(ValueError):
     """A file is missing, truncated, corrupt, or holds something that is not a plain torch artifact."""
 
 
+class MissingArtifact(ArtifactError, FileNotFoundError):
+    """A file that should be there is not (an ``ArtifactError`` and a ``FileNotFoundError``)."""
+
+
 def _umask() -> int:
     with _umask_lock:  # os.umask can only be read by setting it
         mask = os.umask(0o022)
@@ -147,7 +151,7 @@ def load_torch(path, map_location="cpu") -> Any:
     """
     path = Path(path)
     if not path.is_file():
-        raise ArtifactError(f"file not found: {path}")
+        raise MissingArtifact(f"file not found: {path}")
     try:
         obj = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as err:

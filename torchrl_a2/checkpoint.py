@@ -44,12 +44,18 @@ def _norm(v):
     return json.loads(json.dumps(v, default=str))
 
 
+class MissingCheckpoint(CheckpointError, FileNotFoundError):
+    """The checkpoint file does not exist."""
+
+
 def load_checkpoint(path, kind: str | None = None, expect_config: dict | None = None) -> dict:
     """Loads a checkpoint (tensors and plain containers only); raises :class:`CheckpointError` naming
     the file and the mismatch."""
     path = Path(path)
     try:
         payload = load_torch(path)  # weights_only=True: a crafted pickle is refused, never run
+    except FileNotFoundError as err:  # a path that does not exist: the caller's error (CLI exit 2)
+        raise MissingCheckpoint(f"checkpoint {err}") from err
     except ArtifactError as err:
         raise CheckpointError(f"checkpoint {err}") from err
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:

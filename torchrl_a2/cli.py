@@ -1,4 +1,9 @@
-"""``torchrl-a2``: train, quantize, extract, evaluate, report and the whole pipeline."""
+"""``torchrl-a2``: train, quantize, extract, evaluate, report and the whole pipeline.
+
+Exit codes: 0 success; 2 the command line or the config is wrong (unknown names, bad values, a
+path that does not exist); 1 the work failed (a file that cannot be used: damaged, refused or of
+the wrong kind; a missing optional package; a stage that failed).
+"""
 from __future__ import annotations
 
 import argparse
@@ -7,29 +12,30 @@ from pathlib import Path
 
 __all__ = ["main", "build_parser", "resolve_policy", "format_table"]
 
-REFERENCES = ("zero", "pd", "dob-pd", "teacher")
+REFERENCES = ("zero", "pd", "dob-pd", "dob-pd-lead", "teacher")
 
 
 def resolve_policy(name: str, env=None):
-    """A policy by name (``zero``, ``pd``, ``dob-pd``, ``teacher``, ``dobnet``, ``quantized``) or checkpoint path.
+    """A policy by name (``zero``, ``pd``, ``dob-pd``, ``dob-pd-lead``, ``teacher``, ``dobnet``, ``quantized``) or checkpoint path.
 
     ``teacher`` needs ``env`` (it reads the env's true disturbance).
     """
     from torchrl_a2.controllers import make_reference
 
-    if name in ("zero", "pd", "dob-pd"):
+    if name in ("zero", "pd", "dob-pd", "dob-pd-lead"):
         return make_reference(name)
     if name == "teacher":
         from torchrl_a2.training.teacher import TeacherPolicy
         return TeacherPolicy(env)
     from torchrl_a2.pretrained import load_pretrained
-    if name in ("dobnet", "quantized"):
-        return load_pretrained(name)[0].policy
+    from torchrl_a2.pretrained import PRETRAINED
+    if name in PRETRAINED:
+        return load_pretrained(name).policy
     path = Path(name)
     if not path.exists():
-        raise SystemExit(f"error: policy {name!r} is neither a known name ({', '.join(REFERENCES)}, dobnet, "
-                         f"quantized) nor an existing checkpoint file")
-    from torchrl_a2.checkpoint import load_checkpoint
+        raise ValueError(f"policy {name!r} is neither a known name ({', '.join(REFERENCES + tuple(PRETRAINED))}) "
+                         f"nor an existing checkpoint file")
+    from torchrl_a2.checkpoint import CheckpointError, load_checkpoint
     kind = load_checkpoint(path)["kind"]
     if kind == "dobnet":
         from torchrl_a2.modules import load_dobnet
@@ -37,7 +43,7 @@ def resolve_policy(name: str, env=None):
     if kind == "quantized_dobnet":
         from torchrl_a2.quantized import load_quantized
         return load_quantized(path)[0].policy
-    raise SystemExit(f"error: {path} holds a {kind!r} checkpoint, not a policy")
+    raise CheckpointError(f"{path} holds a {kind!r} checkpoint, not a policy")
 
 
 def format_table(rows: dict[str, dict]) -> str:
@@ -60,6 +66,10 @@ def _cmd_evaluate(args) -> int:
     for name in args.policy:
         policy = (lambda env: resolve_policy("teacher", env)) if name == "teacher" else resolve_policy(name)
         rows[name] = evaluate(policy, episodes=args.episodes, seed=args.seed).summary()
+    if args.json == "-":  # the JSON alone on stdout, for pipes
+        import json
+        print(json.dumps(rows, indent=1))
+        return 0
     print(format_table(rows), end="")
     if args.json:
         from torchrl_a2.checkpoint import atomic_write_json
@@ -102,7 +112,7 @@ def _cmd_stage(stage: str):
         if stage == "report":
             print(f"wrote {pipeline.rebuild_report(args.run_dir)}")
             return 0
-        logger = None if args.logger == "none" else args.logger
+        logger = None if getattr(args, "logger", "none") == "none" else args.logger
         if stage == "pipeline":
             config = _load_config(args) if (args.config or args.preset) else pipeline.default_config()
         else:
@@ -120,23 +130,47 @@ def _cmd_stage(stage: str):
     return run
 
 
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows each option's default, unless it has none or its help already says it."""
+
+    def _get_help_string(self, action):
+        if action.default in (None, False) or "default" in (action.help or ""):
+            return action.help
+        return super()._get_help_string(action)
+
+
+#: The preset every command defaults to (``pipeline`` without one starts from the shipped nets).
+DEFAULT_PRESET = "quick"
+LOGGERS = ["csv", "tensorboard", "wandb", "mlflow", "none"]
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="torchrl-a2", description=__doc__)
+    from torchrl_a2 import __version__
+    from torchrl_a2.presets import available_presets
+
+    fmt = _HelpFormatter
+    parser = argparse.ArgumentParser(prog="torchrl-a2", description=__doc__.splitlines()[0], formatter_class=fmt)
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("evaluate", help="evaluate policies on fixed-seed episodes")
+    def add(name, help):
+        return sub.add_parser(name, help=help, description=help, formatter_class=fmt)
+
+    p = add("evaluate", "evaluate policies on fixed-seed episodes")
     p.add_argument("--policy", nargs="+", default=["pd", "dob-pd"],
-                   help="zero, pd, dob-pd, teacher, dobnet, quantized, or a checkpoint path (several allowed)")
+                   help="zero, pd, dob-pd, dob-pd-lead (tuned, with lead), teacher, dobnet, quantized, "
+                        "or a checkpoint path (several allowed)")
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--json", help="also write the summaries to this JSON file")
+    p.add_argument("--json", help="also write the summaries to this JSON file; '-' writes only the JSON, to stdout")
     p.set_defaults(func=_cmd_evaluate)
 
-    def common(p, preset_default="paper"):
-        p.add_argument("--preset", default=preset_default, help="embedded preset: quick, paper, a2c")
+    def common(p, logger=True):
+        p.add_argument("--preset", default=DEFAULT_PRESET, choices=available_presets(), help="embedded preset")
         p.add_argument("--config", help="a JSON config file (replaces --preset)")
-        p.add_argument("--logger", default="csv", choices=["csv", "tensorboard", "none"])
-        p.add_argument("--no-progress", action="store_true")
+        if logger:
+            p.add_argument("--logger", default="csv", choices=LOGGERS, help="TorchRL logger of the training")
+        p.add_argument("--no-progress", action="store_true", help="no progress bars")
         seed_option(p)
 
     def seed_option(p):
@@ -144,52 +178,67 @@ def build_parser() -> argparse.ArgumentParser:
                        help="run seed (default: the config's, 0): shifts every training and recording seed; "
                             "the evaluation episodes stay fixed")
 
-    p = sub.add_parser("train", help="train a DOB-net (step one)")
+    p = add("train", "train a DOB-net (step one)")
     p.add_argument("--out", required=True, help="run directory")
-    common(p, "quick")
+    common(p)
     p.set_defaults(func=_cmd_train)
 
-    p = sub.add_parser("quantize", help="steps two to four: OQ/AQ, finetuning, HQ")
+    p = add("quantize", "steps two to four: OQ/AQ, finetuning, HQ")
     p.add_argument("--out", required=True, help="run directory")
     p.add_argument("--checkpoint", help="DOB-net checkpoint (default: the shipped one)")
-    p.add_argument("--force", action="store_true")
+    p.add_argument("--force", action="store_true", help="redo the stage if its artifacts exist")
     common(p)
     p.set_defaults(func=_cmd_stage("quantize"))
 
-    p = sub.add_parser("extract", help="Moore machine, minimization, key machine, cycles")
+    p = add("extract", "Moore machine, minimization, key machine, cycles")
     p.add_argument("--out", required=True, help="run directory")
     p.add_argument("--checkpoint", help="quantized DOB-net checkpoint (default: the shipped one)")
-    p.add_argument("--force", action="store_true")
-    common(p)
+    p.add_argument("--force", action="store_true", help="redo the stage if its artifacts exist")
+    common(p, logger=False)  # nothing is trained: there is nothing to log
     p.set_defaults(func=_cmd_stage("extract"))
 
-    p = sub.add_parser("report", help="rebuild report.md of a run directory from its artifacts")
+    p = add("report", "rebuild report.md of a run directory from its artifacts")
     p.add_argument("run_dir")
     p.set_defaults(func=_cmd_stage("report"))
 
-    p = sub.add_parser("pipeline", help="the whole method over a run directory")
+    p = add("pipeline", "the whole method over a run directory")
     p.add_argument("--out", required=True, help="run directory")
-    p.add_argument("--preset", default=None,
-                   help="retrain from scratch with this preset (quick or paper); default: start from the shipped nets")
+    p.add_argument("--preset", default=None, choices=available_presets(),
+                   help="retrain from scratch with this preset; without one: start from the shipped nets")
     p.add_argument("--config", help="a JSON config file")
-    p.add_argument("--logger", default="csv", choices=["csv", "tensorboard", "none"])
+    p.add_argument("--logger", default="csv", choices=LOGGERS, help="TorchRL logger of the training stages")
     p.add_argument("--force", action="store_true", help="redo stages whose artifacts exist")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
     seed_option(p)
     p.set_defaults(func=_cmd_stage("pipeline"))
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    from torchrl_a2.artifacts import ArtifactError
+    from torchrl_a2.pipeline import MissingStageOutput
+
     args = build_parser().parse_args(argv)
     try:
         if getattr(args, "logger", None):
             from torchrl_a2.training.common import check_logger
             check_logger(args.logger)  # a missing extra is named before any work
         return args.func(args)
-    except (ValueError, FileNotFoundError, ImportError) as err:
+    except MissingStageOutput as err:  # an earlier stage has not run: the work cannot go on
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    except FileNotFoundError as err:  # a path on the command line or in the config that does not exist
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except ArtifactError as err:  # a file that cannot be used (damaged, refused, wrong kind)
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    except ValueError as err:  # a bad name, option or config value
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except (ImportError, OSError, RuntimeError) as err:  # a missing optional package, I/O, a failed stage
+        print(f"error: {err}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -13,13 +13,29 @@ from torchrl_a2.modules import load_dobnet
 from torchrl_a2.quantized import load_quantized
 from torchrl_a2.training.teacher import TeacherPolicy
 
-__all__ = ["compare_policies", "POLICY_LABELS"]
+__all__ = ["compare_policies", "POLICY_LABELS", "REFERENCE_POLICIES", "DEFAULT_REFERENCES", "resolve_references"]
 
 POLICY_LABELS = {
-    "pd": "saturated PD", "dob-pd": "DOB + PD", "teacher": "teacher (knows the future disturbance)",
+    "pd": "saturated PD", "dob-pd": "DOB + PD", "dob-pd-lead": "DOB + PD with lead (tuned)",
+    "teacher": "teacher (knows the future disturbance)",
     "dobnet": "DOB-net (continuous)", "quantized_oq_aq": "quantized DOB-net with HQ removed (OQ + AQ)",
     "quantized": "quantized DOB-net (OQ + AQ + HQ)",
 }
+
+
+#: The references an evaluation may run beside the nets, and those it runs by default. The teacher
+#: (privileged, receding-horizon QP) costs about 45 s per 1000 episodes, most of an evaluation:
+#: add it with ``"evaluate": {"references": [..., "teacher"]}``.
+REFERENCE_POLICIES = ("pd", "dob-pd", "dob-pd-lead", "teacher")
+DEFAULT_REFERENCES = ("pd", "dob-pd", "dob-pd-lead")
+
+
+def resolve_references(section: dict) -> tuple[str, ...]:
+    """``evaluate.references`` checked (default :data:`DEFAULT_REFERENCES`)."""
+    refs = section.get("references", list(DEFAULT_REFERENCES))
+    if not isinstance(refs, (list, tuple)) or any(r not in REFERENCE_POLICIES for r in refs) or len(set(refs)) != len(refs):
+        raise ValueError(f"evaluate.references must list distinct names among {list(REFERENCE_POLICIES)}, got {refs!r}")
+    return tuple(refs)
 
 
 def compare_policies(out_dir, dobnet_path, quantized_path, config: dict, platform: dict, progress: bool = True,
@@ -34,11 +50,10 @@ def compare_policies(out_dir, dobnet_path, quantized_path, config: dict, platfor
     episodes, seed = int(config.get("episodes", 1000)), int(config.get("seed", 0))
     net, _ = load_dobnet(dobnet_path)
     qnet, _ = load_quantized(quantized_path)
-    policies = {
-        "pd": make_reference("pd"), "dob-pd": make_reference("dob-pd"),
-        "teacher": lambda env: TeacherPolicy(env),
-        "dobnet": net.policy, "quantized_oq_aq": qnet.with_hidden(None).policy, "quantized": qnet.policy,
-    }
+    references = {name: (lambda env: TeacherPolicy(env)) if name == "teacher" else make_reference(name)
+                  for name in resolve_references(config)}
+    policies = {**references, "dobnet": net.policy, "quantized_oq_aq": qnet.with_hidden(None).policy,
+                "quantized": qnet.policy}
     summaries, per_episode, examples = {}, {}, {}
     for name, policy in tqdm(policies.items(), desc="evaluate", disable=not progress):
         res = evaluate(policy, platform_cfg, episodes=episodes, seed=seed,

@@ -9,13 +9,14 @@ from pathlib import Path
 
 import torch
 from tensordict import TensorDict
+from tqdm.auto import tqdm
 from torchrl.modules import set_recurrent_mode
 
 from torchrl_a2.analysis import MooreMachine, minimize, record_codes
 from torchrl_a2.analysis.diagrams import episode_to_dot, kmmn_to_dot, render, write_dot
 from torchrl_a2.analysis.keymachine import KeyMooreMachine
 from torchrl_a2.analysis.machine_policy import MachinePolicy, action_agreement
-from torchrl_a2.analysis.switching import analyse_cycles
+from torchrl_a2.analysis.switching import AxisSwitchingReport, analyse_cycles
 from torchrl_a2.artifacts import atomic_write_json, atomic_write_text, save_torch
 from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.evaluation import evaluate, evaluation_episodes
@@ -94,20 +95,6 @@ def record_quantized_codes(qnet: QuantizedDOBNet, episodes: int, seed: int,
     return torch.cat(parts, 0) if len(parts) > 1 else parts[0]
 
 
-def _decoder(qnet):
-    def decode(code: torch.Tensor) -> torch.Tensor:
-        with torch.no_grad():
-            return qnet.aq.decode(torch.as_tensor(code, dtype=torch.float32))
-    return decode
-
-
-def _encoder(qnet):
-    def encode(obs: torch.Tensor) -> torch.Tensor:
-        with torch.no_grad():
-            return qnet.oq.encode(obs)
-    return encode
-
-
 def extract_machine(quantized_path, out_dir, config: dict, platform: dict | None = None, progress: bool = True) -> dict:
     """Records codes, builds the MMN, minimizes and verifies it, keys it, finds cycles, draws it.
 
@@ -121,14 +108,23 @@ def extract_machine(quantized_path, out_dir, config: dict, platform: dict | None
     platform_cfg = PlatformConfig.from_dict(platform or {})
     qnet, _ = load_quantized(quantized_path)
     timing = {}
+    bar = tqdm(total=6, desc="extract", disable=not progress, bar_format="{desc}: {n}/{total} steps {postfix}")
+
+    def step(name: str) -> None:
+        bar.update()
+        bar.set_postfix_str(name)
+
+    bar.set_postfix_str(f"recording {cfg.episodes} episodes")
     t = time.perf_counter()
     data = record_quantized_codes(qnet, cfg.episodes, cfg.seed, platform_cfg)
     timing["record_s"] = time.perf_counter() - t
+    step("building the MMN")
     save_torch(out / "records.pt", data)
 
     t = time.perf_counter()
     mmn = MooreMachine.from_rollouts(data, on_conflict="majority")
     timing["build_s"] = time.perf_counter() - t
+    step("minimizing")
     t = time.perf_counter()
     reduced = minimize(mmn, time_limit=cfg.minimize_time_limit)
     timing["minimize_s"] = time.perf_counter() - t
@@ -136,10 +132,12 @@ def extract_machine(quantized_path, out_dir, config: dict, platform: dict | None
     mmn.to_json(out / "mmn.json")
     reduced.to_json(out / "reduced.json")
 
+    step("key machine and cycles")
     key = KeyMooreMachine.from_machine(reduced, episodes=cfg.key_episodes, threshold=cfg.threshold)
     key.to_json(out / "kmmn.json")
     cycles = analyse_cycles(key)
     atomic_write_text(out / "key_states.md", key.key_state_table(markdown=True) + "\n")
+    step("diagrams")
     dot = kmmn_to_dot(key, title="KMMN of the quantized DOB-net")
     write_dot(dot, out / "kmmn.dot")
     rendered = _try_render(dot, out / "kmmn.svg")
@@ -157,7 +155,10 @@ def extract_machine(quantized_path, out_dir, config: dict, platform: dict | None
                      "key_steps": [int(k) - 1 for k in key.key_steps(e) if k >= 1]})
     save_torch(out / "synchronisation.pt", sync)
 
+    step(f"the machine as a policy on {cfg.policy_episodes} held-out episodes")
+    t = time.perf_counter()
     policy_stats = _machine_as_policy(qnet, reduced, cfg, platform_cfg)
+    timing["machine_policy_s"] = time.perf_counter() - t
     codes = {k: int(torch.unique(data[k].flatten(0, 1), dim=0).shape[0])
              for k in ("observation_code", "hidden_code", "action_code")}
     summary = {
@@ -181,7 +182,13 @@ def extract_machine(quantized_path, out_dir, config: dict, platform: dict | None
         "rendered": rendered,
     }
     summary["cycles"]["cyclic_episodes"] = cycles.n_cyclic
+    summary["cycles"]["paper_cyclic_episodes"] = cycles.n_recurrent
+    studied = data["action"][torch.as_tensor(key.episodes, dtype=torch.long)]
+    summary["cycles"]["axis"] = AxisSwitchingReport.from_actions(
+        studied, bound=float(platform_cfg.bound_tensor().min())).to_dict()
     atomic_write_json(out / "summary.json", summary)
+    step("done")
+    bar.close()
     return summary["sizes"]
 
 
@@ -196,7 +203,7 @@ def _try_render(dot, path: Path) -> bool:
 
 def _machine_as_policy(qnet, reduced, cfg, platform_cfg) -> dict:
     episodes, seed = cfg.policy_episodes, cfg.seed + 1
-    machine = MachinePolicy(reduced, _encoder(qnet), _decoder(qnet))
+    machine = MachinePolicy.from_quantized(reduced, qnet)
     mres = evaluate(machine, platform_cfg, episodes=episodes, seed=seed, return_trajectories=True)
     nres = evaluate(qnet.policy, platform_cfg, episodes=episodes, seed=seed, return_trajectories=True)
     stats = machine.stats()

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 
-from torchrl_a2.artifacts import atomic_write_json, file_digest, read_json
+from torchrl_a2.artifacts import ArtifactError, MissingArtifact, atomic_write_json, file_digest, read_json
 from torchrl_a2.checkpoint import load_checkpoint
 
 __all__ = ["Run", "StageMismatch", "load_config", "default_config", "validate_config", "apply_run_seed",
@@ -23,6 +23,10 @@ __all__ = ["Run", "StageMismatch", "load_config", "default_config", "validate_co
 STAGES = ("train", "quantize", "evaluate", "extract", "report")
 # The folder of each stage's artifacts: every file in it is checksummed in the stage's record.
 STAGE_DIRS = {"train": "train", "quantize": "quantize", "evaluate": "evaluation", "extract": "machine"}
+
+
+class MissingStageOutput(MissingArtifact):
+    """A stage's input is missing: an earlier stage has not run (the CLI exits 1: the work cannot go on)."""
 
 
 class StageMismatch(ValueError):
@@ -113,6 +117,8 @@ def validate_config(config: dict) -> None:
         if not isinstance(value, int) or isinstance(value, bool) or value < (1 if name == "episodes" else 0):
             raise ValueError(f"evaluate.{name} must be a {'positive' if name == 'episodes' else 'non-negative'} "
                              f"int, got {value!r}")
+    from torchrl_a2.comparison import resolve_references
+    resolve_references(ev)
 
 
 class Run:
@@ -194,7 +200,7 @@ class Run:
         rel = str(Path(*parts))
         digest = (self.record(stage) or {}).get("outputs", {}).get(rel)
         if digest is not None and file_digest(path) != digest:
-            raise ValueError(f"{path} does not match the checksum recorded in {self._record_path(stage)} "
+            raise ArtifactError(f"{path} does not match the checksum recorded in {self._record_path(stage)} "
                              f"(truncated or modified); rerun the {stage!r} stage (torchrl-a2 pipeline --out "
                              f"{self.root} redoes it)")
         return path
@@ -224,7 +230,7 @@ class Run:
 
     def require(self, stage: str, path: Path) -> Path:
         if not path.exists():
-            raise FileNotFoundError(f"{path} is missing: run the {stage!r} stage first "
+            raise MissingStageOutput(f"{path} is missing: run the {stage!r} stage first "
                                     f"(torchrl-a2 {stage} --out {self.root}, or torchrl-a2 pipeline --out {self.root})")
         return path
 

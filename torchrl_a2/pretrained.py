@@ -1,15 +1,25 @@
-"""Checkpoints shipped inside the package: ``load_pretrained("dobnet")`` and ``("quantized")``.
+"""Checkpoints shipped inside the package.
+
+* ``"dobnet"``: the continuous DOB-net (:class:`~torchrl_a2.modules.DOBNet`).
+* ``"quantized"``: the same net with near-lossless fitted quantizers (64-digit OQ, 640-digit HQ,
+  81-action AQ), the net the default pipeline explains: it keeps the net's quality (R +6.7%), but
+  its codes never repeat, so its machine shows little structure. A net with coarse codes learned in
+  the closed loop (:func:`~torchrl_a2.training.train_coarse_codes`) is not shipped yet: the best one
+  made so far regulates worse than DOB+PD (docs/reproduction.md, "Coarse codes").
 
 Examples:
-    >>> net, info = load_pretrained("dobnet")  # doctest: +SKIP
-    >>> info["metrics"]["evaluation"]["regulation_error"]["mean"]  # doctest: +SKIP
+    >>> net = load_pretrained("dobnet")
+    >>> type(net).__name__
+    'DOBNet'
+    >>> pretrained_payload("dobnet")["metrics"]["evaluation"]["regulation_error"]["mean"] < 1.0
+    True
 """
 from __future__ import annotations
 
 from importlib import resources
 from pathlib import Path
 
-__all__ = ["pretrained_path", "load_pretrained", "PRETRAINED"]
+__all__ = ["pretrained_path", "load_pretrained", "pretrained_payload", "PRETRAINED"]
 
 PRETRAINED = {"dobnet": "dobnet.pt", "quantized": "quantized_dobnet.pt"}
 
@@ -24,15 +34,25 @@ def pretrained_path(name: str) -> Path:
     return path
 
 
-def load_pretrained(name: str = "dobnet"):
-    """Loads a shipped model: ``(module, checkpoint payload)``.
-
-    ``dobnet`` gives a :class:`~torchrl_a2.modules.DOBNet`; ``quantized`` the fully quantized
-    DOB-net (see :func:`torchrl_a2.graph.load_quantized`).
-    """
+def _load(name: str):
     path = pretrained_path(name)
     if name == "dobnet":
         from torchrl_a2.modules import load_dobnet
         return load_dobnet(path)
     from torchrl_a2.quantized import load_quantized
     return load_quantized(path)
+
+
+def load_pretrained(name: str = "dobnet"):
+    """Loads a shipped model and returns the module.
+
+    ``dobnet`` gives a :class:`~torchrl_a2.modules.DOBNet`; ``quantized`` a
+    :class:`~torchrl_a2.quantized.QuantizedDOBNet`. Its checkpoint payload (recipe, metrics) is
+    :func:`pretrained_payload`.
+    """
+    return _load(name)[0]
+
+
+def pretrained_payload(name: str = "dobnet") -> dict:
+    """The shipped checkpoint's payload: its config, recipe and measured metrics."""
+    return _load(name)[1]

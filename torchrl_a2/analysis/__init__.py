@@ -30,9 +30,10 @@ from .minimize import minimize
 from .minimize import closed_partition_is_valid, incompatible_pairs, state_lower_bound  # noqa: F401 - building blocks
 from .synthetic import SyntheticMachine, synthetic_machine_data
 from .keymachine import DEFAULT_EPISODES, DEFAULT_THRESHOLD, KeyMooreMachine, KeyState, KeyTransition  # noqa: F401
-from .switching import CycleReport, analyse_cycles
+from .switching import AxisSwitchingReport, CycleReport, analyse_cycles
 from .switching import canonical_cycle, converged_cycle, periodic_tail, simple_cycles_in  # noqa: F401 - primitives
-from .diagrams import episode_to_dot, kmmn_to_dot, render, to_networkx, write_dot
+from .diagrams import episode_to_dot, kmmn_to_dot, machine_to_dot, render, to_networkx, write_dot
+from .exchange import from_aalpy, to_aalpy
 from .io import load_machine, save_machine
 from .machine_policy import MachinePolicy, action_agreement
 from .recording import record_codes
@@ -41,7 +42,8 @@ from .recording import record_codes
 # threshold) stay importable from their modules.
 __all__ = [
     "MachineGraph", "Edges", "MooreMachine", "Conflict", "ReducedMooreMachine", "VerificationReport", "minimize",
-    "KeyMooreMachine", "KeyState", "KeyTransition", "CycleReport", "analyse_cycles",
-    "kmmn_to_dot", "episode_to_dot", "render", "write_dot", "to_networkx", "save_machine", "load_machine",
+    "KeyMooreMachine", "KeyState", "KeyTransition", "CycleReport", "AxisSwitchingReport", "analyse_cycles",
+    "kmmn_to_dot", "machine_to_dot", "episode_to_dot", "render", "write_dot", "to_networkx", "to_aalpy", "from_aalpy",
+    "save_machine", "load_machine",
     "record_codes", "MachinePolicy", "action_agreement", "SyntheticMachine", "synthetic_machine_data",
 ]

@@ -193,9 +193,19 @@ def code_to_str(code: np.ndarray) -> str:
 
 
 def codes_to_strs(codes: np.ndarray) -> list[str]:
-    table = np.array(["-", "0", "+"])
-    chars = table[np.asarray(codes, dtype=np.int64) + 1]
-    return ["".join(row) for row in chars]
+    """Rows of ternary codes as :func:`code_to_str` strings, in one pass over a byte buffer.
+
+    Examples:
+        >>> codes_to_strs(np.array([[-1, 0, 1], [1, 1, 0]]))
+        ['-0+', '++0']
+    """
+    codes = np.asarray(codes)
+    if codes.ndim != 2:
+        raise ValueError(f"codes must be [rows, width], got shape {list(codes.shape)}")
+    rows, width = codes.shape
+    index = (codes.astype(np.int8) + 1).astype(np.uint8)
+    text = np.frombuffer(b"-0+", dtype=np.uint8).take(index).tobytes().decode("ascii")
+    return [text[i * width:(i + 1) * width] for i in range(rows)]
 
 
 def str_to_code(text: str) -> np.ndarray:

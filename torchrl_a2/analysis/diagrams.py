@@ -33,12 +33,15 @@ from .keymachine import KeyMooreMachine, KeyState
 from .machine import MachineGraph
 from .switching import canonical_cycle, converged_cycle
 
-__all__ = ["kmmn_to_dot", "episode_to_dot", "render", "write_dot", "to_networkx", "HIGHLIGHT", "RENDER_FORMATS"]
+__all__ = ["kmmn_to_dot", "machine_to_dot", "episode_to_dot", "render", "write_dot", "to_networkx", "HIGHLIGHT",
+           "RENDER_FORMATS", "MAX_DIAGRAM_STATES"]
 
 HIGHLIGHT = "red"
 RENDER_FORMATS = ("svg", "png", "pdf")
 _MIN_PEN, _MAX_PEN = 1.0, 5.0
 _DOT_MAX_EDGES = 150
+#: States above which :func:`machine_to_dot` refuses to draw (Graphviz output stops being readable).
+MAX_DIAGRAM_STATES = 200
 
 
 def _node_name(index: int) -> str:
@@ -76,6 +79,9 @@ def kmmn_to_dot(key_machine: KeyMooreMachine, title: str | None = None, min_coun
     wider the more often they were taken; structural transitions never observed are dashed.
     ``min_count`` leaves out the transitions observed fewer times (a dense KMMN stays readable).
     """
+    if not isinstance(key_machine, KeyMooreMachine):
+        raise TypeError(f"kmmn_to_dot() draws a KeyMooreMachine, got {type(key_machine).__name__}; "
+                        "use machine_to_dot() for a MooreMachine or ReducedMooreMachine")
     dot = pydot.Dot("kmmn", graph_type="digraph", rankdir="LR")
     if title:
         dot.set("label", title)
@@ -90,6 +96,51 @@ def kmmn_to_dot(key_machine: KeyMooreMachine, title: str | None = None, min_coun
         if t.count == 0:
             attrs["style"] = "dashed"
         dot.add_edge(pydot.Edge(_node_name(t.source), _node_name(t.target), **attrs))
+    return dot
+
+
+def machine_to_dot(machine: MachineGraph, title: str | None = None, max_states: int = MAX_DIAGRAM_STATES,
+                   min_count: int = 0) -> pydot.Dot:
+    """A raw (:class:`MooreMachine`) or reduced (:class:`ReducedMooreMachine`) machine as a DOT digraph.
+
+    Nodes ``s<i>``: the state, its action index and visit count (double circle: initial).
+    Edges: one per (state, next state) pair, labelled with the recorded transitions' total count
+    and how many observation symbols lead along it. A machine with more than ``max_states`` states
+    is refused with a message (draw its key machine, or raise ``max_states``).
+
+    Examples:
+        >>> from torchrl_a2.analysis import MooreMachine, minimize, synthetic_machine_data
+        >>> synth = synthetic_machine_data(n_states=3, n_actions=2, n_symbols=2, n_episodes=5, n_steps=6, seed=0)
+        >>> dot = machine_to_dot(minimize(MooreMachine.from_rollouts(synth.data)))
+        >>> all(n.get_name().startswith("s") for n in dot.get_nodes())
+        True
+    """
+    if not isinstance(machine, MachineGraph) or isinstance(machine, KeyMooreMachine):
+        raise TypeError(f"machine_to_dot() draws a MooreMachine or ReducedMooreMachine, got {type(machine).__name__}"
+                        + ("; use kmmn_to_dot() for a key machine" if isinstance(machine, KeyMooreMachine) else ""))
+    n = len(machine.state_actions)
+    if n > max_states:
+        raise ValueError(f"the machine has {n} states, more than max_states={max_states} for a readable diagram; "
+                         "draw its key machine (kmmn_to_dot) or pass a larger max_states")
+    src, obs, dst, count = machine.edges()
+    dot = pydot.Dot(type(machine).__name__, graph_type="digraph", rankdir="LR")
+    if title:
+        dot.set("label", title)
+        dot.set("labelloc", "t")
+    initial = set(int(i) for i in machine.initial_states)
+    for state in range(n):
+        dot.add_node(pydot.Node(f"s{state}", label=f"S{state}\na{int(machine.state_actions[state])}",
+                                shape="doublecircle" if state in initial else "circle", fontsize="10",
+                                tooltip=f"{int(machine.state_counts[state])} visits"))
+    pairs: dict = {}
+    for s_, o_, d_, c_ in zip(src, obs, dst, count):
+        total, symbols = pairs.get((int(s_), int(d_)), (0, 0))
+        pairs[(int(s_), int(d_))] = (total + int(c_), symbols + 1)
+    kept = {k: v for k, v in pairs.items() if v[0] >= min_count}
+    max_total = max((v[0] for v in kept.values()), default=0)
+    for (s_, d_), (total, symbols) in sorted(kept.items()):
+        dot.add_edge(pydot.Edge(f"s{s_}", f"s{d_}", label=str(total), penwidth=_penwidth(total, max_total),
+                                tooltip=f"{total} transitions on {symbols} observation symbols"))
     return dot
 
 
@@ -190,15 +241,20 @@ def to_networkx(machine) -> nx.Graph:
       observation) pair, keyed by and carrying ``observation`` and ``count``.
     * :class:`ReducedMooreMachine`: the same over state groups and observation groups.
     * :class:`KeyMooreMachine`: ``DiGraph``; nodes are key indices (``state``,
-      ``attention``, ``initial``, ``action_code``, ``action``), edges its transitions
+      ``attention``, ``initial``, ``action_code`` as text such as ``"1,0,-1,1"``, ``""`` if none,
+      and the mean decoded action per axis ``action_0``, ``action_1``, ...), edges its transitions
       (``count``, ``n_episodes``, ``min_relays``).
+
+    Every attribute is a str, int, float or bool, so ``nx.write_graphml`` takes the graph as is.
     """
     if isinstance(machine, KeyMooreMachine):
-        graph = nx.DiGraph(threshold=machine.threshold, n_episodes=machine.n_episodes,
-                           structural=machine.structural)
+        graph = nx.DiGraph(threshold=float(machine.threshold), n_episodes=int(machine.n_episodes),
+                           structural=bool(machine.structural))
         for k in machine.key_states:
-            graph.add_node(k.index, state=k.state, attention=k.attention, initial=k.initial,
-                           action_code=k.action_code, action=k.action)
+            action = {f"action_{i}": float(v) for i, v in enumerate(k.action or ())}
+            graph.add_node(k.index, state=int(k.state), attention=int(k.attention), initial=bool(k.initial),
+                           action_code="" if k.action_code is None else ",".join(str(int(v)) for v in k.action_code),
+                           **action)
         for t in machine.transitions:
             graph.add_edge(t.source, t.target, count=t.count, n_episodes=t.n_episodes, min_relays=t.min_relays)
         return graph

@@ -32,8 +32,9 @@ class MachinePolicy(TensorDictModuleBase):
     an approximation).
 
     Per step: the encoded observation's raw code is looked up exactly. An unknown code
-    (*observation fallback*) is replaced by the nearest recorded code in L1 distance among
-    the codes with a recorded transition from the current group, else among all codes. A
+    (*observation fallback*) is replaced by the nearest recorded code among the codes with a
+    recorded transition from the current group, else among all codes: nearest by decoded value
+    (Euclidean) when an ``observation_decoder`` is given, else by digit distance (L1). A
     (group, observation group) pair never recorded (*transition fallback*) keeps the
     current group. A group that never emitted an action (*action fallback*, e.g. an
     initial group reached by a transition fallback) emits the all-zero action code.
@@ -44,6 +45,9 @@ class MachinePolicy(TensorDictModuleBase):
         observation_encoder: ``obs [*B, Do_raw] -> code [*B, Do]`` (e.g. the OQ encoder); its
             output is rounded to ternary codes.
         action_decoder: ``code [*B, Da] -> action [*B, 3]`` (e.g. the AQ decoder).
+        observation_decoder: optional ``code [*B, Do] -> observation [*B, Do_raw]`` (e.g. the OQ
+            decoder): unknown codes then fall back to the recorded code whose decoded value is nearest.
+        observation_width: optional raw observation width, checked on every call.
         in_keys: the observation and is-init keys.
         action_key: where the action is written.
         state_key: the machine-state key (read at the root, written under ``"next"``).
@@ -65,7 +69,9 @@ class MachinePolicy(TensorDictModuleBase):
 
     def __init__(self, machine: ReducedMooreMachine, observation_encoder: Callable[[torch.Tensor], torch.Tensor],
                  action_decoder: Callable[[torch.Tensor], torch.Tensor], *,
-                 in_keys: Sequence = ("observation", "is_init"), action_key="action", state_key="machine_state"):
+                 in_keys: Sequence = ("observation", "is_init"), action_key="action", state_key="machine_state",
+                 observation_decoder: Callable[[torch.Tensor], torch.Tensor] | None = None,
+                 observation_width: int | None = None):
         super().__init__()
         if not isinstance(machine, ReducedMooreMachine):
             raise TypeError(f"MachinePolicy runs a ReducedMooreMachine, got {type(machine).__name__}")
@@ -86,8 +92,36 @@ class MachinePolicy(TensorDictModuleBase):
         codes = np.concatenate([machine.action_codes, np.zeros((1, machine.action_codes.shape[1]), np.int8)])
         # Last row: the all-zero code for groups that never emitted an action.
         self.register_buffer("action_codes", torch.as_tensor(codes, dtype=torch.float32), persistent=False)
+        self.observation_decoder, self.observation_width = observation_decoder, observation_width
         self._known: torch.Tensor | None = None  # recorded observation codes, for the nearest-code fallback
         self.reset_stats()
+
+    @classmethod
+    def from_quantized(cls, machine: ReducedMooreMachine, qnet, **kwargs) -> "MachinePolicy":
+        """The machine run with a quantized net's OQ encoder/decoder and AQ decoder.
+
+        Refuses a machine recorded with other quantizers (other code widths), naming both widths.
+        """
+        widths = {"observation": (machine.observation_index.width, qnet.oq.code_width),
+                  "action": (machine.action_codes.shape[1], qnet.aq.code_width)}
+        for role, (recorded, given) in widths.items():
+            if recorded != given:
+                raise ValueError(f"the machine's {role} codes have width {recorded} but the net's {role} quantizer "
+                                 f"writes width {given}: the machine was recorded with other quantizers")
+
+        def encode(obs):
+            with torch.no_grad():
+                return qnet.oq.encode(obs)
+
+        def decode_obs(code):
+            with torch.no_grad():
+                return qnet.oq.decode(torch.as_tensor(code, dtype=torch.float32))
+
+        def decode_action(code):
+            with torch.no_grad():
+                return qnet.aq.decode(torch.as_tensor(code, dtype=torch.float32))
+        return cls(machine, encode, decode_action, observation_decoder=decode_obs,
+                   observation_width=qnet.oq.in_features, **kwargs)
 
     # ------------------------------------------------------------------ statistics
     def reset_stats(self) -> None:
@@ -132,11 +166,16 @@ class MachinePolicy(TensorDictModuleBase):
             # Nearest recorded code (L1, ties: lowest index) among those whose group has a recorded
             # transition from the current group; among all codes when there is none. One batched
             # distance matrix per step: a per-query search was the bottleneck of closed-loop runs.
-            if self._known is None:
-                self._known = _thermometer(index.codes)
-            query = _thermometer(codes[unknown])
-            # L1 between ternary codes = squared distance between their 0/1 thermometer codes: a matmul.
-            dist = (query.sum(1, keepdim=True) + self._known.sum(1) - 2.0 * query @ self._known.T).round()
+            if self.observation_decoder is not None:
+                raw[unknown] = self._nearest_decoded(codes[unknown], groups[unknown])
+                self.observation_fallbacks += len(unknown)
+                return self.machine.observation_group[raw]
+            else:
+                if self._known is None:
+                    self._known = _thermometer(index.codes)
+                query = _thermometer(codes[unknown])
+                # L1 between ternary codes = squared distance between their 0/1 thermometer codes: a matmul.
+                dist = (query.sum(1, keepdim=True) + self._known.sum(1) - 2.0 * query @ self._known.T).round()
             defined = torch.from_numpy(self.machine.transition[groups[unknown]] >= 0)
             allowed = defined[:, torch.from_numpy(self.machine.observation_group)]
             best = dist.masked_fill(~allowed, float("inf")).argmin(1)
@@ -146,8 +185,44 @@ class MachinePolicy(TensorDictModuleBase):
         self.observation_fallbacks += len(unknown)
         return self.machine.observation_group[raw]
 
+    def _nearest_decoded(self, codes: np.ndarray, groups: np.ndarray, k: int = 32) -> np.ndarray:
+        """For each unknown code, the recorded code whose decoded observation is nearest (Euclidean)
+        among those whose observation group has a transition from the row's current group, else
+        among all. A k-d tree over the decoded recorded codes gives each query its ``k`` nearest;
+        a row with no allowed code among them is searched exhaustively over its allowed codes."""
+        from scipy.spatial import cKDTree
+
+        if self._known is None:
+            known = self._decode_observations(self.machine.observation_index.codes).double().numpy()
+            self._known = (known, cKDTree(known))
+        known, tree = self._known
+        query = self._decode_observations(codes).double().numpy()
+        k = min(k, len(known))
+        _, nearest = tree.query(query, k=k)
+        nearest = nearest.reshape(len(query), k)
+        defined = self.machine.transition[groups] >= 0  # [n, n_groups]
+        allowed = np.take_along_axis(defined, self.machine.observation_group[nearest], 1)
+        best = nearest[np.arange(len(query)), allowed.argmax(1)]
+        for row in np.flatnonzero(~allowed.any(1)):
+            members = np.flatnonzero(defined[row][self.machine.observation_group])
+            if len(members):
+                best[row] = members[np.argmin(((known[members] - query[row]) ** 2).sum(1))]
+            else:  # no transition at all from this group: the nearest code overall
+                best[row] = nearest[row, 0]
+        return best
+
+    def _decode_observations(self, codes: np.ndarray) -> torch.Tensor:
+        with torch.no_grad():
+            out = self.observation_decoder(torch.as_tensor(codes, dtype=torch.float32))
+        return torch.as_tensor(out, dtype=torch.float32).reshape(len(codes), -1)
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs = tensordict.get(self.observation_key)
+        if self.observation_width is not None and (obs.ndim == 0 or obs.shape[-1] != self.observation_width):
+            raise ValueError(f"{self.observation_key!r} must have width {self.observation_width} (last dim), "
+                             f"got shape {list(obs.shape)}")
+        if not bool(torch.isfinite(obs).all()):
+            raise ValueError(f"{self.observation_key!r} holds NaN or infinite values (shape {list(obs.shape)})")
         batch_shape = obs.shape[:-1]
         device = obs.device
         state = tensordict.get(self.state_key, None)

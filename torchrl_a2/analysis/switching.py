@@ -11,6 +11,18 @@ Conventions:
   states and re-entered, is one visit). So in the report a converged cycle is a true
   switching pattern of length >= 2: an episode that ends parked in one key state is not
   counted as cyclic. On an uncollapsed sequence a constant tail is the cycle ``(k,)``.
+
+Three definitions of a cyclic episode are measured (all in a run's report):
+
+* *strict* (:func:`converged_cycle`): the key sequence ends on at least two full repetitions of one
+  cycle, in the same order each lap.
+* *paper* (:func:`recurrent_tail`): the key sequence ends on a closed walk that keeps going around
+  the cycles of its transition graph: from the first visit of the final key state on, the walk
+  returns to it at least twice, through at least two key states, whatever the order of each lap.
+  This is what the paper's per-episode transition graphs show.
+* *per axis* (:func:`axis_switchings`): each axis's control switches between its two saturations,
+  high and low, at least three times (one and a half periods); what the synchronisation figure
+  shows by eye.
 """
 from __future__ import annotations
 
@@ -20,7 +32,8 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["canonical_cycle", "converged_cycle", "periodic_tail", "simple_cycles_in", "CycleReport", "analyse_cycles"]
+__all__ = ["canonical_cycle", "converged_cycle", "periodic_tail", "recurrent_tail", "simple_cycles_in", "axis_switchings",
+           "CycleReport", "AxisSwitchingReport", "analyse_cycles"]
 
 
 def canonical_cycle(cycle: Sequence[int]) -> tuple[int, ...]:
@@ -82,6 +95,101 @@ def converged_cycle(sequence: Sequence[int], min_repeats: int = 2) -> tuple[int,
     return canonical_cycle(list(sequence)[len(sequence) - period:])
 
 
+def recurrent_tail(sequence: Sequence[int], min_returns: int = 2) -> tuple[int, ...] | None:
+    """The closed walk a sequence ends on, if it keeps going around it (the paper's cyclic episode).
+
+    From the first occurrence of the sequence's final state, the rest of the sequence is a closed
+    walk; it counts when it returns to that state at least ``min_returns`` times and visits at least
+    two states. Returns the walk's distinct states, sorted, or None. Unlike
+    :func:`converged_cycle`, the laps may take different orders through the walk's graph.
+
+    Examples:
+        >>> recurrent_tail([0, 3, 1, 2, 1, 4, 1])  # laps 1-2-1 and 1-4-1
+        (1, 2, 4)
+        >>> recurrent_tail([0, 1, 2, 1]) is None  # one return only
+        True
+        >>> converged_cycle([0, 3, 1, 2, 1, 4, 1]) is None  # the strict definition asks the same lap twice
+        True
+    """
+    if min_returns < 1:
+        raise ValueError(f"min_returns must be >= 1, got {min_returns}")
+    seq = [int(v) for v in sequence]
+    if not seq:
+        return None
+    start = seq.index(seq[-1])
+    walk = seq[start:]
+    if walk.count(seq[-1]) < min_returns + 1 or len(set(walk)) < 2:
+        return None
+    return tuple(sorted(set(walk)))
+
+
+def axis_switchings(actions, bound: float = 2.0, level: float = 0.9) -> np.ndarray:
+    """Switches between the two saturations per episode and axis: ``[E, A]`` ints.
+
+    ``actions [E, T, A]``: a step is *high* where ``a >= level * bound``, *low* where
+    ``a <= -level * bound``, else *linear* (ignored); a switch is a high followed by a low, or a low
+    by a high, with any linear steps between them.
+
+    Examples:
+        >>> a = np.array([[[2.0], [1.0], [-2.0], [-2.0], [0.0], [2.0]]])
+        >>> axis_switchings(a).tolist()
+        [[2]]
+    """
+    a = np.asarray(actions, dtype=np.float64)
+    if a.ndim != 3:
+        raise ValueError(f"actions must be [episodes, steps, axes], got shape {list(a.shape)}")
+    label = np.where(a >= level * bound, 1, np.where(a <= -level * bound, -1, 0))
+    out = np.zeros(a.shape[::2], dtype=np.int64)
+    for e in range(a.shape[0]):
+        for k in range(a.shape[2]):
+            sat = label[e, :, k][label[e, :, k] != 0]
+            out[e, k] = int(np.count_nonzero(sat[1:] != sat[:-1]))
+    return out
+
+
+@dataclass
+class AxisSwitchingReport:
+    """Per-axis switching between saturations of the studied episodes (the per-axis cyclic episodes).
+
+    Attributes:
+        switches: ``[E, A]`` switches between saturations per episode and axis.
+        min_switches: switches an axis needs to count as cycling (3: one and a half periods).
+        saturated_fraction: ``[A]`` fraction of steps at a saturation per axis.
+
+    Examples:
+        >>> rep = AxisSwitchingReport.from_actions(np.array([[[2.0], [-2.0], [2.0], [-2.0]], [[2.0]] * 4]))
+        >>> rep.cyclic_axes.tolist(), rep.n_cyclic
+        ([[True], [False]], 1)
+    """
+
+    switches: np.ndarray
+    min_switches: int = 3
+    saturated_fraction: np.ndarray | None = None
+
+    @classmethod
+    def from_actions(cls, actions, bound: float = 2.0, level: float = 0.9, min_switches: int = 3):
+        a = np.asarray(actions, dtype=np.float64)
+        sat = (np.abs(a) >= level * bound).reshape(-1, a.shape[-1]).mean(0)
+        return cls(axis_switchings(a, bound, level), int(min_switches), sat)
+
+    @property
+    def cyclic_axes(self) -> np.ndarray:
+        return self.switches >= self.min_switches
+
+    @property
+    def n_cyclic(self) -> int:
+        """Episodes in which every axis cycles between its saturations."""
+        return int(self.cyclic_axes.all(1).sum())
+
+    def to_dict(self) -> dict:
+        return {"min_switches": self.min_switches, "n_cyclic": self.n_cyclic, "episodes": int(self.switches.shape[0]),
+                "cyclic_per_axis": self.cyclic_axes.sum(0).tolist(),
+                "mean_switches_per_axis": self.switches.mean(0).round(3).tolist(),
+                "saturated_fraction_per_axis": None if self.saturated_fraction is None
+                else np.round(self.saturated_fraction, 4).tolist(),
+                "switches": self.switches.tolist()}
+
+
 def simple_cycles_in(sequence: Sequence[int], min_count: int = 2) -> dict[tuple[int, ...], int]:
     """Recurring simple cycles of a sequence, canonical, with how often each occurs.
 
@@ -122,6 +230,8 @@ class CycleReport:
         patterns: ``{cycle: number of episodes}`` of the distinct converged cycles, most common first.
         simple_cycles: ``{cycle: (occurrences, episodes)}`` of the simple cycles occurring at
             least twice over all studied episodes.
+        recurrent: per episode, the states of the closed walk it ends on (:func:`recurrent_tail`,
+            the paper's definition) or None.
         min_repeats: repetitions asked of a converged cycle.
 
     Examples:
@@ -138,6 +248,7 @@ class CycleReport:
     simple_cycles: dict
     min_repeats: int = 2
     extras: dict = field(default_factory=dict)
+    recurrent: list = field(default_factory=list)
 
     @classmethod
     def from_sequences(cls, sequences: Sequence[Sequence[int]], episodes: Sequence[int] | None = None,
@@ -161,7 +272,8 @@ class CycleReport:
             in_episodes.update(found.keys())
         simple = {c: (n, in_episodes[c]) for c, n in occurrences.items() if n >= 2}
         simple = dict(sorted(simple.items(), key=lambda cn: (-cn[1][0], len(cn[0]), cn[0])))
-        return cls(episodes, sequences, converged, transient, patterns, simple, min_repeats)
+        recurrent = [recurrent_tail(seq) for seq in sequences]
+        return cls(episodes, sequences, converged, transient, patterns, simple, min_repeats, recurrent=recurrent)
 
     @property
     def n_episodes(self) -> int:
@@ -170,6 +282,11 @@ class CycleReport:
     @property
     def n_cyclic(self) -> int:
         return sum(c is not None for c in self.converged)
+
+    @property
+    def n_recurrent(self) -> int:
+        """Episodes cyclic by the paper's definition (:func:`recurrent_tail`)."""
+        return sum(c is not None for c in self.recurrent)
 
     @property
     def cyclic_fraction(self) -> float:
@@ -201,6 +318,8 @@ class CycleReport:
             "simple_cycles": [{"cycle": list(c), "count": n, "episodes": m}
                               for c, (n, m) in self.simple_cycles.items()],
             "sequences": [list(s) for s in self.sequences],
+            "n_recurrent": self.n_recurrent,
+            "recurrent": [None if c is None else list(c) for c in self.recurrent],
         }
 
 

@@ -1,12 +1,13 @@
 """Classical reference controllers."""
-from torchrl_a2.controllers.classical import DisturbanceObserverPD, SaturatedPD, ZeroController
+from torchrl_a2.controllers.classical import (TUNED_LEAD_DOB_PD, DisturbanceObserverPD, SaturatedPD, ZeroController,
+                                              lead_dob_pd)
 
-__all__ = ["ZeroController", "SaturatedPD", "DisturbanceObserverPD", "make_reference"]
+__all__ = ["ZeroController", "SaturatedPD", "DisturbanceObserverPD", "TUNED_LEAD_DOB_PD", "lead_dob_pd", "make_reference"]
 
 
 def make_reference(name: str, **kwargs):
-    """Builds a reference controller by name: ``zero``, ``pd`` or ``dob-pd``."""
-    table = {"zero": ZeroController, "pd": SaturatedPD, "dob-pd": DisturbanceObserverPD}
+    """Builds a reference controller by name: ``zero``, ``pd``, ``dob-pd`` or ``dob-pd-lead`` (tuned, with lead)."""
+    table = {"zero": ZeroController, "pd": SaturatedPD, "dob-pd": DisturbanceObserverPD, "dob-pd-lead": lead_dob_pd}
     if name not in table:
         raise ValueError(f"unknown reference controller {name!r}; choose one of {sorted(table)}")
     return table[name](**kwargs)

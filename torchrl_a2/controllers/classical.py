@@ -7,7 +7,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import TensorDictPrimer
 
-__all__ = ["ZeroController", "SaturatedPD", "DisturbanceObserverPD"]
+__all__ = ["ZeroController", "SaturatedPD", "DisturbanceObserverPD", "TUNED_LEAD_DOB_PD", "lead_dob_pd"]
 
 
 def _saturate(u: torch.Tensor, bound: float) -> torch.Tensor:
@@ -67,6 +67,12 @@ class DisturbanceObserverPD(TensorDictModuleBase):
     of an episode (``step_count == 0`` or the key absent) the estimate is zero.
     Writes ``action`` and ``disturbance_estimate``.
 
+    ``lead`` ``L > 0`` extrapolates the estimate ``L`` steps ahead, ``d_hat + L (d_hat_t - d_hat_{t-1})``,
+    which makes up for the estimate's one-step delay and the saturation's lag on a sinusoidal
+    disturbance; the previous estimate is carried under ``("dob", "estimate")``, and the lead starts
+    once two estimates exist (``step_count >= 2``). :data:`TUNED_LEAD_DOB_PD` holds the gains and lead
+    tuned on validation episodes (``benchmarks/tune_dob_pd.py``), ``make_reference("dob-pd-lead")``.
+
     Examples:
         >>> from torchrl_a2.envs import DisturbedPlatformEnv
         >>> env = DisturbedPlatformEnv(1, seed=0)
@@ -77,18 +83,24 @@ class DisturbanceObserverPD(TensorDictModuleBase):
     """
 
     state_key = ("dob", "velocity")
+    estimate_key = ("dob", "estimate")
 
     def __init__(self, kp: float = 0.25, kd: float = 1.0, bound: float = 2.0, dt: float = 0.05,
-                 mass: float = 1.0, gravity=(0.0, 0.0, 0.0)):
+                 mass: float = 1.0, gravity=(0.0, 0.0, 0.0), lead: float = 0.0):
         super().__init__()
         if dt <= 0:
             raise ValueError(f"dt must be > 0, got {dt}")
-        self.kp, self.kd, self.bound, self.dt = float(kp), float(kd), float(bound), float(dt)
+        if not lead >= 0:
+            raise ValueError(f"lead must be >= 0 steps, got {lead}")
+        self.kp, self.kd, self.bound, self.dt, self.lead = float(kp), float(kd), float(bound), float(dt), float(lead)
         m = torch.as_tensor(mass, dtype=torch.float32)
         self.register_buffer("mass", torch.eye(3) * m if m.numel() == 1 else m.reshape(3, 3))
         self.register_buffer("gravity", torch.as_tensor(gravity, dtype=torch.float32))
         self.in_keys = ["observation", "prev_action", "step_count", self.state_key]
         self.out_keys = ["action", "disturbance_estimate", ("next", *self.state_key)]
+        if self.lead:
+            self.in_keys.append(self.estimate_key)
+            self.out_keys.append(("next", *self.estimate_key))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs = tensordict.get("observation")
@@ -101,7 +113,15 @@ class DisturbanceObserverPD(TensorDictModuleBase):
             first = torch.zeros_like(v[..., :1], dtype=torch.bool) if first is None else first == 0
         d_hat = (v - prev_v) @ self.mass.T / self.dt + self.gravity - tensordict.get("prev_action")
         d_hat = torch.where(first, torch.zeros_like(d_hat), d_hat)
-        u = -d_hat - self.kp * q - self.kd * v
+        target = d_hat
+        if self.lead:
+            prev_d = tensordict.get(self.estimate_key, None)
+            count = tensordict.get("step_count", None)
+            if prev_d is not None and count is not None:
+                ready = count >= 2  # two estimates exist: the first one is a placeholder zero
+                target = d_hat + torch.where(ready, self.lead * (d_hat - prev_d), torch.zeros_like(d_hat))
+            tensordict.set(("next", *self.estimate_key), d_hat.clone())
+        u = -target - self.kp * q - self.kd * v
         tensordict.set("action", _saturate(u, self.bound))
         tensordict.set("disturbance_estimate", d_hat)
         tensordict.set(("next", *self.state_key), v.clone())
@@ -109,4 +129,26 @@ class DisturbanceObserverPD(TensorDictModuleBase):
 
     def make_tensordict_primer(self) -> TensorDictPrimer:
         """Primer declaring the observer's state, for collectors."""
-        return TensorDictPrimer(Composite({self.state_key: Unbounded(shape=(3,))}), reset_key="_reset", expand_specs=True)
+        keys = [self.state_key] + ([self.estimate_key] if self.lead else [])
+        return TensorDictPrimer(Composite({k: Unbounded(shape=(3,)) for k in keys}), reset_key="_reset",
+                                expand_specs=True)
+
+
+#: DOB+PD with a lead, tuned on 200 validation episodes (seed 10000) by ``benchmarks/tune_dob_pd.py``:
+#: natural frequency, damping (kp = omega_n ** 2, kd = 2 zeta omega_n) and lead in steps.
+TUNED_LEAD_DOB_PD = {"omega_n": 0.6, "zeta": 1.0, "lead": 4.0}
+
+
+def lead_dob_pd(omega_n: float | None = None, zeta: float | None = None, lead: float | None = None,
+                **kwargs) -> DisturbanceObserverPD:
+    """The tuned DOB+PD with lead (:data:`TUNED_LEAD_DOB_PD`), any of its three numbers overridden.
+
+    Examples:
+        >>> ctrl = lead_dob_pd()
+        >>> round(ctrl.kp, 3), round(ctrl.kd, 3), ctrl.lead
+        (0.36, 1.2, 4.0)
+    """
+    tuned = TUNED_LEAD_DOB_PD
+    w = tuned["omega_n"] if omega_n is None else float(omega_n)
+    z = tuned["zeta"] if zeta is None else float(zeta)
+    return DisturbanceObserverPD(kp=w * w, kd=2 * z * w, lead=tuned["lead"] if lead is None else float(lead), **kwargs)

@@ -1,5 +1,14 @@
-"""The same platform as a gymnasium env (numpy observations), stepping with :func:`platform_step`."""
+"""The same platform as a gymnasium env (numpy observations), stepping with :func:`platform_step`.
+
+The state lives in float32 numpy arrays and each step calls the shared (array-agnostic)
+:func:`platform_step` on them: no torch op on tiny tensors per step, which made the env about 20
+times slower. A reset draws with a torch generator, in the TorchRL env's order, and evaluates the
+episode's disturbance at every step with the TorchRL env's own call, so seeded episodes are the
+TorchRL env's.
+"""
 from __future__ import annotations
+
+import math
 
 import gymnasium as gym
 import numpy as np
@@ -18,7 +27,7 @@ class DisturbedPlatformGymEnv(gym.Env):
 
     Observations are a ``Dict`` with ``observation`` (6,) and ``prev_action`` (3,), the names the
     TorchRL env uses, so ``torchrl.envs.GymWrapper`` yields the same keys. ``info`` carries the true
-    ``disturbance`` and the episode's ``disturbance_params``. ``reset(seed=s)`` draws the same episode
+    ``disturbance`` and ``step_count``; the reset's ``info`` also the episode's ``disturbance_params``. ``reset(seed=s)`` draws the same episode
     as ``DisturbedPlatformEnv(batch_size=1, seed=s)``'s first reset, and an unseeded instance follows
     gymnasium's ``np_random`` (seeded from the OS: two instances, or ``make_vec`` copies, differ); ``options`` may fix
     ``initial_state`` (6,) and ``disturbance_params`` (dict of [3, l] arrays).
@@ -40,30 +49,24 @@ class DisturbedPlatformGymEnv(gym.Env):
             observation=gym.spaces.Box(-np.inf, np.inf, (6,), np.float32),
             prev_action=gym.spaces.Box(-bound, bound, dtype=np.float32),
         )
-        self._bound = self.config.bound_tensor()
-        self._inverse_mass = self.config.inverse_mass()
-        self._gravity = torch.as_tensor(self.config.gravity, dtype=torch.float32)
+        self._bound, self._neg_bound = bound, -bound
+        self._inverse_mass = self.config.inverse_mass().numpy()
+        gravity = np.asarray(self.config.gravity, dtype=np.float32)
+        self._gravity = gravity if gravity.any() else None  # x - 0 is x: skip the op
         self._generator: torch.Generator | None = None  # seeded at the first reset
         self._step_index = 0
         self._position = self._velocity = self._prev_action = None
         self.disturbance_params = None
 
-    def _disturbance(self) -> torch.Tensor:
-        t = torch.tensor([float(self._step_index)]) * self.config.dt  # float32, as the TorchRL env
-        return self.config.disturbance.value(self.disturbance_params, t)
+    def _disturbance(self) -> np.ndarray:
+        return self._forces[min(self._step_index, len(self._forces) - 1)]
 
     def _obs(self) -> dict:
-        return {
-            "observation": torch.cat([self._position, self._velocity], -1)[0].numpy().copy(),
-            "prev_action": self._prev_action[0].numpy().copy(),
-        }
+        return {"observation": np.concatenate((self._position, self._velocity)), "prev_action": self._prev_action.copy()}
 
-    def _info(self) -> dict:
-        return {
-            "disturbance": self._disturbance()[0].numpy().copy(),
-            "disturbance_params": {k: v[0].numpy().copy() for k, v in self.disturbance_params.items()},
-            "step_count": self._step_index,
-        }
+    def _info(self, disturbance: np.ndarray) -> dict:
+        # Fresh arrays each call: gymnasium's convention (users keep infos).
+        return {"disturbance": disturbance.copy(), "step_count": self._step_index}
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -92,9 +95,18 @@ class DisturbedPlatformGymEnv(gym.Env):
             self.disturbance_params = TensorDict(
                 {k: torch.as_tensor(np.asarray(given[k], dtype=np.float32)).reshape(1, 3, -1)
                  for k in ("amplitude", "period", "phase")}, batch_size=[1])
-        self._prev_action = torch.zeros(1, 3)
+        self._position = self._position[0].numpy().copy()
+        self._velocity = self._velocity[0].numpy().copy()
+        self._params = {k: self.disturbance_params[k][0].numpy().copy() for k in ("amplitude", "period", "phase")}
+        # The episode's disturbance at every step, computed once with the TorchRL env's own torch call:
+        # the same float32 values (tested bit for bit).
+        times = torch.arange(cfg.max_steps + 1, dtype=torch.float32) * cfg.dt
+        self._forces = cfg.disturbance.value(self.disturbance_params, times).numpy()
+        self._prev_action = np.zeros(3, dtype=np.float32)
         self._step_index = 0
-        return self._obs(), self._info()
+        info = self._info(self._disturbance())
+        info["disturbance_params"] = {k: v.copy() for k, v in self._params.items()}  # constant through the episode
+        return self._obs(), info
 
     def step(self, action):
         if self._position is None:
@@ -102,19 +114,20 @@ class DisturbedPlatformGymEnv(gym.Env):
         a = np.asarray(action, dtype=np.float32)
         if a.shape != (3,):
             raise ValueError(f"action must have shape (3,), got {a.shape}")
-        if not np.isfinite(a).all():
+        if not math.isfinite(a.sum()):  # a NaN or an inf anywhere makes the sum non-finite
             raise ValueError("action contains NaN or inf values; refusing to propagate them into the dynamics")
-        u = torch.maximum(torch.minimum(torch.from_numpy(a).view(1, 3), self._bound), -self._bound)
-        force = u + self._disturbance()
+        u = np.maximum(np.minimum(a, self._bound), self._neg_bound)
+        force = u + self._forces[self._step_index]
         self._position, self._velocity = platform_step(
             self._position, self._velocity, force, self.config.dt, self._inverse_mass, self._gravity
         )
         self._prev_action = u
         self._step_index += 1
         obs = self._obs()
-        reward = -float(np.linalg.norm(obs["observation"]))
+        x = obs["observation"]
+        reward = -math.sqrt(float(x @ x))
         truncated = self._step_index >= self.config.max_steps
-        return obs, reward, False, truncated, self._info()
+        return obs, reward, False, truncated, self._info(self._disturbance())
 
 
 def register_gymnasium() -> None:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import secrets
+from typing import Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -26,7 +27,8 @@ class DisturbedPlatformEnv(EnvBase):
     The current episodes' disturbance parameters are ``env.disturbance_params`` (TensorDict [N]).
 
     Args:
-        batch_size: number of platforms N.
+        batch_size: number of platforms N: an int, or a one-dimensional size (``[N]``,
+            ``torch.Size([N])``) as TorchRL envs take it.
         config: a :class:`PlatformConfig`.
         device: torch device.
         seed: optional seed for the env's generator.
@@ -40,9 +42,8 @@ class DisturbedPlatformEnv(EnvBase):
         (torch.Size([4, 200]), True)
     """
 
-    def __init__(self, batch_size: int = 1, config: PlatformConfig | None = None, device=None, seed: int | None = None):
-        if not isinstance(batch_size, int) or batch_size < 1:
-            raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
+    def __init__(self, batch_size: int | Sequence[int] | torch.Size = 1, config: PlatformConfig | None = None, device=None, seed: int | None = None):
+        batch_size = _batch_size(batch_size)
         self.config = config if config is not None else PlatformConfig()
         if not isinstance(self.config, PlatformConfig):
             raise ValueError(f"config must be a PlatformConfig, got {type(self.config).__name__}")
@@ -134,3 +135,15 @@ class DisturbedPlatformEnv(EnvBase):
         out = self._observation(done)
         out.set("reward", -state_norm(out["observation"]).unsqueeze(-1))
         return out
+
+
+def _batch_size(batch_size) -> int:
+    """N from an int, ``[N]`` or ``torch.Size([N])``; anything else refused by name."""
+    value = batch_size
+    if isinstance(value, (list, tuple, torch.Size)):
+        if len(value) != 1:
+            raise ValueError(f"batch_size must be one-dimensional ([N]): the env simulates N platforms, got {batch_size!r}")
+        value = value[0]
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"batch_size must be a positive int or [N] with N >= 1, got {batch_size!r}")
+    return int(value)

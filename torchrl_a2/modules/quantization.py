@@ -476,8 +476,12 @@ class BalancedTernaryQuantizer(Quantizer):
             raise ValueError(f"{self.role} quantizer got NaN or infinite inputs")
         mean, axes, low, high, place_value, steps = self._grid()
         z = (x.detach().double() - mean) @ axes
-        index = ((z - low) / (high - low)).clamp(0, 1).mul(steps).round().index_select(-1, self._coord)
-        return (torch.floor(index / place_value) % 3 - 1).to(x.dtype)
+        # Step indices are integers below 3**15 < 2**24, exact in float32, and so is every digit
+        # floor(i / p) - 3 floor(i / 3p) computed in float32 (checked for every index and place value):
+        # twice as fast as float64 and no modulo.
+        index = ((z - low) / (high - low)).clamp(0, 1).mul(steps).round().float().index_select(-1, self._coord)
+        place = place_value.float()
+        return (torch.floor(index / place) - 3 * torch.floor(index / (3 * place)) - 1).to(x.dtype)
 
     def decode(self, code: torch.Tensor) -> torch.Tensor:
         """Reconstruction ``[..., in_features]`` of a code ``[..., code_width]`` (any ternary code is valid)."""

@@ -49,6 +49,25 @@ def _quantization_section(metrics: dict) -> list[str]:
     ]
 
 
+def _cycle_table(c: dict) -> list[str]:
+    n = c["episodes"]
+    rows = ["| cyclic episodes, by definition | episodes | paper |", "| --- | ---: | ---: |",
+            f"| strict: the key sequence ends on two full repetitions of one cycle | {c['cyclic_episodes']} of {n} | - |"]
+    if "paper_cyclic_episodes" in c:
+        rows.append(f"| paper: the key sequence ends on a closed walk it goes around at least twice | "
+                    f"{c['paper_cyclic_episodes']} of {n} | {PAPER['cyclic_fraction']} |")
+    axis = c.get("axis")
+    if axis:
+        per = ", ".join(f"{'xyz'[k] if k < 3 else k} {v}" for k, v in enumerate(axis["cyclic_per_axis"]))
+        rows.append(f"| per axis: every axis switches between its saturations at least {axis['min_switches']} times | "
+                    f"{axis['n_cyclic']} of {axis['episodes']} (per axis: {per}) | - |")
+        sat = ", ".join(f"{v:.0%}" for v in axis["saturated_fraction_per_axis"])
+        mean = ", ".join(f"{v:.1f}" for v in axis["mean_switches_per_axis"])
+        rows += ["", f"Steps at a saturation per axis: {sat}; mean switches between saturations per episode and "
+                     f"axis: {mean}."]
+    return rows
+
+
 def _machine_section(machine_dir: Path) -> list[str]:
     s = json.loads((machine_dir / "summary.json").read_text())
     z = s["sizes"]
@@ -85,9 +104,9 @@ def _machine_section(machine_dir: Path) -> list[str]:
         "",
         "## Cyclic switchings",
         "",
-        f"Episodes whose key-state sequence converges to a cycle: {s['cycles']['cyclic_fraction']:.0%} "
-        f"({s['cycles']['cyclic_episodes']} of {s['cycles']['episodes']}; paper: {PAPER['cyclic_fraction']}). "
-        f"Distinct cyclic patterns: {len(s['cycles']['patterns'])} (paper: {PAPER['cyclic_patterns']}).",
+        *_cycle_table(s["cycles"]),
+        "",
+        f"Distinct strict cyclic patterns: {len(s['cycles']['patterns'])} (paper: {PAPER['cyclic_patterns']}).",
         "",
         "| cyclic pattern (key states) | episodes |", "| --- | ---: |",
     ]
@@ -102,8 +121,10 @@ def _machine_section(machine_dir: Path) -> list[str]:
         lines += [
             "## The machine as a policy", "",
             "The reduced machine run closed-loop (encode the observation, map it to its group, follow the "
-            "transition, decode the state's action; unseen observations fall back to the nearest recorded code, "
-            "unseen transitions keep the state).", "",
+            "transition, decode the state's action). It never asks the network: an unseen observation code falls back "
+            "to the recorded code whose OQ-decoded observation is nearest, among those with a transition from the "
+            "current state; an unseen transition keeps the state. Measured on episodes the machine was not "
+            "extracted from (seeds disjoint from the recorded ones), beside the network on the same episodes.", "",
             "| | machine | quantized net |", "| --- | ---: | ---: |",
             f"| mean R | {mp['R']:.3f} | {mp['network_R']:.3f} |",
             f"| mean reward | {mp['reward']:.1f} | {mp['network_reward']:.1f} |",

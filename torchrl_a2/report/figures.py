@@ -1,37 +1,54 @@
-"""Matplotlib figures of a run (PNG), each a function of the run's artifacts."""
+"""Matplotlib figures of a run, each a function of the run's artifacts.
+
+Every function draws into the ``ax`` (or, for multi-panel figures, the ``fig``) it is given, or
+into a new :class:`matplotlib.figure.Figure`, saves it atomically when a ``path`` is given, and
+returns the figure. Nothing here selects a backend: new figures are plain ``Figure`` objects, which
+save to files headless, and a user's own pyplot figures and axes work as given.
+
+Examples:
+    >>> import torch
+    >>> fig = comparison_figure({"dobnet": {"reward": torch.tensor([-200.0, -190.0])}}, "reward")
+    >>> type(fig).__name__, len(fig.axes)
+    ('Figure', 1)
+"""
 from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")  # headless: figures are files
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from torchrl_a2.artifacts import atomic_write  # noqa: E402
+from torchrl_a2.artifacts import atomic_write
 
 
 __all__ = ["comparison_figure", "trajectory_figure", "synchronisation_figure", "learning_curve_figure"]
 
 
-def _save(fig, path: Path) -> Path:
-    try:
+def _new_axes(ax, figsize):
+    if ax is not None:
+        return ax.figure, ax
+    fig = Figure(figsize=figsize)
+    return fig, fig.add_subplot()
+
+
+def _save(fig, path) -> Figure:
+    if path is not None:
+        path = Path(path)
         atomic_write(path, lambda f: fig.savefig(f, format=path.suffix.lstrip(".") or "png", dpi=110,
                                                 bbox_inches="tight"))
-    finally:
-        plt.close(fig)
-    return path
+    return fig
 
 
-def comparison_figure(per_episode: dict, metric: str, path: Path, labels: dict, show: int = 100) -> Path:
+def comparison_figure(per_episode: dict, metric: str, path: Path | None = None, labels: dict | None = None,
+                      show: int = 100, *, ax=None) -> Figure:
     """The paper's comparison plot: ``metric`` per episode, continuous vs quantized, references as lines."""
-    fig, ax = plt.subplots(figsize=(8, 3.6))
+    labels = labels or {}
+    fig, ax = _new_axes(ax, (8, 3.6))
     for name, style in (("dobnet", dict(color="C0", marker="o")), ("quantized", dict(color="C3", marker="x"))):
         if name in per_episode:
             y = per_episode[name][metric][:show].numpy()
             ax.plot(np.arange(len(y)), y, lw=0.8, ms=3, label=labels.get(name, name), **style)
-    for name, color in (("dob-pd", "C2"), ("pd", "C7")):
+    for name, color in (("dob-pd-lead", "C1"), ("dob-pd", "C2"), ("pd", "C7")):  # references: their means
         if name in per_episode:
             ax.axhline(per_episode[name][metric].mean().item(), color=color, ls="--", lw=1,
                        label=f"{labels.get(name, name)} (mean)")
@@ -42,12 +59,13 @@ def comparison_figure(per_episode: dict, metric: str, path: Path, labels: dict, 
     return _save(fig, path)
 
 
-def trajectory_figure(examples: dict, path: Path, episodes: int = 4, start: int | None = None) -> Path:
+def trajectory_figure(examples: dict, path: Path | None = None, episodes: int = 4, start: int | None = None, *,
+                      fig=None) -> Figure:
     """Example 3-D position trajectories, continuous vs quantized, with their regulation-error spheres.
 
     ``start``: the first step of R's window (default: the evaluation's, step 150 of 200, scaled to the
     episode length)."""
-    fig = plt.figure(figsize=(4 * episodes, 4))
+    fig = Figure(figsize=(4 * episodes, 4)) if fig is None else fig
     u, v = np.mgrid[0:2 * np.pi:24j, 0:np.pi:12j]
     for k in range(episodes):
         ax = fig.add_subplot(1, episodes, k + 1, projection="3d")
@@ -68,14 +86,15 @@ def trajectory_figure(examples: dict, path: Path, episodes: int = 4, start: int 
     return _save(fig, path)
 
 
-def synchronisation_figure(episodes: list[dict], path: Path, dt: float = 0.05) -> Path:
+def synchronisation_figure(episodes: list[dict], path: Path | None = None, dt: float = 0.05, *, fig=None) -> Figure:
     """Disturbance and the additive inverse of the control over time, key-state firings marked.
 
     ``episodes[i]`` holds ``disturbance`` [T, 3], ``action`` [T, 3], ``key_steps`` (step indices at
     which a key state fires) and ``key_labels``.
     """
     n = len(episodes)
-    fig, axes = plt.subplots(n, 3, figsize=(12, 1.6 * n + 0.5), sharex=True, squeeze=False)
+    fig = Figure(figsize=(12, 1.6 * n + 0.5)) if fig is None else fig
+    axes = fig.subplots(n, 3, sharex=True, squeeze=False)
     for i, ep in enumerate(episodes):
         d, a = np.asarray(ep["disturbance"]), np.asarray(ep["action"])
         t = np.arange(len(d)) * dt
@@ -99,10 +118,10 @@ def synchronisation_figure(episodes: list[dict], path: Path, dt: float = 0.05) -
     return _save(fig, path)
 
 
-def learning_curve_figure(curves: dict[str, list[tuple[float, float]]], path: Path, references: dict | None = None,
-                          xlabel: str = "wall time [min]") -> Path:
+def learning_curve_figure(curves: dict[str, list[tuple[float, float]]], path: Path | None = None,
+                          references: dict | None = None, xlabel: str = "wall time [min]", *, ax=None) -> Figure:
     """Evaluation R over training for several recipes, references as horizontal lines."""
-    fig, ax = plt.subplots(figsize=(6, 3.6))
+    fig, ax = _new_axes(ax, (6, 3.6))
     for name, points in curves.items():
         x, y = zip(*points)
         ax.plot(x, y, marker="o", ms=3, label=name)

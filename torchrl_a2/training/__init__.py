@@ -1,7 +1,8 @@
 """Training recipes: distillation from a privileged teacher, backprop through the dynamics, A2C/PPO,
-and imitation of a continuous net by its quantized version."""
+imitation of a continuous net by its quantized version, and coarse codes learned in the closed loop."""
 from torchrl_a2.training.a2c import ActorCriticConfig, train_actor_critic
 from torchrl_a2.training.backprop import BackpropConfig, backprop_finetune, closed_loop_norms
+from torchrl_a2.training.coarse import CoarseCodeConfig, train_coarse_codes
 from torchrl_a2.training.distill import DAggerPolicy, DistillConfig, distill
 from torchrl_a2.training.imitate import ImitationConfig, imitate
 from torchrl_a2.training.teacher import RecedingHorizonTeacher, TeacherPolicy
@@ -9,6 +10,7 @@ from torchrl_a2.training.teacher import RecedingHorizonTeacher, TeacherPolicy
 __all__ = [
     "ActorCriticConfig", "train_actor_critic",
     "BackpropConfig", "backprop_finetune", "closed_loop_norms",
+    "CoarseCodeConfig", "train_coarse_codes",
     "DistillConfig", "DAggerPolicy", "distill",
     "ImitationConfig", "imitate",
     "RecedingHorizonTeacher", "TeacherPolicy",

@@ -26,28 +26,44 @@ def isolated_rng(recipe):
     return wrapper
 
 
-def make_logger(kind: str | None, log_dir, name: str) -> Logger | None:
-    """A TorchRL logger under ``log_dir``: ``csv`` (default), ``tensorboard`` or ``none``."""
+#: Logger kinds and the package each needs (``None``: nothing beyond torchrl).
+LOGGER_EXTRAS = {"csv": None, "tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}
+
+
+def make_logger(kind, log_dir, name: str) -> Logger | None:
+    """A TorchRL logger: a :class:`~torchrl.record.loggers.Logger` instance is used as given; a kind
+    (``csv``, the default, ``tensorboard``, ``wandb``, ``mlflow``) is built by TorchRL's
+    :func:`~torchrl.record.loggers.get_logger` under ``log_dir``; ``none`` or None logs nothing.
+
+    Examples:
+        >>> import tempfile
+        >>> type(make_logger("csv", tempfile.mkdtemp(), "demo")).__name__
+        'CSVLogger'
+        >>> make_logger("none", ".", "demo") is None
+        True
+    """
+    if isinstance(kind, Logger):
+        return kind
     if kind in (None, "none", ""):
         return None
+    check_logger(kind)
     if kind == "csv":
         return CSVLogger(exp_name=name, log_dir=str(log_dir))
-    if kind == "tensorboard":
-        check_logger(kind)
-        from torchrl.record.loggers import TensorboardLogger
-        return TensorboardLogger(exp_name=name, log_dir=str(log_dir))
-    raise ValueError(f"unknown logger {kind!r}; choose csv, tensorboard or none")
+    from torchrl.record.loggers import get_logger
+    return get_logger(kind, logger_name=str(log_dir), experiment_name=name)
 
 
-def check_logger(kind: str | None) -> None:
-    """Refuses an unknown logger, or one whose optional extra is not installed (naming the extra)."""
-    if kind in (None, "none", "", "csv"):
+def check_logger(kind) -> None:
+    """Refuses an unknown logger, or one whose optional package is not installed (naming it)."""
+    if kind in (None, "none", "") or isinstance(kind, Logger):
         return
-    if kind != "tensorboard":
-        raise ValueError(f"unknown logger {kind!r}; choose csv, tensorboard or none")
-    if importlib.util.find_spec("tensorboard") is None:
-        raise ModuleNotFoundError("the tensorboard logger needs the 'tensorboard' extra: "
-                                  "pip install 'torchrl-a2[tensorboard]'")
+    if kind not in LOGGER_EXTRAS:
+        raise ValueError(f"unknown logger {kind!r}; choose one of {', '.join(LOGGER_EXTRAS)}, none, "
+                         "or pass a torchrl.record.loggers.Logger")
+    package = LOGGER_EXTRAS[kind]
+    if package is not None and importlib.util.find_spec(package) is None:
+        extra = f"pip install 'torchrl-a2[{kind}]'" if kind == "tensorboard" else f"pip install {package}"
+        raise ModuleNotFoundError(f"the {kind} logger needs the {package!r} package: {extra}")
 
 
 def log_record(logger: Logger | None, prefix: str, record: dict, step: int) -> None:
