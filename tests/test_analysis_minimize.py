@@ -231,3 +231,47 @@ def test_reduced_json_round_trip_and_summary(tmp_path):
 def test_minimize_refuses_bad_input():
     with pytest.raises(TypeError, match="MooreMachine"):
         minimize("not a machine")
+
+
+def _outs(refiner, r):
+    return [(int(refiner.colour[refiner.obs[t]]), int(refiner.obs[t]), int(refiner.labels[refiner.dst[t]]))
+            for t in refiner.out_of[r]]
+
+
+def test_observation_refinement_only_makes_moves_that_keep_the_cover_closed():
+    from torchrl_a2.analysis.minimize.observations import _ObservationRefiner
+    eye = lambda k: np.eye(k, dtype=np.int8)  # noqa: E731
+    # s -o-> r, r -o-> d, one action; blocks {s} and {r, d}. r may not join s's block: the
+    # transition into r would follow it there, and that block on o would lead to two blocks.
+    trap = MooreMachine(hidden_codes=eye(3), observation_codes=eye(1), action_codes=eye(1), state_action=[0, 0, 0],
+                        state_count=np.ones(3), transition_state=[0, 1], transition_observation=[0, 0],
+                        transition_next=[1, 2], transition_count=[1, 1], episode_state_index=[0, 1, 2],
+                        episode_observation_index=[0, 0], episode_offsets=[0, 3])
+    refiner = _ObservationRefiner(trap, np.array([0, 1, 1]))
+    refiner._tables()
+    incoming = refiner._incoming(1)
+    assert incoming is not None and not refiner._fits(1, 0, incoming, _outs(refiner, 1))
+    assert not closed_partition_is_valid(trap, np.array([0, 0, 1]))
+    # Every move the refiner allows on sparse random machines keeps the cover closed.
+    rng, allowed = np.random.default_rng(1), 0
+    for _ in range(150):
+        n = int(rng.integers(4, 12))
+        mmn = _random_machine(rng, n, int(rng.integers(1, 4)), int(rng.integers(1, 3)), int(rng.integers(2, n + 2)),
+                              False)
+        for labels in (np.arange(n), rng.integers(0, 3, n) * 10 + mmn.state_action):
+            if not closed_partition_is_valid(mmn, labels):
+                continue
+            _, labels = np.unique(labels, return_inverse=True)
+            refiner = _ObservationRefiner(mmn, labels)
+            refiner._tables()
+            for r in range(n):
+                incoming = None if refiner.self_loop[r] else refiner._incoming(r)
+                if incoming is None:
+                    continue
+                for b in refiner.by_action.get(int(mmn.state_action[r]), []):
+                    if b != labels[r] and refiner._fits(int(labels[r]), b, incoming, _outs(refiner, r)):
+                        moved = labels.copy()
+                        moved[r] = b
+                        assert closed_partition_is_valid(mmn, moved), (r, b, labels)
+                        allowed += 1
+    assert allowed > 100

@@ -11,7 +11,7 @@ DOCS = Path(__file__).resolve().parents[1] / "docs"
 BLOCK = re.compile(r"```(python|bash)\n(.*?)```", re.S)
 # Commands a docs page shows but the suite cannot afford or need not repeat (CI runs the set-up itself;
 # the full pipeline has its own benchmark). They are checked by `tests/test_docs.py::test_heavy_commands_parse`.
-HEAVY = ("pip install", "python -m venv", ". .venv/bin/activate", "torchrl-a2 pipeline", "torchrl-a2 train", "torchrl-a2 quantize", "torchrl-a2 extract",
+HEAVY = ("pip install", "python -m venv", ". .venv/bin/activate", "torchrl-a2 pipeline", "torchrl-a2 train", "torchrl-a2 quantize", "torchrl-a2 extract", "torchrl-a2 hybrid",
          "python benchmarks/", "python examples/", "apt-get")
 
 

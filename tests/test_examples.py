@@ -75,3 +75,14 @@ def test_extract_example(tmp_path):
         graph = pydot.graph_from_dot_file(str(tmp_path / "x" / "kmmn.dot"))[0]
     nodes = [n for n in graph.get_nodes() if n.get_name() not in ("node", "edge", "graph", '"\\n"')]
     assert 1 <= len(nodes) <= reduced + 1
+
+
+def test_hybrid_controller_example(tmp_path):
+    out = run("hybrid_controller.py", "--episodes", "32", "--rounds", "1", "--eval-episodes", "32",
+              "--out", str(tmp_path / "h.pt"), cwd=tmp_path)
+    # Read off the net and fitted on 32 episodes, it still regulates better than DOB+PD, worse than the net.
+    assert _mean_r(out, "DOB-net") < _mean_r(out, "hybrid controller") < _mean_r(out, "DOB + PD")
+    from torchrl_a2.hybrid import load_hybrid
+    ctrl = load_hybrid(tmp_path / "h.pt")
+    assert evaluate(ctrl, episodes=32, seed=0).summary()["regulation_error"]["mean"] == pytest.approx(
+        _mean_r(out, "hybrid controller"), abs=1e-3)

@@ -52,6 +52,9 @@ def test_pipeline_on_given_checkpoints_skips_and_refuses(tmp_path, monkeypatch):
     config["evaluate"] = {"episodes": 4, "seed": 0}
     config["extract"] = {"episodes": 6, "key_episodes": 4, "diagram_episodes": 2, "policy_episodes": 4,
                          "minimize_time_limit": 2.0}
+    with pytest.raises(ValueError, match="axis x, switching from 'saturated low', has 0 recorded steps"):
+        run_pipeline(tmp_path / "refused", config, progress=False)  # a random tiny net never saturates
+    config["hybrid"] = {"enabled": False}
     out = tmp_path / "run"
     report = run_pipeline(out, config, progress=False)
     text = report.read_text()
@@ -83,3 +86,13 @@ def test_force_empties_a_stage_directory_before_it_runs(tmp_path):
         Run(tmp_path, {"name": "b"})
     forced = Run(tmp_path, {"name": "b"}, force=True)
     assert not (forced.fresh("quantize") / "oq.pt").exists()
+
+
+def test_a_rerun_stage_removes_the_temporary_files_a_kill_left(tmp_path):
+    run = Run(tmp_path, {"name": "x"})
+    folder = run.fresh("machine")
+    stale = folder / ".mmn.json.k3x9.tmp"  # what atomic_write leaves when killed mid-write
+    stale.write_text("{half")
+    (folder / "kept.json").write_text("{}")
+    run.fresh("machine")
+    assert not stale.exists() and (folder / "kept.json").exists()

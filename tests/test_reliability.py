@@ -265,7 +265,8 @@ def _tiny_run_config():
     quantize = TINY_QUANTIZE
     return {"name": "tiny", "source": "cli", "platform": {"max_steps": 20},
             "net": {"hidden_size": 8, "head_cells": [8], "critic_cells": [8], "aux_horizons": [0]},
-            "train": TINY_TRAIN, "quantize": quantize, "evaluate": {"episodes": 4, "seed": 0}, "extract": TINY_EXTRACT}
+            "train": TINY_TRAIN, "quantize": quantize, "evaluate": {"episodes": 4, "seed": 0}, "extract": TINY_EXTRACT,
+            "hybrid": {"enabled": False}}  # a net this small never saturates: no modes to fit
 
 
 def _artifact_digests(root: Path) -> dict:
@@ -361,6 +362,7 @@ def _shipped_config(extract):
     config["platform"] = {"max_steps": 40}
     config["evaluate"] = {"episodes": 4, "seed": 0}
     config["extract"] = extract
+    config["hybrid"] = {"enabled": False}  # the tiny random net never saturates: no modes to fit
     return config
 
 

@@ -27,6 +27,8 @@ _EXPORTS = {
     "evaluate": "torchrl_a2.evaluation",
     "load_pretrained": "torchrl_a2.pretrained",
     "DisturbanceObserverPD": "torchrl_a2.controllers", "SaturatedPD": "torchrl_a2.controllers",
+    "HybridController": "torchrl_a2.controllers", "fit_hybrid": "torchrl_a2.hybrid",
+    "HybridConfig": "torchrl_a2.hybrid",
 }
 
 __all__ = ["__version__", *_EXPORTS]

@@ -16,7 +16,7 @@ Examples:
     >>> import os, tempfile
     >>> path = os.path.join(tempfile.mkdtemp(), "demo.pt")
     >>> from tensordict import TensorDict
-    >>> save_torch(path, {"td": TensorDict(x=torch.zeros(2, 3), batch_size=[2])})
+    >>> _ = save_torch(path, {"td": TensorDict(x=torch.zeros(2, 3), batch_size=[2])})
     >>> load_torch(path)["td"]["x"].shape
     torch.Size([2, 3])
 """

@@ -1,4 +1,4 @@
-"""``torchrl-a2``: train, quantize, extract, evaluate, report and the whole pipeline.
+"""``torchrl-a2``: train, quantize, extract, hybrid, evaluate, report and the whole pipeline.
 
 Exit codes: 0 success; 2 the command line or the config is wrong (unknown names, bad values, a
 path that does not exist); 1 the work failed (a file that cannot be used: damaged, refused or of
@@ -43,6 +43,9 @@ def resolve_policy(name: str, env=None):
     if kind == "quantized_dobnet":
         from torchrl_a2.quantized import load_quantized
         return load_quantized(path)[0].policy
+    if kind == "hybrid_controller":
+        from torchrl_a2.hybrid import load_hybrid
+        return load_hybrid(path)
     raise CheckpointError(f"{path} holds a {kind!r} checkpoint, not a policy")
 
 
@@ -124,8 +127,15 @@ def _cmd_stage(stage: str):
             return 0
         out = pipeline.run_stage(stage, config, args.out, args.checkpoint, force=args.force, logger=logger,
                                  progress=not args.no_progress)
-        print(f"wrote {out}" if stage == "quantize" else json.dumps(json.loads(out.read_text()).get("sizes", {}),
-                                                                    indent=2))
+        if stage == "quantize":
+            print(f"wrote {out}")
+        elif stage == "hybrid":
+            summary = json.loads(out.read_text())
+            print(f"wrote {out}: mean R {summary['regulation_error']['mean']:.3f}, mean reward "
+                  f"{summary['reward']['mean']:.1f} on {summary['episodes']} episodes, "
+                  f"{summary['parameters']['hybrid']} parameters")
+        else:
+            print(json.dumps(json.loads(out.read_text()).get("sizes", {}), indent=2))
         return 0
     return run
 
@@ -159,7 +169,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("evaluate", "evaluate policies on fixed-seed episodes")
     p.add_argument("--policy", nargs="+", default=["pd", "dob-pd"],
                    help="zero, pd, dob-pd, dob-pd-lead (tuned, with lead), teacher, dobnet, quantized, "
-                        "or a checkpoint path (several allowed)")
+                        "or a checkpoint path (a DOB-net, quantized DOB-net or hybrid controller; several allowed)")
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", help="also write the summaries to this JSON file; '-' writes only the JSON, to stdout")
@@ -196,6 +206,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="redo the stage if its artifacts exist")
     common(p, logger=False)  # nothing is trained: there is nothing to log
     p.set_defaults(func=_cmd_stage("extract"))
+
+    p = add("hybrid", "the hybrid controller read off the DOB-net: modes, switching, feedback per mode")
+    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--checkpoint", help="DOB-net checkpoint (default: the shipped one)")
+    p.add_argument("--force", action="store_true", help="redo the stage if its artifacts exist")
+    common(p, logger=False)  # nothing is trained by gradient: there is nothing to log
+    p.set_defaults(func=_cmd_stage("hybrid"))
 
     p = add("report", "rebuild report.md of a run directory from its artifacts")
     p.add_argument("run_dir")

@@ -1,4 +1,4 @@
-"""The stages of a run over one run directory: train, quantize, evaluate, extract, report.
+"""The stages of a run over one run directory: train, quantize, evaluate, extract, hybrid, report.
 
 Every stage records what it was run with in ``stages/<stage>.json`` (written last, atomically):
 a stage whose record matches the current config and whose artifacts exist is skipped; one whose
@@ -20,9 +20,10 @@ from torchrl_a2.checkpoint import load_checkpoint
 __all__ = ["Run", "StageMismatch", "load_config", "default_config", "validate_config", "apply_run_seed",
            "run_pipeline", "run_stage", "rebuild_report", "STAGES"]
 
-STAGES = ("train", "quantize", "evaluate", "extract", "report")
+STAGES = ("train", "quantize", "evaluate", "extract", "hybrid", "report")
 # The folder of each stage's artifacts: every file in it is checksummed in the stage's record.
-STAGE_DIRS = {"train": "train", "quantize": "quantize", "evaluate": "evaluation", "extract": "machine"}
+STAGE_DIRS = {"train": "train", "quantize": "quantize", "evaluate": "evaluation", "extract": "machine",
+              "hybrid": "hybrid"}
 
 
 class MissingStageOutput(MissingArtifact):
@@ -66,7 +67,7 @@ def apply_run_seed(config: dict) -> dict:
 
     ``seed`` (default 0, which changes nothing) is added to every seed that draws training or
     recorded data: each training stage's ``seed``, ``quantize.seed`` and ``quantize.collect_seed``,
-    and ``extract.seed``; the DOB-net's initial weights are drawn from it too (``train``). The
+    ``extract.seed`` and ``hybrid.seed``; the DOB-net's initial weights are drawn from it too (``train``). The
     evaluation episodes (``evaluate.seed`` and the recipes' validation seeds) stay fixed, so runs
     with different seeds are compared on the same episodes.
     """
@@ -93,6 +94,9 @@ def apply_run_seed(config: dict) -> dict:
         quantize[key] = quantize.get(key, getattr(QuantizeConfig, key)) + seed
     extract = out.setdefault("extract", {})
     extract["seed"] = extract.get("seed", ExtractConfig.seed) + seed
+    from torchrl_a2.hybrid import HybridConfig
+    hybrid = out.setdefault("hybrid", {})
+    hybrid["seed"] = hybrid.get("seed", HybridConfig.seed) + seed
     return out
 
 
@@ -111,6 +115,8 @@ def validate_config(config: dict) -> None:
         resolve_training_plan(config)
     resolve_quantize_config(config)
     resolve_extract_config(config.get("extract", {}))
+    from torchrl_a2.hybrid import HybridConfig
+    HybridConfig.from_dict(config.get("hybrid", {}))
     ev = config.get("evaluate", {})
     for name in ("episodes", "seed"):
         value = ev.get(name, 1 if name == "episodes" else 0)
@@ -213,6 +219,8 @@ class Run:
         if self.force and path.exists():
             shutil.rmtree(path)
         path.mkdir(parents=True, exist_ok=True)
+        for stale in path.rglob(".*.tmp"):  # left by a write a kill interrupted (atomic_write's temp files)
+            stale.unlink()
         return path
 
     def mark_done(self, stage: str, inputs: dict, seconds: float, **info) -> None:
@@ -303,6 +311,21 @@ def stage_extract(run: Run, quantized: Path, progress=True) -> Path:
     return _stage(run, "extract", inputs, ["machine/summary.json", "machine/kmmn.json"], work)
 
 
+def stage_hybrid(run: Run, dobnet: Path, progress=True) -> Path:
+    from torchrl_a2.hybrid import run_hybrid
+
+    cfg = apply_run_seed(run.config).get("hybrid", {})
+    inputs = {"hybrid": cfg, "platform": run.config.get("platform"), "evaluate": run.config.get("evaluate", {}),
+              "dobnet": _file_digest(dobnet)}
+
+    def work(folder):
+        metrics = read_json(run.verified("evaluate", "evaluation", "metrics.json"), "evaluation metrics")
+        summary = run_hybrid(dobnet, folder, cfg, run.config.get("platform", {}), run.config.get("evaluate", {}),
+                             metrics, progress=progress)
+        return {"regulation_error": summary["regulation_error"], "reward": summary["reward"]}
+    return _stage(run, "hybrid", inputs, ["hybrid/summary.json", "hybrid/controller.pt"], work)
+
+
 def stage_report(run: Run) -> Path:
     from torchrl_a2.report import build_report
 
@@ -312,6 +335,9 @@ def stage_report(run: Run) -> Path:
         run.verified(stage, *parts)
     if run.path("machine", "synchronisation.pt").exists():
         run.verified("extract", "machine", "synchronisation.pt")
+    for name in ("summary.json", "modes.pt"):
+        if run.path("hybrid", name).exists():
+            run.verified("hybrid", "hybrid", name)
     t = time.perf_counter()
     path = build_report(run.root)
     run.mark_done("report", {"time": time.time()}, time.perf_counter() - t)
@@ -341,6 +367,9 @@ def run_pipeline(out, config: dict | None = None, force: bool = False, logger="c
         quantized = stage_quantize(run, dobnet, logger, progress)
     stage_evaluate(run, dobnet, quantized, progress)
     stage_extract(run, quantized, progress)
+    from torchrl_a2.hybrid import HybridConfig
+    if HybridConfig.from_dict(config.get("hybrid")).enabled:
+        stage_hybrid(run, dobnet, progress)
     report = stage_report(run)
     _progress(f"done in {time.perf_counter() - t0:.0f} s: {report}")
     return report
@@ -356,23 +385,31 @@ def rebuild_report(run_dir) -> Path:
 
 def run_stage(stage: str, config: dict, out, checkpoint=None, force: bool = False, logger="csv",
               progress: bool = True) -> Path:
-    """The ``quantize`` or ``extract`` stage alone over the run directory ``out``, from ``checkpoint``
-    (default: the shipped DOB-net, or the shipped quantized net); returns the stage's main output.
+    """The ``quantize``, ``extract`` or ``hybrid`` stage alone over the run directory ``out``, from
+    ``checkpoint`` (default: the shipped DOB-net, or for ``extract`` the shipped quantized net);
+    returns the stage's main output. ``hybrid`` runs the evaluation stage first where it has not run
+    (its comparison reads it), with the shipped quantized net beside the DOB-net.
 
     A wrong checkpoint or option is refused before the run directory is touched.
     """
-    if stage not in ("quantize", "extract"):
-        raise ValueError(f"unknown stage {stage!r}; run_stage runs 'quantize' or 'extract'")
-    kind, default = {"quantize": ("dobnet", "dobnet"), "extract": ("quantized_dobnet", "quantized")}[stage]
+    if stage not in ("quantize", "extract", "hybrid"):
+        raise ValueError(f"unknown stage {stage!r}; run_stage runs 'quantize', 'extract' or 'hybrid'")
+    kind, default = {"quantize": ("dobnet", "dobnet"), "extract": ("quantized_dobnet", "quantized"),
+                     "hybrid": ("dobnet", "dobnet")}[stage]
     checkpoint = Path(checkpoint) if checkpoint else _shipped(default)
     load_checkpoint(checkpoint, kind)
     if stage == "quantize":
         from torchrl_a2.training.quantize import resolve_quantize_config
         resolve_quantize_config(apply_run_seed(config))
-    else:
+    elif stage == "extract":
         from torchrl_a2.extraction import resolve_extract_config
         resolve_extract_config(apply_run_seed(config).get("extract", {}))
+    else:
+        validate_config({**config, "source": "shipped"})
     run = Run(out, config, force=force)
     if stage == "quantize":
         return stage_quantize(run, checkpoint, logger, progress)
-    return stage_extract(run, checkpoint, progress)
+    if stage == "extract":
+        return stage_extract(run, checkpoint, progress)
+    stage_evaluate(run, checkpoint, _shipped("quantized"), progress)
+    return stage_hybrid(run, checkpoint, progress)

@@ -1,8 +1,10 @@
 """Classical reference controllers."""
 from torchrl_a2.controllers.classical import (TUNED_LEAD_DOB_PD, DisturbanceObserverPD, SaturatedPD, ZeroController,
-                                              lead_dob_pd)
+                                              lead_dob_pd, observer_estimate)
+from torchrl_a2.controllers.hybrid import AXIS_MODES, HybridController
 
-__all__ = ["ZeroController", "SaturatedPD", "DisturbanceObserverPD", "TUNED_LEAD_DOB_PD", "lead_dob_pd", "make_reference"]
+__all__ = ["ZeroController", "SaturatedPD", "DisturbanceObserverPD", "TUNED_LEAD_DOB_PD", "lead_dob_pd", "make_reference",
+           "observer_estimate", "HybridController", "AXIS_MODES"]
 
 
 def make_reference(name: str, **kwargs):

@@ -7,7 +7,23 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import TensorDictPrimer
 
-__all__ = ["ZeroController", "SaturatedPD", "DisturbanceObserverPD", "TUNED_LEAD_DOB_PD", "lead_dob_pd"]
+__all__ = ["ZeroController", "SaturatedPD", "DisturbanceObserverPD", "TUNED_LEAD_DOB_PD", "lead_dob_pd",
+           "observer_estimate"]
+
+
+def observer_estimate(velocity: torch.Tensor, prev_velocity: torch.Tensor, prev_action: torch.Tensor,
+                      mass: torch.Tensor, gravity: torch.Tensor, dt: float) -> torch.Tensor:
+    """The disturbance observer: ``d_hat = M (v_t - v_{t-1}) / dt + g - u_{t-1}``.
+
+    The force that explains the last velocity change (exact, one step late, under the zero-order
+    hold). ``mass`` is [3, 3], ``gravity`` [3]; the inputs broadcast over any leading dimensions.
+
+    Examples:
+        >>> v0, v1, u = torch.zeros(3), torch.tensor([0.1, 0.0, 0.0]), torch.tensor([1.0, 0.0, 0.0])
+        >>> observer_estimate(v1, v0, u, torch.eye(3), torch.zeros(3), 0.05).tolist()
+        [1.0, 0.0, 0.0]
+    """
+    return (velocity - prev_velocity) @ mass.T / dt + gravity - prev_action
 
 
 def _saturate(u: torch.Tensor, bound: float) -> torch.Tensor:
@@ -75,8 +91,10 @@ class DisturbanceObserverPD(TensorDictModuleBase):
 
     Examples:
         >>> from torchrl_a2.envs import DisturbedPlatformEnv
-        >>> env = DisturbedPlatformEnv(1, seed=0)
-        >>> td = env.rollout(5, DisturbanceObserverPD())
+        >>> from torchrl_a2.evaluation import make_policy_env
+        >>> policy = DisturbanceObserverPD()
+        >>> env = make_policy_env(DisturbedPlatformEnv(1, seed=0), policy)  # carries the observer's state
+        >>> td = env.rollout(5, policy)
         >>> est, true = td["disturbance_estimate"][0, 2], td["disturbance"][0, 1]
         >>> bool(torch.allclose(est, true, atol=1e-3))
         True
@@ -111,7 +129,7 @@ class DisturbanceObserverPD(TensorDictModuleBase):
             prev_v, first = v, torch.ones_like(v[..., :1], dtype=torch.bool)
         else:
             first = torch.zeros_like(v[..., :1], dtype=torch.bool) if first is None else first == 0
-        d_hat = (v - prev_v) @ self.mass.T / self.dt + self.gravity - tensordict.get("prev_action")
+        d_hat = observer_estimate(v, prev_v, tensordict.get("prev_action"), self.mass, self.gravity, self.dt)
         d_hat = torch.where(first, torch.zeros_like(d_hat), d_hat)
         target = d_hat
         if self.lead:

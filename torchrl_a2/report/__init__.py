@@ -6,7 +6,7 @@ from pathlib import Path
 
 
 from torchrl_a2.artifacts import atomic_write_text, load_torch
-from torchrl_a2.report.figures import comparison_figure, synchronisation_figure, trajectory_figure
+from torchrl_a2.report.figures import comparison_figure, mode_phase_figure, synchronisation_figure, trajectory_figure
 
 __all__ = ["build_report", "PAPER"]
 
@@ -135,6 +135,68 @@ def _machine_section(machine_dir: Path) -> list[str]:
     return lines
 
 
+def _hybrid_section(hybrid_dir: Path) -> list[str]:
+    s = json.loads((hybrid_dir / "summary.json").read_text())
+    fit, feats = s["fit"], s["features"]
+    gains = ["| axis | mode | law | " + " | ".join(f"gain on {f}" for f in feats) + " | offset | R² | residual mean | "
+             "residual std | steps |", "| --- | --- | --- |" + " ---: |" * (len(feats) + 5)]
+    for row in fit["law"]:
+        axis = "xyz".index(row["axis"])
+        if row["mode"] == "linear":
+            law = s["law"][axis]
+            cells = [f"{g:+.3f}" for g in law[:-1]] + [f"{law[-1]:+.3f}"]
+            r2 = f"{row['r2']:.3f}" if row.get("r2") is not None else "-"
+            form = "clip(affine)"
+        else:
+            cells, r2 = ["0"] * len(feats) + [("+" if row["mode"].endswith("high") else "-") + "bound"], "-"
+            form = "saturation"
+        res = (f"{row['residual_mean']:+.3f} | {row['residual_std']:.3f}" if "residual_std" in row else "- | -")
+        gains.append(f"| {row['axis']} | {row['mode']} | {form} | " + " | ".join(cells) + f" | {r2} | {res} | "
+                     f"{row['steps']} |")
+    guards = ["| axis | switching from | steps | guard picks the network's next mode |", "| --- | --- | ---: | ---: |"]
+    guards += [f"| {g['axis']} | {g['from']} | {g['steps']} | {g['accuracy']:.1%} |" for g in fit["guards"]]
+    compared = ["| policy | mean R | median R | mean reward | median reward |", "| --- | ---: | ---: | ---: | ---: |"]
+    r, w = s["regulation_error"], s["reward"]
+    compared.append(f"| **hybrid controller** ({s['parameters']['hybrid']} parameters) | {r['mean']:.3f} | "
+                    f"{r['median']:.3f} | {w['mean']:.1f} | {w['median']:.1f} |")
+    for name, row in s["compared"].items():
+        r, w = row["regulation_error"], row["reward"]
+        extra = f" ({s['parameters']['network']} parameters)" if name == "dobnet" else ""
+        compared.append(f"| {row['label']}{extra} | {r['mean']:.3f} | {r['median']:.3f} | {w['mean']:.1f} | "
+                        f"{w['median']:.1f} |")
+    rounds = ", ".join(f"round {x['round']}: {x['validation_R']:.3f}" for x in fit["rounds"])
+    agree = ", ".join(f"{k} {v:.1%}" for k, v in s["mode_agreement_per_axis"].items())
+    return [
+        "## Hybrid controller read off the network", "",
+        "The DOB-net's control, read as a hybrid controller: each axis is in one of three modes (saturated low, "
+        "linear, saturated high: where the network's action on that axis is at or beyond "
+        f"{fit['level']:.0%} of the bound, or in between). The modes are per axis rather than the key machine's "
+        "states: the key states are corners of the action box, which these modes name axis by axis, and the "
+        "extracted machine does not yet reproduce the network (see its fidelity above).", "",
+        "Switching rule, per axis i, from the mode xi_i(t-1) it is in: xi_i(t) = argmax over k of "
+        "(w[i, xi_i(t-1), k] . z_i(t) + b[i, xi_i(t-1), k]), where z_i is the axis's "
+        + ", ".join(feats) + " (the disturbance observer d_hat = M (v_t - v_{t-1}) / dt + g - u_{t-1} reads only "
+        "what the network reads: the observation and the previous action). The first step starts from linear. "
+        "The guards w, b and the laws are in `hybrid/summary.json` and `hybrid/controller.pt`.", "",
+        f"Fitted to {fit['recorded_episodes']} closed-loop episodes of the network, then refined by imitation on "
+        f"the controller's own closed loop (the network labels the steps it visits; it never acts). Validation R "
+        f"per round: {rounds}; round {fit['kept_round']} kept.", "",
+        "Feedback law per mode (the linear mode's law is clipped to the bound); fit quality on the network's own "
+        "closed loop:", "",
+        *gains, "",
+        *guards, "",
+        f"Closed loop on the same {s['episodes']} episodes (seed {s['seed']}) as every other policy:", "",
+        *compared, "",
+        f"Mode changes per episode (all axes): {s['switches_per_episode']:.1f} (the network's modes on the same "
+        f"steps: {s['network_switches_per_episode']:.1f}). The controller's mode agrees with the network's "
+        f"per-axis mode on {s['mode_agreement']:.1%} of the steps (per axis: {agree}), the network fed the "
+        f"controller's observations and previous actions. {s['modes']['count']} modes in all "
+        "(3 per axis; the axes switch independently).", "",
+        "Modes against the disturbance's phase (first sinusoid of each axis):", "",
+        "![modes against the disturbance phase](figures/hybrid_modes.png)", "",
+    ]
+
+
 def build_report(run_dir) -> Path:
     """Writes ``figures/*.png`` and ``report.md`` of ``run_dir`` from its artifacts."""
     run_dir = Path(run_dir)
@@ -166,6 +228,12 @@ def build_report(run_dir) -> Path:
     ]
     if (machine_dir / "summary.json").exists():
         lines += _machine_section(machine_dir)
+    hybrid_dir = run_dir / "hybrid"
+    if (hybrid_dir / "summary.json").exists():
+        if (hybrid_dir / "modes.pt").exists():
+            m = load_torch(hybrid_dir / "modes.pt")
+            mode_phase_figure(m["phase"], m["modes"], m["network_modes"], figs / "hybrid_modes.png")
+        lines += _hybrid_section(hybrid_dir)
     path = run_dir / "report.md"
     atomic_write_text(path, "\n".join(lines) + "\n")
     return path

@@ -21,7 +21,8 @@ from matplotlib.figure import Figure
 from torchrl_a2.artifacts import atomic_write
 
 
-__all__ = ["comparison_figure", "trajectory_figure", "synchronisation_figure", "learning_curve_figure"]
+__all__ = ["comparison_figure", "trajectory_figure", "synchronisation_figure", "learning_curve_figure",
+           "mode_phase_figure"]
 
 
 def _new_axes(ax, figsize):
@@ -115,6 +116,37 @@ def synchronisation_figure(episodes: list[dict], path: Path | None = None, dt: f
     axes[0, 0].legend(fontsize=6, loc="upper right")
     for ax in axes[-1]:
         ax.set_xlabel("t [s]")
+    return _save(fig, path)
+
+
+def mode_phase_figure(phase, modes, network_modes=None, path: Path | None = None, bins: int = 24, *,
+                      fig=None) -> Figure:
+    """Per axis, the fraction of steps in each mode against the disturbance's phase.
+
+    ``phase`` [E, T, 3] in [0, 2 pi), ``modes`` [E, T, 3] (0 saturated low, 1 linear, 2 saturated
+    high) of the hybrid controller; ``network_modes`` the network's on the same steps (dashed).
+    """
+    phase, modes = np.asarray(phase).reshape(-1, 3), np.asarray(modes).reshape(-1, 3)
+    other = None if network_modes is None else np.asarray(network_modes).reshape(-1, 3)
+    fig = Figure(figsize=(12, 3)) if fig is None else fig
+    axes = fig.subplots(1, 3, sharey=True, squeeze=False)[0]
+    edges = np.linspace(0, 2 * np.pi, bins + 1)
+    centers = (edges[:-1] + edges[1:]) / 2
+    names = ("saturated low", "linear", "saturated high")
+    for axis, ax in enumerate(axes):
+        which = np.clip(np.digitize(phase[:, axis], edges) - 1, 0, bins - 1)
+        count = np.bincount(which, minlength=bins).clip(min=1)
+        for m, color in zip(range(3), ("C0", "C2", "C3")):
+            frac = np.bincount(which, weights=modes[:, axis] == m, minlength=bins) / count
+            ax.plot(centers, frac, color=color, label=f"hybrid: {names[m]}")
+            if other is not None:
+                frac = np.bincount(which, weights=other[:, axis] == m, minlength=bins) / count
+                ax.plot(centers, frac, color=color, ls="--", lw=0.8, label=f"network: {names[m]}")
+        ax.set_title("xyz"[axis] + " axis", fontsize=9)
+        ax.set_xlabel("disturbance phase [rad]")
+        ax.set_xlim(0, 2 * np.pi)
+    axes[0].set_ylabel("fraction of steps")
+    axes[-1].legend(fontsize=6, loc="center right")
     return _save(fig, path)
 
 

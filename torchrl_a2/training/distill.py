@@ -103,7 +103,7 @@ def distill(net: DOBNet, run_dir, config: DistillConfig | None = None, platform:
         ...                     eval_episodes=2, teacher_horizon=10)
         >>> out = distill(net, tempfile.mkdtemp(), cfg, logger=None, progress=False)
         >>> sorted(out)[:2]
-        ['episodes', 'frames']
+        ['episodes', 'eval_R']
     """
     config = config if config is not None else DistillConfig()
     platform = platform if platform is not None else PlatformConfig()

@@ -174,28 +174,50 @@ class _ObservationRefiner:
 
     def _best_block(self, r: int, here: int) -> int:
         """The block of ``r``'s action where its transitions agree best, among those the closure allows."""
-        labels, colour, obs, key_next, n_obs = self.labels, self.colour, self.obs, self.key_next, self.n_obs
-        # The incoming pairs must lead to r alone, else r cannot leave its block.
-        incoming: dict[int, int] = {}
-        for t in self.in_of[r]:
-            k = int(labels[self.src[t]]) * n_obs + int(obs[t])
-            incoming[k] = incoming.get(k, 0) + 1
-        if any(sum(key_next[k].values()) != c for k, c in incoming.items()):
+        incoming = self._incoming(r)
+        if incoming is None:
             return here
+        labels, colour, obs = self.labels, self.colour, self.obs
         outs = [(int(colour[obs[t]]), int(obs[t]), int(labels[self.dst[t]])) for t in self.out_of[r]]
         ins = [(int(colour[obs[t]]), int(labels[self.src[t]])) for t in self.in_of[r]]
         choice, choice_score = here, self._score(here, here, outs, ins)
         for b in self.by_action[int(self.act[r])]:
-            if b == here:
-                continue
-            # Outgoing pairs must fit the target block's recorded successors.
-            if any(len(key_next.get(b * n_obs + o, {})) and set(key_next[b * n_obs + o]) != {d_b}
-                   for _, o, d_b in outs):
+            if b == here or not self._fits(here, b, incoming, outs):
                 continue
             s = self._score(b, here, outs, ins)
             if s > choice_score:
                 choice, choice_score = b, s
         return choice
+
+    def _incoming(self, r: int) -> dict[int, int] | None:
+        """Transitions into ``r`` per (block, observation) key, or None when a key also leads to
+        another state (then ``r`` cannot leave its block: that key would have two successors)."""
+        incoming: dict[int, int] = {}
+        for t in self.in_of[r]:
+            k = int(self.labels[self.src[t]]) * self.n_obs + int(self.obs[t])
+            incoming[k] = incoming.get(k, 0) + 1
+        if any(sum(self.key_next[k].values()) != c for k, c in incoming.items()):
+            return None
+        return incoming
+
+    def _fits(self, here: int, b: int, incoming: dict[int, int], outs: list) -> bool:
+        """Whether ``r``'s outgoing transitions fit block ``b``'s recorded successors *after* the move.
+
+        A transition into ``r`` from block ``b`` itself follows ``r`` into ``b``: its key ``(b, o)``
+        then leads to ``b``, not ``here``, and must agree with ``r``'s own transition on ``o``.
+        """
+        for _, o, d_b in outs:
+            k = b * self.n_obs + o
+            successors = dict(self.key_next.get(k, {}))
+            moved = incoming.get(k, 0)
+            if moved:
+                successors[here] -= moved
+                if not successors[here]:
+                    del successors[here]
+                successors[b] = successors.get(b, 0) + moved
+            if successors and set(successors) != {d_b}:
+                return False
+        return True
 
     def _score(self, b: int, here: int, outs: list, ins: list) -> int:
         """Agreeing minus disagreeing evidence of ``r``'s transitions if it sat in block ``b``."""
