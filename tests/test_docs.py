@@ -11,7 +11,7 @@ DOCS = Path(__file__).resolve().parents[1] / "docs"
 BLOCK = re.compile(r"```(python|bash)\n(.*?)```", re.S)
 # Commands a docs page shows but the suite cannot afford or need not repeat (CI runs the set-up itself;
 # the full pipeline has its own benchmark). They are checked by `tests/test_docs.py::test_heavy_commands_parse`.
-HEAVY = ("pip install", "python -m venv", ". .venv/bin/activate", "torchrl-a2 pipeline", "torchrl-a2 train", "torchrl-a2 quantize", "torchrl-a2 extract", "torchrl-a2 hybrid",
+HEAVY = ("pip install", "python -m venv", ". .venv/bin/activate", "torchrl-a2 pipeline", "torchrl-a2 train", "torchrl-a2 quantize", "torchrl-a2 extract", "torchrl-a2 hybrid", "torchrl-a2 sweep",
          "python benchmarks/", "python examples/", "apt-get")
 
 
@@ -55,7 +55,7 @@ def test_sources_cite_only_files_in_the_repository():
                  *root.joinpath("benchmarks").glob("*.py")]:
         for name in re.findall(r"[\w./-]+\.md\b", path.read_text()):
             cited.setdefault(name, path.relative_to(root))
-    written = {"report.md", "key_states.md"}  # files a run writes, not citations
+    written = {"report.md", "key_states.md", "summary.md"}  # files a run or a sweep writes, not citations
     missing = {name: str(where) for name, where in cited.items()
                if name not in written and not (root / name).exists() and not (DOCS / name).exists()}
     assert not missing, f"cited but not in the repository: {missing}"

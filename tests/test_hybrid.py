@@ -109,3 +109,7 @@ def test_hybrid_command_and_pipeline_stage_write_summary_and_report(tmp_path):
     report = run_pipeline(tmp_path / "run", config, progress=False).read_text()
     assert "## Hybrid controller read off the network" in report and "| **hybrid controller** (150 parameters) |" in report
     assert (tmp_path / "run" / "figures" / "hybrid_modes.png").exists()
+    # Left out under --force, the stage leaves no section of the config it no longer runs.
+    off = dict(config, hybrid={**TINY_HYBRID, "enabled": False})
+    report = run_pipeline(tmp_path / "run", off, force=True, progress=False).read_text()
+    assert "Hybrid controller" not in report and not (tmp_path / "run" / "hybrid").exists()

@@ -1,4 +1,4 @@
-"""``torchrl-a2``: train, quantize, extract, hybrid, evaluate, report and the whole pipeline.
+"""``torchrl-a2``: train, quantize, extract, hybrid, evaluate, report, the whole pipeline and sweeps of it.
 
 Exit codes: 0 success; 2 the command line or the config is wrong (unknown names, bad values, a
 path that does not exist); 1 the work failed (a file that cannot be used: damaged, refused or of
@@ -140,6 +140,17 @@ def _cmd_stage(stage: str):
     return run
 
 
+def _cmd_sweep(args) -> int:
+    from torchrl_a2.sweep import load_sweep, require_ray, run_sweep
+
+    sweep = load_sweep(args.config)  # a wrong grid is refused before Ray starts
+    require_ray()
+    path = run_sweep(sweep, args.out, address=args.address, num_cpus=args.num_cpus, progress=not args.no_progress)
+    print((Path(args.out) / "summary.md").read_text(), end="")
+    print(f"wrote {path}")
+    return 0
+
+
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
     """Shows each option's default, unless it has none or its help already says it."""
 
@@ -213,6 +224,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="redo the stage if its artifacts exist")
     common(p, logger=False)  # nothing is trained by gradient: there is nothing to log
     p.set_defaults(func=_cmd_stage("hybrid"))
+
+    p = add("sweep", "a grid of pipeline configurations as Ray tasks (needs torchrl-a2[distributed])")
+    p.add_argument("--config", required=True, help="sweep file: {\"base\": config, \"grid\": {option: [values]}}")
+    p.add_argument("--out", required=True, help="sweep directory (one run directory per configuration)")
+    p.add_argument("--address", help="an existing Ray cluster (e.g. auto, ray://host:10001); default: a local one")
+    p.add_argument("--num-cpus", type=int, help="CPUs of the local Ray cluster (default: all)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=_cmd_sweep)
 
     p = add("report", "rebuild report.md of a run directory from its artifacts")
     p.add_argument("run_dir")

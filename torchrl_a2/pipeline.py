@@ -315,11 +315,13 @@ def stage_hybrid(run: Run, dobnet: Path, progress=True) -> Path:
     from torchrl_a2.hybrid import run_hybrid
 
     cfg = apply_run_seed(run.config).get("hybrid", {})
+    # The summary copies the evaluation's rows for its comparison: a new evaluation redoes the stage.
+    evaluation = run.verified("evaluate", "evaluation", "metrics.json")
     inputs = {"hybrid": cfg, "platform": run.config.get("platform"), "evaluate": run.config.get("evaluate", {}),
-              "dobnet": _file_digest(dobnet)}
+              "dobnet": _file_digest(dobnet), "evaluation": _file_digest(evaluation)}
 
     def work(folder):
-        metrics = read_json(run.verified("evaluate", "evaluation", "metrics.json"), "evaluation metrics")
+        metrics = read_json(evaluation, "evaluation metrics")
         summary = run_hybrid(dobnet, folder, cfg, run.config.get("platform", {}), run.config.get("evaluate", {}),
                              metrics, progress=progress)
         return {"regulation_error": summary["regulation_error"], "reward": summary["reward"]}
@@ -370,6 +372,9 @@ def run_pipeline(out, config: dict | None = None, force: bool = False, logger="c
     from torchrl_a2.hybrid import HybridConfig
     if HybridConfig.from_dict(config.get("hybrid")).enabled:
         stage_hybrid(run, dobnet, progress)
+    elif run.record("hybrid") is not None:  # left by a config that ran it (replaced under --force)
+        shutil.rmtree(run.path("hybrid"), ignore_errors=True)
+        run._record_path("hybrid").unlink()
     report = stage_report(run)
     _progress(f"done in {time.perf_counter() - t0:.0f} s: {report}")
     return report
@@ -411,5 +416,8 @@ def run_stage(stage: str, config: dict, out, checkpoint=None, force: bool = Fals
         return stage_quantize(run, checkpoint, logger, progress)
     if stage == "extract":
         return stage_extract(run, checkpoint, progress)
-    stage_evaluate(run, checkpoint, _shipped("quantized"), progress)
+    # The comparison's quantized net: the run's own where it quantized one, else the shipped one.
+    quantized = (run.verified("quantize", "quantize", "quantized_dobnet.pt") if run.record("quantize")
+                 else _shipped("quantized"))
+    stage_evaluate(run, checkpoint, quantized, progress)
     return stage_hybrid(run, checkpoint, progress)

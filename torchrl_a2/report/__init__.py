@@ -114,8 +114,9 @@ def _machine_section(machine_dir: Path) -> list[str]:
     lines += ["", "Per-episode key-state transitions (converged cycle in red):", ""]
     for f in sorted((machine_dir / "episodes").glob("*.svg")):
         lines.append(f"![{f.stem}](machine/episodes/{f.name})")
-    lines += ["", "Disturbance and the additive inverse of the control, key-state firings marked:", "",
-              "![synchronisation](figures/synchronisation.png)", ""]
+    if (machine_dir.parent / "figures" / "synchronisation.png").exists():
+        lines += ["", "Disturbance and the additive inverse of the control, key-state firings marked:", "",
+                  "![synchronisation](figures/synchronisation.png)", ""]
     mp = s.get("machine_policy")
     if mp:
         lines += [
@@ -192,9 +193,9 @@ def _hybrid_section(hybrid_dir: Path) -> list[str]:
         f"per-axis mode on {s['mode_agreement']:.1%} of the steps (per axis: {agree}), the network fed the "
         f"controller's observations and previous actions. {s['modes']['count']} modes in all "
         "(3 per axis; the axes switch independently).", "",
-        "Modes against the disturbance's phase (first sinusoid of each axis):", "",
-        "![modes against the disturbance phase](figures/hybrid_modes.png)", "",
-    ]
+    ] + (["Modes against the disturbance's phase (first sinusoid of each axis):", "",
+           "![modes against the disturbance phase](figures/hybrid_modes.png)", ""]
+          if (hybrid_dir / "modes.pt").exists() else [])
 
 
 def build_report(run_dir) -> Path:
@@ -209,7 +210,8 @@ def build_report(run_dir) -> Path:
     trajectory_figure(episodes["examples"], figs / "trajectories.png")
     machine_dir = run_dir / "machine"
     sync = machine_dir / "synchronisation.pt"
-    if sync.exists():
+    (figs / "synchronisation.png").unlink(missing_ok=True)  # drawn again, or not at all, from this run's data
+    if sync.exists() and len(load_torch(sync)):  # no episodes drawn with extract.diagram_episodes 0
         synchronisation_figure(load_torch(sync), figs / "synchronisation.png")
     config = json.loads((run_dir / "config.json").read_text())
     lines = [

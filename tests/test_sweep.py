@@ -1,0 +1,50 @@
+"""Sweeps of the pipeline on a local Ray cluster: the same results as the runs one after another."""
+import json
+
+import pytest
+import torch
+
+from torchrl_a2.sweep import expand_sweep, run_configuration
+
+TINY = {"evaluate": {"episodes": 8, "seed": 0, "references": ["dob-pd"]},
+        "extract": {"episodes": 6, "key_episodes": 4, "diagram_episodes": 0, "policy_episodes": 4,
+                    "minimize_time_limit": 2.0},
+        "hybrid": {"episodes": 24, "rounds": 1, "validation_episodes": 8, "min_steps": 10, "figure_episodes": 2}}
+SWEEP = {"name": "tiny", "base": TINY, "grid": {"extract.seed": [30000, 31000]}}
+
+
+def test_a_wrong_sweep_is_refused_naming_the_option():
+    with pytest.raises(ValueError, match="'extract.seed' must be a non-empty list"):
+        expand_sweep({"grid": {"extract.seed": []}})
+    with pytest.raises(ValueError, match=r"configuration \{'extract.episodes': 0\}: extract.episodes must be"):
+        expand_sweep({"grid": {"extract.episodes": [0]}})
+    with pytest.raises(ValueError, match="unknown sweep key"):
+        expand_sweep({"grid": {"seed": [0]}, "grids": {}})
+
+
+def test_sweep_on_local_ray_equals_the_runs_one_after_another(tmp_path):
+    ray = pytest.importorskip("ray")
+    from torchrl_a2.cli import main
+    from torchrl_a2.hybrid import load_hybrid
+
+    path = tmp_path / "sweep.json"
+    path.write_text(json.dumps(SWEEP))
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, _node_ip_address="127.0.0.1")
+    try:  # a cluster already running is used as it is (loopback only)
+        assert main(["sweep", "--config", str(path), "--out", str(tmp_path / "sweep"), "--no-progress"]) == 0
+    finally:
+        ray.shutdown()
+    summary = json.loads((tmp_path / "sweep" / "summary.json").read_text())
+    assert summary["configurations"] == 2 and (tmp_path / "sweep" / "summary.png").exists()
+    for i, (values, config) in enumerate(expand_sweep(SWEEP)):
+        alone = tmp_path / f"alone_{i}"
+        row = run_configuration(config, str(alone))
+        swept = tmp_path / "sweep" / "runs" / f"{i:03d}"
+        assert summary["runs"][i]["values"] == values and summary["runs"][i]["R"] == row["R"]
+        for name in ("evaluation/metrics.json", "machine/mmn.json", "machine/kmmn.json"):
+            assert (swept / name).read_bytes() == (alone / name).read_bytes(), name
+        assert torch.equal(load_hybrid(swept / "hybrid" / "controller.pt").law,
+                           load_hybrid(alone / "hybrid" / "controller.pt").law)
+    first, second = (json.loads((tmp_path / "sweep" / "runs" / f"{i:03d}" / "machine" / "mmn.json").read_text())
+                     for i in range(2))
+    assert first != second  # the grid's extraction seeds recorded different episodes
