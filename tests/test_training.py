@@ -112,6 +112,32 @@ def test_a2c_and_ppo_run(tmp_path):
         train_actor_critic(net.actor, net.critic, tmp_path / "x", ActorCriticConfig(rollout_steps=30), model=net)
 
 
+def test_a2c_collects_in_worker_processes_reproducibly(tmp_path):
+    """``num_workers=2``: MultiSyncCollector batches of [envs, T]; the same seed, the same weights."""
+    weights = []
+    for run in ("a", "b"):
+        torch.manual_seed(0)
+        net = DOBNet(TINY)
+        cfg = ActorCriticConfig(total_frames=160, envs=4, rollout_steps=20, eval_every=2, eval_episodes=2,
+                                num_workers=2)
+        threads = torch.get_num_threads()
+        out = train_actor_critic(net.actor, net.critic, tmp_path / run, cfg, eval_policy=net.policy, model=net,
+                                 logger=None, progress=False)
+        assert out["frames"] == 160 and torch.get_num_threads() == threads
+        weights.append({k: v.clone() for k, v in net.state_dict().items()})
+    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+    assert not torch.equal(weights[0]["observer.gru.weight_ih_l0"], DOBNet(TINY).state_dict()["observer.gru.weight_ih_l0"])
+    from torchrl_a2.envs import PlatformConfig
+    from torchrl_a2.training.a2c import _collector
+    collector = _collector(cfg, PlatformConfig(), net.actor, 0, 80)
+    try:  # the workers' [2, 20] batches join along the batch (platforms), never along time
+        assert next(iter(collector)).shape == torch.Size([4, 20])
+    finally:
+        collector.shutdown()
+    with pytest.raises(ValueError, match=r"envs \(3\) must be a multiple of num_workers \(2\)"):
+        ActorCriticConfig(envs=3, num_workers=2)
+
+
 def test_train_recipe_writes_checkpoint(tmp_path):
     preset = load_preset("quick")
     preset["net"] = {"hidden_size": 8, "head_cells": [8], "critic_cells": [8], "aux_horizons": [0]}

@@ -1,17 +1,20 @@
 """On-policy actor-critic training of the DOB-net with TorchRL (the paper's step one; PPO optional).
 
-TorchRL's ``Collector`` gathers ``[envs, rollout_steps]`` batches from the batched env, ``GAE``
+TorchRL's ``Collector`` gathers ``[envs, rollout_steps]`` batches from the batched env (with
+``num_workers > 1``, ``MultiSyncCollector`` gathers them from that many processes, each stepping
+``envs / num_workers`` platforms, and concatenates them along the batch), ``GAE``
 computes advantages (the episode end is a truncation, so it bootstraps) and ``A2CLoss`` or
 ``ClipPPOLoss`` gives the gradients. The actor's GRU runs in recurrent mode over each batch.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
+from functools import partial
 from pathlib import Path
 import time
 
 import torch
-from torchrl.collectors import Collector
+from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import Compose, InitTracker, RewardScaling, TransformedEnv
 from torchrl.modules import set_recurrent_mode
 from torchrl.modules.utils import get_primers_from_module
@@ -28,7 +31,13 @@ __all__ = ["ActorCriticConfig", "train_actor_critic"]
 
 @dataclass(frozen=True)
 class ActorCriticConfig:
-    """A2C/PPO recipe. ``rollout_steps`` must divide the episode length (fast GRU padding)."""
+    """A2C/PPO recipe. ``rollout_steps`` must divide the episode length (fast GRU padding).
+
+    ``num_workers`` > 1 collects in that many processes (``envs`` must be a multiple of it). The
+    same seed and the same ``num_workers`` reproduce a run; another ``num_workers`` splits the
+    platforms, their seeds and the exploration noise differently, so it gives another (equally
+    valid) run, and ``num_workers = 1`` is the single-process recipe unchanged.
+    """
 
     algorithm: str = "a2c"
     total_frames: int = 20_000_000
@@ -49,11 +58,14 @@ class ActorCriticConfig:
     eval_seed: int = 10_000
     checkpoint_every: int = 20
     seed: int = 2
+    num_workers: int = 1
 
     def __post_init__(self):
         if self.algorithm not in ("a2c", "ppo"):
             raise ValueError(f"algorithm must be 'a2c' or 'ppo', got {self.algorithm!r}")
-        require_positive(self, "total_frames", "envs", "rollout_steps", "eval_every", "checkpoint_every")
+        require_positive(self, "total_frames", "envs", "rollout_steps", "eval_every", "checkpoint_every", "num_workers")
+        if self.envs % self.num_workers:
+            raise ValueError(f"envs ({self.envs}) must be a multiple of num_workers ({self.num_workers})")
 
     @property
     def frames_per_batch(self) -> int:
@@ -66,6 +78,25 @@ def _training_env(config: ActorCriticConfig, platform: PlatformConfig, actor, se
     # Raw rewards are about -17 a step early on: scale them or the critic loss explodes.
     transforms.append(RewardScaling(loc=0.0, scale=config.reward_scale))
     return TransformedEnv(DisturbedPlatformEnv(config.envs, platform, seed=seed), Compose(*transforms))
+
+
+def _worker_env(config: ActorCriticConfig, platform: PlatformConfig, actor, seed: int) -> TransformedEnv:
+    """A collector process's env; its exploration noise is seeded too (the process's own generator)."""
+    torch.set_num_threads(1)
+    torch.manual_seed(seed)
+    return _training_env(config, platform, actor, seed)
+
+
+def _collector(config: ActorCriticConfig, platform: PlatformConfig, actor, seed: int, total_frames: int):
+    if config.num_workers == 1:
+        return Collector(_training_env(config, platform, actor, seed), actor,
+                         frames_per_batch=config.frames_per_batch, total_frames=total_frames)
+    per_worker = replace(config, envs=config.envs // config.num_workers, num_workers=1)
+    makers = [partial(_worker_env, per_worker, platform, actor, seed + 104_729 * (w + 1))
+              for w in range(config.num_workers)]
+    # cat_results=0: each worker's [envs / num_workers, T] batch joins along the batch, not time.
+    return MultiSyncCollector(makers, actor, frames_per_batch=config.frames_per_batch, total_frames=total_frames,
+                              cat_results=0)
 
 
 @isolated_rng
@@ -123,9 +154,8 @@ def train_actor_critic(actor, critic, run_dir, config: ActorCriticConfig | None 
     if remaining <= 0:
         return history[-1] if history else {}
     # A fresh env seed per resumed segment keeps a resumed run deterministic.
-    env = _training_env(config, platform, actor, seed=config.seed * 7919 + start)
-    collector = Collector(env, actor, frames_per_batch=config.frames_per_batch,
-                          total_frames=-(-remaining // config.frames_per_batch) * config.frames_per_batch)
+    collector = _collector(config, platform, actor, config.seed * 7919 + start,
+                           -(-remaining // config.frames_per_batch) * config.frames_per_batch)
     log = make_logger(logger, run_dir / "logs", name)
     summary = history[-1] if history else {}
     t0 = time.perf_counter() - elapsed
@@ -164,6 +194,8 @@ def train_actor_critic(actor, critic, run_dir, config: ActorCriticConfig | None 
             if frames >= config.total_frames:
                 break
     finally:
+        threads = torch.get_num_threads()
         collector.shutdown()
+        torch.set_num_threads(threads)  # closing a multi-process env can reset the thread count
         bar.close()
     return summary
