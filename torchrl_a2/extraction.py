@@ -20,7 +20,7 @@ from torchrl_a2.analysis.switching import AxisSwitchingReport, analyse_cycles
 from torchrl_a2.artifacts import atomic_write_json, atomic_write_text, save_torch
 from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.evaluation import evaluate, evaluation_episodes
-from torchrl_a2.presets import config_from_section
+from torchrl_a2.presets import check_int_options, config_from_section
 from torchrl_a2.quantized import QuantizedDOBNet, load_quantized
 
 __all__ = ["ExtractConfig", "resolve_extract_config", "record_quantized_codes", "extract_machine"]
@@ -59,14 +59,8 @@ class ExtractConfig:
         return config_from_section(cls, section, "extract")
 
     def __post_init__(self):
-        for name in ("episodes", "key_episodes", "policy_episodes"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"extract.{name} must be a positive int, got {value!r}")
-        for name in ("seed", "diagram_episodes"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-                raise ValueError(f"extract.{name} must be a non-negative int, got {value!r}")
+        check_int_options(self, "extract", positive=("episodes", "key_episodes", "policy_episodes"),
+                          non_negative=("seed", "diagram_episodes"))
         if self.key_episodes > self.episodes:
             raise ValueError(f"extract.key_episodes ({self.key_episodes}) must be at most extract.episodes "
                              f"({self.episodes})")

@@ -30,10 +30,11 @@ from tqdm.auto import tqdm
 
 from torchrl_a2.artifacts import atomic_write_json, save_torch
 from torchrl_a2.checkpoint import load_checkpoint, save_checkpoint
+from torchrl_a2.controllers.classical import mass_matrix
 from torchrl_a2.controllers.hybrid import AXIS_MODES, FEATURES, LINEAR, HybridController, axis_modes, hybrid_features
 from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.evaluation import evaluate, evaluation_episodes
-from torchrl_a2.presets import config_from_section
+from torchrl_a2.presets import check_int_options, config_from_section
 
 __all__ = ["HybridConfig", "fit_affine_law", "fit_guards", "network_actions", "fit_hybrid", "run_hybrid",
            "save_hybrid", "load_hybrid"]
@@ -79,14 +80,8 @@ class HybridConfig:
         return config_from_section(cls, section, "hybrid")
 
     def __post_init__(self):
-        for name in ("episodes", "validation_episodes", "min_steps", "figure_episodes"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"hybrid.{name} must be a positive int, got {value!r}")
-        for name in ("seed", "rounds", "validation_seed"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-                raise ValueError(f"hybrid.{name} must be a non-negative int, got {value!r}")
+        check_int_options(self, "hybrid", positive=("episodes", "validation_episodes", "min_steps", "figure_episodes"),
+                          non_negative=("seed", "rounds", "validation_seed"))
         if not isinstance(self.enabled, bool):
             raise ValueError(f"hybrid.enabled must be true or false, got {self.enabled!r}")
         if not 0 < float(self.level) < 1:
@@ -101,35 +96,30 @@ def _count_check(count: int, min_steps: int, what: str) -> None:
 
 
 def fit_affine_law(features: torch.Tensor, modes: torch.Tensor, actions: torch.Tensor, min_steps: int = 50):
-    """Least-squares affine law of each axis's linear mode: ``(law [3, 5], quality per axis)``.
+    """Least-squares affine law ``[3, 5]`` of each axis's linear mode (gains on :data:`FEATURES`, offset).
 
-    ``features`` [N, 3, 4], ``modes`` [N, 3], ``actions`` [N, 3]. Quality: R² and residual standard
-    deviation on the steps fitted, and their count.
+    ``features`` [N, 3, 4], ``modes`` [N, 3], ``actions`` [N, 3]. The fit's quality is measured on
+    the controller it goes into (``fit_hybrid``'s report).
     """
-    law, quality = torch.zeros(3, 5), []
+    law = torch.zeros(3, 5)
     for axis in range(3):
         mask = modes[:, axis] == LINEAR
         _count_check(int(mask.sum()), min_steps, f"axis {AXES[axis]}, mode {AXIS_MODES[LINEAR]!r},")
         x = torch.cat([features[mask, axis], torch.ones(int(mask.sum()), 1)], 1).double()
         y = actions[mask, axis].double()
-        w = torch.linalg.lstsq(x, y[:, None]).solution[:, 0]
-        residual = y - x @ w
-        law[axis] = w.float()
-        quality.append({"r2": float(1 - residual.var() / y.var()), "residual_std": float(residual.std()),
-                        "steps": int(mask.sum())})
-    return law, quality
+        law[axis] = torch.linalg.lstsq(x, y[:, None]).solution[:, 0].float()
+    return law
 
 
 def fit_guards(features: torch.Tensor, prev_modes: torch.Tensor, modes: torch.Tensor, min_steps: int = 50,
                l2: float = 1e-4):
-    """Multinomial logistic guards per axis and mode left: ``(weight [3, 3, 4, 3], bias [3, 3, 3], accuracy)``.
+    """Multinomial logistic guards per axis and mode left: ``(weight [3, 3, 4, 3], bias [3, 3, 3])``.
 
     ``features`` [N, 3, 4] at step ``t``, ``prev_modes`` [N, 3] the modes at ``t - 1``, ``modes`` [N, 3]
     the modes to predict. Fitted by L-BFGS from zero on standardized features (deterministic).
     """
-    weight, bias, accuracy = torch.zeros(3, 3, 4, 3), torch.zeros(3, 3, 3), []
+    weight, bias = torch.zeros(3, 3, 4, 3), torch.zeros(3, 3, 3)
     for axis in range(3):
-        row = []
         for mode in range(3):
             mask = prev_modes[:, axis] == mode
             _count_check(int(mask.sum()), min_steps, f"axis {AXES[axis]}, switching from {AXIS_MODES[mode]!r},")
@@ -149,10 +139,7 @@ def fit_guards(features: torch.Tensor, prev_modes: torch.Tensor, modes: torch.Te
             with torch.no_grad():
                 weight[axis, mode] = (w / sd[:, None]).float()
                 bias[axis, mode] = (b - (mu / sd) @ w).float()
-                row.append({"accuracy": float(((xn @ w + b).argmax(-1) == y).double().mean()),
-                            "steps": int(mask.sum())})
-        accuracy.append(row)
-    return weight, bias, accuracy
+    return weight, bias
 
 
 @torch.no_grad()
@@ -167,11 +154,6 @@ def _bound(platform: PlatformConfig) -> float:
     if not bool((bound == bound[0]).all()):
         raise ValueError(f"the hybrid controller needs one action_bound for every axis, got {platform.action_bound!r}")
     return float(bound[0])
-
-
-def _mass(platform: PlatformConfig) -> torch.Tensor:
-    m = torch.as_tensor(platform.mass, dtype=torch.float32)
-    return torch.eye(3) * m if m.numel() == 1 else m.reshape(3, 3)
 
 
 class _Data:
@@ -202,22 +184,24 @@ def fit_hybrid(net, config: HybridConfig | dict | None = None, platform: Platfor
     """
     cfg = config if isinstance(config, HybridConfig) else HybridConfig.from_dict(config)
     platform = platform if platform is not None else PlatformConfig()
-    bound, mass, gravity = _bound(platform), _mass(platform), torch.as_tensor(platform.gravity, dtype=torch.float32)
+    bound, mass = _bound(platform), mass_matrix(platform.mass)
+    gravity = torch.as_tensor(platform.gravity, dtype=torch.float32)
 
     def features_of(td):
         return hybrid_features(td["observation"], td["prev_action"], mass, gravity, platform.dt)
 
     bar = tqdm(total=cfg.rounds + 1, desc="hybrid fit", disable=not progress)
     recorded = evaluate(net.policy, platform, cfg.episodes, cfg.seed, return_trajectories=True).rollout
-    net_modes = axis_modes(recorded["action"].clamp(-bound, bound), bound, cfg.level)
+    net_actions = recorded["action"].clamp(-bound, bound)
+    net_modes = axis_modes(net_actions, bound, cfg.level)
     net_features = features_of(recorded)
     data = _Data()
-    data.add(net_features, _previous(net_modes), net_modes, recorded["action"].clamp(-bound, bound))
+    data.add(net_features, _previous(net_modes), net_modes, net_actions)
     rounds, best = [], None
     for k in range(cfg.rounds + 1):
         feats, prev, modes, actions = data.tensors()
-        law, _ = fit_affine_law(feats, modes, actions, cfg.min_steps)
-        weight, bias, _ = fit_guards(feats, prev, modes, cfg.min_steps)
+        law = fit_affine_law(feats, modes, actions, cfg.min_steps)
+        weight, bias = fit_guards(feats, prev, modes, cfg.min_steps)
         ctrl = HybridController(law, weight, bias, bound=bound, dt=platform.dt, mass=mass, gravity=gravity)
         val = evaluate(ctrl, platform, cfg.validation_episodes, cfg.validation_seed)
         r = float(val.regulation_error.mean())
@@ -236,7 +220,7 @@ def fit_hybrid(net, config: HybridConfig | dict | None = None, platform: Platfor
     _, kept, ctrl = best
     # Fit quality of the kept controller on the network's own closed loop.
     flat = lambda t: t.flatten(0, 1)  # noqa: E731
-    law_quality = _law_quality(ctrl, flat(net_features), flat(net_modes), flat(recorded["action"].clamp(-bound, bound)))
+    law_quality = _law_quality(ctrl, flat(net_features), flat(net_modes), flat(net_actions))
     guard_quality = _guard_quality(ctrl, flat(net_features), flat(_previous(net_modes)), flat(net_modes))
     report = {"rounds": rounds, "kept_round": kept, "law": law_quality, "guards": guard_quality,
               "recorded_episodes": cfg.episodes, "level": cfg.level,

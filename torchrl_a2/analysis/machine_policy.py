@@ -93,7 +93,10 @@ class MachinePolicy(TensorDictModuleBase):
         # Last row: the all-zero code for groups that never emitted an action.
         self.register_buffer("action_codes", torch.as_tensor(codes, dtype=torch.float32), persistent=False)
         self.observation_decoder, self.observation_width = observation_decoder, observation_width
-        self._known: torch.Tensor | None = None  # recorded observation codes, for the nearest-code fallback
+        # The recorded observation codes for the nearest-code fallback, built on first use: as
+        # thermometer codes (digit distance) or decoded, with their k-d tree (decoded value).
+        self._known_thermometer: torch.Tensor | None = None
+        self._known_decoded: tuple | None = None
         self.reset_stats()
 
     @classmethod
@@ -159,31 +162,30 @@ class MachinePolicy(TensorDictModuleBase):
 
     # ------------------------------------------------------------------ stepping
     def _observation_groups(self, codes: np.ndarray, groups: np.ndarray) -> np.ndarray:
-        index = self.machine.observation_index
-        raw = index.lookup(codes)
+        raw = self.machine.observation_index.lookup(codes)
         unknown = np.flatnonzero(raw < 0)
         if len(unknown):
-            # Nearest recorded code (L1, ties: lowest index) among those whose group has a recorded
-            # transition from the current group; among all codes when there is none. One batched
-            # distance matrix per step: a per-query search was the bottleneck of closed-loop runs.
-            if self.observation_decoder is not None:
-                raw[unknown] = self._nearest_decoded(codes[unknown], groups[unknown])
-                self.observation_fallbacks += len(unknown)
-                return self.machine.observation_group[raw]
-            else:
-                if self._known is None:
-                    self._known = _thermometer(index.codes)
-                query = _thermometer(codes[unknown])
-                # L1 between ternary codes = squared distance between their 0/1 thermometer codes: a matmul.
-                dist = (query.sum(1, keepdim=True) + self._known.sum(1) - 2.0 * query @ self._known.T).round()
-            defined = torch.from_numpy(self.machine.transition[groups[unknown]] >= 0)
-            allowed = defined[:, torch.from_numpy(self.machine.observation_group)]
-            best = dist.masked_fill(~allowed, float("inf")).argmin(1)
-            none = ~allowed.any(1)
-            best[none] = dist[none].argmin(1)
-            raw[unknown] = best.numpy()
+            nearest = self._nearest_decoded if self.observation_decoder is not None else self._nearest_l1
+            raw[unknown] = nearest(codes[unknown], groups[unknown])
         self.observation_fallbacks += len(unknown)
         return self.machine.observation_group[raw]
+
+    def _nearest_l1(self, codes: np.ndarray, groups: np.ndarray) -> np.ndarray:
+        """For each unknown code, the nearest recorded code (L1, ties: lowest index) among those whose
+        group has a recorded transition from the row's current group; among all codes when there is
+        none. One batched distance matrix per step: a per-query search was the bottleneck of
+        closed-loop runs."""
+        if self._known_thermometer is None:
+            self._known_thermometer = _thermometer(self.machine.observation_index.codes)
+        known, query = self._known_thermometer, _thermometer(codes)
+        # L1 between ternary codes = squared distance between their 0/1 thermometer codes: a matmul.
+        dist = (query.sum(1, keepdim=True) + known.sum(1) - 2.0 * query @ known.T).round()
+        defined = torch.from_numpy(self.machine.transition[groups] >= 0)
+        allowed = defined[:, torch.from_numpy(self.machine.observation_group)]
+        best = dist.masked_fill(~allowed, float("inf")).argmin(1)
+        none = ~allowed.any(1)
+        best[none] = dist[none].argmin(1)
+        return best.numpy()
 
     def _nearest_decoded(self, codes: np.ndarray, groups: np.ndarray, k: int = 32) -> np.ndarray:
         """For each unknown code, the recorded code whose decoded observation is nearest (Euclidean)
@@ -192,10 +194,10 @@ class MachinePolicy(TensorDictModuleBase):
         a row with no allowed code among them is searched exhaustively over its allowed codes."""
         from scipy.spatial import cKDTree
 
-        if self._known is None:
+        if self._known_decoded is None:
             known = self._decode_observations(self.machine.observation_index.codes).double().numpy()
-            self._known = (known, cKDTree(known))
-        known, tree = self._known
+            self._known_decoded = (known, cKDTree(known))
+        known, tree = self._known_decoded
         query = self._decode_observations(codes).double().numpy()
         k = min(k, len(known))
         _, nearest = tree.query(query, k=k)

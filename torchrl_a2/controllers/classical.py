@@ -8,7 +8,18 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import TensorDictPrimer
 
 __all__ = ["ZeroController", "SaturatedPD", "DisturbanceObserverPD", "TUNED_LEAD_DOB_PD", "lead_dob_pd",
-           "observer_estimate"]
+           "observer_estimate", "mass_matrix"]
+
+
+def mass_matrix(mass) -> torch.Tensor:
+    """``M`` as a float32 [3, 3] tensor from a scalar mass or a 3x3 inertia matrix (nested lists).
+
+    Examples:
+        >>> mass_matrix(2.0).diagonal().tolist()
+        [2.0, 2.0, 2.0]
+    """
+    m = torch.as_tensor(mass, dtype=torch.float32)
+    return torch.eye(3) * m if m.numel() == 1 else m.reshape(3, 3)
 
 
 def observer_estimate(velocity: torch.Tensor, prev_velocity: torch.Tensor, prev_action: torch.Tensor,
@@ -111,8 +122,7 @@ class DisturbanceObserverPD(TensorDictModuleBase):
         if not lead >= 0:
             raise ValueError(f"lead must be >= 0 steps, got {lead}")
         self.kp, self.kd, self.bound, self.dt, self.lead = float(kp), float(kd), float(bound), float(dt), float(lead)
-        m = torch.as_tensor(mass, dtype=torch.float32)
-        self.register_buffer("mass", torch.eye(3) * m if m.numel() == 1 else m.reshape(3, 3))
+        self.register_buffer("mass", mass_matrix(mass))
         self.register_buffer("gravity", torch.as_tensor(gravity, dtype=torch.float32))
         self.in_keys = ["observation", "prev_action", "step_count", self.state_key]
         self.out_keys = ["action", "disturbance_estimate", ("next", *self.state_key)]

@@ -11,7 +11,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import TensorDictPrimer
 
-from torchrl_a2.controllers.classical import observer_estimate
+from torchrl_a2.controllers.classical import mass_matrix, observer_estimate
 
 __all__ = ["HybridController", "AXIS_MODES", "FEATURES", "axis_modes", "hybrid_features"]
 
@@ -109,8 +109,7 @@ class HybridController(TensorDictModuleBase):
         self.register_buffer("law", law.detach().float().clone())
         self.register_buffer("guard_weight", guard_weight.detach().float().clone())
         self.register_buffer("guard_bias", guard_bias.detach().float().clone())
-        m = torch.as_tensor(mass, dtype=torch.float32)
-        self.register_buffer("mass", torch.eye(3) * m if m.numel() == 1 else m.reshape(3, 3))
+        self.register_buffer("mass", mass_matrix(mass))
         self.register_buffer("gravity", torch.as_tensor(gravity, dtype=torch.float32))
         self.bound, self.dt = float(bound), float(dt)
         self.in_keys = ["observation", "prev_action", "step_count", *self.state_keys]

@@ -11,7 +11,7 @@ import dataclasses
 import json
 from importlib import resources
 
-__all__ = ["load_preset", "available_presets", "config_from_section"]
+__all__ = ["load_preset", "available_presets", "config_from_section", "check_int_options"]
 
 
 def available_presets() -> list[str]:
@@ -24,6 +24,24 @@ def load_preset(name: str) -> dict:
     if name not in names:
         raise ValueError(f"unknown preset {name!r}; available: {names}")
     return copy.deepcopy(json.loads(resources.files(__name__).joinpath(f"{name}.json").read_text()))
+
+
+def check_int_options(config, section: str, positive: tuple = (), non_negative: tuple = ()) -> None:
+    """Refuses (``ValueError`` naming ``section.option``) a field of ``config`` in ``positive`` that
+    is not an int >= 1, or one in ``non_negative`` that is not an int >= 0 (bools are not ints here).
+
+    Examples:
+        >>> from types import SimpleNamespace
+        >>> check_int_options(SimpleNamespace(episodes=0), "extract", positive=("episodes",))
+        Traceback (most recent call last):
+        ...
+        ValueError: extract.episodes must be a positive int, got 0
+    """
+    for names, low, kind in ((positive, 1, "positive"), (non_negative, 0, "non-negative")):
+        for name in names:
+            value = getattr(config, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < low:
+                raise ValueError(f"{section}.{name} must be a {kind} int, got {value!r}")
 
 
 def config_from_section(cls, section: dict | None, name: str):

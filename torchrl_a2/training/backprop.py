@@ -19,7 +19,7 @@ from torchrl_a2.training.common import (ResumableState, cosine_lr, evaluation_me
                                         make_logger,
                                         require_positive)
 
-__all__ = ["BackpropConfig", "closed_loop_norms", "backprop_finetune"]
+__all__ = ["BackpropConfig", "closed_loop_norms", "regulation_loss", "backprop_finetune"]
 
 
 @dataclass(frozen=True)
@@ -68,6 +68,20 @@ def closed_loop_norms(step_fn: Callable, observation: torch.Tensor, params, plat
         prev = u
         norms.append(torch.cat([q, v], -1).norm(dim=-1))
     return torch.stack(norms, 1)
+
+
+def regulation_loss(norms: torch.Tensor, window: tuple[int, int], temperature: float,
+                    max_weight: float = 1.0) -> torch.Tensor:
+    """Mean ``||x||`` over t = 1..T plus ``max_weight`` times a soft maximum of ``||x||`` over
+    ``window`` (inclusive; the smooth regulation error), from :func:`closed_loop_norms`' ``[E, T + 1]``.
+
+    Examples:
+        >>> round(regulation_loss(torch.tensor([[9.0, 1.0, 3.0]]), (1, 2), temperature=1e-3).item(), 3)
+        5.0
+    """
+    lo, hi = window
+    soft_max = temperature * torch.logsumexp(norms[:, lo:hi + 1] / temperature, dim=1)
+    return norms[:, 1:].mean() + max_weight * soft_max.mean()
 
 
 def _dobnet_step(net):
@@ -131,8 +145,7 @@ def backprop_finetune(net, run_dir, config: BackpropConfig | None = None, platfo
         norms = closed_loop_norms(step_fn, td["observation"], env.disturbance_params, platform)
         frames += norms.shape[0] * platform.max_steps
         window = norms[:, lo:hi + 1]
-        soft_max = config.temperature * torch.logsumexp(window / config.temperature, dim=1)
-        loss = norms[:, 1:].mean() + config.max_weight * soft_max.mean()
+        loss = regulation_loss(norms, config.window, config.temperature, config.max_weight)
         optimizer.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, config.grad_clip)

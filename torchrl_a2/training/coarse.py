@@ -30,7 +30,8 @@ from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.modules import DOBNet, hidden_quantizer, observation_quantizer
 from torchrl_a2.modules.quantization import Quantizer
 from torchrl_a2.quantized import QuantizedDOBNet
-from torchrl_a2.training.backprop import closed_loop_norms
+from torchrl_a2.presets import check_int_options
+from torchrl_a2.training.backprop import closed_loop_norms, regulation_loss
 from torchrl_a2.training.common import (ResumableState, cosine_lr, evaluation_metrics, isolated_rng, log_record,
                                         make_logger)
 
@@ -85,15 +86,9 @@ class CoarseCodeConfig:
     seed: int = 0
 
     def __post_init__(self):
-        for name in ("observation_code", "hidden_code", "pretrain_episodes", "iterations", "episodes",
-                     "eval_every", "eval_episodes", "checkpoint_every"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"coarse.{name} must be a positive int, got {value!r}")
-        for name in ("pretrain_steps", "ramp"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-                raise ValueError(f"coarse.{name} must be a non-negative int, got {value!r}")
+        check_int_options(self, "coarse", positive=("observation_code", "hidden_code", "pretrain_episodes", "iterations",
+                                                    "episodes", "eval_every", "eval_episodes", "checkpoint_every"),
+                          non_negative=("pretrain_steps", "ramp"))
         if not 0 < self.lr_min <= self.lr:
             raise ValueError(f"coarse.lr and coarse.lr_min must satisfy 0 < lr_min <= lr, got {self.lr}, {self.lr_min}")
         if not 0 <= self.window[0] <= self.window[1]:
@@ -230,7 +225,7 @@ def train_coarse_codes(net: DOBNet, action_quantizer: Quantizer, run_dir, config
         td = env.reset()
         norms = closed_loop_norms(step, td["observation"], env.disturbance_params, platform)
         window = norms[:, lo:hi + 1]
-        task = norms[:, 1:].mean() + (config.temperature * torch.logsumexp(window / config.temperature, 1)).mean()
+        task = regulation_loss(norms, config.window, config.temperature)
         reconstruction = torch.stack(step.errors).mean()
         optimizer.zero_grad()
         (task + config.reconstruction_weight * reconstruction).backward()

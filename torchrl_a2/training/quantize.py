@@ -17,7 +17,7 @@ from torchrl_a2.evaluation import evaluate
 from torchrl_a2.modules import load_dobnet
 from torchrl_a2.modules.quantization import (QBN, BalancedTernaryQuantizer, Quantizer, action_quantizer,
                                              hidden_quantizer, load_quantizer, observation_quantizer, save_quantizer)
-from torchrl_a2.presets import config_from_section
+from torchrl_a2.presets import check_int_options, config_from_section
 from torchrl_a2.quantized import QuantizedDOBNet, load_quantized, save_quantized
 from torchrl_a2.training.a2c import ActorCriticConfig, train_actor_critic
 from torchrl_a2.training.backprop import BackpropConfig, backprop_finetune, closed_loop_norms
@@ -276,11 +276,9 @@ def _finetune(qnet: QuantizedDOBNet, out_dir: Path, plan, platform: PlatformConf
 
 def _check_quantize_config(cfg: "QuantizeConfig") -> None:
     """Every option of ``cfg``, checked (``ValueError`` naming ``quantize.<option>``)."""
-    for name in ("observation_code", "action_code", "hidden_code", "collect_episodes", "qbn_steps", "hidden_steps",
-                 "qbn_batch_size", "hidden_episodes", "hidden_rounds", "validation_episodes"):
-        value = getattr(cfg, name)
-        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-            raise ValueError(f"quantize.{name} must be a positive int, got {value!r}")
+    check_int_options(cfg, "quantize", positive=("observation_code", "action_code", "hidden_code", "collect_episodes",
+                                                 "qbn_steps", "hidden_steps", "qbn_batch_size", "hidden_episodes",
+                                                 "hidden_rounds", "validation_episodes"))
     bad_roles = [r for r in cfg.standardize if r not in _ROLES]
     if bad_roles:
         raise ValueError(f"quantize.standardize names unknown quantizer(s) {bad_roles}; choose from {list(_ROLES)}")
