@@ -275,3 +275,17 @@ def test_observation_refinement_only_makes_moves_that_keep_the_cover_closed():
                         assert closed_partition_is_valid(mmn, moved), (r, b, labels)
                         allowed += 1
     assert allowed > 100
+
+
+def test_observation_entries_without_integer_keys_are_the_same(monkeypatch):
+    """Millions of observations and blocks overflow one int64 key per entry: the sorted-columns path
+    gives the same entries (forced here on a small case)."""
+    import numpy as np
+    import importlib
+    observations = importlib.import_module("torchrl_a2.analysis.minimize.observations")
+    rng = np.random.default_rng(0)
+    t_obs, g_src, g_dst = rng.integers(0, 50, 500), rng.integers(0, 9, 500), rng.integers(0, 9, 500)
+    keyed = observations._observation_entries(50, t_obs, g_src, g_dst, 9)
+    monkeypatch.setattr(observations, "_MAX_KEY", 0)
+    sorted_columns = observations._observation_entries(50, t_obs, g_src, g_dst, 9)
+    assert all(np.array_equal(a, b) for a, b in zip(keyed, sorted_columns))

@@ -211,3 +211,55 @@ def test_every_machine_offers_the_same_read_only_interface():
         save_machine(m, path)
         back = load_machine(path)
         assert type(back) is type(m) and back.to_dict() == m.to_dict()
+
+
+def test_grouping_does_not_overflow_with_millions_of_states_and_observations():
+    """(state, observation, successor) keys of 8M-row machines: their product overflows int64."""
+    import numpy as np
+    from torchrl_a2.analysis.moore import _group_conflicts
+    from torchrl_a2.analysis.minimize.merging import closed_partition_is_valid
+    n = 8_000_001
+    src = np.array([n - 1, n - 1, 5, n - 2], dtype=np.int64)
+    obs = np.array([n - 3, n - 3, 7, n - 3], dtype=np.int64)
+    dst = np.array([n - 4, n - 5, n - 1, n - 4], dtype=np.int64)
+    s, o, v, count, conflicts = _group_conflicts(src, obs, dst, n)
+    got = sorted(zip(s.tolist(), o.tolist(), count.tolist()))
+    assert got == [(5, 7, 1), (n - 2, n - 3, 1), (n - 1, n - 3, 2)]
+    assert len(conflicts) == 1 and sorted(conflicts[0][1]) == [n - 5, n - 4]
+    # A machine with millions of raw states: two transitions on one observation.
+    t_src, t_obs, t_dst = np.array([5, n - 2]), np.array([n - 3, n - 3]), np.array([n - 1, n - 4])
+    mmn = MooreMachine(hidden_codes=np.zeros((n, 1), np.int8), observation_codes=np.zeros((n, 1), np.int8),
+                       action_codes=np.zeros((1, 1), np.int8), state_action=np.full(n, -1), state_count=np.ones(n),
+                       transition_state=t_src, transition_observation=t_obs, transition_next=t_dst,
+                       transition_count=np.ones(2), episode_state_index=np.zeros(0), episode_observation_index=np.zeros(0),
+                       episode_offsets=np.zeros(1))
+    assert closed_partition_is_valid(mmn, np.arange(n))
+    merged = np.arange(n)
+    merged[n - 2] = 5  # one block reads n-3 and goes to two blocks: not closed
+    assert not closed_partition_is_valid(mmn, merged)
+    merged[n - 4] = n - 1  # ... unless the two successors share a block too
+    assert closed_partition_is_valid(mmn, merged)
+
+
+@pytest.mark.parametrize("collide", [False, True])
+def test_wide_codes_unique_and_lookup_through_hashes_stay_exact(monkeypatch, collide):
+    """Wide codes are uniqued and looked up through a 64-bit hash a row; a hash collision (forced
+    here) falls back to the full keys, with the same results."""
+    import numpy as np
+    import torchrl_a2.analysis._codes as codes
+    rng = np.random.default_rng(0)
+    a = rng.integers(-1, 2, size=(3000, 70)).astype(np.int8)
+    a[1000:2000] = a[:1000]
+    keys = codes.pack_codes(a)
+    first, inverse = codes.unique_inverse(keys)  # the full-key path, as reference
+    rank = np.empty(len(first), np.int64)
+    by_first = np.argsort(first, kind="stable")
+    rank[by_first] = np.arange(len(first))
+    if collide:
+        monkeypatch.setattr(codes, "hash_keys", lambda k: np.zeros(len(k), np.uint64) + (np.arange(len(k)) % 7).astype(np.uint64))
+    uniq, inv = codes.unique_rows(a)
+    assert np.array_equal(uniq, a[first[by_first]]) and np.array_equal(inv, rank[inverse])
+    index = codes.CodeIndex(uniq)
+    query = np.concatenate([a[:500], rng.integers(-1, 2, size=(300, 70)).astype(np.int8)])
+    found = index.lookup(query)
+    assert np.array_equal(uniq[found[:500]], a[:500]) and (found[500:] == -1).all()

@@ -38,7 +38,7 @@ def test_extract_machine_artifacts(tmp_path):
     assert sizes["state_lower_bound"] <= sizes["reduced_states"]
     summary = json.loads((tmp_path / "machine" / "summary.json").read_text())
     assert summary["machine_policy"]["episodes"] == 4
-    for name in ("mmn.json", "reduced.json", "kmmn.json", "kmmn.dot", "key_states.md", "records.pt"):
+    for name in ("mmn.json", "reduced.json", "kmmn.json", "kmmn.dot", "key_states.md", "records/meta.json"):
         assert (tmp_path / "machine" / name).exists(), name
     with pytest.raises(ValueError, match="unknown extract option"):
         extract_machine(qpath, tmp_path / "m2", {"episdes": 3})

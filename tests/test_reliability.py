@@ -326,12 +326,12 @@ def test_same_seed_same_artifacts_and_another_seed_differs(tmp_path):
     torch.manual_seed(2)  # the user's global seed plays no part
     run_pipeline(tmp_path / "b", config, logger=None, progress=False)
     a, b = _artifact_digests(tmp_path / "a"), _artifact_digests(tmp_path / "b")
-    assert {"train/dobnet.pt", "quantize/quantized_dobnet.pt", "machine/records.pt", "report.md"} <= set(a)
+    assert {"train/dobnet.pt", "quantize/quantized_dobnet.pt", "machine/records/hidden_code.memmap", "report.md"} <= set(a)
     assert _same(a, b)
     run_pipeline(tmp_path / "c", {**config, "seed": 4}, logger=None, progress=False)
     c = _artifact_digests(tmp_path / "c")
     assert not torch.equal(a["train/dobnet.pt"]["observer.gru.weight_ih_l0"], c["train/dobnet.pt"]["observer.gru.weight_ih_l0"])
-    assert a["machine/records.pt"] != c["machine/records.pt"]
+    assert a["machine/records/hidden_code.memmap"] != c["machine/records/hidden_code.memmap"]
 
 
 # --- faults survived -------------------------------------------------------------------------------
@@ -379,7 +379,7 @@ def test_pipeline_killed_during_extraction_resumes_to_the_same_report(tmp_path, 
     proc = subprocess.Popen([*args, str(killed), json.dumps(config)], stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     deadline = time.time() + 300
-    while not (killed / "machine" / "records.pt").exists() and time.time() < deadline and proc.poll() is None:
+    while not (killed / "machine" / "records" / "meta.json").exists() and time.time() < deadline and proc.poll() is None:
         time.sleep(0.02)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
@@ -399,13 +399,14 @@ def test_corrupted_artifact_is_detected_and_the_stage_redone_or_refused(tmp_path
     out = tmp_path / "run"
     pipeline.run_pipeline(out, config, progress=False)
     before = _artifact_digests(out)
-    records = out / "machine" / "records.pt"
+    records = out / "machine" / "records" / "hidden_code.memmap"
     records.write_bytes(records.read_bytes()[: records.stat().st_size // 2])  # cut in half
-    with pytest.raises(ArtifactError, match="records.pt is truncated"):
-        load_torch(records)
+    from torchrl_a2.analysis import load_records
+    with pytest.raises(ArtifactError, match="hidden_code.memmap is truncated"):
+        load_records(records.parent)
     capsys.readouterr()
     pipeline.run_pipeline(out, config, progress=False)
-    assert "machine/records.pt no longer match" in capsys.readouterr().out
+    assert "machine/records/hidden_code.memmap no longer match" in capsys.readouterr().out
     assert _same(_artifact_digests(out), before)
     # The report stage alone refuses a damaged input by name instead of drawing from it.
     episodes = out / "evaluation" / "episodes.pt"

@@ -4,6 +4,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import torch
+from tensordict import TensorDictBase
+
 from torchrl_a2.artifacts import ArtifactError, atomic_write_json, atomic_write_text, load_torch, save_torch
 
 __all__ = ["save_checkpoint", "load_checkpoint", "atomic_write_text", "atomic_write_json", "CheckpointError"]
@@ -25,8 +28,27 @@ def save_checkpoint(path, kind: str, config: dict, state: dict, **extra) -> None
         >>> load_checkpoint(p, "demo", {"width": 2})["config"]
         {'width': 2}
     """
-    payload = {"format": FORMAT, "kind": kind, "config": config, **state, **extra}
+    payload = {"format": FORMAT, "kind": kind, "config": config, **_on_cpu(state), **_on_cpu(extra)}
     save_torch(path, payload)
+
+
+def _on_cpu(obj):
+    """Tensors moved to the CPU, containers rebuilt only where one held a GPU tensor: a checkpoint
+    written on a GPU loads anywhere, and one written on the CPU is saved exactly as before."""
+    if isinstance(obj, (torch.Tensor, TensorDictBase)):  # a TensorDict: e.g. a replay buffer's contents
+        return obj if obj.device is not None and obj.device.type == "cpu" else obj.cpu()
+    if isinstance(obj, dict):
+        moved = {k: _on_cpu(v) for k, v in obj.items()}
+        if all(moved[k] is v for k, v in obj.items()):
+            return obj
+        out = type(obj)(moved)
+        if hasattr(obj, "_metadata"):  # a state_dict's per-module versions
+            out._metadata = obj._metadata
+        return out
+    if isinstance(obj, (list, tuple)):
+        moved = [_on_cpu(v) for v in obj]
+        return obj if all(m is v for m, v in zip(moved, obj)) else type(obj)(moved)
+    return obj
 
 
 def _diff(expected: dict, found: dict, prefix: str = "") -> list[str]:

@@ -65,10 +65,11 @@ def _cmd_evaluate(args) -> int:
     from torchrl_a2.evaluation import evaluate
 
     torch.set_num_threads(1)
+    device = _device(args)
     rows = {}
     for name in args.policy:
         policy = (lambda env: resolve_policy("teacher", env)) if name == "teacher" else resolve_policy(name)
-        rows[name] = evaluate(policy, episodes=args.episodes, seed=args.seed).summary()
+        rows[name] = evaluate(policy, episodes=args.episodes, seed=args.seed, device=device).summary()
     if args.json == "-":  # the JSON alone on stdout, for pipes
         import json
         print(json.dumps(rows, indent=1))
@@ -79,6 +80,12 @@ def _cmd_evaluate(args) -> int:
         atomic_write_json(args.json, rows)
         print(f"wrote {args.json}")
     return 0
+
+
+def _device(args):
+    """``--device`` resolved (a bad value or a missing GPU: exit 2 before any work)."""
+    from torchrl_a2.devices import resolve_device
+    return resolve_device(args.device)
 
 
 def _load_config(args) -> dict:
@@ -97,7 +104,9 @@ def _cmd_train(args) -> int:
     if args.seed is not None:
         preset["seed"] = args.seed
     validate_config({**preset, "source": "cli"})  # a bad option is refused before anything is written
-    _, metrics = train_dobnet(apply_run_seed(preset), args.out, logger=args.logger, progress=not args.no_progress)
+    device = _device(args)
+    _, metrics = train_dobnet(apply_run_seed(preset), args.out, logger=args.logger, progress=not args.no_progress,
+                              device=device)
     ev = metrics["evaluation"]
     print(f"wrote {Path(args.out) / 'dobnet.pt'}: mean R {ev['regulation_error']['mean']:.3f}, "
           f"mean reward {ev['reward']['mean']:.1f} on {ev['episodes']} episodes")
@@ -122,11 +131,13 @@ def _cmd_stage(stage: str):
             config = {**_load_config(args), "source": "cli"}
         if args.seed is not None:
             config["seed"] = args.seed
+        device = _device(args)
         if stage == "pipeline":
-            pipeline.run_pipeline(args.out, config, force=args.force, logger=logger, progress=not args.no_progress)
+            pipeline.run_pipeline(args.out, config, force=args.force, logger=logger, progress=not args.no_progress,
+                                  device=device)
             return 0
         out = pipeline.run_stage(stage, config, args.out, args.checkpoint, force=args.force, logger=logger,
-                                 progress=not args.no_progress)
+                                 progress=not args.no_progress, device=device)
         if stage == "quantize":
             print(f"wrote {out}")
         elif stage == "hybrid":
@@ -177,6 +188,11 @@ def build_parser() -> argparse.ArgumentParser:
     def add(name, help):
         return sub.add_parser(name, help=help, description=help, formatter_class=fmt)
 
+    def device_option(p):
+        p.add_argument("--device", default="cpu", metavar="{cpu,auto,cuda,cuda:N}",
+                       help="where envs, nets and recorded codes live; auto: CUDA when present. "
+                            "Results on cpu are the reference (default: cpu)")
+
     p = add("evaluate", "evaluate policies on fixed-seed episodes")
     p.add_argument("--policy", nargs="+", default=["pd", "dob-pd"],
                    help="zero, pd, dob-pd, dob-pd-lead (tuned, with lead), teacher, dobnet, quantized, "
@@ -184,6 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", help="also write the summaries to this JSON file; '-' writes only the JSON, to stdout")
+    device_option(p)
     p.set_defaults(func=_cmd_evaluate)
 
     def common(p, logger=True):
@@ -193,6 +210,7 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--logger", default="csv", choices=LOGGERS, help="TorchRL logger of the training")
         p.add_argument("--no-progress", action="store_true", help="no progress bars")
         seed_option(p)
+        device_option(p)
 
     def seed_option(p):
         p.add_argument("--seed", type=int, default=None,
@@ -246,6 +264,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="redo stages whose artifacts exist")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     seed_option(p)
+    device_option(p)
     p.set_defaults(func=_cmd_stage("pipeline"))
     return parser
 

@@ -7,6 +7,7 @@ from tqdm.auto import tqdm
 
 from torchrl_a2.artifacts import atomic_write_json, save_torch
 from torchrl_a2.controllers import make_reference
+from torchrl_a2.devices import resolve_device
 from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.evaluation import evaluate, state_trajectory
 from torchrl_a2.modules import load_dobnet
@@ -39,8 +40,9 @@ def resolve_references(section: dict) -> tuple[str, ...]:
 
 
 def compare_policies(out_dir, dobnet_path, quantized_path, config: dict, platform: dict, progress: bool = True,
-                 example_episodes: int = 8) -> dict:
-    """Evaluates the references, the DOB-net and the quantized DOB-net on the same episodes.
+                 example_episodes: int = 8, device=None) -> dict:
+    """Evaluates the references, the DOB-net and the quantized DOB-net on the same episodes, on
+    ``device`` (``cpu``, ``auto``, ``cuda[:N]``).
 
     Writes ``metrics.json`` (summaries), ``episodes.pt`` (per-episode reward and R of each policy,
     and ``example_episodes`` full trajectories of the continuous and quantized nets).
@@ -48,8 +50,9 @@ def compare_policies(out_dir, dobnet_path, quantized_path, config: dict, platfor
     out_dir = Path(out_dir)
     platform_cfg = PlatformConfig.from_dict(platform or {})
     episodes, seed = int(config.get("episodes", 1000)), int(config.get("seed", 0))
-    net, _ = load_dobnet(dobnet_path)
-    qnet, _ = load_quantized(quantized_path)
+    device = resolve_device(device)
+    net, _ = load_dobnet(dobnet_path, device=device)
+    qnet, _ = load_quantized(quantized_path, device=device)
     references = {name: (lambda env: TeacherPolicy(env)) if name == "teacher" else make_reference(name)
                   for name in resolve_references(config)}
     policies = {**references, "dobnet": net.policy, "quantized_oq_aq": qnet.with_hidden(None).policy,
@@ -57,7 +60,7 @@ def compare_policies(out_dir, dobnet_path, quantized_path, config: dict, platfor
     summaries, per_episode, examples = {}, {}, {}
     for name, policy in tqdm(policies.items(), desc="evaluate", disable=not progress):
         res = evaluate(policy, platform_cfg, episodes=episodes, seed=seed,
-                       return_trajectories=name in ("dobnet", "quantized"))
+                       return_trajectories=name in ("dobnet", "quantized"), device=device)
         summaries[name] = {"label": POLICY_LABELS[name], **res.summary()}
         per_episode[name] = {"reward": res.reward, "regulation_error": res.regulation_error}
         if res.rollout is not None:

@@ -10,6 +10,7 @@ from torchrl.envs import Compose, EnvBase, InitTracker, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules.utils import get_primers_from_module
 
+from torchrl_a2.devices import on_device, resolve_device
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 
 __all__ = ["EvaluationResult", "evaluate", "evaluation_episodes", "regulation_error", "make_policy_env",
@@ -38,7 +39,7 @@ def regulation_error(states: torch.Tensor, start: int = 150, stop: int = 200) ->
 
 
 def evaluation_episodes(episodes: int, seed: int = 0, config: PlatformConfig | None = None,
-                        chunk: int = 0) -> DisturbedPlatformEnv:
+                        chunk: int = 0, device=None) -> DisturbedPlatformEnv:
     """The env of :func:`evaluate`'s chunk ``chunk`` of fixed-seed episodes (``episodes`` of them).
 
     Chunk ``i`` gets its own seed, so a chunk's episodes do not depend on the chunk size before it;
@@ -49,7 +50,7 @@ def evaluation_episodes(episodes: int, seed: int = 0, config: PlatformConfig | N
         >>> evaluation_episodes(4, seed=0).batch_size
         torch.Size([4])
     """
-    return DisturbedPlatformEnv(episodes, config, seed=seed * 1_000_003 + chunk)
+    return DisturbedPlatformEnv(episodes, config, device=resolve_device(device), seed=seed * 1_000_003 + chunk)
 
 
 @dataclass
@@ -98,6 +99,7 @@ def evaluate(
     batch_size: int = 1000,
     return_trajectories: bool = False,
     deterministic: bool = True,
+    device=None,
 ) -> EvaluationResult:
     """Runs ``episodes`` full episodes of ``policy`` and measures reward and regulation error.
 
@@ -107,6 +109,11 @@ def evaluate(
     (``episodes`` must then be a multiple of it) after ``env.set_seed(seed)``.
     ``policy`` may also be a function ``env -> policy`` for policies bound to their env (the
     privileged teacher reads the env's true disturbance): it is called once per chunk.
+
+    ``device`` (``cpu``, ``auto``, ``cuda[:N]``) is where the env steps and the policy runs: a
+    policy whose parameters live elsewhere runs as a copy moved there (the caller's module is not
+    moved). The episodes are the same on every device (the env draws them on a CPU generator) and
+    the result's tensors are on the CPU. With an env, the env's own device is used.
 
     Examples:
         >>> from torchrl_a2.controllers import SaturatedPD
@@ -118,6 +125,7 @@ def evaluate(
         raise ValueError(f"episodes must be a positive int, got {episodes!r}")
     if isinstance(env_or_config, EnvBase):
         base = env_or_config
+        device = base.device if base.device is not None else resolve_device(device)
         chunk = base.batch_size.numel()
         if episodes % chunk:
             raise ValueError(f"episodes ({episodes}) must be a multiple of the env batch size ({chunk})")
@@ -128,8 +136,11 @@ def evaluate(
         if not isinstance(config, PlatformConfig):
             raise ValueError(f"env_or_config must be an EnvBase or a PlatformConfig, got {type(config).__name__}")
         chunk = min(batch_size, episodes)
-        make = lambda i, n: evaluation_episodes(n, seed, config, i)  # noqa: E731
+        device = resolve_device(device)
+        make = lambda i, n: evaluation_episodes(n, seed, config, i, device)  # noqa: E731
     rewards, errors, saturation, rollouts = [], [], [], []
+    # Moved once (a copy when it lives elsewhere): every chunk runs the same module.
+    policy = on_device(policy, device) if isinstance(policy, torch.nn.Module) else policy
     exploration = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
     for i in range(math.ceil(episodes / chunk)):
         n = min(chunk, episodes - i * chunk)
@@ -145,6 +156,6 @@ def evaluate(
         bound = td["next", "prev_action"].abs().amax().clamp_min(1e-6)
         saturation.append((td["next", "prev_action"].abs() >= 0.999 * bound).float().mean((1, 2)))
         if return_trajectories:
-            rollouts.append(td)
+            rollouts.append(td.cpu())
     rollout = torch.cat(rollouts, 0) if return_trajectories else None
-    return EvaluationResult(torch.cat(rewards), torch.cat(errors), torch.cat(saturation), rollout, seed)
+    return EvaluationResult(torch.cat(rewards).cpu(), torch.cat(errors).cpu(), torch.cat(saturation).cpu(), rollout, seed)

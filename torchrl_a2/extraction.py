@@ -12,12 +12,13 @@ from tensordict import TensorDict
 from tqdm.auto import tqdm
 from torchrl.modules import set_recurrent_mode
 
-from torchrl_a2.analysis import MooreMachine, minimize, record_codes
+from torchrl_a2.analysis import MooreMachine, RecordsWriter, compact_records, minimize, record_codes
 from torchrl_a2.analysis.diagrams import episode_to_dot, kmmn_to_dot, render, write_dot
 from torchrl_a2.analysis.keymachine import KeyMooreMachine
 from torchrl_a2.analysis.machine_policy import MachinePolicy, action_agreement
 from torchrl_a2.analysis.switching import AxisSwitchingReport, analyse_cycles
 from torchrl_a2.artifacts import atomic_write_json, atomic_write_text, save_torch
+from torchrl_a2.devices import on_device, resolve_device
 from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.evaluation import evaluate, evaluation_episodes
 from torchrl_a2.presets import check_int_options, config_from_section
@@ -38,6 +39,9 @@ class ExtractConfig:
         diagram_episodes: per-episode diagrams drawn.
         policy_episodes: episodes the reduced machine runs closed-loop beside the network.
         sweep: thresholds of the key-state count sweep.
+        json_state_limit: ``mmn.json`` and ``reduced.json`` are written for raw machines up to this
+            many states; above it (millions of raw codes, gigabytes of JSON) the summary says so, and
+            the machine is rebuilt from ``records/`` with ``MooreMachine.from_rollouts(load_records(...))``.
 
     Examples:
         >>> ExtractConfig.from_dict({"episodes": 100}).key_episodes
@@ -52,6 +56,7 @@ class ExtractConfig:
     diagram_episodes: int = 8
     policy_episodes: int = 100
     sweep: tuple = (0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 1.0)
+    json_state_limit: int = 250_000
 
     @classmethod
     def from_dict(cls, section: dict | None) -> "ExtractConfig":
@@ -59,7 +64,7 @@ class ExtractConfig:
         return config_from_section(cls, section, "extract")
 
     def __post_init__(self):
-        check_int_options(self, "extract", positive=("episodes", "key_episodes", "policy_episodes"),
+        check_int_options(self, "extract", positive=("episodes", "key_episodes", "policy_episodes", "json_state_limit"),
                           non_negative=("seed", "diagram_episodes"))
         if self.key_episodes > self.episodes:
             raise ValueError(f"extract.key_episodes ({self.key_episodes}) must be at most extract.episodes "
@@ -76,31 +81,51 @@ def resolve_extract_config(config: dict | None) -> ExtractConfig:
 
 
 def record_quantized_codes(qnet: QuantizedDOBNet, episodes: int, seed: int,
-                           platform: PlatformConfig | None = None) -> TensorDict:
+                           platform: PlatformConfig | None = None, device=None, path=None,
+                           progress: bool = False) -> TensorDict:
     """:func:`~torchrl_a2.analysis.record_codes` of the fully quantized DOB-net on :func:`evaluate`'s
-    fixed-seed episodes of ``seed`` (chunks of 1000, each chunk's own seed): ``[E, T]``."""
+    fixed-seed episodes of ``seed`` (chunks of 1000, each chunk's own seed), run on ``device``.
+
+    Without ``path``: one ``[E, T]`` TensorDict in memory. With ``path``: each chunk is streamed
+    into a memory-mapped TensorDict there (:class:`~torchrl_a2.analysis.RecordsWriter`, the
+    compact ``[E]`` layout: int8 codes) and leaves memory, so the peak memory is one chunk's
+    whatever ``episodes``; the records are returned memory-mapped.
+    """
     if qnet.hq is None or qnet.oq is None or qnet.aq is None:
         raise ValueError("record_quantized_codes needs a fully quantized net (OQ, AQ and HQ inserted)")
     platform = platform if platform is not None else PlatformConfig()
-    policy, chunk = qnet.policy, min(1000, episodes)
-    parts = [record_codes(policy, evaluation_episodes(min(chunk, episodes - i * chunk), seed, platform, i),
-                          max_steps=platform.max_steps)
-             for i in range(math.ceil(episodes / chunk))]
-    return torch.cat(parts, 0) if len(parts) > 1 else parts[0]
+    device = resolve_device(device)
+    policy, chunk = on_device(qnet, device).policy, min(1000, episodes)
+    chunks = math.ceil(episodes / chunk)
+    record = lambda i: record_codes(  # noqa: E731
+        policy, evaluation_episodes(min(chunk, episodes - i * chunk), seed, platform, i, device),
+        max_steps=platform.max_steps)
+    if path is None:  # in memory, on the CPU (the analysis is NumPy)
+        parts = [record(i).cpu() for i in range(chunks)]
+        return torch.cat(parts, 0) if len(parts) > 1 else parts[0]
+    writer = RecordsWriter(path, episodes)
+    for i in tqdm(range(chunks), desc="recording", unit="chunk", disable=not progress or chunks == 1, leave=False):
+        writer.write(compact_records(record(i)))
+    return writer.close()
 
 
-def extract_machine(quantized_path, out_dir, config: dict, platform: dict | None = None, progress: bool = True) -> dict:
+def extract_machine(quantized_path, out_dir, config: dict, platform: dict | None = None, progress: bool = True,
+                    device=None) -> dict:
     """Records codes, builds the MMN, minimizes and verifies it, keys it, finds cycles, draws it.
 
-    Writes into ``out_dir``: ``records.pt``, ``mmn.json``, ``reduced.json``, ``kmmn.json``,
-    ``kmmn.dot`` (+ ``.svg`` with Graphviz), ``episodes/*.dot|svg``, ``key_states.md``,
-    ``synchronisation.pt`` and ``summary.json`` (last).
+    Writes into ``out_dir``: ``records/`` (the recorded codes, a memory-mapped TensorDict streamed
+    chunk by chunk: :func:`~torchrl_a2.analysis.load_records`), ``mmn.json`` and ``reduced.json``
+    (up to ``json_state_limit`` raw states), ``kmmn.json``, ``kmmn.dot`` (+ ``.svg`` with
+    Graphviz), ``episodes/*.dot|svg``, ``key_states.md``, ``synchronisation.pt`` and
+    ``summary.json`` (last). Everything runs on ``device`` but the machine's construction, which
+    is NumPy on the host.
     """
     cfg = resolve_extract_config(config)
     out = Path(out_dir)
     (out / "episodes").mkdir(parents=True, exist_ok=True)
     platform_cfg = PlatformConfig.from_dict(platform or {})
-    qnet, _ = load_quantized(quantized_path)
+    device = resolve_device(device)
+    qnet, _ = load_quantized(quantized_path, device=device)
     timing = {}
     bar = tqdm(total=6, desc="extract", disable=not progress, bar_format="{desc}: {n}/{total} steps {postfix}")
 
@@ -110,10 +135,11 @@ def extract_machine(quantized_path, out_dir, config: dict, platform: dict | None
 
     bar.set_postfix_str(f"recording {cfg.episodes} episodes")
     t = time.perf_counter()
-    data = record_quantized_codes(qnet, cfg.episodes, cfg.seed, platform_cfg)
+    (out / "records.pt").unlink(missing_ok=True)  # the in-memory records of older versions
+    data = record_quantized_codes(qnet, cfg.episodes, cfg.seed, platform_cfg, device, path=out / "records",
+                                  progress=progress)
     timing["record_s"] = time.perf_counter() - t
     step("building the MMN")
-    save_torch(out / "records.pt", data)
 
     t = time.perf_counter()
     mmn = MooreMachine.from_rollouts(data, on_conflict="majority")
@@ -123,8 +149,10 @@ def extract_machine(quantized_path, out_dir, config: dict, platform: dict | None
     reduced = minimize(mmn, time_limit=cfg.minimize_time_limit)
     timing["minimize_s"] = time.perf_counter() - t
     report = reduced.verify(data)
-    mmn.to_json(out / "mmn.json")
-    reduced.to_json(out / "reduced.json")
+    json_written = mmn.n_states <= cfg.json_state_limit
+    if json_written:
+        mmn.to_json(out / "mmn.json")
+        reduced.to_json(out / "reduced.json")
 
     step("key machine and cycles")
     key = KeyMooreMachine.from_machine(reduced, episodes=cfg.key_episodes, threshold=cfg.threshold)
@@ -144,19 +172,19 @@ def extract_machine(quantized_path, out_dir, config: dict, platform: dict | None
     # Synchronisation: disturbances and controls of the diagrammed episodes, key-state firings marked.
     sync = []
     for e in range(min(cfg.diagram_episodes, cfg.key_episodes)):
-        sync.append({"episode": e, "disturbance": data["disturbance"][e], "action": data["action"][e],
+        # Cloned: a view of a memory-mapped record would save the whole record with it.
+        sync.append({"episode": e, "disturbance": data["disturbance"][e].clone(), "action": data["action"][e].clone(),
                      # positions in the state sequence: 0 is the initial state, k is step k - 1
                      "key_steps": [int(k) - 1 for k in key.key_steps(e) if k >= 1]})
     save_torch(out / "synchronisation.pt", sync)
 
     step(f"the machine as a policy on {cfg.policy_episodes} held-out episodes")
     t = time.perf_counter()
-    policy_stats = _machine_as_policy(qnet, reduced, cfg, platform_cfg)
+    policy_stats = _machine_as_policy(qnet, reduced, cfg, platform_cfg, device)
     timing["machine_policy_s"] = time.perf_counter() - t
-    codes = {k: int(torch.unique(data[k].flatten(0, 1), dim=0).shape[0])
-             for k in ("observation_code", "hidden_code", "action_code")}
+    codes = {k: distinct_codes(data, k) for k in ("observation_code", "hidden_code", "action_code")}
     summary = {
-        "episodes": cfg.episodes, "steps": int(data.shape[1]),
+        "episodes": cfg.episodes, "steps": int(data["mask"].shape[1]),
         "sizes": {
             "raw_states": int(mmn.n_states), "raw_observations": int(mmn.n_observations),
             "actions_used": int(mmn.n_actions), "action_code_space": 3 ** int(qnet.aq.code_width),
@@ -174,6 +202,10 @@ def extract_machine(quantized_path, out_dir, config: dict, platform: dict | None
         "machine_policy": policy_stats,
         "timing": timing,
         "rendered": rendered,
+        "device": str(device),
+        "machine_json": (["mmn.json", "reduced.json"] if json_written else
+                         f"not written: {mmn.n_states} raw states, above extract.json_state_limit "
+                         f"({cfg.json_state_limit}); rebuild the machine from records/"),
     }
     summary["cycles"]["cyclic_episodes"] = cycles.n_cyclic
     summary["cycles"]["paper_cyclic_episodes"] = cycles.n_recurrent
@@ -186,6 +218,18 @@ def extract_machine(quantized_path, out_dir, config: dict, platform: dict | None
     return summary["sizes"]
 
 
+def distinct_codes(records, key: str) -> int:
+    """Distinct rows of ``records[key]`` over the valid steps (``mask``), counted on packed keys:
+    a memory-mapped record is read in blocks, never copied whole."""
+    from torchrl_a2.analysis._codes import as_code_array, pack_codes, unique_key_rows
+
+    codes = as_code_array(records[key], key)
+    mask = records["mask"].reshape(codes.shape[:2]).numpy().reshape(-1)
+    codes = codes.reshape(-1, codes.shape[-1])
+    keys = pack_codes(codes)
+    return len(unique_key_rows(keys if mask.all() else keys[mask])[0])
+
+
 def _try_render(dot, path: Path) -> bool:
     try:
         render(dot, path, format="svg")
@@ -195,17 +239,17 @@ def _try_render(dot, path: Path) -> bool:
         return False
 
 
-def _machine_as_policy(qnet, reduced, cfg, platform_cfg) -> dict:
+def _machine_as_policy(qnet, reduced, cfg, platform_cfg, device) -> dict:
     episodes, seed = cfg.policy_episodes, cfg.seed + 1
-    machine = MachinePolicy.from_quantized(reduced, qnet)
-    mres = evaluate(machine, platform_cfg, episodes=episodes, seed=seed, return_trajectories=True)
-    nres = evaluate(qnet.policy, platform_cfg, episodes=episodes, seed=seed, return_trajectories=True)
+    machine = MachinePolicy.from_quantized(reduced, qnet, device=device)
+    mres = evaluate(machine, platform_cfg, episodes=episodes, seed=seed, return_trajectories=True, device=device)
+    nres = evaluate(qnet.policy, platform_cfg, episodes=episodes, seed=seed, return_trajectories=True, device=device)
     stats = machine.stats()
     # Step-level agreement: the network replayed (recurrent mode) on the inputs the machine saw,
     # its action against the machine's.
     with torch.no_grad(), set_recurrent_mode(True):
-        td = qnet.policy(mres.rollout.exclude("action").clone())
-    agreement = action_agreement(mres.rollout["action"], td["action"], atol=1e-4)
+        td = qnet.policy(mres.rollout.exclude("action").to(device))
+    agreement = action_agreement(mres.rollout["action"], td["action"].cpu(), atol=1e-4)
     ms, ns = mres.summary(), nres.summary()
     return {"episodes": episodes, "R": ms["regulation_error"]["mean"], "reward": ms["reward"]["mean"],
             "network_R": ns["regulation_error"]["mean"], "network_reward": ns["reward"]["mean"],

@@ -30,6 +30,7 @@ from tqdm.auto import tqdm
 
 from torchrl_a2.artifacts import atomic_write_json, save_torch
 from torchrl_a2.checkpoint import load_checkpoint, save_checkpoint
+from torchrl_a2.devices import module_device, resolve_device
 from torchrl_a2.controllers.classical import mass_matrix
 from torchrl_a2.controllers.hybrid import AXIS_MODES, FEATURES, LINEAR, HybridController, axis_modes, hybrid_features
 from torchrl_a2.envs import PlatformConfig
@@ -144,9 +145,11 @@ def fit_guards(features: torch.Tensor, prev_modes: torch.Tensor, modes: torch.Te
 
 @torch.no_grad()
 def network_actions(net, observation: torch.Tensor, prev_action: torch.Tensor, bound: float) -> torch.Tensor:
-    """The DOB-net's actions [E, T, 3] on given whole episodes (its memory from zero at each start)."""
-    features, _ = net.observe_sequence(observation, prev_action)
-    return net.act(features).clamp(-bound, bound)
+    """The DOB-net's actions [E, T, 3] on given whole episodes (its memory from zero at each start),
+    computed where the net lives and returned where the inputs are."""
+    device = module_device(net) or observation.device
+    features, _ = net.observe_sequence(observation.to(device), prev_action.to(device))
+    return net.act(features).clamp(-bound, bound).to(observation.device)
 
 
 def _bound(platform: PlatformConfig) -> float:
@@ -176,14 +179,18 @@ def _previous(modes: torch.Tensor) -> torch.Tensor:
 
 
 def fit_hybrid(net, config: HybridConfig | dict | None = None, platform: PlatformConfig | None = None,
-               progress: bool = True) -> tuple[HybridController, dict]:
+               progress: bool = True, device=None) -> tuple[HybridController, dict]:
     """Reads a :class:`HybridController` off ``net`` (a DOB-net): ``(controller, fit report)``.
+
+    The closed loops run on ``device`` (``cpu``, ``auto``, ``cuda[:N]``); the least-squares fits of
+    the laws and guards run on the CPU, so the controller returned lives there.
 
     The report holds each round's validation R, the round kept, the kept law's residuals per axis
     and mode and its guards' accuracy per axis and mode left, both on the network's own closed loop.
     """
     cfg = config if isinstance(config, HybridConfig) else HybridConfig.from_dict(config)
     platform = platform if platform is not None else PlatformConfig()
+    device = resolve_device(device)
     bound, mass = _bound(platform), mass_matrix(platform.mass)
     gravity = torch.as_tensor(platform.gravity, dtype=torch.float32)
 
@@ -191,7 +198,7 @@ def fit_hybrid(net, config: HybridConfig | dict | None = None, platform: Platfor
         return hybrid_features(td["observation"], td["prev_action"], mass, gravity, platform.dt)
 
     bar = tqdm(total=cfg.rounds + 1, desc="hybrid fit", disable=not progress)
-    recorded = evaluate(net.policy, platform, cfg.episodes, cfg.seed, return_trajectories=True).rollout
+    recorded = evaluate(net.policy, platform, cfg.episodes, cfg.seed, return_trajectories=True, device=device).rollout
     net_actions = recorded["action"].clamp(-bound, bound)
     net_modes = axis_modes(net_actions, bound, cfg.level)
     net_features = features_of(recorded)
@@ -203,7 +210,7 @@ def fit_hybrid(net, config: HybridConfig | dict | None = None, platform: Platfor
         law = fit_affine_law(feats, modes, actions, cfg.min_steps)
         weight, bias = fit_guards(feats, prev, modes, cfg.min_steps)
         ctrl = HybridController(law, weight, bias, bound=bound, dt=platform.dt, mass=mass, gravity=gravity)
-        val = evaluate(ctrl, platform, cfg.validation_episodes, cfg.validation_seed)
+        val = evaluate(ctrl, platform, cfg.validation_episodes, cfg.validation_seed, device=device)
         r = float(val.regulation_error.mean())
         rounds.append({"round": k, "steps": int(feats.shape[0]), "validation_R": r,
                        "validation_reward": float(val.reward.mean())})
@@ -213,7 +220,7 @@ def fit_hybrid(net, config: HybridConfig | dict | None = None, platform: Platfor
         bar.set_postfix_str(f"round {k}: validation R {r:.3f}")
         if k == cfg.rounds:
             break
-        own = evaluate(ctrl, platform, cfg.episodes, cfg.seed + k + 1, return_trajectories=True).rollout
+        own = evaluate(ctrl, platform, cfg.episodes, cfg.seed + k + 1, return_trajectories=True, device=device).rollout
         labels = network_actions(net, own["observation"], own["prev_action"], bound)
         data.add(features_of(own), _previous(own["mode"]), axis_modes(labels, bound, cfg.level), labels)
     bar.close()
@@ -276,8 +283,9 @@ def _switches(modes: torch.Tensor) -> torch.Tensor:
 
 
 def run_hybrid(dobnet_path, out_dir, config: dict | None, platform: dict | None, evaluate_section: dict | None = None,
-               evaluation_metrics: dict | None = None, progress: bool = True) -> dict:
-    """The hybrid stage: fits the controller, runs it on the evaluation episodes, writes ``out_dir``.
+               evaluation_metrics: dict | None = None, progress: bool = True, device=None) -> dict:
+    """The hybrid stage: fits the controller, runs it on the evaluation episodes (on ``device``),
+    writes ``out_dir``.
 
     Writes ``controller.pt`` (:func:`load_hybrid`), ``modes.pt`` (the report figure's data) and
     ``summary.json`` (last): the fit, ``regulation_error`` and ``reward`` summaries like
@@ -292,13 +300,14 @@ def run_hybrid(dobnet_path, out_dir, config: dict | None, platform: dict | None,
     episodes, seed = int(ev.get("episodes", 1000)), int(ev.get("seed", 0))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    net, _ = load_dobnet(dobnet_path)
+    device = resolve_device(device)
+    net, _ = load_dobnet(dobnet_path, device=device)
     t = time.perf_counter()
-    ctrl, fit = fit_hybrid(net, cfg, platform_cfg, progress=progress)
+    ctrl, fit = fit_hybrid(net, cfg, platform_cfg, progress=progress, device=device)
     fit_s = time.perf_counter() - t
     save_hybrid(out / "controller.pt", ctrl, fit)
     t = time.perf_counter()
-    res = evaluate(ctrl, platform_cfg, episodes, seed, return_trajectories=True)
+    res = evaluate(ctrl, platform_cfg, episodes, seed, return_trajectories=True, device=device)
     td = res.rollout
     net_modes = axis_modes(network_actions(net, td["observation"], td["prev_action"], ctrl.bound), ctrl.bound, cfg.level)
     modes = td["mode"]
@@ -332,7 +341,8 @@ def save_hybrid(path, controller: HybridController, fit: dict | None = None) -> 
                     {"state": state}, fit=fit or {})
 
 
-def load_hybrid(path) -> HybridController:
-    """A :class:`HybridController` from :func:`save_hybrid`'s file (other kinds refused by name)."""
+def load_hybrid(path, device=None) -> HybridController:
+    """A :class:`HybridController` from :func:`save_hybrid`'s file, on ``device`` (other kinds refused
+    by name)."""
     payload = load_checkpoint(path, "hybrid_controller")
-    return HybridController.from_dict({**payload["state"], **payload["config"]})
+    return HybridController.from_dict({**payload["state"], **payload["config"]}).to(resolve_device(device))

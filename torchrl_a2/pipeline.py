@@ -16,6 +16,7 @@ from pathlib import Path
 
 from torchrl_a2.artifacts import ArtifactError, MissingArtifact, atomic_write_json, file_digest, read_json
 from torchrl_a2.checkpoint import load_checkpoint
+from torchrl_a2.devices import resolve_device
 
 __all__ = ["Run", "StageMismatch", "load_config", "default_config", "validate_config", "apply_run_seed",
            "run_pipeline", "run_stage", "rebuild_report", "STAGES"]
@@ -230,7 +231,7 @@ class Run:
         outputs = {}
         if folder is not None and self.path(folder).is_dir():
             for f in sorted(self.path(folder).rglob("*")):
-                if f.is_file() and not f.name.startswith("."):
+                if f.is_file() and not any(part.startswith(".") for part in f.relative_to(self.root).parts):
                     outputs[str(f.relative_to(self.root))] = file_digest(f)
         atomic_write_json(self._record_path(stage), {"stage": stage, "fingerprint": _fingerprint(inputs),
                                                      "inputs": inputs, "seconds": seconds, "outputs": outputs,
@@ -261,7 +262,7 @@ def _stage(run: Run, stage: str, inputs: dict, outputs: list[str], work) -> Path
     return out
 
 
-def stage_train(run: Run, logger="csv", progress=True) -> Path:
+def stage_train(run: Run, logger="csv", progress=True, device=None) -> Path:
     from torchrl_a2.training.recipes import train_dobnet
 
     config = apply_run_seed(run.config)
@@ -270,12 +271,12 @@ def stage_train(run: Run, logger="csv", progress=True) -> Path:
         inputs["seed"] = config["seed"]  # the initial weights' seed (seed 0 keeps older records valid)
 
     def work(folder):
-        _, metrics = train_dobnet(config, folder, logger=logger, progress=progress, resume=True)
-        return {"evaluation": metrics["evaluation"]}
+        _, metrics = train_dobnet(config, folder, logger=logger, progress=progress, resume=True, device=device)
+        return {"evaluation": metrics["evaluation"], "device": str(device or "cpu")}
     return _stage(run, "train", inputs, ["train/dobnet.pt"], work)
 
 
-def stage_quantize(run: Run, checkpoint: Path, logger="csv", progress=True) -> Path:
+def stage_quantize(run: Run, checkpoint: Path, logger="csv", progress=True, device=None) -> Path:
     from torchrl_a2.training.quantize import quantize_dobnet
 
     config = apply_run_seed(run.config)
@@ -283,11 +284,12 @@ def stage_quantize(run: Run, checkpoint: Path, logger="csv", progress=True) -> P
               "checkpoint": _file_digest(checkpoint)}
 
     def work(folder):
-        return {"metrics": quantize_dobnet(checkpoint, folder, config, logger=logger, progress=progress)}
+        return {"metrics": quantize_dobnet(checkpoint, folder, config, logger=logger, progress=progress, device=device),
+                "device": str(device or "cpu")}
     return _stage(run, "quantize", inputs, ["quantize/quantized_dobnet.pt"], work)
 
 
-def stage_evaluate(run: Run, dobnet: Path, quantized: Path, progress=True) -> Path:
+def stage_evaluate(run: Run, dobnet: Path, quantized: Path, progress=True, device=None) -> Path:
     from torchrl_a2.comparison import compare_policies
 
     cfg = run.config.get("evaluate", {})
@@ -295,23 +297,25 @@ def stage_evaluate(run: Run, dobnet: Path, quantized: Path, progress=True) -> Pa
               "quantized": _file_digest(quantized)}
 
     def work(folder):
-        compare_policies(folder, dobnet, quantized, cfg, run.config.get("platform", {}), progress=progress)
+        compare_policies(folder, dobnet, quantized, cfg, run.config.get("platform", {}), progress=progress, device=device)
+        return {"device": str(device or "cpu")}
     return _stage(run, "evaluate", inputs, ["evaluation/metrics.json", "evaluation/episodes.pt"], work)
 
 
-def stage_extract(run: Run, quantized: Path, progress=True) -> Path:
+def stage_extract(run: Run, quantized: Path, progress=True, device=None) -> Path:
     from torchrl_a2.extraction import extract_machine
 
     cfg = apply_run_seed(run.config).get("extract", {})
     inputs = {"extract": cfg, "platform": run.config.get("platform"), "quantized": _file_digest(quantized)}
 
     def work(folder):
-        summary = extract_machine(quantized, folder, cfg, run.config.get("platform", {}), progress=progress)
-        return {"summary": summary}
+        summary = extract_machine(quantized, folder, cfg, run.config.get("platform", {}), progress=progress,
+                                  device=device)
+        return {"summary": summary, "device": str(device or "cpu")}
     return _stage(run, "extract", inputs, ["machine/summary.json", "machine/kmmn.json"], work)
 
 
-def stage_hybrid(run: Run, dobnet: Path, progress=True) -> Path:
+def stage_hybrid(run: Run, dobnet: Path, progress=True, device=None) -> Path:
     from torchrl_a2.hybrid import run_hybrid
 
     cfg = apply_run_seed(run.config).get("hybrid", {})
@@ -323,8 +327,9 @@ def stage_hybrid(run: Run, dobnet: Path, progress=True) -> Path:
     def work(folder):
         metrics = read_json(evaluation, "evaluation metrics")
         summary = run_hybrid(dobnet, folder, cfg, run.config.get("platform", {}), run.config.get("evaluate", {}),
-                             metrics, progress=progress)
-        return {"regulation_error": summary["regulation_error"], "reward": summary["reward"]}
+                             metrics, progress=progress, device=device)
+        return {"regulation_error": summary["regulation_error"], "reward": summary["reward"],
+                "device": str(device or "cpu")}
     return _stage(run, "hybrid", inputs, ["hybrid/summary.json", "hybrid/controller.pt"], work)
 
 
@@ -351,8 +356,10 @@ def _shipped(name: str) -> Path:
     return pretrained_path(name)
 
 
-def run_pipeline(out, config: dict | None = None, force: bool = False, logger="csv", progress=True) -> Path:
-    """Runs every stage the config asks for; returns the path of ``report.md``.
+def run_pipeline(out, config: dict | None = None, force: bool = False, logger="csv", progress=True,
+                 device=None) -> Path:
+    """Runs every stage the config asks for, on ``device`` (``cpu``, ``auto``, ``cuda[:N]``; each
+    stage's record names the device it ran on); returns the path of ``report.md``.
 
     ``config["source"] == "shipped"`` (the default) starts from the shipped checkpoints; any other
     config trains the DOB-net (``train``) and quantizes it (``quantize``) first. The config is
@@ -360,18 +367,19 @@ def run_pipeline(out, config: dict | None = None, force: bool = False, logger="c
     """
     config = config if config is not None else default_config()
     validate_config(config)
+    device = resolve_device(device)
     run = Run(out, config, force=force)
     t0 = time.perf_counter()
     if config.get("source") == "shipped":
         dobnet, quantized = _shipped("dobnet"), _shipped("quantized")
     else:
-        dobnet = stage_train(run, logger, progress)
-        quantized = stage_quantize(run, dobnet, logger, progress)
-    stage_evaluate(run, dobnet, quantized, progress)
-    stage_extract(run, quantized, progress)
+        dobnet = stage_train(run, logger, progress, device)
+        quantized = stage_quantize(run, dobnet, logger, progress, device)
+    stage_evaluate(run, dobnet, quantized, progress, device)
+    stage_extract(run, quantized, progress, device)
     from torchrl_a2.hybrid import HybridConfig
     if HybridConfig.from_dict(config.get("hybrid")).enabled:
-        stage_hybrid(run, dobnet, progress)
+        stage_hybrid(run, dobnet, progress, device)
     elif run.record("hybrid") is not None:  # left by a config that ran it (replaced under --force)
         shutil.rmtree(run.path("hybrid"), ignore_errors=True)
         run._record_path("hybrid").unlink()
@@ -389,7 +397,7 @@ def rebuild_report(run_dir) -> Path:
 
 
 def run_stage(stage: str, config: dict, out, checkpoint=None, force: bool = False, logger="csv",
-              progress: bool = True) -> Path:
+              progress: bool = True, device=None) -> Path:
     """The ``quantize``, ``extract`` or ``hybrid`` stage alone over the run directory ``out``, from
     ``checkpoint`` (default: the shipped DOB-net, or for ``extract`` the shipped quantized net);
     returns the stage's main output. ``hybrid`` runs the evaluation stage first where it has not run
@@ -403,6 +411,7 @@ def run_stage(stage: str, config: dict, out, checkpoint=None, force: bool = Fals
                      "hybrid": ("dobnet", "dobnet")}[stage]
     checkpoint = Path(checkpoint) if checkpoint else _shipped(default)
     load_checkpoint(checkpoint, kind)
+    device = resolve_device(device)
     if stage == "quantize":
         from torchrl_a2.training.quantize import resolve_quantize_config
         resolve_quantize_config(apply_run_seed(config))
@@ -413,11 +422,11 @@ def run_stage(stage: str, config: dict, out, checkpoint=None, force: bool = Fals
         validate_config({**config, "source": "shipped"})
     run = Run(out, config, force=force)
     if stage == "quantize":
-        return stage_quantize(run, checkpoint, logger, progress)
+        return stage_quantize(run, checkpoint, logger, progress, device)
     if stage == "extract":
-        return stage_extract(run, checkpoint, progress)
+        return stage_extract(run, checkpoint, progress, device)
     # The comparison's quantized net: the run's own where it quantized one, else the shipped one.
     quantized = (run.verified("quantize", "quantize", "quantized_dobnet.pt") if run.record("quantize")
                  else _shipped("quantized"))
-    stage_evaluate(run, checkpoint, quantized, progress)
-    return stage_hybrid(run, checkpoint, progress)
+    stage_evaluate(run, checkpoint, quantized, progress, device)
+    return stage_hybrid(run, checkpoint, progress, device)

@@ -34,23 +34,23 @@ def pretrained_path(name: str) -> Path:
     return path
 
 
-def _load(name: str):
+def _load(name: str, device=None):
     path = pretrained_path(name)
     if name == "dobnet":
         from torchrl_a2.modules import load_dobnet
-        return load_dobnet(path)
+        return load_dobnet(path, device=device)
     from torchrl_a2.quantized import load_quantized
-    return load_quantized(path)
+    return load_quantized(path, device=device)
 
 
-def load_pretrained(name: str = "dobnet"):
-    """Loads a shipped model and returns the module.
+def load_pretrained(name: str = "dobnet", device=None):
+    """Loads a shipped model on ``device`` (``cpu``, ``auto``, ``cuda[:N]``) and returns the module.
 
     ``dobnet`` gives a :class:`~torchrl_a2.modules.DOBNet`; ``quantized`` a
     :class:`~torchrl_a2.quantized.QuantizedDOBNet`. Its checkpoint payload (recipe, metrics) is
     :func:`pretrained_payload`.
     """
-    return _load(name)[0]
+    return _load(name, device)[0]
 
 
 def pretrained_payload(name: str = "dobnet") -> dict:

@@ -9,6 +9,7 @@ from torch import nn
 from torchrl.modules import set_recurrent_mode
 
 from torchrl_a2.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from torchrl_a2.devices import module_device, resolve_device
 from torchrl_a2.graph import insert_quantizers
 from torchrl_a2.modules import DOBNet, DOBNetConfig
 from torchrl_a2.modules.quantization import Quantizer
@@ -125,7 +126,7 @@ class QuantizedDOBNet(nn.Module):
         if self.hq is None:
             return None
         with torch.no_grad():
-            return self.hq.encode(torch.zeros(batch, self.hq.in_features))
+            return self.hq.encode(torch.zeros(batch, self.hq.in_features, device=module_device(self.hq)))
 
 
 def save_quantized(path, qnet: QuantizedDOBNet, **extra) -> None:
@@ -133,8 +134,10 @@ def save_quantized(path, qnet: QuantizedDOBNet, **extra) -> None:
     save_checkpoint(path, "quantized_dobnet", qnet.config.to_dict(), {"state_dict": qnet.state_dict()}, **extra)
 
 
-def load_quantized(path) -> tuple[QuantizedDOBNet, dict]:
-    """Loads :func:`save_quantized`'s file: ``(qnet, payload)``, refusing other kinds or shapes."""
+def load_quantized(path, device=None) -> tuple[QuantizedDOBNet, dict]:
+    """Loads :func:`save_quantized`'s file: ``(qnet, payload)`` with the net on ``device`` (``cpu``,
+    ``auto``, ``cuda[:N]``), refusing other kinds or shapes."""
+    device = resolve_device(device)
     payload = load_checkpoint(path, "quantized_dobnet")
     cfg = payload["config"]
     try:
@@ -144,4 +147,4 @@ def load_quantized(path) -> tuple[QuantizedDOBNet, dict]:
         qnet.load_state_dict(payload["state_dict"])
     except (TypeError, KeyError, RuntimeError, ValueError) as err:
         raise CheckpointError(f"{path}: the weights do not match the config stored with them: {err}") from err
-    return qnet, payload
+    return qnet.to(device), payload

@@ -36,7 +36,7 @@ from .diagrams import episode_to_dot, kmmn_to_dot, machine_to_dot, render, to_ne
 from .exchange import from_aalpy, to_aalpy
 from .io import load_machine, save_machine
 from .machine_policy import MachinePolicy, action_agreement
-from .recording import record_codes
+from .recording import RecordsWriter, compact_records, load_records, record_codes
 
 # What users call; the building blocks (the minimization's bounds, the cycle primitives, the default
 # threshold) stay importable from their modules.
@@ -45,5 +45,5 @@ __all__ = [
     "KeyMooreMachine", "KeyState", "KeyTransition", "CycleReport", "AxisSwitchingReport", "analyse_cycles",
     "kmmn_to_dot", "machine_to_dot", "episode_to_dot", "render", "write_dot", "to_networkx", "to_aalpy", "from_aalpy",
     "save_machine", "load_machine",
-    "record_codes", "MachinePolicy", "action_agreement", "SyntheticMachine", "synthetic_machine_data",
+    "record_codes", "compact_records", "RecordsWriter", "load_records", "MachinePolicy", "action_agreement", "SyntheticMachine", "synthetic_machine_data",
 ]

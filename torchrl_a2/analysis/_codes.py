@@ -6,6 +6,8 @@ fixed-width keys without Python loops.
 """
 from __future__ import annotations
 
+import errno
+import os
 from typing import Any
 
 import numpy as np
@@ -27,29 +29,45 @@ def as_code_array(value: Any, name: str, ndim: int | None = None) -> np.ndarray:
     arr = np.asarray(value)
     if ndim is not None and arr.ndim != ndim:
         raise ValueError(f"`{name}` must have {ndim} dimensions, got shape {tuple(arr.shape)}")
-    if arr.dtype == np.int8:
-        bad = (arr < -1) | (arr > 1)
-    else:
-        bad = ~np.isin(arr, (-1, 0, 1))
-    if bad.any():
-        example = arr[bad].reshape(-1)[0]
+    flat = arr.reshape(-1)
+    # Checked in blocks: a memory-mapped record of millions of steps is never copied whole.
+    bad_count, example = 0, None
+    for start in range(0, len(flat), _BLOCK):
+        block = flat[start:start + _BLOCK]
+        bad = ((block < -1) | (block > 1)) if arr.dtype == np.int8 else ~np.isin(block, (-1, 0, 1))
+        if bad.any():
+            bad_count += int(bad.sum())
+            example = block[bad][0] if example is None else example
+    if bad_count:
         raise ValueError(
             f"`{name}` must hold ternary codes in {{-1, 0, 1}}, found {example!r} "
-            f"({int(bad.sum())} bad entries)"
+            f"({bad_count} bad entries)"
         )
     return arr.astype(np.int8, copy=False)
 
 
+_BLOCK = 1 << 24  # elements (int8: 16 MiB) per block of the blockwise passes over large code arrays
+
+
 def pack_codes(codes: np.ndarray) -> np.ndarray:
-    """Packs ``[N, D]`` ternary rows into ``[N, C]`` uint64 keys (2 bits a trit, 32 trits a word)."""
-    codes = np.ascontiguousarray(codes, dtype=np.int8)
+    """Packs ``[N, D]`` ternary rows into ``[N, C]`` uint64 keys (2 bits a trit, 32 trits a word).
+
+    Rows are packed in blocks, so the temporary memory stays a few MiB whatever ``N`` (a
+    memory-mapped ``codes`` is read block by block, never copied whole).
+    """
     n, d = codes.shape
-    width = max(1, -(-d // 32)) * 8  # bytes, a whole number of uint64 words
-    trits = np.zeros((n, width * 4), dtype=np.uint8)
-    trits[:, :d] = (codes + 1).astype(np.uint8)
-    trits = trits.reshape(n, width, 4)
-    packed = trits[..., 0] | (trits[..., 1] << 2) | (trits[..., 2] << 4) | (trits[..., 3] << 6)
-    return np.ascontiguousarray(packed).view(np.uint64).reshape(n, width // 8)
+    words = max(1, -(-d // 32))
+    out = np.empty((n, words), dtype=np.uint64)
+    rows = max(1, _BLOCK // (words * 32))
+    for start in range(0, n, rows):
+        block = np.asarray(codes[start:start + rows], dtype=np.int8)
+        m = len(block)
+        trits = np.zeros((m, words * 32), dtype=np.uint8)
+        trits[:, :d] = (block + 1).astype(np.uint8)
+        trits = trits.reshape(m, words * 8, 4)
+        packed = trits[..., 0] | (trits[..., 1] << 2) | (trits[..., 2] << 4) | (trits[..., 3] << 6)
+        out[start:start + m] = np.ascontiguousarray(packed).view(np.uint64).reshape(m, words)
+    return out
 
 
 # numpy 2.4's np.unique on large integer arrays is orders of magnitude slower than a sort
@@ -85,6 +103,46 @@ def _sorted_runs(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return order, head
 
 
+def hash_keys(keys: np.ndarray) -> np.ndarray:
+    """A 64-bit hash of each row of ``[N, C]`` uint64 keys (``[N]`` keys are their own hash), in
+    blocks. Used to sort and look up wide codes as one integer each; every match found through it
+    is checked against the full key, so results stay exact."""
+    if keys.ndim == 1:
+        return keys.view(np.uint64) if keys.dtype.itemsize == 8 else keys.astype(np.uint64)
+    out = np.empty(len(keys), dtype=np.uint64)
+    with np.errstate(over="ignore"):
+        for start in range(0, len(keys), 1 << 20):
+            block = keys[start:start + (1 << 20)]
+            h = np.full(len(block), 0x9E3779B97F4A7C15, dtype=np.uint64)
+            for c in range(block.shape[1]):
+                h = (h ^ block[:, c]) * np.uint64(0xBF58476D1CE4E5B9)
+                h ^= h >> np.uint64(31)
+            out[start:start + len(block)] = h
+    return out
+
+
+def _same_rows(keys: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Whether rows ``a`` and ``b`` of ``keys`` are equal, in blocks."""
+    out = np.empty(len(a), dtype=bool)
+    for start in range(0, len(a), 1 << 20):
+        sl = slice(start, start + (1 << 20))
+        out[sl] = (keys[a[sl]] == keys[b[sl]]).reshape(len(a[sl]), -1).all(1)
+    return out
+
+
+def unique_key_rows(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(first_index, inverse)`` of ``[N, C]`` keys like :func:`unique_inverse`, uniques in an
+    unspecified order. Wide keys sort one 64-bit hash a row instead of every word (a fraction of
+    the time and memory with millions of rows); each row is checked against its group's first row,
+    and a collision (about 1e-6 for 8M rows) falls back to sorting the full keys: exact either way."""
+    if keys.ndim == 1 or keys.shape[1] == 1:
+        return unique_inverse(keys)
+    first, inverse = unique_inverse(hash_keys(keys))
+    if not _same_rows(keys, np.arange(len(keys)), first[inverse]).all():
+        first, inverse = unique_inverse(keys)
+    return first, inverse
+
+
 def unique_inverse(keys: np.ndarray, return_counts: bool = False):
     """``(first_index, inverse[, counts])`` of ``[N]`` or ``[N, C]`` keys, uniques in sorted order.
 
@@ -109,15 +167,54 @@ def unique_rows(codes: np.ndarray, order: str = "first") -> tuple[np.ndarray, np
     the initial hidden state of the first episode is state 0); ``"sorted"`` keeps the order
     of the packed keys.
     """
-    if len(codes) == 0:
-        return codes[:0], np.zeros(0, dtype=np.int64)
-    first, inverse = unique_inverse(pack_codes(codes))
+    return unique_rows_of([codes], order)
+
+
+def unique_rows_of(parts: list[np.ndarray], order: str = "first") -> tuple[np.ndarray, np.ndarray]:
+    """:func:`unique_rows` of the rows of ``parts`` one after another, without concatenating them
+    (only their packed keys are): the unique rows (in RAM) and the inverse index over all rows."""
+    sizes = [len(p) for p in parts]
+    width = parts[0].shape[1]
+    if sum(sizes) == 0:
+        return np.zeros((0, width), dtype=np.int8), np.zeros(0, dtype=np.int64)
+    keys = pack_codes(parts[0]) if len(parts) == 1 else np.concatenate([pack_codes(p) for p in parts if len(p)])
+    first, inverse = unique_key_rows(keys) if order == "first" else unique_inverse(keys)
+    del keys
     if order == "first":
         rank = np.empty(len(first), dtype=np.int64)
         by_first = np.argsort(first, kind="stable")
         rank[by_first] = np.arange(len(first))
-        return codes[first[by_first]], rank[inverse]
-    return codes[first], inverse
+        first, inverse = first[by_first], rank[inverse]
+    return _gather_rows(parts, sizes, first), inverse
+
+
+#: Above this many bytes a table of unique codes lives in a temporary file mapped into memory
+#: (millions of raw codes: the kernel pages it out rather than the process holding it).
+FILE_BACKED_BYTES = 256 << 20
+
+
+def _gather_rows(parts: list[np.ndarray], sizes: list[int], rows: np.ndarray) -> np.ndarray:
+    """Rows ``rows`` (indices into the parts one after another) as one int8 array; file-backed
+    above :data:`FILE_BACKED_BYTES`."""
+    shape = (len(rows), parts[0].shape[1])
+    if shape[0] * shape[1] > FILE_BACKED_BYTES:
+        import tempfile
+        with tempfile.TemporaryFile(prefix="torchrl_a2_codes_") as f:  # unlinked: gone with the map
+            try:  # the space reserved now: a full disk is an OSError here, not a SIGBUS on first write
+                os.posix_fallocate(f.fileno(), 0, shape[0] * shape[1])
+            except (AttributeError, OSError) as err:
+                if isinstance(err, OSError) and err.errno == errno.ENOSPC:
+                    raise
+            out = np.memmap(f, dtype=np.int8, mode="w+", shape=shape)
+    else:
+        out = np.empty(shape, dtype=np.int8)
+    bounds = np.cumsum([0] + sizes)
+    for part, lo, hi in zip(parts, bounds[:-1], bounds[1:]):
+        pick = np.flatnonzero((rows >= lo) & (rows < hi))
+        for start in range(0, len(pick), 1 << 20):  # blocks: fancy indexing a memory map pages in what it reads
+            sel = pick[start:start + (1 << 20)]
+            out[sel] = part[rows[sel] - lo]
+    return out
 
 
 class CodeIndex:
@@ -155,6 +252,8 @@ class CodeIndex:
         if len(query) == 0 or self._keys is None:
             return np.full(len(query), -1, dtype=np.int64)
         qkeys = pack_codes(query)
+        if len(query) > 256 and self._keys.shape[1] > 1 and self._hash_index() is not None:
+            return self._lookup_hashed(qkeys)
         if len(query) <= 256:
             # Small queries (a policy step) go through a dict: no sort of the known rows.
             if self._dict is None:
@@ -165,6 +264,30 @@ class CodeIndex:
         position = np.full(len(first), -1, dtype=np.int64)
         position[inverse[: len(self._keys)]] = np.arange(len(self._keys))
         return position[inverse[len(self._keys):]]
+
+    def _hash_index(self):
+        """Sorted 64-bit hashes of the known rows and their order; None when two known rows share a
+        hash (then look-ups sort the full keys)."""
+        if not hasattr(self, "_hashed"):
+            h = hash_keys(self._keys)
+            order = np.argsort(h, kind="stable")
+            h = h[order]
+            self._hashed = None if (len(h) > 1 and (h[1:] == h[:-1]).any()) else (h, order)
+        return self._hashed
+
+    def _lookup_hashed(self, qkeys: np.ndarray) -> np.ndarray:
+        """Exact look-up through the hashes: a query matches the known row with its hash only if
+        their full keys are equal."""
+        h, order = self._hashed
+        qh = hash_keys(qkeys)
+        pos = np.minimum(np.searchsorted(h, qh), len(h) - 1)
+        out = np.where(h[pos] == qh, order[pos], -1)
+        hit = np.flatnonzero(out >= 0)
+        for start in range(0, len(hit), 1 << 20):
+            rows = hit[start:start + (1 << 20)]
+            equal = (self._keys[out[rows]] == qkeys[rows]).all(1)
+            out[rows[~equal]] = -1
+        return out
 
     def nearest(self, code: np.ndarray, candidates: np.ndarray | None = None) -> int:
         """Index of the known row nearest to ``code`` in L1 distance (ties: lowest index).

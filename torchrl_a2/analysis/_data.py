@@ -174,7 +174,9 @@ def read_rollouts(data: TensorDictBase, require_actions: bool = True) -> Rollout
             continue
         arr = as_code_array(data.get(key), key)
         _width(arr, key, (n_ep, n_t))
-        codes[key] = arr.reshape(n_ep * n_t, -1)[flat]
+        arr = arr.reshape(n_ep * n_t, -1)
+        # Every step valid (the usual case): keep the view, so a memory-mapped record is not copied.
+        codes[key] = arr if flat.all() else arr[flat]
     if "action_code" not in codes:
         codes["action_code"] = np.zeros((int(flat.sum()), 0), dtype=np.int8)
     offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)

@@ -100,10 +100,13 @@ class MachinePolicy(TensorDictModuleBase):
         self.reset_stats()
 
     @classmethod
-    def from_quantized(cls, machine: ReducedMooreMachine, qnet, **kwargs) -> "MachinePolicy":
+    def from_quantized(cls, machine: ReducedMooreMachine, qnet, device=None, **kwargs) -> "MachinePolicy":
         """The machine run with a quantized net's OQ encoder/decoder and AQ decoder.
 
-        Refuses a machine recorded with other quantizers (other code widths), naming both widths.
+        ``device`` (``cpu``, ``auto``, ``cuda[:N]``; default: where ``qnet`` lives) is where the
+        quantizers run and the actions are written; the machine's tables stay in host memory (its
+        lookups are NumPy). Refuses a machine recorded with other quantizers (other code widths),
+        naming both widths.
         """
         widths = {"observation": (machine.observation_index.width, qnet.oq.code_width),
                   "action": (machine.action_codes.shape[1], qnet.aq.code_width)}
@@ -112,19 +115,24 @@ class MachinePolicy(TensorDictModuleBase):
                 raise ValueError(f"the machine's {role} codes have width {recorded} but the net's {role} quantizer "
                                  f"writes width {given}: the machine was recorded with other quantizers")
 
+        from torchrl_a2.devices import module_device, on_device, resolve_device
+
+        device = module_device(qnet.oq) if device is None else resolve_device(device)
+        oq, aq = on_device(qnet.oq, device), on_device(qnet.aq, device)
+
         def encode(obs):
             with torch.no_grad():
-                return qnet.oq.encode(obs)
+                return oq.encode(obs.to(device))
 
         def decode_obs(code):
             with torch.no_grad():
-                return qnet.oq.decode(torch.as_tensor(code, dtype=torch.float32))
+                return oq.decode(torch.as_tensor(code, dtype=torch.float32, device=device))
 
         def decode_action(code):
             with torch.no_grad():
-                return qnet.aq.decode(torch.as_tensor(code, dtype=torch.float32))
+                return aq.decode(torch.as_tensor(code, dtype=torch.float32, device=device))
         return cls(machine, encode, decode_action, observation_decoder=decode_obs,
-                   observation_width=qnet.oq.in_features, **kwargs)
+                   observation_width=qnet.oq.in_features, **kwargs).to(device)
 
     # ------------------------------------------------------------------ statistics
     def reset_stats(self) -> None:
@@ -214,9 +222,13 @@ class MachinePolicy(TensorDictModuleBase):
         return best
 
     def _decode_observations(self, codes: np.ndarray) -> torch.Tensor:
-        with torch.no_grad():
-            out = self.observation_decoder(torch.as_tensor(codes, dtype=torch.float32))
-        return torch.as_tensor(out, dtype=torch.float32).reshape(len(codes), -1)
+        # In blocks: the recorded codes of thousands of episodes decode to millions of rows.
+        parts = []
+        for start in range(0, len(codes), 1 << 16):
+            with torch.no_grad():
+                out = self.observation_decoder(torch.as_tensor(codes[start:start + (1 << 16)], dtype=torch.float32))
+            parts.append(torch.as_tensor(out, dtype=torch.float32).reshape(len(out), -1).cpu())
+        return torch.cat(parts) if parts else torch.zeros(0, self.observation_width or 0)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs = tensordict.get(self.observation_key)
@@ -259,7 +271,7 @@ class MachinePolicy(TensorDictModuleBase):
         action_code = self.action_codes[action_index].to(device).reshape(*batch_shape, -1)
         with torch.no_grad():
             action = self.action_decoder(action_code)
-        tensordict.set(self.out_keys[0], action)
+        tensordict.set(self.out_keys[0], torch.as_tensor(action).to(device))
         tensordict.set(self.out_keys[1], nxt_t.to(device).reshape(batch_shape))
         return tensordict
 

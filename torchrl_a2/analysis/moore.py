@@ -8,7 +8,7 @@ import numpy as np
 from tensordict import TensorDictBase
 
 
-from ._codes import codes_to_strs, strs_to_codes, unique_int, unique_inverse, unique_rows
+from ._codes import codes_to_strs, strs_to_codes, unique_int, unique_inverse, unique_rows, unique_rows_of
 from ._data import Rollouts, read_rollouts
 from .io import check_type, dump_json, load_json
 from .machine import Edges, MachineGraph
@@ -65,10 +65,13 @@ def _group_conflicts(key_a: np.ndarray, key_b: np.ndarray, value: np.ndarray, n_
     """Unique (key, value) with counts, the majority value per key and the conflicting keys."""
     n_b = int(key_b.max()) + 1 if len(key_b) else 1
     key = key_a * n_b + key_b
-    combo = key * n_values + value
+    # (key, value) through the key's dense rank: key * n_values would overflow int64 with millions
+    # of states, observations and successors (8M each: 5e20).
+    key_first, key_rank = unique_inverse(key)
+    combo = key_rank * np.int64(n_values) + value
     first, _, counts = unique_inverse(combo, return_counts=True)
     uniq = combo[first]
-    ukey, uval = uniq // n_values, uniq % n_values
+    ukey, uval = key[key_first][uniq // n_values], uniq % n_values
     # Majority per key: sort by (key, -count), first row of each key wins (ties: lowest value).
     order = np.lexsort((uval, -counts, ukey))
     ukey, uval, counts = ukey[order], uval[order], counts[order]
@@ -147,8 +150,9 @@ class MooreMachine(MachineGraph):
         rollouts = read_rollouts(data)
         n_ep = rollouts.n_episodes
         init = rollouts.initial_hidden_code
-        hidden_all = rollouts.hidden_code if init is None else np.concatenate([init, rollouts.hidden_code])
-        hidden_codes, hidden_index = unique_rows(hidden_all)
+        # The parts are uniqued without concatenating them: the steps' codes may be a memory map.
+        hidden_codes, hidden_index = unique_rows_of([rollouts.hidden_code] if init is None
+                                                    else [init, rollouts.hidden_code])
         init_index = None
         if init is not None:
             init_index, hidden_index = hidden_index[:n_ep], hidden_index[n_ep:]

@@ -19,6 +19,8 @@ Examples:
 """
 from __future__ import annotations
 
+import math
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import Compose, EnvBase, InitTracker, TransformedEnv
@@ -27,7 +29,7 @@ from torchrl.modules.utils import get_primers_from_module
 
 from ._data import EXTRA_KEYS
 
-__all__ = ["record_codes"]
+__all__ = ["record_codes", "compact_records", "RecordsWriter", "load_records"]
 
 
 def _quantizer_of(policy, code_key: str):
@@ -37,6 +39,12 @@ def _quantizer_of(policy, code_key: str):
         if getattr(module, "code_key", None) == code_key:
             return getattr(module, "hq", None) or getattr(module, "qbn", None)
     return None
+
+
+def _device_of(module, default: torch.device) -> torch.device:
+    for tensor in module.parameters():
+        return tensor.device
+    return default
 
 
 def _policy_env(env: EnvBase, policy) -> EnvBase:
@@ -94,10 +102,11 @@ def record_codes(policy, env: EnvBase, episodes: int | None = None, seed: int | 
                              f"action_code_key= (e.g. 'action' for a one-hot discrete action)")
     E, T = td.shape
     done = td["next", "done"].reshape(E, T).long()
-    mask = ((done.cumsum(1) - done) == 0) & td.get("_valid", torch.ones(E, T, dtype=torch.bool))
+    mask = ((done.cumsum(1) - done) == 0) & td.get("_valid", torch.ones(E, T, dtype=torch.bool, device=done.device))
     hidden = td["hidden_code"]
     with torch.no_grad():
-        initial = torch.cat([hq.encode(torch.zeros(E, hq.in_features)), hidden.new_ones(E, 1)], -1)
+        zero_state = torch.zeros(E, hq.in_features, device=_device_of(hq, hidden.device))
+        initial = torch.cat([hq.encode(zero_state).to(hidden.device), hidden.new_ones(E, 1)], -1)
     out = TensorDict(
         observation_code=td["observation_code"], hidden_code=torch.cat([hidden, hidden.new_zeros(E, T, 1)], -1),
         action_code=td[action_code_key].to(hidden.dtype), mask=mask,
@@ -106,7 +115,8 @@ def record_codes(policy, env: EnvBase, episodes: int | None = None, seed: int | 
     aq = _quantizer_of(policy, "action_code") if action_code_key == "action_code" else None
     if aq is not None:
         with torch.no_grad():
-            zero = aq.encode(torch.zeros(1, aq.in_features)).expand(E, -1)
+            zero = aq.encode(torch.zeros(1, aq.in_features, device=_device_of(aq, hidden.device)))
+            zero = zero.to(hidden.device).expand(E, -1)
         out["initial_action_code"] = zero.unsqueeze(1).expand(E, T, -1)
     for key in EXTRA_KEYS:
         if key in td.keys():
@@ -122,3 +132,142 @@ def _pad(td: TensorDictBase, steps: int) -> TensorDictBase:
         return td
     tail = td[:, -1:].expand(td.shape[0], extra).clone().set("_valid", torch.zeros(td.shape[0], extra, dtype=torch.bool))
     return torch.cat([td, tail], 1)
+
+
+# --- records on disk: a memory-mapped TensorDict, streamed chunk by chunk ------------------------
+_CODES = ("observation_code", "hidden_code", "action_code")
+_PER_EPISODE = ("initial_hidden_code", "initial_action_code")
+
+
+def compact_records(data: TensorDictBase) -> TensorDict:
+    """:func:`record_codes`' ``[E, T]`` TensorDict in the layout kept on disk: batch ``[E]``, codes as
+    ``int8`` ``[E, T, D]``, ``mask`` ``[E, T]``, the per-episode initial codes as ``[E, D]`` (not
+    repeated along time) and the extras as ``float32``. :meth:`MooreMachine.from_rollouts` reads both.
+
+    Examples:
+        >>> from torchrl_a2.analysis import synthetic_machine_data
+        >>> data = synthetic_machine_data(n_states=4, n_actions=3, n_episodes=5, n_steps=7, seed=0).data
+        >>> compact = compact_records(data)
+        >>> compact.batch_size, compact["hidden_code"].dtype, compact["hidden_code"].shape[:2]
+        (torch.Size([5]), torch.int8, torch.Size([5, 7]))
+    """
+    if data.batch_dims != 2:
+        raise ValueError(f"records must have batch shape [episodes, steps], got {list(data.batch_size)}")
+    E, T = data.batch_size
+    out = TensorDict(batch_size=[E], device=torch.device("cpu"))
+    for key in _CODES:
+        if key in data.keys():
+            out[key] = _int8_codes(data[key], key)
+    out["mask"] = (data["mask"] if "mask" in data.keys() else torch.ones(E, T, dtype=torch.bool)).cpu().reshape(E, T)
+    for key in _PER_EPISODE:
+        if key in data.keys():
+            out[key] = _int8_codes(data[key][:, 0], key)
+    for key in EXTRA_KEYS:
+        if key in data.keys():
+            out[key] = data[key].detach().cpu().to(torch.float32)
+    return out
+
+
+def _int8_codes(value: torch.Tensor, key: str) -> torch.Tensor:
+    value = value.detach().cpu()
+    if not bool(((value == value.round()) & (value.abs() <= 1)).all()):
+        raise ValueError(f"`{key}` must hold ternary codes in {{-1, 0, 1}} to be recorded")
+    return value.to(torch.int8)
+
+
+class RecordsWriter:
+    """Streams chunks of :func:`compact_records` into a memory-mapped TensorDict at ``path``.
+
+    The first chunk fixes the layout and the file sizes (``episodes`` rows); each chunk is written
+    at the next rows and leaves memory. The records are written in a hidden sibling folder and
+    moved to ``path`` by :meth:`close`, so ``path`` never holds half a record.
+
+    Examples:
+        >>> import tempfile, os
+        >>> from torchrl_a2.analysis import synthetic_machine_data
+        >>> data = compact_records(synthetic_machine_data(n_states=4, n_actions=3, n_episodes=6, n_steps=5, seed=0).data)
+        >>> path = os.path.join(tempfile.mkdtemp(), "records")
+        >>> writer = RecordsWriter(path, episodes=6)
+        >>> writer.write(data[:4]); writer.write(data[4:])
+        >>> records = writer.close()
+        >>> bool((records["hidden_code"] == data["hidden_code"]).all()), sorted(os.listdir(path))[:2]
+        (True, ['action.memmap', 'action_code.memmap'])
+    """
+
+    def __init__(self, path, episodes: int):
+        from pathlib import Path
+        import shutil
+
+        self.path, self.episodes, self.rows, self._td = Path(path), int(episodes), 0, None
+        self._tmp = self.path.parent / f".{self.path.name}.partial"
+        shutil.rmtree(self._tmp, ignore_errors=True)  # left by a killed run
+
+    def write(self, chunk: TensorDictBase) -> None:
+        n = chunk.batch_size[0]
+        if self.rows + n > self.episodes:
+            raise ValueError(f"{self.rows + n} episodes written, more than the {self.episodes} announced")
+        if self._td is None:
+            self._tmp.parent.mkdir(parents=True, exist_ok=True)
+            self._td = chunk[:1].expand(self.episodes).memmap_like(self._tmp, num_threads=0)
+        self._td[self.rows:self.rows + n] = chunk
+        self.rows += n
+
+    def close(self) -> TensorDict:
+        import os
+        import shutil
+
+        if self._td is None or self.rows != self.episodes:
+            raise ValueError(f"{self.rows} of {self.episodes} episodes written")
+        self._td = None  # the maps are shared with the files: nothing is left to flush
+        for file in self._tmp.iterdir():
+            # Read-only: the analysis reads views of these maps, and a map of a read-only file is
+            # private, so no stray write can change records whose checksums a stage recorded.
+            file.chmod(0o444)
+        if self.path.exists():
+            shutil.rmtree(self.path)
+        os.replace(self._tmp, self.path)
+        return load_records(self.path)
+
+
+def load_records(path) -> TensorDict:
+    """The records at ``path`` (:class:`RecordsWriter`'s folder), memory-mapped read-only.
+
+    Only ``meta.json`` and raw ``*.memmap`` files are read (no pickle); a missing, unknown or
+    truncated file is refused by name (:class:`~torchrl_a2.artifacts.ArtifactError`).
+    """
+    import json
+    from pathlib import Path
+
+    from torchrl_a2.artifacts import ArtifactError, MissingArtifact
+
+    path = Path(path)
+    meta_path = path / "meta.json"
+    if not meta_path.is_file():
+        raise MissingArtifact(f"{path} holds no records (no meta.json)")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except json.JSONDecodeError as err:
+        raise ArtifactError(f"{meta_path} is not valid JSON: {err}") from err
+    entries = {k: v for k, v in meta.items() if isinstance(v, dict)}
+    if meta.get("_type") != "<class 'tensordict._td.TensorDict'>" or not entries:
+        raise ArtifactError(f"{meta_path} does not describe a TensorDict of records")
+    for name in sorted(p.name for p in path.iterdir()):
+        if name != "meta.json" and (not name.endswith(".memmap") or name[:-7] not in entries):
+            raise ArtifactError(f"{path / name} is not part of the records (refused rather than read)")
+    for key, entry in entries.items():
+        if (set(entry) - {"device", "shape", "dtype", "is_nested"} or entry.get("is_nested", False)
+                or not str(entry.get("dtype", "")).startswith("torch.")
+                or not isinstance(entry.get("shape"), list) or not all(isinstance(d, int) and d >= 0 for d in entry["shape"])):
+            raise ArtifactError(f"{meta_path}: entry {key!r} is not a plain tensor")
+        file = path / f"{key}.memmap"
+        dtype = getattr(torch, entry["dtype"][len("torch."):], None)
+        if not isinstance(dtype, torch.dtype):
+            raise ArtifactError(f"{meta_path}: entry {key!r} has an unknown dtype {entry['dtype']!r}")
+        expected = math.prod(entry["shape"]) * torch.empty((), dtype=dtype).element_size()
+        if not file.is_file():
+            if expected == 0:  # an empty tensor has no file
+                continue
+            raise ArtifactError(f"{file} is missing from the records")
+        if file.stat().st_size < expected:
+            raise ArtifactError(f"{file} is truncated: {file.stat().st_size} bytes, expected {expected}")
+    return TensorDict.load_memmap(path)

@@ -199,9 +199,13 @@ def save_dobnet(path, net: DOBNet, platform: dict | None = None, **extra) -> Non
                     {"state_dict": net.state_dict(), "platform": platform or {}}, **extra)
 
 
-def load_dobnet(path, expect_config: DOBNetConfig | None = None) -> tuple[DOBNet, dict]:
-    """Loads a DOB-net checkpoint: ``(net, payload)``; refuses other kinds and other configs by name."""
+def load_dobnet(path, expect_config: DOBNetConfig | None = None, device=None) -> tuple[DOBNet, dict]:
+    """Loads a DOB-net checkpoint: ``(net, payload)`` with the net on ``device`` (``cpu``, ``auto``,
+    ``cuda[:N]``; any checkpoint loads on any device); refuses other kinds and other configs by name."""
     from torchrl_a2.checkpoint import CheckpointError, load_checkpoint
+    from torchrl_a2.devices import resolve_device
+
+    device = resolve_device(device)
 
     expect = None if expect_config is None else {"net": expect_config.to_dict()}
     payload = load_checkpoint(path, "dobnet", expect)
@@ -214,4 +218,4 @@ def load_dobnet(path, expect_config: DOBNetConfig | None = None) -> tuple[DOBNet
         net.load_state_dict(payload["state_dict"])
     except RuntimeError as err:
         raise CheckpointError(f"{path}: weights do not match the architecture in its config: {err}") from err
-    return net, payload
+    return net.to(device), payload

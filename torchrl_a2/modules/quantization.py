@@ -725,8 +725,9 @@ def save_quantizer(path, quantizer: Quantizer, **extra) -> None:
     save_checkpoint(path, "qbn", quantizer.to_config(), {"state_dict": quantizer.state_dict()}, **extra)
 
 
-def load_quantizer(path) -> tuple[Quantizer, dict]:
-    """Reads :func:`save_quantizer`'s file: ``(quantizer, payload)``; refuses other kinds of file by name.
+def load_quantizer(path, device=None) -> tuple[Quantizer, dict]:
+    """Reads :func:`save_quantizer`'s file: ``(quantizer, payload)``, the quantizer on ``device``;
+    refuses other kinds of file by name.
 
     Examples:
         >>> import os, tempfile
@@ -737,11 +738,13 @@ def load_quantizer(path) -> tuple[Quantizer, dict]:
         ('QBN', 4, 0.1)
     """
     from torchrl_a2.checkpoint import CheckpointError, load_checkpoint
+    from torchrl_a2.devices import resolve_device
 
+    device = resolve_device(device)
     payload = load_checkpoint(path, "qbn")
     try:
         quantizer = Quantizer.from_config(payload["config"])
         quantizer.load_state_dict(payload["state_dict"])
     except (TypeError, KeyError, RuntimeError, ValueError) as err:
         raise CheckpointError(f"{path}: the quantizer's weights do not match its config: {err}") from err
-    return quantizer, payload
+    return quantizer.to(device), payload

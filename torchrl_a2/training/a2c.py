@@ -22,6 +22,7 @@ from torchrl.objectives import A2CLoss, ClipPPOLoss
 from torchrl.objectives.value import GAE
 from tqdm.auto import tqdm
 
+from torchrl_a2.devices import resolve_device
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.training.common import (ResumableState, evaluation_metrics, isolated_rng, log_record, make_logger,
                                        require_positive)
@@ -72,38 +73,45 @@ class ActorCriticConfig:
         return self.envs * self.rollout_steps
 
 
-def _training_env(config: ActorCriticConfig, platform: PlatformConfig, actor, seed: int) -> TransformedEnv:
+def _training_env(config: ActorCriticConfig, platform: PlatformConfig, actor, seed: int,
+                  device=None) -> TransformedEnv:
     primers = get_primers_from_module(actor, warn=False)
     transforms = [InitTracker()] + ([primers] if primers is not None else [])
     # Raw rewards are about -17 a step early on: scale them or the critic loss explodes.
     transforms.append(RewardScaling(loc=0.0, scale=config.reward_scale))
-    return TransformedEnv(DisturbedPlatformEnv(config.envs, platform, seed=seed), Compose(*transforms))
+    # TransformedEnv moves the transforms (primers, scaling) to the env's device.
+    return TransformedEnv(DisturbedPlatformEnv(config.envs, platform, device=resolve_device(device), seed=seed),
+                          Compose(*transforms))
 
 
-def _worker_env(config: ActorCriticConfig, platform: PlatformConfig, actor, seed: int) -> TransformedEnv:
+def _worker_env(config: ActorCriticConfig, platform: PlatformConfig, actor, seed: int, device=None) -> TransformedEnv:
     """A collector process's env; its exploration noise is seeded too (the process's own generator)."""
     torch.set_num_threads(1)
-    torch.manual_seed(seed)
-    return _training_env(config, platform, actor, seed)
+    torch.manual_seed(seed)  # seeds the process's CUDA generators too, where a CUDA policy draws its noise
+    return _training_env(config, platform, actor, seed, device)
 
 
-def _collector(config: ActorCriticConfig, platform: PlatformConfig, actor, seed: int, total_frames: int):
+def _collector(config: ActorCriticConfig, platform: PlatformConfig, actor, seed: int, total_frames: int,
+               device=None):
+    """The single- or multi-process collector; ``device`` holds its env, its policy and its batches."""
+    device = resolve_device(device)
     if config.num_workers == 1:
-        return Collector(_training_env(config, platform, actor, seed), actor,
-                         frames_per_batch=config.frames_per_batch, total_frames=total_frames)
+        return Collector(_training_env(config, platform, actor, seed, device), actor,
+                         frames_per_batch=config.frames_per_batch, total_frames=total_frames,
+                         policy_device=device, env_device=device, storing_device=device)
     per_worker = replace(config, envs=config.envs // config.num_workers, num_workers=1)
-    makers = [partial(_worker_env, per_worker, platform, actor, seed + 104_729 * (w + 1))
+    makers = [partial(_worker_env, per_worker, platform, actor, seed + 104_729 * (w + 1), device)
               for w in range(config.num_workers)]
     # cat_results=0: each worker's [envs / num_workers, T] batch joins along the batch, not time.
     return MultiSyncCollector(makers, actor, frames_per_batch=config.frames_per_batch, total_frames=total_frames,
-                              cat_results=0)
+                              cat_results=0, policy_device=device, env_device=device, storing_device=device)
 
 
 @isolated_rng
 def train_actor_critic(actor, critic, run_dir, config: ActorCriticConfig | None = None,
                        platform: PlatformConfig | None = None, eval_policy=None, model: torch.nn.Module | None = None,
                        logger: str | None = "csv", progress: bool = True, resume: bool = True,
-                       name: str = "a2c", state_config: dict | None = None) -> dict:
+                       name: str = "a2c", state_config: dict | None = None, device=None) -> dict:
     """Trains ``actor`` and ``critic`` in place; returns the last evaluation summary.
 
     Args:
@@ -112,6 +120,8 @@ def train_actor_critic(actor, critic, run_dir, config: ActorCriticConfig | None 
         eval_policy: deterministic policy evaluated every ``eval_every`` batches (default ``actor``).
         model: the module whose state is checkpointed (default: actor and critic together).
         state_config: extra config recorded in (and checked against) the resumable state.
+        device: where the env, the net and the replay storage live (``cpu``, ``auto``, ``cuda[:N]``);
+            CPU results are unchanged. ``actor``, ``critic`` and ``model`` are moved there in place.
 
     Examples:
         >>> import tempfile
@@ -123,16 +133,19 @@ def train_actor_critic(actor, critic, run_dir, config: ActorCriticConfig | None 
         >>> out["frames"]
         40
     """
+    device = resolve_device(device)
     config = config if config is not None else ActorCriticConfig()
     platform = platform if platform is not None else PlatformConfig()
     if platform.max_steps % config.rollout_steps:
         raise ValueError(f"rollout_steps ({config.rollout_steps}) must divide the episode length ({platform.max_steps})")
     eval_policy = eval_policy if eval_policy is not None else actor
     model = model if model is not None else torch.nn.ModuleList([actor, critic])
+    for module in (model, actor, critic):  # in place, before the optimizer and the collector see them
+        module.to(device)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     state = ResumableState(run_dir / f"{name}_state.pt", f"{name}_state",
-                           {name: asdict(config), "platform": platform.to_dict(), **(state_config or {})})
+                           {name: asdict(config), "platform": platform.to_dict(), **(state_config or {})}, device)
     actor_params = [p for p in actor.parameters() if p.requires_grad]
     actor_ids = {id(p) for p in actor_params}
     critic_params = [p for p in critic.parameters() if p.requires_grad and id(p) not in actor_ids]
@@ -155,7 +168,7 @@ def train_actor_critic(actor, critic, run_dir, config: ActorCriticConfig | None 
         return history[-1] if history else {}
     # A fresh env seed per resumed segment keeps a resumed run deterministic.
     collector = _collector(config, platform, actor, config.seed * 7919 + start,
-                           -(-remaining // config.frames_per_batch) * config.frames_per_batch)
+                           -(-remaining // config.frames_per_batch) * config.frames_per_batch, device)
     log = make_logger(logger, run_dir / "logs", name)
     summary = history[-1] if history else {}
     t0 = time.perf_counter() - elapsed
@@ -183,7 +196,8 @@ def train_actor_critic(actor, critic, run_dir, config: ActorCriticConfig | None 
                       "train_reward": batch["next", "reward"].mean().item() / config.reward_scale,
                       **{k: v.item() for k, v in losses.items() if k.startswith("loss_")}}
             if it % config.eval_every == 0 or frames >= config.total_frames:
-                record.update(evaluation_metrics(eval_policy, platform, config.eval_episodes, config.eval_seed))
+                record.update(evaluation_metrics(eval_policy, platform, config.eval_episodes, config.eval_seed,
+                                                 device))
                 history.append(record)
                 summary = record
             log_record(log, name, record, frames)

@@ -14,6 +14,7 @@ from typing import Callable
 import torch
 from tqdm.auto import tqdm
 
+from torchrl_a2.devices import resolve_device
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig, platform_step
 from torchrl_a2.training.common import (ResumableState, cosine_lr, evaluation_metrics, isolated_rng, log_record,
                                         make_logger,
@@ -94,12 +95,17 @@ def _dobnet_step(net):
 @isolated_rng
 def backprop_finetune(net, run_dir, config: BackpropConfig | None = None, platform: PlatformConfig | None = None,
                       step_fn: Callable | None = None, policy=None, params=None, logger: str | None = "csv",
-                      progress: bool = True, resume: bool = True, name: str = "backprop") -> dict:
+                      progress: bool = True, resume: bool = True, name: str = "backprop", device=None) -> dict:
     """Finetunes ``net`` in place through the dynamics; returns the last evaluation summary.
 
     ``step_fn`` defaults to the DOB-net's own step (``net.observe_sequence`` + ``net.act``);
     ``policy`` (the TensorDict policy evaluated periodically) defaults to ``net.policy``;
     ``params``, the parameters updated, to every parameter of ``net`` that requires grad.
+
+    Args:
+        device: where the env and the net live (``cpu``, ``auto``, ``cuda[:N]``); CPU results are
+            unchanged. ``net`` is moved there in place (``step_fn`` and ``policy``
+            must run on ``net``'s modules, as the defaults do).
 
     Examples:
         >>> import tempfile
@@ -110,8 +116,10 @@ def backprop_finetune(net, run_dir, config: BackpropConfig | None = None, platfo
         >>> "eval_R" in out
         True
     """
+    device = resolve_device(device)
     config = config if config is not None else BackpropConfig()
     platform = platform if platform is not None else PlatformConfig()
+    net.to(device)
     step_fn = step_fn if step_fn is not None else _dobnet_step(net)
     policy = policy if policy is not None else net.policy
     run_dir = Path(run_dir)
@@ -123,10 +131,10 @@ def backprop_finetune(net, run_dir, config: BackpropConfig | None = None, platfo
     else:  # a state saved while other parameters were updated is not resumed
         params = list(params)
         state_config["updated_tensors"] = len(params)
-    state = ResumableState(run_dir / f"{name}_state.pt", f"{name}_state", state_config)
+    state = ResumableState(run_dir / f"{name}_state.pt", f"{name}_state", state_config, device)
     optimizer = torch.optim.Adam(params, lr=config.lr)
     torch.manual_seed(config.seed)
-    env = DisturbedPlatformEnv(config.episodes, platform, seed=config.seed)
+    env = DisturbedPlatformEnv(config.episodes, platform, device=device, seed=config.seed)
     start, history, elapsed, frames = 0, [], 0.0, 0
     if resume and state.exists():
         payload = state.load(net, optimizer)
@@ -153,7 +161,7 @@ def backprop_finetune(net, run_dir, config: BackpropConfig | None = None, platfo
         record = {"iteration": it + 1, "frames": frames, "wall_s": time.perf_counter() - t0, "loss": loss.item(),
                   "train_R": window.max(1).values.mean().item()}
         if (it + 1) % config.eval_every == 0 or it + 1 == config.iterations:
-            record.update(evaluation_metrics(policy, platform, config.eval_episodes, config.eval_seed))
+            record.update(evaluation_metrics(policy, platform, config.eval_episodes, config.eval_seed, device))
             history.append(record)
             summary = record
         log_record(log, name, record, frames)

@@ -26,6 +26,7 @@ import time
 import torch
 from tqdm.auto import tqdm
 
+from torchrl_a2.devices import resolve_device
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.modules import DOBNet, hidden_quantizer, observation_quantizer
 from torchrl_a2.modules.quantization import Quantizer
@@ -127,9 +128,9 @@ class _LoopStep:
         return self._through(action, aq(action)[0], 1.0), h
 
 
-def _closed_loop_samples(qnet: QuantizedDOBNet, episodes: int, seed: int, platform: PlatformConfig):
-    """Observations and GRU states ``[episodes * steps, .]`` of ``qnet``'s closed loop (no gradient)."""
-    env = DisturbedPlatformEnv(episodes, platform, seed=seed)
+def _closed_loop_samples(qnet: QuantizedDOBNet, episodes: int, seed: int, platform: PlatformConfig, device=None):
+    """Observations and GRU states ``[episodes * steps, .]`` of ``qnet``'s closed loop (no gradient), on ``device``."""
+    env = DisturbedPlatformEnv(episodes, platform, device=resolve_device(device), seed=seed)
     td = env.reset()
     observations, states = [], []
     gru = qnet.net.observer.gru
@@ -151,7 +152,7 @@ def _pretrain(quantizer: Quantizer, data: torch.Tensor, steps: int, lr: float, g
     optimizer = torch.optim.Adam(quantizer.parameters(), lr=lr)
     loss = torch.tensor(float("nan"))
     for _ in range(steps):
-        batch = data[torch.randint(len(data), (512,), generator=generator)]
+        batch = data[torch.randint(len(data), (512,), generator=generator).to(data.device)]  # CPU draws
         loss = ((quantizer(batch)[0] - batch) ** 2).mean()
         optimizer.zero_grad()
         loss.backward()
@@ -162,11 +163,16 @@ def _pretrain(quantizer: Quantizer, data: torch.Tensor, steps: int, lr: float, g
 @isolated_rng
 def train_coarse_codes(net: DOBNet, action_quantizer: Quantizer, run_dir, config: CoarseCodeConfig | None = None,
                        platform: PlatformConfig | None = None, logger: str | None = "csv", progress: bool = True,
-                       resume: bool = True, name: str = "coarse") -> tuple[QuantizedDOBNet, dict]:
+                       resume: bool = True, name: str = "coarse", device=None) -> tuple[QuantizedDOBNet, dict]:
     """Trains ``net`` (in place) with coarse OQ and HQ learned in the loop; AQ stays fixed.
 
     Returns the fully quantized net and the last evaluation summary. The state is saved every
     ``checkpoint_every`` iterations under ``run_dir`` and resumed.
+
+    Args:
+        device: where the env and the nets live (``cpu``, ``auto``, ``cuda[:N]``); CPU results are
+            unchanged. ``net`` and ``action_quantizer`` are moved there in place; OQ and HQ are
+            initialised on the CPU (the same weights on every device), then moved.
 
     Examples:
         >>> import tempfile
@@ -179,6 +185,7 @@ def train_coarse_codes(net: DOBNet, action_quantizer: Quantizer, run_dir, config
         >>> qnet.hq.code_width, "eval_R" in out
         (4, True)
     """
+    device = resolve_device(device)
     config = config if config is not None else CoarseCodeConfig()
     platform = platform if platform is not None else PlatformConfig()
     run_dir = Path(run_dir)
@@ -190,15 +197,16 @@ def train_coarse_codes(net: DOBNet, action_quantizer: Quantizer, run_dir, config
                                seed=config.seed)
     hq = hidden_quantizer(net.config.hidden_size, config.hidden_code, config.hidden_cells, config.hidden_cells[::-1],
                           seed=config.seed + 1)
-    qnet = QuantizedDOBNet(net, oq, action_quantizer, hq)
+    qnet = QuantizedDOBNet(net, oq, action_quantizer, hq).to(device)  # net and quantizers, in place
     quantizer_params = list(oq.parameters()) + list(hq.parameters())
     net_params = [p for n, p in net.named_parameters()
                   if p.requires_grad and n.split(".")[0] in ("input_module", "observer", "head")]
     optimizer = torch.optim.Adam(net_params + quantizer_params, lr=config.lr)
     state = ResumableState(run_dir / f"{name}_state.pt", f"{name}_state",
-                           {name: asdict(config), "net": net.config.to_dict(), "platform": platform.to_dict()})
+                           {name: asdict(config), "net": net.config.to_dict(), "platform": platform.to_dict()},
+                           device)
     start, history, elapsed = 0, [], 0.0
-    env = DisturbedPlatformEnv(config.episodes, platform, seed=config.seed + 2)
+    env = DisturbedPlatformEnv(config.episodes, platform, device=device, seed=config.seed + 2)
     if resume and state.exists():
         payload = state.load(qnet, optimizer)
         start, history, elapsed = payload["iteration"], payload["history"], payload["elapsed"]
@@ -206,7 +214,7 @@ def train_coarse_codes(net: DOBNet, action_quantizer: Quantizer, run_dir, config
     else:
         generator = torch.Generator().manual_seed(config.seed)
         observations, states = _closed_loop_samples(QuantizedDOBNet(net, None, action_quantizer, None),
-                                                    config.pretrain_episodes, config.seed + 3, platform)
+                                                    config.pretrain_episodes, config.seed + 3, platform, device)
         history.append({"iteration": 0, "pretrain_observation_mse": _pretrain(oq, observations, config.pretrain_steps,
                                                                              1e-3, generator),
                         "pretrain_hidden_mse": _pretrain(hq, states, config.pretrain_steps, 1e-3, generator)})
@@ -236,7 +244,8 @@ def train_coarse_codes(net: DOBNet, action_quantizer: Quantizer, run_dir, config
         record = {"iteration": it + 1, "alpha": step.alpha, "loss": task.item(), "reconstruction": reconstruction.item(),
                   "train_R": window.max(1).values.mean().item(), "wall_s": time.perf_counter() - t0}
         if (it + 1) % config.eval_every == 0 or it + 1 == config.iterations:
-            record.update(evaluation_metrics(qnet.policy, platform, config.eval_episodes, config.eval_seed))
+            record.update(evaluation_metrics(qnet.policy, platform, config.eval_episodes, config.eval_seed,
+                                             device))
             history.append(record)
             summary = record
         log_record(log, name, record, (it + 1) * config.episodes * platform.max_steps)

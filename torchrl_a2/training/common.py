@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import functools
 import importlib.util
+import inspect
 import math
 from pathlib import Path
 
@@ -10,18 +11,29 @@ import torch
 from torchrl.record.loggers import CSVLogger, Logger
 
 from torchrl_a2.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from torchrl_a2.devices import resolve_device
 from torchrl_a2.evaluation import evaluate
 
-__all__ = ["isolated_rng", "make_logger", "check_logger", "log_record", "evaluation_metrics", "cosine_lr", "require_positive", "ResumableState"]
+__all__ = ["isolated_rng", "make_logger", "check_logger", "log_record", "evaluation_metrics", "cosine_lr",
+           "require_positive", "ResumableState"]
 
 
 def isolated_rng(recipe):
     """Runs ``recipe`` inside ``torch.random.fork_rng``: the recipe seeds torch's global generator for
     its own reproducibility (module init, dropout, sampling), and the caller's generator is left
-    exactly as it was, so a user's ``torch.manual_seed`` still governs their script."""
+    exactly as it was, so a user's ``torch.manual_seed`` still governs their script.
+
+    ``torch.manual_seed`` also reseeds CUDA's generators, which a recipe on CUDA draws from
+    (exploration noise, replay indices): those are forked too when the recipe's ``device`` is CUDA
+    or CUDA is already in use, and left alone (not even initialised) otherwise.
+    """
+    signature = inspect.signature(recipe)
+
     @functools.wraps(recipe)
     def wrapper(*args, **kwargs):
-        with torch.random.fork_rng(devices=[]):
+        device = signature.bind_partial(*args, **kwargs).arguments.get("device")
+        uses_cuda = resolve_device(device).type == "cuda" or torch.cuda.is_initialized()
+        with torch.random.fork_rng(devices=list(range(torch.cuda.device_count())) if uses_cuda else []):
             return recipe(*args, **kwargs)
     return wrapper
 
@@ -75,9 +87,9 @@ def log_record(logger: Logger | None, prefix: str, record: dict, step: int) -> N
             logger.log_scalar(f"{prefix}/{key}", value, step=step)
 
 
-def evaluation_metrics(policy, platform, episodes: int, seed: int) -> dict:
-    """The periodic evaluation every recipe records: mean R and reward on fixed-seed episodes."""
-    res = evaluate(policy, platform, episodes=episodes, seed=seed).summary()
+def evaluation_metrics(policy, platform, episodes: int, seed: int, device=None) -> dict:
+    """The periodic evaluation every recipe records: mean R and reward on fixed-seed episodes (run on ``device``)."""
+    res = evaluate(policy, platform, episodes=episodes, seed=seed, device=device).summary()
     return {"eval_R": res["regulation_error"]["mean"], "eval_reward": res["reward"]["mean"], "episodes": res["episodes"]}
 
 
@@ -99,29 +111,38 @@ class ResumableState:
 
     ``state.pt`` holds the model, the optimizer, the iteration reached, every RNG state and the
     recipe's config; a file written for another config is refused (never silently reused).
+    Its tensors are saved on the CPU whatever ``device`` the recipe runs on, and load back into a
+    model wherever it lives; on CUDA the device's generator state is kept too (``cuda_rng``), as
+    the collector's exploration noise and the replay indices are drawn there.
     """
 
-    def __init__(self, path, kind: str, config: dict):
+    def __init__(self, path, kind: str, config: dict, device=None):
         self.path, self.kind, self.config = Path(path), kind, config
+        self.device = resolve_device(device)
 
     def exists(self) -> bool:
         return self.path.is_file()
 
     def save(self, iteration: int, model: torch.nn.Module, optimizer: torch.optim.Optimizer, **extra) -> None:
+        cuda = {"cuda_rng": torch.cuda.get_rng_state(self.device)} if self.device.type == "cuda" else {}
+        # save_checkpoint writes every tensor (and TensorDict) on the CPU.
         save_checkpoint(self.path, self.kind, self.config, {
             "iteration": iteration,
             "model": model.state_dict(),
             "optimizer": optimizer.state_dict(),
             "torch_rng": torch.get_rng_state(),
+            **cuda,
             **extra,
         })
 
     def load(self, model: torch.nn.Module, optimizer: torch.optim.Optimizer) -> dict:
         payload = load_checkpoint(self.path, self.kind, self.config)
         try:
-            model.load_state_dict(payload["model"])
+            model.load_state_dict(payload["model"])  # copies the CPU tensors onto the model's device
         except RuntimeError as err:
             raise CheckpointError(f"{self.path}: model does not match: {err}") from err
-        optimizer.load_state_dict(payload["optimizer"])
+        optimizer.load_state_dict(payload["optimizer"])  # its state follows the parameters' device
         torch.set_rng_state(payload["torch_rng"])
+        if self.device.type == "cuda" and "cuda_rng" in payload:  # a state saved on the CPU has none
+            torch.cuda.set_rng_state(payload["cuda_rng"], self.device)
         return payload

@@ -19,6 +19,7 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
 from tqdm.auto import tqdm
 
+from torchrl_a2.devices import resolve_device
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import make_policy_env
 from torchrl_a2.modules import DOBNet
@@ -72,16 +73,18 @@ class DAggerPolicy(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict = self.student(tensordict)
         label = self.teacher(tensordict["observation"], tensordict["step_count"], self.env.disturbance_params)
-        use_teacher = torch.rand(label.shape[0], 1, generator=self.generator) < self.beta
+        # Drawn on the CPU generator (the same mix on every device), then moved to the labels.
+        use_teacher = (torch.rand(label.shape[0], 1, generator=self.generator) < self.beta).to(label.device)
         tensordict.set("teacher_action", label)
         tensordict.set("action", torch.where(use_teacher, label, tensordict["action"]))
         return tensordict
 
 
 def _aux_targets(env: DisturbedPlatformEnv, horizons, steps: int) -> torch.Tensor:
-    """Disturbance at ``t + h`` for every step t and horizon h: [E, T, len(h), 3]."""
-    t = torch.arange(steps).view(-1, 1) + torch.tensor(horizons).view(1, -1)  # [T, nh]
+    """Disturbance at ``t + h`` for every step t and horizon h: [E, T, len(h), 3] (on the env's device)."""
     params = env.disturbance_params
+    device = params["period"].device
+    t = torch.arange(steps, device=device).view(-1, 1) + torch.tensor(horizons, device=device).view(1, -1)  # [T, nh]
     E = params.shape[0]
     times = (t.flatten().float() * env.config.dt).view(1, -1).expand(E, -1)  # [E, T*nh]
     return env.config.disturbance.value(params, times).view(E, steps, len(horizons), 3)
@@ -89,11 +92,15 @@ def _aux_targets(env: DisturbedPlatformEnv, horizons, steps: int) -> torch.Tenso
 
 @isolated_rng
 def distill(net: DOBNet, run_dir, config: DistillConfig | None = None, platform: PlatformConfig | None = None,
-            logger: str | None = "csv", progress: bool = True, resume: bool = True) -> dict:
+            logger: str | None = "csv", progress: bool = True, resume: bool = True, device=None) -> dict:
     """Trains ``net`` in place by DAgger; returns the last evaluation summary.
 
     Writes ``run_dir/distill_state.pt`` (resumable state, atomically every ``checkpoint_every``
     rounds) and logs to ``run_dir/logs`` through a TorchRL logger.
+
+    Args:
+        device: where the env, the net and the replay storage live (``cpu``, ``auto``, ``cuda[:N]``);
+            CPU results are unchanged. ``net`` is moved there in place.
 
     Examples:
         >>> import tempfile
@@ -105,20 +112,23 @@ def distill(net: DOBNet, run_dir, config: DistillConfig | None = None, platform:
         >>> sorted(out)[:2]
         ['episodes', 'eval_R']
     """
+    device = resolve_device(device)
     config = config if config is not None else DistillConfig()
     platform = platform if platform is not None else PlatformConfig()
+    net.to(device)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     steps = platform.max_steps
     horizons = net.config.aux_horizons
     state = ResumableState(run_dir / "distill_state.pt", "distill_state",
-                           {"distill": asdict(config), "net": net.config.to_dict(), "platform": platform.to_dict()})
+                           {"distill": asdict(config), "net": net.config.to_dict(), "platform": platform.to_dict()},
+                           device)
     optimizer = torch.optim.Adam(net.parameters(), lr=config.lr)
     torch.manual_seed(config.seed)
     mix_generator = torch.Generator().manual_seed(config.seed + 1)
-    base_env = DisturbedPlatformEnv(config.episodes_per_round, platform, seed=config.seed)
+    base_env = DisturbedPlatformEnv(config.episodes_per_round, platform, device=device, seed=config.seed)
     env = make_policy_env(base_env, net.policy)
-    buffer = ReplayBuffer(storage=LazyTensorStorage(config.buffer_episodes), sampler=RandomSampler(),
+    buffer = ReplayBuffer(storage=LazyTensorStorage(config.buffer_episodes, device=device), sampler=RandomSampler(),
                           batch_size=config.batch_size)
     start, frames, history, elapsed = 0, 0, [], 0.0
     if resume and state.exists():
@@ -126,7 +136,7 @@ def distill(net: DOBNet, run_dir, config: DistillConfig | None = None, platform:
         start, frames, history, elapsed = payload["iteration"], payload["frames"], payload["history"], payload["elapsed"]
         mix_generator.set_state(payload["mix_rng"])
         base_env._generator.set_state(payload["env_rng"])
-        buffer.extend(payload["buffer"])
+        buffer.extend(payload["buffer"].to(device))  # saved on the CPU
     log = make_logger(logger, run_dir / "logs", "distill")
     teacher = RecedingHorizonTeacher(platform, config.teacher_horizon, config.teacher_iterations)
     summary = history[-1] if history else {}
@@ -140,7 +150,8 @@ def distill(net: DOBNet, run_dir, config: DistillConfig | None = None, platform:
         frames += td.numel()
         buffer.extend(TensorDict(
             observation=td["observation"], prev_action=td["prev_action"], teacher_action=td["teacher_action"],
-            aux_target=_aux_targets(base_env, horizons, steps) if horizons else torch.zeros(*td.shape, 0, 3),
+            aux_target=(_aux_targets(base_env, horizons, steps) if horizons
+                        else torch.zeros(*td.shape, 0, 3, device=td["observation"].device)),
             batch_size=td.shape[:1]))
         losses = []
         for k in range(config.updates_per_round):
@@ -160,7 +171,7 @@ def distill(net: DOBNet, run_dir, config: DistillConfig | None = None, platform:
         wall = time.perf_counter() - t0
         record = {"round": rnd + 1, "frames": frames, "wall_s": wall, "loss": sum(losses) / len(losses)}
         if (rnd + 1) % config.eval_every == 0 or rnd + 1 == config.rounds:
-            record.update(evaluation_metrics(net.policy, platform, config.eval_episodes, config.eval_seed))
+            record.update(evaluation_metrics(net.policy, platform, config.eval_episodes, config.eval_seed, device))
             history.append(record)
             summary = record
         log_record(log, "distill", record, frames)

@@ -25,6 +25,7 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
 from tqdm.auto import tqdm
 
+from torchrl_a2.devices import on_device, resolve_device
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import make_policy_env
 from torchrl_a2.modules import DOBNet
@@ -84,12 +85,17 @@ def trainable_parameters(student, train_quantizers: bool) -> list[torch.nn.Param
 @isolated_rng
 def imitate(student, teacher: DOBNet, run_dir, config: ImitationConfig | None = None,
             platform: PlatformConfig | None = None, logger: str | None = "csv", progress: bool = True,
-            resume: bool = True, name: str = "imitate") -> dict:
+            resume: bool = True, name: str = "imitate", device=None) -> dict:
     """Finetunes the quantized ``student`` in place to imitate ``teacher``; returns the last evaluation.
 
     ``student`` is a :class:`~torchrl_a2.quantized.QuantizedDOBNet` (any of OQ/AQ/HQ inserted)
     and ``teacher`` the continuous :class:`~torchrl_a2.modules.DOBNet` it was made from (left
     unchanged). Writes ``run_dir/<name>_state.pt`` (resumable, atomic) and logs under ``run_dir/logs``.
+
+    Args:
+        device: where the env, the net and the replay storage live (``cpu``, ``auto``, ``cuda[:N]``);
+            CPU results are unchanged. ``student`` is moved there in place; ``teacher`` labels from a
+            copy moved there when it lives elsewhere (the caller's teacher is not moved).
 
     Examples:
         >>> import copy, tempfile
@@ -102,27 +108,31 @@ def imitate(student, teacher: DOBNet, run_dir, config: ImitationConfig | None = 
         >>> sorted(out)[:2]
         ['episodes', 'eval_R']
     """
+    device = resolve_device(device)
     config = config if config is not None else ImitationConfig()
     platform = platform if platform is not None else PlatformConfig()
+    student.to(device)
+    teacher = on_device(teacher, device)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     steps = platform.max_steps
     state = ResumableState(run_dir / f"{name}_state.pt", f"{name}_state",
-                           {name: asdict(config), "student": student.config.to_dict(), "platform": platform.to_dict()})
+                           {name: asdict(config), "student": student.config.to_dict(), "platform": platform.to_dict()},
+                           device)
     params = trainable_parameters(student, config.train_quantizers)
     optimizer = torch.optim.Adam(params, lr=config.lr)
     torch.manual_seed(config.seed)
-    base_env = DisturbedPlatformEnv(config.episodes_per_round, platform, seed=config.seed)
+    base_env = DisturbedPlatformEnv(config.episodes_per_round, platform, device=device, seed=config.seed)
     policy = student.policy
     env = make_policy_env(base_env, policy)
-    buffer = ReplayBuffer(storage=LazyTensorStorage(config.buffer_episodes), sampler=RandomSampler(),
+    buffer = ReplayBuffer(storage=LazyTensorStorage(config.buffer_episodes, device=device), sampler=RandomSampler(),
                           batch_size=config.batch_size)
     start, frames, history, elapsed = 0, 0, [], 0.0
     if resume and state.exists():
         payload = state.load(student, optimizer)
         start, frames, history, elapsed = payload["iteration"], payload["frames"], payload["history"], payload["elapsed"]
         base_env._generator.set_state(payload["env_rng"])
-        buffer.extend(payload["buffer"])
+        buffer.extend(payload["buffer"].to(device))  # saved on the CPU
     log = make_logger(logger, run_dir / "logs", name)
     summary = history[-1] if history else {}
     total_updates = config.rounds * config.updates_per_round
@@ -153,7 +163,7 @@ def imitate(student, teacher: DOBNet, run_dir, config: ImitationConfig | None = 
         wall = time.perf_counter() - t0
         record = {"round": rnd + 1, "frames": frames, "wall_s": wall, "loss": sum(losses) / len(losses)}
         if (rnd + 1) % config.eval_every == 0 or rnd + 1 == config.rounds:
-            record.update(evaluation_metrics(policy, platform, config.eval_episodes, config.eval_seed))
+            record.update(evaluation_metrics(policy, platform, config.eval_episodes, config.eval_seed, device))
             history.append(record)
             summary = record
         log_record(log, name, record, frames)

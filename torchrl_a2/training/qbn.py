@@ -22,6 +22,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.record.loggers import Logger
 from tqdm.auto import tqdm
 
+from torchrl_a2.devices import on_device, resolve_device
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import make_policy_env
 from torchrl_a2.modules.quantization import QBN, BalancedTernaryQuantizer, QuantizedRNNModule
@@ -60,7 +61,7 @@ def _sample(td: TensorDictBase, name: str, source) -> torch.Tensor:
 
 def collect_rollout_data(policy, episodes: int, seed: int, platform: PlatformConfig | None = None,
                          keys: Sequence[str] | dict = _KNOWN_KEYS, batch_size: int = 256,
-                         path: str | Path | None = None, progress: bool = False) -> ReplayBuffer:
+                         path: str | Path | None = None, progress: bool = False, device=None) -> ReplayBuffer:
     """Runs ``episodes`` full episodes of ``policy`` (deterministic) and stores per-step samples.
 
     Args:
@@ -74,10 +75,13 @@ def collect_rollout_data(policy, episodes: int, seed: int, platform: PlatformCon
         batch_size: episodes simulated at once.
         path: if given, the samples are written there as a TensorDict memmap.
         progress: show a tqdm bar over chunks.
+        device: where the env, the policy and the replay storage live (``cpu``, ``auto``,
+            ``cuda[:N]``); CPU results are unchanged. A policy elsewhere runs as a copy moved there;
+            a memmap (``path``) is always written on the CPU.
 
     Returns:
         a ``ReplayBuffer`` holding ``episodes * max_steps`` samples with one ``[N, features]`` entry
-        per name plus ``episode`` and ``step`` (int64) indices.
+        per name plus ``episode`` and ``step`` (int64) indices, on ``device`` (without ``path``).
 
     Examples:
         >>> from torchrl_a2.modules import DOBNet, DOBNetConfig
@@ -89,8 +93,10 @@ def collect_rollout_data(policy, episodes: int, seed: int, platform: PlatformCon
     """
     if not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be a positive int, got {episodes!r}")
+    device = resolve_device(device)
     platform = platform if platform is not None else PlatformConfig()
     known = rollout_keys(policy)
+    policy = on_device(policy, device)  # recorded, not trained: the caller's module stays where it is
     if isinstance(keys, dict):
         sources = dict(keys)
     else:
@@ -104,18 +110,20 @@ def collect_rollout_data(policy, episodes: int, seed: int, platform: PlatformCon
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for i in tqdm(range(math.ceil(episodes / batch_size)), desc="rollouts", disable=not progress):
             n = min(batch_size, episodes - i * batch_size)
-            env = make_policy_env(DisturbedPlatformEnv(n, platform, seed=seed * 1_000_003 + i), policy)
+            env = make_policy_env(DisturbedPlatformEnv(n, platform, device=device, seed=seed * 1_000_003 + i), policy)
             td = env.rollout(steps, policy, break_when_any_done=False)
             sample = {name: _sample(td, name, src) for name, src in sources.items()}
-            index = torch.arange(n * steps)
+            index = torch.arange(n * steps, device=device)
             sample["episode"] = index // steps + i * batch_size
             sample["step"] = index % steps
             chunks.append(TensorDict(sample, batch_size=[n * steps]))
     data = torch.cat(chunks, 0)
     if path is not None:
+        if device.type != "cpu":  # a memmap lives on the CPU (and a CPU one keeps its metadata as before)
+            data = data.cpu()
         data = data.memmap_(str(path))
         return ReplayBuffer(storage=TensorStorage(data), batch_size=None)
-    buffer = ReplayBuffer(storage=LazyTensorStorage(data.shape[0]))
+    buffer = ReplayBuffer(storage=LazyTensorStorage(data.shape[0], device=device))
     buffer.extend(data)
     return buffer
 
@@ -205,7 +213,8 @@ def _make_optimizer(optimizer, params, lr: float) -> torch.optim.Optimizer:
 def train_quantizer(qbn: QBN, data, key: str, steps: int | None = None, epochs: int | None = None,
                     lr: float = 1e-3, batch_size: int = 256, seed: int = 0, loss: str = "mse", eta: float = 10.0,
                     optimizer: str | Callable = "adam", lr_min: float | None = None, standardize: bool = False,
-                    progress: bool = True, logger: Logger | None = None, log_every: int = 50) -> float:
+                    progress: bool = True, logger: Logger | None = None, log_every: int = 50,
+                    device=None) -> float:
     """Trains ``qbn`` to reconstruct ``data[key]``; returns the final train MSE ``mse(x, QBN(x))``.
 
     Args:
@@ -227,6 +236,9 @@ def train_quantizer(qbn: QBN, data, key: str, steps: int | None = None, epochs: 
             get little of the code, and those are often what the policy is sensitive to.
         progress: show a tqdm bar.
         logger: a TorchRL logger; ``qbn/<key>/loss`` is logged every ``log_every`` steps.
+        device: where the QBN and its data live while it trains (``cpu``, ``auto``, ``cuda[:N]``);
+            CPU results are unchanged. ``qbn`` is moved there in place; the minibatch order is drawn
+            on the CPU (the same order on every device).
 
     Examples:
         >>> from torchrl_a2.modules import action_quantizer
@@ -240,7 +252,9 @@ def train_quantizer(qbn: QBN, data, key: str, steps: int | None = None, epochs: 
         raise ValueError(f"loss must be 'mse' or 'recursive', got {loss!r}")
     if steps is not None and epochs is not None:
         raise ValueError("pass steps or epochs, not both")
-    x = _samples(qbn, data, key)
+    device = resolve_device(device)
+    x = _samples(qbn, data, key).to(device)
+    qbn.to(device)
     n = x.shape[0]
     batch_size = min(batch_size, n)
     per_epoch = math.ceil(n / batch_size)
@@ -258,7 +272,7 @@ def train_quantizer(qbn: QBN, data, key: str, steps: int | None = None, epochs: 
     for step in bar:
         pos = step % per_epoch
         if pos == 0:
-            order = torch.randperm(n, generator=generator)
+            order = torch.randperm(n, generator=generator).to(device)
         if lr_min is not None:
             # common.cosine_lr's formula with another operation order: switching to it moves the
             # rate by 1e-19 and the shipped quantizers would no longer retrain bit for bit.
@@ -302,7 +316,7 @@ def fit_balanced_ternary(data, key: str, code_width: int, role: str = "generic")
         (24, True)
     """
     x = _as_tensor(data, key)
-    qbn = BalancedTernaryQuantizer.fit(x, code_width, role)
+    qbn = BalancedTernaryQuantizer.fit(x, code_width, role).to(x.device)  # fitted on the data's device
     return qbn, _reconstruction_mse(qbn, x)
 
 
@@ -318,7 +332,7 @@ def ternary_codes(width: int) -> torch.Tensor:
 
 def refine_codebook(qbn: QBN, data, key: str, rounds: int = 10, steps: int = 2000, lr: float = 1e-3,
                     batch_size: int = 512, seed: int = 0, progress: bool = True,
-                    logger: Logger | None = None) -> float:
+                    logger: Logger | None = None, device=None) -> float:
     """Lloyd refinement of a QBN whose ``3**code_width`` codes can be listed; returns the final MSE.
 
     Each round runs k-means's two steps on the QBN's own layers: the decoder regresses every sample
@@ -337,6 +351,8 @@ def refine_codebook(qbn: QBN, data, key: str, rounds: int = 10, steps: int = 200
         seed: seeds the minibatches.
         progress: show a tqdm bar over rounds.
         logger: a TorchRL logger; ``qbn/<key>/refine_mse`` is logged after every round.
+        device: where the QBN and its data live (``cpu``, ``auto``, ``cuda[:N]``); CPU results are
+            unchanged. ``qbn`` is moved there in place; the minibatches are drawn on the CPU.
 
     Examples:
         >>> from torchrl_a2.modules import action_quantizer
@@ -352,15 +368,17 @@ def refine_codebook(qbn: QBN, data, key: str, rounds: int = 10, steps: int = 200
                          f"it is meant for code widths up to {MAX_LISTED_CODE_WIDTH} (AQ), not {qbn.code_width}")
     if not isinstance(rounds, int) or rounds < 1 or not isinstance(steps, int) or steps < 1:
         raise ValueError(f"rounds and steps must be positive ints, got {rounds!r} and {steps!r}")
-    x = _samples(qbn, data, key)
-    codes = ternary_codes(qbn.code_width)
+    device = resolve_device(device)
+    x = _samples(qbn, data, key).to(device)
+    qbn.to(device)
+    codes = ternary_codes(qbn.code_width).to(device)
     generator = torch.Generator().manual_seed(seed)
     batch_size = min(batch_size, x.shape[0])
 
     def fit(module, inputs, targets):
         opt = torch.optim.Adam(module.parameters(), lr=lr)
         for _ in range(steps):
-            i = torch.randint(x.shape[0], (batch_size,), generator=generator)
+            i = torch.randint(x.shape[0], (batch_size,), generator=generator).to(device)
             loss = torch.nn.functional.mse_loss(module(inputs[i]), targets[i])
             opt.zero_grad()
             loss.backward()

@@ -12,6 +12,7 @@ from pathlib import Path
 import torch
 
 from torchrl_a2.artifacts import atomic_write_json
+from torchrl_a2.devices import resolve_device
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import evaluate
 from torchrl_a2.modules import load_dobnet
@@ -109,14 +110,14 @@ _OBSERVATION_KINDS = ("balanced_ternary", "qbn")
 _HIDDEN_KINDS = ("balanced_ternary", "recursive", "mse")
 
 
-def _summary(policy, platform, cfg) -> dict:
-    s = evaluate(policy, platform, episodes=cfg.validation_episodes, seed=cfg.validation_seed).summary()
+def _summary(policy, platform, cfg, device=None) -> dict:
+    s = evaluate(policy, platform, episodes=cfg.validation_episodes, seed=cfg.validation_seed, device=device).summary()
     return {"R": s["regulation_error"]["mean"], "reward": s["reward"]["mean"], "episodes": s["episodes"]}
 
 
-def _load_trained_qbn(path: Path) -> tuple[Quantizer, float]:
-    """A quantizer saved with its train MSE (:func:`save_quantizer`)."""
-    qbn, payload = load_quantizer(path)
+def _load_trained_qbn(path: Path, device=None) -> tuple[Quantizer, float]:
+    """A quantizer saved with its train MSE (:func:`save_quantizer`), on ``device``."""
+    qbn, payload = load_quantizer(path, device)
     return qbn, payload["train_mse"]
 
 
@@ -130,19 +131,20 @@ def make_action_quantizer(cfg: QuantizeConfig, code_width: int | None = None) ->
 
 
 def train_qbn(qbn: QBN, data, key: str, cfg: QuantizeConfig, seed: int = 0, progress: bool = True, logger=None,
-              refine_rounds: int = 0) -> float:
+              refine_rounds: int = 0, device=None) -> float:
     """Trains ``qbn`` on ``data[key]`` with a quantize config's QBN settings; returns its train MSE.
 
     ``refine_rounds > 0`` follows the training with that many :func:`refine_codebook` rounds of
-    ``cfg.action_refine_steps`` steps (AQ).
+    ``cfg.action_refine_steps`` steps (AQ). ``device``: where the QBN trains (moved there in place;
+    ``cpu``, ``auto``, ``cuda[:N]``); CPU results are unchanged.
     """
     mse = train_quantizer(qbn, data, key, steps=cfg.qbn_steps, lr=cfg.qbn_lr, lr_min=cfg.qbn_lr_min,
                           batch_size=cfg.qbn_batch_size, standardize=key in cfg.standardize, seed=seed,
-                          progress=progress, logger=logger)
+                          progress=progress, logger=logger, device=device)
     if refine_rounds:
         mse = refine_codebook(qbn, data, key, rounds=refine_rounds, steps=cfg.action_refine_steps,
                               lr=cfg.qbn_lr, batch_size=cfg.qbn_batch_size, seed=seed, progress=progress,
-                              logger=logger)
+                              logger=logger, device=device)
     return mse
 
 
@@ -155,32 +157,35 @@ def _check_quantizer(qbn: Quantizer, kind: str, code_width: int, where) -> None:
                          f"another output directory (--force redoes the stage)")
 
 
-def _qbn_artifact(path: Path, make: callable, kind: str, code_width: int) -> tuple[Quantizer, float]:
+def _qbn_artifact(path: Path, make: callable, kind: str, code_width: int, device=None) -> tuple[Quantizer, float]:
     """The quantizer saved at ``path`` and its train MSE, or ``make() -> (qbn, mse)`` saved there first.
 
     A reloaded quantizer must be of the config's ``kind`` and ``code_width`` (else ``ValueError``).
+    It is returned on ``device``; the file holds CPU tensors wherever it was made (``save_checkpoint``).
     """
     if path.exists():
-        qbn, mse = _load_trained_qbn(path)
+        qbn, mse = _load_trained_qbn(path, device)
         _check_quantizer(qbn, kind, code_width, path)
         return qbn, mse
     qbn, mse = make()
     save_quantizer(path, qbn, train_mse=mse)
-    return qbn, mse
+    return qbn.to(resolve_device(device)), mse
 
 
 def train_qbn_on(path: Path, make: callable, data, key: str, cfg: QuantizeConfig, seed: int = 0, progress: bool = True,
-                 logger=None, refine_rounds: int = 0) -> tuple[QBN, float]:
-    """:func:`train_qbn` on ``make()``, saved at ``path`` (or reloaded when ``path`` exists)."""
+                 logger=None, refine_rounds: int = 0, device=None) -> tuple[QBN, float]:
+    """:func:`train_qbn` on ``make()``, saved at ``path`` (or reloaded when ``path`` exists), on ``device``."""
     def trained():
         qbn = make()
-        return qbn, train_qbn(qbn, data, key, cfg, seed, progress, logger, refine_rounds)
-    return _qbn_artifact(path, trained, "qbn", getattr(cfg, f"{key}_code"))
+        return qbn, train_qbn(qbn, data, key, cfg, seed, progress, logger, refine_rounds, device)
+    return _qbn_artifact(path, trained, "qbn", getattr(cfg, f"{key}_code"), device)
 
 
-def closed_loop_hidden(qnet: QuantizedDOBNet, episodes: int, seed: int, platform: PlatformConfig) -> torch.Tensor:
-    """GRU states (before HQ) that ``qnet`` visits in closed loop: [episodes * steps, L * H]."""
-    env = DisturbedPlatformEnv(episodes, platform, seed=seed)
+def closed_loop_hidden(qnet: QuantizedDOBNet, episodes: int, seed: int, platform: PlatformConfig,
+                       device=None) -> torch.Tensor:
+    """GRU states (before HQ) that ``qnet`` visits in closed loop: [episodes * steps, L * H], on ``device``
+    (where ``qnet`` must live)."""
+    env = DisturbedPlatformEnv(episodes, platform, device=resolve_device(device), seed=seed)
     td = env.reset()
     states: list = []
     # The GRU's own output at each step, before HQ reads it: the data HQ learns.
@@ -195,29 +200,31 @@ def closed_loop_hidden(qnet: QuantizedDOBNet, episodes: int, seed: int, platform
 
 
 def _make_hidden_quantizer(qnet: QuantizedDOBNet, cfg: QuantizeConfig, kind: str, platform: PlatformConfig, progress: bool,
-                           log) -> tuple[Quantizer, float]:
+                           log, device=None) -> tuple[Quantizer, float]:
     """HQ of one ``kind``: fitted on the OQ+AQ net's closed-loop states, or a QBN trained with that loss."""
     if kind == "balanced_ternary":
-        data = closed_loop_hidden(qnet, cfg.hidden_episodes, cfg.collect_seed + 1, platform)
+        data = closed_loop_hidden(qnet, cfg.hidden_episodes, cfg.collect_seed + 1, platform, device)
         return fit_balanced_ternary(data, "hidden", cfg.hidden_code, "hidden")
-    return _train_hidden_quantizer(qnet, cfg, kind, platform, progress, log)
+    return _train_hidden_quantizer(qnet, cfg, kind, platform, progress, log, device)
 
 
 def _train_hidden_quantizer(qnet: QuantizedDOBNet, cfg: QuantizeConfig, loss: str, platform: PlatformConfig, progress: bool,
-                            log) -> tuple[QBN, float]:
+                            log, device=None) -> tuple[QBN, float]:
     """HQ on the OQ+AQ net's states, then on those plus the states the loop visits with this HQ inserted."""
     cells = tuple(cfg.hidden_cells)
+    # Initialised on the CPU (the same weights on every device), then moved where the loop runs.
     hq = hidden_quantizer(qnet.net.config.hidden_size, cfg.hidden_code, encoder_cells=cells,
-                          decoder_cells=cells[::-1], seed=cfg.seed)
-    data = closed_loop_hidden(qnet, cfg.hidden_episodes, cfg.collect_seed + 1, platform)
+                          decoder_cells=cells[::-1], seed=cfg.seed).to(resolve_device(device))
+    data = closed_loop_hidden(qnet, cfg.hidden_episodes, cfg.collect_seed + 1, platform, device)
     mse = 0.0
     for r in range(cfg.hidden_rounds):
         if r:
             data = torch.cat([data, closed_loop_hidden(qnet.with_hidden(hq), cfg.hidden_episodes,
-                                                       cfg.collect_seed + 1 + r, platform)])
+                                                       cfg.collect_seed + 1 + r, platform, device)])
         mse = train_quantizer(hq, data, "hidden", steps=cfg.hidden_steps, lr=cfg.qbn_lr, lr_min=cfg.qbn_lr_min,
                               batch_size=cfg.qbn_batch_size, standardize="hidden" in cfg.standardize,
-                              seed=cfg.seed + r, loss=loss, eta=cfg.eta, progress=progress, logger=log)
+                              seed=cfg.seed + r, loss=loss, eta=cfg.eta, progress=progress, logger=log,
+                              device=device)
     return hq, mse
 
 
@@ -258,20 +265,23 @@ def _finetune_plan(options, name: str) -> list[tuple[str, str, object, dict]]:
 
 
 def _finetune(qnet: QuantizedDOBNet, out_dir: Path, plan, platform: PlatformConfig, logger, progress: bool,
-              teacher) -> None:
+              teacher, device=None) -> None:
     """Finetunes a quantized net in place, stage by stage of a :func:`_finetune_plan`: ``imitate``
-    (DAgger on the continuous ``teacher``), ``backprop`` (through the dynamics) or ``a2c``/``ppo``."""
+    (DAgger on the continuous ``teacher``), ``backprop`` (through the dynamics) or ``a2c``/``ppo``,
+    on ``device`` (``qnet`` is moved there in place)."""
+    qnet.to(resolve_device(device))  # before its parameters are listed and its graphs built
     for name, method, config, extra in plan:
         if method == "imitate":
-            imitate(qnet, teacher, out_dir, config, platform, logger=logger, progress=progress, name=name)
+            imitate(qnet, teacher, out_dir, config, platform, logger=logger, progress=progress, name=name,
+                    device=device)
         elif method == "backprop":
             backprop_finetune(qnet, out_dir, config, platform, step_fn=qnet.step, policy=qnet.policy,
                               params=trainable_parameters(qnet, extra["train_quantizers"]), logger=logger,
-                              progress=progress, name=name)
+                              progress=progress, name=name, device=device)
         else:
             train_actor_critic(qnet.actor, qnet.critic, out_dir, config, platform, eval_policy=qnet.policy,
                                model=qnet, logger=logger, progress=progress, name=name,
-                               state_config={"net": qnet.net.config.to_dict()})
+                               state_config={"net": qnet.net.config.to_dict()}, device=device)
 
 
 def _check_quantize_config(cfg: "QuantizeConfig") -> None:
@@ -316,11 +326,18 @@ def resolve_quantize_config(config: dict) -> "QuantizeConfig":
     return QuantizeConfig.from_dict(config.get("quantize", {}))
 
 
-def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv", progress: bool = True) -> dict:
+def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv", progress: bool = True,
+                    device=None) -> dict:
     """Runs steps two to four from a DOB-net checkpoint; writes ``quantized_dobnet.pt`` and metrics.
 
     ``config`` is a run config (its ``quantize`` and ``platform`` sections are used).
+
+    Args:
+        device: where the env, the nets, the quantizers and the recorded data live (``cpu``,
+            ``auto``, ``cuda[:N]``); CPU results are unchanged. Every file written holds CPU tensors,
+            so a run's artifacts do not depend on where it ran (and a CPU run resumes a GPU one).
     """
+    device = resolve_device(device)
     out_dir = Path(out_dir)
     cfg = resolve_quantize_config(config)
     kinds = cfg.hidden_quantizers
@@ -328,8 +345,9 @@ def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv
     out_dir.mkdir(parents=True, exist_ok=True)
     platform = PlatformConfig.from_dict(config.get("platform", {}))
     log = make_logger(logger, out_dir / "logs", "quantize")
-    net, _ = load_dobnet(checkpoint)
-    teacher, _ = load_dobnet(checkpoint)  # the continuous net the finetunings imitate; ``net`` is finetuned in place
+    net, _ = load_dobnet(checkpoint, device=device)
+    # The continuous net the finetunings imitate; ``net`` is finetuned in place.
+    teacher, _ = load_dobnet(checkpoint, device=device)
     fitted = [(role, width, code) for role, width, code, used in (
         ("observation", 6, "observation_code", cfg.observation_quantizer == "balanced_ternary"),
         ("hidden", net.config.hidden_size, "hidden_code", "balanced_ternary" in kinds)) if used]
@@ -346,46 +364,46 @@ def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv
         atomic_write_json(metrics_path, metrics)
 
     if "continuous" not in metrics:
-        note("continuous", _summary(net.policy, platform, cfg))
+        note("continuous", _summary(net.policy, platform, cfg, device))
     # Step two: observations and actions of the continuous net, then OQ and AQ.
     finetuned_path = out_dir / "finetuned_oq_aq.pt"
     if not finetuned_path.exists():
         # Recorded only when a quantizer is still to train (a resumed run reloads both).
         data = None if (out_dir / "oq.pt").exists() and (out_dir / "aq.pt").exists() else collect_rollout_data(
             net.policy, cfg.collect_episodes, cfg.collect_seed, platform, keys=("observation", "action"),
-            progress=progress)
+            progress=progress, device=device)
         if cfg.observation_quantizer == "balanced_ternary":
             oq, oq_mse = _qbn_artifact(out_dir / "oq.pt", lambda: fit_balanced_ternary(
                 data, "observation", cfg.observation_code, "observation"), "balanced_ternary",
-                cfg.observation_code)
+                cfg.observation_code, device)
         else:
             oq, oq_mse = train_qbn_on(out_dir / "oq.pt", lambda: observation_quantizer(6, cfg.observation_code,
                                       seed=cfg.seed), data, "observation", cfg, seed=cfg.seed,
-                                      progress=progress, logger=log)
+                                      progress=progress, logger=log, device=device)
         aq, aq_mse = train_qbn_on(out_dir / "aq.pt", lambda: make_action_quantizer(cfg), data, "action", cfg,
                                   seed=cfg.seed, progress=progress, logger=log,
-                                  refine_rounds=cfg.action_refine_rounds)
+                                  refine_rounds=cfg.action_refine_rounds, device=device)
         note("train_mse", {"observation": oq_mse, "action": aq_mse})
         qnet = QuantizedDOBNet(net, oq, aq)
         if "inserted_oq_aq" not in metrics:
-            note("inserted_oq_aq", _summary(qnet.policy, platform, cfg))
+            note("inserted_oq_aq", _summary(qnet.policy, platform, cfg, device))
         # Step three: finetune the whole quantized net (straight-through gradients through rounding).
-        _finetune(qnet, out_dir, plans["finetune"], platform, logger, progress, teacher)
+        _finetune(qnet, out_dir, plans["finetune"], platform, logger, progress, teacher, device)
         save_quantized(finetuned_path, qnet)
-    qnet, _ = load_quantized(finetuned_path)
+    qnet, _ = load_quantized(finetuned_path, device)
     _check_quantizer(qnet.oq, cfg.observation_quantizer, cfg.observation_code, finetuned_path)
     _check_quantizer(qnet.aq, "qbn", cfg.action_code, finetuned_path)
     if "finetuned_oq_aq" not in metrics:
-        note("finetuned_oq_aq", _summary(qnet.policy, platform, cfg))
+        note("finetuned_oq_aq", _summary(qnet.policy, platform, cfg, device))
     # Step four: hidden states of the finetuned quantized net, then each HQ kind, inserted as-is.
     hidden = {}
     for kind in kinds:
         hq, mse = _qbn_artifact(out_dir / f"hq_{kind}.pt",
-                                lambda: _make_hidden_quantizer(qnet, cfg, kind, platform, progress, log),
-                                "balanced_ternary" if kind == "balanced_ternary" else "qbn", cfg.hidden_code)
+                                lambda: _make_hidden_quantizer(qnet, cfg, kind, platform, progress, log, device),
+                                "balanced_ternary" if kind == "balanced_ternary" else "qbn", cfg.hidden_code, device)
         hidden[kind] = hq
         if f"full_{kind}" not in metrics:
-            note(f"full_{kind}", {**_summary(qnet.with_hidden(hq).policy, platform, cfg), "train_mse": mse})
+            note(f"full_{kind}", {**_summary(qnet.with_hidden(hq).policy, platform, cfg, device), "train_mse": mse})
     choice = cfg.hidden_quantizer
     if choice == "best":
         choice = min(hidden, key=lambda k: metrics[f"full_{k}"]["R"])
@@ -394,13 +412,13 @@ def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv
     if cfg.finetune_full:
         full_path = out_dir / "finetuned_full.pt"
         if not full_path.exists():
-            _finetune(full, out_dir, plans["finetune_full"], platform, logger, progress, teacher)
+            _finetune(full, out_dir, plans["finetune_full"], platform, logger, progress, teacher, device)
             save_quantized(full_path, full)
-        full, _ = load_quantized(full_path)
+        full, _ = load_quantized(full_path, device)
         _check_quantizer(full.hq, "balanced_ternary" if choice == "balanced_ternary" else "qbn", cfg.hidden_code,
                          full_path)
         if "full_finetuned" not in metrics:
-            note("full_finetuned", _summary(full.policy, platform, cfg))
+            note("full_finetuned", _summary(full.policy, platform, cfg, device))
     save_quantized(out_dir / "quantized_dobnet.pt", full, metrics=metrics, recipe=cfg.to_dict(),
                    source_checkpoint=str(checkpoint))
     return metrics

@@ -5,6 +5,7 @@ from pathlib import Path
 
 import torch
 
+from torchrl_a2.devices import resolve_device
 from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.evaluation import evaluate
 from torchrl_a2.modules import DOBNet, DOBNetConfig, save_dobnet
@@ -61,14 +62,21 @@ def resolve_training_plan(preset: dict) -> list[tuple[str, object]]:
 
 
 def train_dobnet(preset: dict, run_dir, logger: str | None = "csv", progress: bool = True, resume: bool = True,
-                 net: DOBNet | None = None) -> tuple[DOBNet, dict]:
+                 net: DOBNet | None = None, device=None) -> tuple[DOBNet, dict]:
     """Runs ``preset["train"]["stages"]`` in order and writes ``run_dir/dobnet.pt``.
 
     Stages: ``distill`` (DAgger from the teacher), ``backprop`` (through the dynamics),
     ``a2c`` / ``ppo`` (TorchRL actor-critic). Each keeps a resumable state file in ``run_dir``.
     A fresh net's initial weights are drawn from ``preset["seed"]`` (default 0), inside a forked
     generator: torch's global generator is left as it was.
+
+    Args:
+        device: where the env, the net and the replay storage live (``cpu``, ``auto``, ``cuda[:N]``);
+            CPU results are unchanged. A fresh net is initialised on the CPU (the same weights on
+            every device), then moved; a given ``net`` is moved in place. ``dobnet.pt`` holds CPU
+            tensors (``save_checkpoint`` moves them).
     """
+    device = resolve_device(device)
     run_dir = Path(run_dir)
     platform = platform_from_preset(preset)
     plan = resolve_training_plan(preset)
@@ -76,21 +84,23 @@ def train_dobnet(preset: dict, run_dir, logger: str | None = "csv", progress: bo
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(preset.get("seed", 0))
             net = build_dobnet(preset)
+    net.to(device)
     results = {}
     for stage, config in plan:
         if stage == "distill":
-            results[stage] = distill(net, run_dir, config, platform, logger, progress, resume)
+            results[stage] = distill(net, run_dir, config, platform, logger, progress, resume, device=device)
         elif stage == "backprop":
             results[stage] = backprop_finetune(net, run_dir, config, platform, logger=logger,
-                                               progress=progress, resume=resume)
+                                               progress=progress, resume=resume, device=device)
         else:
             results[stage] = train_actor_critic(net.actor, net.critic, run_dir, config, platform,
                                                 eval_policy=net.policy, model=net, logger=logger, progress=progress,
                                                 resume=resume, name=stage,
-                                                state_config={"net": net.config.to_dict()})
+                                                state_config={"net": net.config.to_dict()}, device=device)
     train = preset.get("train", {})
     ev = preset.get("evaluate", {})
-    final = evaluate(net.policy, platform, episodes=ev.get("episodes", 1000), seed=ev.get("seed", 0)).summary()
+    final = evaluate(net.policy, platform, episodes=ev.get("episodes", 1000), seed=ev.get("seed", 0),
+                     device=device).summary()
     metrics = {"stages": results, "evaluation": final}
     save_dobnet(run_dir / "dobnet.pt", net, platform.to_dict(), recipe=train, metrics=metrics)
     return net, metrics

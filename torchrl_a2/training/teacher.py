@@ -26,6 +26,8 @@ class RecedingHorizonTeacher:
         first_iterations: iterations at an episode's first step (cold start).
         rho: ADMM penalty.
 
+    It plans on the device of the observations it is given (its matrices are copied there once).
+
     Examples:
         >>> from torchrl_a2.envs import DisturbedPlatformEnv
         >>> env = DisturbedPlatformEnv(2, seed=0)
@@ -59,6 +61,14 @@ class RecedingHorizonTeacher:
         self.k_dt = (k.flatten() * dt).float()
         self.gravity = torch.as_tensor(config.gravity, dtype=torch.float32)
         self._z = self._w = None
+        self._on = {}  # device -> (G, K, k_dt, gravity, bound) there
+
+    def _constants(self, device: torch.device) -> tuple[torch.Tensor, ...]:
+        """The solver's matrices on ``device`` (the CPU ones themselves on the CPU)."""
+        if device not in self._on:
+            self._on[device] = tuple(t.to(device) for t in (self.G, self.K, self.k_dt, self.gravity,
+                                                             self.config.bound_tensor()))
+        return self._on[device]
 
     def reset(self) -> None:
         """Forgets the warm start (called automatically when a batch starts at step 0)."""
@@ -66,21 +76,24 @@ class RecedingHorizonTeacher:
 
     def future_disturbance(self, step: torch.Tensor, params: TensorDictBase) -> torch.Tensor:
         """``d`` at steps ``step .. step + H - 1`` as [B, 3, H]."""
-        t = (step.view(-1, 1).float() + torch.arange(self.horizon).view(1, -1)) * self.config.dt  # [B, H]
+        ahead = torch.arange(self.horizon, device=step.device).view(1, -1)
+        t = (step.view(-1, 1).float() + ahead) * self.config.dt  # [B, H]
         return self.config.disturbance.value(params, t).transpose(1, 2)
 
     @torch.no_grad()
     def __call__(self, observation: torch.Tensor, step_count: torch.Tensor, params: TensorDictBase) -> torch.Tensor:
         B = observation.shape[0]
-        bound = self.config.bound_tensor().view(1, 3, 1)
+        G, K, k_dt, gravity, bound = self._constants(observation.device)
+        bound = bound.view(1, 3, 1)
         q0, v0 = observation[:, :3].unsqueeze(-1), observation[:, 3:].unsqueeze(-1)  # [B, 3, 1]
-        d = self.future_disturbance(step_count, params) - self.gravity.view(1, 3, 1)  # [B, 3, H]
-        free = torch.cat([q0 + v0 * self.k_dt, v0.expand(-1, -1, self.horizon)], -1)  # [B, 3, 2H]
-        e = free + d @ self.G.T
-        c = e @ self.G  # gradient of 0.5 ||e + G u||^2 at u = 0
-        cold = self._z is None or self._z.shape[0] != B or bool((step_count == 0).all())
+        d = self.future_disturbance(step_count, params) - gravity.view(1, 3, 1)  # [B, 3, H]
+        free = torch.cat([q0 + v0 * k_dt, v0.expand(-1, -1, self.horizon)], -1)  # [B, 3, 2H]
+        e = free + d @ G.T
+        c = e @ G  # gradient of 0.5 ||e + G u||^2 at u = 0
+        cold = (self._z is None or self._z.shape[0] != B or self._z.device != observation.device
+                or bool((step_count == 0).all()))
         if cold:
-            z = torch.zeros(B, 3, self.horizon)
+            z = torch.zeros(B, 3, self.horizon, device=observation.device)
             w = torch.zeros_like(z)
             iters = self.first_iterations
         else:
@@ -93,7 +106,7 @@ class RecedingHorizonTeacher:
                 w[fresh] = 0.0
                 iters = max(iters, self.first_iterations)
         for _ in range(iters):
-            u = (self.rho * (z - w) - c) @ self.K.T
+            u = (self.rho * (z - w) - c) @ K.T
             z = torch.maximum(torch.minimum(u + w, bound), -bound)
             w = w + u - z
         self._z, self._w = z, w

@@ -357,5 +357,6 @@ def closed_partition_is_valid(machine: MooreMachine, labels: np.ndarray) -> bool
     n_obs = np.int64(max(1, machine.n_observations))
     n_lab = np.int64(labels.max() + 1)
     key = labels[machine.transition_state].astype(np.int64) * n_obs + machine.transition_observation
-    full = unique_int(key * n_lab + labels[machine.transition_next])
+    _, key_rank = unique_inverse(key)  # dense: key * n_lab overflows int64 with millions of raw states
+    full = unique_int(key_rank * n_lab + labels[machine.transition_next])
     return len(unique_int(full // n_lab)) == len(full)

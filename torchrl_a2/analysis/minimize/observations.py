@@ -9,12 +9,22 @@ from .._codes import unique_int, unique_inverse
 from ..moore import MooreMachine
 
 
+_MAX_KEY = 2 ** 62  # combined integer keys stay below this (int64)
+
+
 # ====================================================================== observation groups
 def _observation_entries(n_obs, t_obs, g_src, g_dst, n_groups):
     """Unique (raw observation, source block, successor block) entries, sorted by observation."""
     n_g = np.int64(n_groups)
-    entries = unique_int((t_obs * n_g + g_src) * n_g + g_dst)
-    ob, gs, gd = entries // (n_g * n_g), (entries // n_g) % n_g, entries % n_g
+    if n_obs * n_groups * n_groups < _MAX_KEY:
+        entries = unique_int((t_obs * n_g + g_src) * n_g + g_dst)
+        ob, gs, gd = entries // (n_g * n_g), (entries // n_g) % n_g, entries % n_g
+    else:  # one integer per entry would overflow int64 (millions of observations and blocks)
+        order = np.lexsort((g_dst, g_src, t_obs))
+        ob, gs, gd = t_obs[order], g_src[order], g_dst[order]
+        head = np.ones(len(ob), dtype=bool)
+        head[1:] = (ob[1:] != ob[:-1]) | (gs[1:] != gs[:-1]) | (gd[1:] != gd[:-1])
+        ob, gs, gd = ob[head], gs[head], gd[head]
     starts = np.searchsorted(ob, np.arange(n_obs), "left")
     stops = np.searchsorted(ob, np.arange(n_obs), "right")
     return ob, gs, gd, starts, stops
