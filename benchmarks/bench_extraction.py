@@ -99,7 +99,7 @@ PHASES = textwrap.dedent("""
             time.sleep(0.05)
     threading.Thread(target=sample, daemon=True).start()
     from torchrl_a2.analysis import MooreMachine, load_records, minimize
-    from torchrl_a2.extraction import distinct_codes
+    from torchrl_a2.extraction import distinct_step_codes
 
     def phase(name, fn):
         peak[0] = anon()
@@ -111,7 +111,7 @@ PHASES = textwrap.dedent("""
     mmn = phase("build", lambda: MooreMachine.from_rollouts(data, on_conflict="majority"))
     reduced = phase("minimize", lambda: minimize(mmn, time_limit=20.0))
     phase("verify", lambda: reduced.verify(data))
-    phase("distinct", lambda: [distinct_codes(data, k) for k in ("observation_code", "hidden_code", "action_code")])
+    phase("distinct", lambda: distinct_step_codes(mmn, data))
 """)
 
 

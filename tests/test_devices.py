@@ -11,7 +11,7 @@ from torchrl_a2.analysis import MooreMachine, RecordsWriter, compact_records, lo
 from torchrl_a2.artifacts import ArtifactError
 from torchrl_a2.devices import module_device, on_device, resolve_device
 from torchrl_a2.evaluation import evaluate
-from torchrl_a2.extraction import distinct_codes, record_quantized_codes
+from torchrl_a2.extraction import distinct_codes, distinct_step_codes, record_quantized_codes
 from torchrl_a2.modules import DOBNet, DOBNetConfig, action_quantizer, hidden_quantizer
 from torchrl_a2.modules.quantization import BalancedTernaryQuantizer
 from torchrl_a2.quantized import QuantizedDOBNet
@@ -68,8 +68,10 @@ def test_records_stream_to_disk_and_build_the_same_machine(tmp_path):
     a, b = MooreMachine.from_rollouts(memory, on_conflict="majority"), MooreMachine.from_rollouts(disk, on_conflict="majority")
     assert a == b
     assert minimize(b).verify(disk).ok
+    derived = distinct_step_codes(b, disk)
     for key in ("observation_code", "hidden_code", "action_code"):
-        assert distinct_codes(disk, key) == torch.unique(memory[key].flatten(0, 1), dim=0).shape[0]
+        expected = torch.unique(memory[key].flatten(0, 1), dim=0).shape[0]
+        assert distinct_codes(disk, key) == expected == derived[key], key
     assert not (tmp_path / ".records.partial").exists()
 
 

@@ -20,15 +20,13 @@ import copy
 
 import torch
 
-__all__ = ["resolve_device", "module_device", "on_device", "DEVICE_CHOICES"]
-
-#: What ``--device`` accepts besides ``cuda:N``.
-DEVICE_CHOICES = ("cpu", "auto", "cuda")
+__all__ = ["resolve_device", "module_device", "on_device"]
 
 
 def resolve_device(device=None) -> torch.device:
     """``None``/``"cpu"`` -> CPU; ``"auto"`` -> CUDA when available, else CPU; ``"cuda[:N]"`` -> that
     GPU, refused with a message naming the option when CUDA is absent or N is out of range."""
+    bad = f"device must be 'cpu', 'auto', 'cuda' or 'cuda:N' (or a torch.device), got {device!r}"
     if device is None:
         return torch.device("cpu")
     if isinstance(device, str) and device == "auto":
@@ -36,9 +34,9 @@ def resolve_device(device=None) -> torch.device:
     try:
         resolved = torch.device(device)
     except (RuntimeError, TypeError):
-        raise ValueError(f"device must be 'cpu', 'auto', 'cuda' or 'cuda:N' (or a torch.device), got {device!r}") from None
+        raise ValueError(bad) from None
     if resolved.type not in ("cpu", "cuda"):
-        raise ValueError(f"device must be 'cpu', 'auto', 'cuda' or 'cuda:N' (or a torch.device), got {device!r}")
+        raise ValueError(bad)
     if resolved.type == "cuda":
         if not torch.cuda.is_available():
             raise ValueError(f"device {device!r}: CUDA is not available on this machine (torch "

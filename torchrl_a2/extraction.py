@@ -7,12 +7,14 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 from tensordict import TensorDict
 from tqdm.auto import tqdm
 from torchrl.modules import set_recurrent_mode
 
 from torchrl_a2.analysis import MooreMachine, RecordsWriter, compact_records, minimize, record_codes
+from torchrl_a2.analysis._codes import unique_int
 from torchrl_a2.analysis.diagrams import episode_to_dot, kmmn_to_dot, render, write_dot
 from torchrl_a2.analysis.keymachine import KeyMooreMachine
 from torchrl_a2.analysis.machine_policy import MachinePolicy, action_agreement
@@ -182,7 +184,7 @@ def extract_machine(quantized_path, out_dir, config: dict, platform: dict | None
     t = time.perf_counter()
     policy_stats = _machine_as_policy(qnet, reduced, cfg, platform_cfg, device)
     timing["machine_policy_s"] = time.perf_counter() - t
-    codes = {k: distinct_codes(data, k) for k in ("observation_code", "hidden_code", "action_code")}
+    codes = distinct_step_codes(mmn, data)
     summary = {
         "episodes": cfg.episodes, "steps": int(data["mask"].shape[1]),
         "sizes": {
@@ -216,6 +218,18 @@ def extract_machine(quantized_path, out_dir, config: dict, platform: dict | None
     step("done")
     bar.close()
     return summary["sizes"]
+
+
+def distinct_step_codes(mmn: MooreMachine, records) -> dict:
+    """Distinct observation, hidden and action codes over the recorded steps. The first two are read
+    off the machine built from ``records``, which uniqued them already (its observations all come
+    from steps; its step states are its episode sequences without their initial states); the action
+    codes, one word each, are counted on the records."""
+    steps = mmn.episode_state_index
+    if mmn.has_initial:
+        steps = np.delete(steps, mmn.episode_offsets[:-1])
+    return {"observation_code": int(mmn.n_observations), "hidden_code": len(unique_int(steps)),
+            "action_code": distinct_codes(records, "action_code")}
 
 
 def distinct_codes(records, key: str) -> int:

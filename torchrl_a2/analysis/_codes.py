@@ -104,11 +104,9 @@ def _sorted_runs(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def hash_keys(keys: np.ndarray) -> np.ndarray:
-    """A 64-bit hash of each row of ``[N, C]`` uint64 keys (``[N]`` keys are their own hash), in
-    blocks. Used to sort and look up wide codes as one integer each; every match found through it
-    is checked against the full key, so results stay exact."""
-    if keys.ndim == 1:
-        return keys.view(np.uint64) if keys.dtype.itemsize == 8 else keys.astype(np.uint64)
+    """A 64-bit hash of each row of ``[N, C]`` uint64 keys, in blocks. Used to sort and look up wide
+    codes as one integer each; every match found through it is checked against the full key, so
+    results stay exact."""
     out = np.empty(len(keys), dtype=np.uint64)
     with np.errstate(over="ignore"):
         for start in range(0, len(keys), 1 << 20):

@@ -27,6 +27,8 @@ from torchrl.envs import Compose, EnvBase, InitTracker, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules.utils import get_primers_from_module
 
+from torchrl_a2.devices import module_device
+
 from ._data import EXTRA_KEYS
 
 __all__ = ["record_codes", "compact_records", "RecordsWriter", "load_records"]
@@ -39,12 +41,6 @@ def _quantizer_of(policy, code_key: str):
         if getattr(module, "code_key", None) == code_key:
             return getattr(module, "hq", None) or getattr(module, "qbn", None)
     return None
-
-
-def _device_of(module, default: torch.device) -> torch.device:
-    for tensor in module.parameters():
-        return tensor.device
-    return default
 
 
 def _policy_env(env: EnvBase, policy) -> EnvBase:
@@ -105,7 +101,7 @@ def record_codes(policy, env: EnvBase, episodes: int | None = None, seed: int | 
     mask = ((done.cumsum(1) - done) == 0) & td.get("_valid", torch.ones(E, T, dtype=torch.bool, device=done.device))
     hidden = td["hidden_code"]
     with torch.no_grad():
-        zero_state = torch.zeros(E, hq.in_features, device=_device_of(hq, hidden.device))
+        zero_state = torch.zeros(E, hq.in_features, device=module_device(hq) or hidden.device)
         initial = torch.cat([hq.encode(zero_state).to(hidden.device), hidden.new_ones(E, 1)], -1)
     out = TensorDict(
         observation_code=td["observation_code"], hidden_code=torch.cat([hidden, hidden.new_zeros(E, T, 1)], -1),
@@ -115,7 +111,7 @@ def record_codes(policy, env: EnvBase, episodes: int | None = None, seed: int | 
     aq = _quantizer_of(policy, "action_code") if action_code_key == "action_code" else None
     if aq is not None:
         with torch.no_grad():
-            zero = aq.encode(torch.zeros(1, aq.in_features, device=_device_of(aq, hidden.device)))
+            zero = aq.encode(torch.zeros(1, aq.in_features, device=module_device(aq) or hidden.device))
             zero = zero.to(hidden.device).expand(E, -1)
         out["initial_action_code"] = zero.unsqueeze(1).expand(E, T, -1)
     for key in EXTRA_KEYS:
