@@ -1,7 +1,7 @@
 """The code-budget trade-off: quality against machine size and fidelity, one row per quantized net.
 
 Each rung is a quantized DOB-net checkpoint (``name=path``; ``shipped-quantized`` names the shipped
-near-lossless one). For each, on the same episodes:
+near-lossless one, ``shipped-coarse`` the shipped coarse one, OQ 12 and HQ 24 units). For each, on the same episodes:
 
 * R and reward of the quantized net on ``--episodes`` (1000) episodes of seed 0;
 * the extraction stage on ``--record-episodes`` (400) recorded episodes: distinct hidden,
@@ -26,6 +26,7 @@ from pathlib import Path
 
 import torch
 
+from torchrl_a2.artifacts import atomic_write_text
 from torchrl_a2.controllers import make_reference
 from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.evaluation import evaluate
@@ -44,7 +45,7 @@ parser.add_argument("--json", required=True)
 parser.add_argument("--plot", default=None)
 args = parser.parse_args()
 
-SHIPPED = {"shipped-quantized": "quantized"}
+SHIPPED = {"shipped-quantized": "quantized", "shipped-coarse": "coarse"}
 
 
 def checkpoint_of(spec: str) -> tuple[str, Path]:
@@ -64,6 +65,12 @@ def extraction(path: Path, episodes: int) -> tuple[dict, float]:
     return summary, time.perf_counter() - t
 
 
+def save() -> None:
+    """After every measurement, atomically: an interrupted study resumes where it stopped."""
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(args.json, json.dumps({"rungs": results, "references": references}, indent=1))
+
+
 stored = json.loads(Path(args.json).read_text()) if Path(args.json).exists() else {}
 results = stored.get("rungs", {})
 references = stored.get("references") or {
@@ -72,7 +79,7 @@ references = stored.get("references") or {
 for spec in args.rung:
     name, path = checkpoint_of(spec)
     qnet, _ = load_quantized(path)
-    row = results.get(name, {})
+    row = results.setdefault(name, {})
     row.update(checkpoint=str(path), observation_code=qnet.oq.code_width, hidden_code=qnet.hq.code_width,
                action_code=qnet.aq.code_width, observation_kind=qnet.oq.kind, hidden_kind=qnet.hq.kind)
     if "R" not in row:
@@ -80,6 +87,7 @@ for spec in args.rung:
         s = evaluate(qnet.policy, PlatformConfig(), episodes=args.episodes, seed=0).summary()
         row.update(R=s["regulation_error"]["mean"], reward=s["reward"]["mean"], episodes=args.episodes,
                    evaluate_s=time.perf_counter() - t)
+        save()
     if "machine" not in row:
         summary, seconds = extraction(path, args.record_episodes)
         cycles, sizes, mp = summary["cycles"], summary["sizes"], summary["machine_policy"]
@@ -90,20 +98,25 @@ for spec in args.rung:
             "cyclic_strict": cycles["cyclic_episodes"], "cyclic_paper": cycles["paper_cyclic_episodes"],
             "cyclic_axis": cycles["axis"]["n_cyclic"], "cyclic_of": cycles["episodes"],
             "fidelity": {k: mp[k] for k in ("action_agreement", "fallback_fraction", "R", "network_R", "reward",
-                                             "network_reward", "episodes")},
+                                             "network_reward", "episodes", "fallback")},
             "extract_s": seconds}
+        save()
     if name in args.fidelity_rungs:
         growth = row.setdefault("fidelity_growth", {})
         for n in args.fidelity_episodes:
+            if str(n) not in growth and n == row["machine"]["recorded_episodes"]:  # the row's own extraction
+                m = row["machine"]
+                growth[str(n)] = {**{k: m["fidelity"][k] for k in ("action_agreement", "fallback_fraction", "R",
+                                                                   "network_R", "fallback")},
+                                  "reduced_states": m["reduced_states"], "extract_s": m["extract_s"]}
             if str(n) not in growth:
                 summary, seconds = extraction(path, n)
                 mp = summary["machine_policy"]
-                growth[str(n)] = {**{k: mp[k] for k in ("action_agreement", "fallback_fraction", "R", "network_R")},
+                growth[str(n)] = {**{k: mp[k] for k in ("action_agreement", "fallback_fraction", "R", "network_R",
+                                                        "fallback")},
                                   "reduced_states": summary["sizes"]["reduced_states"], "extract_s": seconds}
-    results[name] = row
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    # after every rung: an interrupted study resumes
-    Path(args.json).write_text(json.dumps({"rungs": results, "references": references}, indent=1))
+                save()
+    save()
     print(name, json.dumps({k: row[k] for k in ("R", "reward")}), json.dumps(row["machine"]["fidelity"]))
 
 print("References on the same episodes: " + ", ".join(f"{k} R {v:.3f}" for k, v in references.items()))
@@ -118,6 +131,12 @@ for name, row in results.items():
           f"({m['state_lower_bound']}) | {m['observation_groups']} | {m['key_states']} | {m['cyclic_strict']} / "
           f"{m['cyclic_paper']} / {m['cyclic_axis']} | {f['action_agreement']:.1%} | {f['fallback_fraction']:.1%} | "
           f"{f['R']:.2f} / {f['network_R']:.2f} |")
+print("| rung | recorded episodes | reduced states | agreement | fallback | machine R / net R | extraction s |")
+print("| --- | ---: | ---: | ---: | ---: | --- | ---: |")
+for name, row in results.items():
+    for n, g in sorted(row.get("fidelity_growth", {}).items(), key=lambda item: int(item[0])):
+        print(f"| {name} | {n} | {g['reduced_states']} | {g['action_agreement']:.1%} | {g['fallback_fraction']:.1%} | "
+              f"{g['R']:.2f} / {g['network_R']:.2f} ({g['R'] / g['network_R']:.2f}x) | {g['extract_s']:.0f} |")
 
 if args.plot:
     from matplotlib.figure import Figure

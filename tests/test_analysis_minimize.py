@@ -216,6 +216,40 @@ def test_exact_stage_closes_the_greedy_gap():
     assert reduced.proven_minimal and reduced.verify(synth.data).ok
 
 
+def test_an_encoding_over_its_clause_budget_is_skipped_and_the_greedy_cover_stands(monkeypatch):
+    from torchrl_a2.analysis.minimize import exact
+
+    synth = synthetic_machine_data(n_states=30, n_actions=20, n_symbols=6, n_episodes=40, n_steps=60,
+                                   hidden_codes_per_state=80, observation_codes_per_symbol=200, seed=7)
+    mmn = MooreMachine.from_rollouts(synth.data)
+    monkeypatch.setattr(exact, "MAX_CLAUSES", 1000)  # the full model needs far more
+    reduced = minimize(mmn)
+    assert [e["status"] for e in reduced.stats["sat"]] == ["skipped (encoding too large)"]
+    assert reduced.stats["sat"][0]["clauses_estimate"] > 1000
+    assert reduced.n_states == reduced.stats["greedy_states"] > reduced.lower_bound
+    assert not reduced.proven_minimal and reduced.verify(synth.data).ok
+
+
+def test_the_clause_estimate_tracks_the_model_it_guards(monkeypatch):
+    """The budget is checked before any clause is built, so the estimate has to be near the count."""
+    from torchrl_a2.analysis.minimize import exact
+
+    seen = []
+    build = exact._CoverModel.__init__
+
+    def recorded(self, machine, ip, iq, cliques, gap, deadline):
+        build(self, machine, ip, iq, cliques, gap, deadline)
+        seen.append((self._clause_estimate(machine, ip, iq), len(self.clauses)))
+
+    monkeypatch.setattr(exact._CoverModel, "__init__", recorded)
+    synth = synthetic_machine_data(n_states=30, n_actions=20, n_symbols=6, n_episodes=40, n_steps=60,
+                                   hidden_codes_per_state=80, observation_codes_per_symbol=200, seed=7)
+    minimize(MooreMachine.from_rollouts(synth.data))
+    assert seen
+    for estimate, built in seen:
+        assert 0.5 * built <= estimate <= 2 * built, (estimate, built)
+
+
 def test_reduced_json_round_trip_and_summary(tmp_path):
     synth = synthetic_machine_data(n_states=6, n_actions=4, n_symbols=3, n_episodes=20, n_steps=20, seed=1)
     reduced = minimize(MooreMachine.from_rollouts(synth.data))

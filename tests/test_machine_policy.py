@@ -141,9 +141,9 @@ def test_is_init_and_missing_state_start_in_initial_group(setup):
     assert torch.equal(no_state["next", "machine_state"][[0, 2]], td["next", "machine_state"][[0, 2]])
 
 
-def test_unseen_observation_codes_fall_back(setup):
+def test_unseen_observation_codes_fall_back_with_group_fallback(setup):
     synth, reduced = setup
-    policy = make_policy(setup)
+    policy = MachinePolicy(reduced, identity_encoder, synth.decode_action, fallback="group")
     rng = np.random.default_rng(0)
     known = {row.tobytes() for row in reduced.observation_codes}
     unseen = [c for c in rng.integers(-1, 2, size=(20, reduced.observation_codes.shape[1]), dtype=np.int8)
@@ -173,9 +173,9 @@ def test_unseen_observation_codes_fall_back(setup):
     assert policy.stats()["observation_fallbacks"] == 1
 
 
-def test_unrecorded_transition_keeps_the_group(setup):
+def test_unrecorded_transition_keeps_the_group_with_group_fallback(setup):
     synth, reduced = setup
-    policy = make_policy(setup)
+    policy = MachinePolicy(reduced, identity_encoder, synth.decode_action, fallback="group")
     groups, obs_groups = np.nonzero(reduced.transition < 0)
     assert len(groups), "the synthetic machine should be incompletely specified"
     g, x = int(groups[0]), int(obs_groups[0])
@@ -257,13 +257,14 @@ def test_decoded_value_fallback_picks_nearest_decoded_code(setup):
 
     if (known == 0).all(1).any():
         pytest.skip("the all-zero code was recorded")
-    policy = MachinePolicy(reduced, identity_encoder, synth.decode_action, observation_decoder=decode)
+    policy = MachinePolicy(reduced, identity_encoder, synth.decode_action, observation_decoder=decode,
+                           fallback="group")
     td = TensorDict(observation=torch.zeros(1, known.shape[1]), is_init=torch.ones(1, 1, dtype=torch.bool),
                     batch_size=[1])
     policy(td)
     assert policy.stats()["observation_fallbacks"] == 1
     # the same step taken with the code it fell back to gives the same next group
-    ref = make_policy(setup)
+    ref = MachinePolicy(reduced, identity_encoder, synth.decode_action, fallback="group")
     td_ref = TensorDict(observation=target[None], is_init=torch.ones(1, 1, dtype=torch.bool), batch_size=[1])
     if reduced.transition[ref.initial_group, reduced.observation_group[reduced.observation_index.lookup(known[3:4])[0]]] >= 0:
         assert torch.equal(ref(td_ref)["next", "machine_state"], td["next", "machine_state"])
@@ -301,3 +302,74 @@ def test_decoded_fallback_equals_the_exhaustive_search(setup):
     best[none] = dist[none].min(1)
     np.testing.assert_allclose(dist[np.arange(200), fast], best)
     assert allowed[np.arange(200), fast][~none].all()
+
+
+def _recorded_from(reduced, group):
+    lo, hi = reduced.recorded_offsets[group], reduced.recorded_offsets[group + 1]
+    return reduced.recorded_observations[lo:hi]
+
+
+def test_recorded_pairs_are_the_raw_transitions(setup):
+    synth, reduced = setup
+    raw = reduced.source
+    pairs = {(int(reduced.state_group[s]), int(o)) for s, o in zip(raw.transition_state, raw.transition_observation)}
+    stored = {(g, int(o)) for g in range(reduced.n_states) for o in _recorded_from(reduced, g)}
+    assert stored == pairs
+    # each recorded pair has its transition in the group table (the closure of the cover)
+    assert all(reduced.transition[g, reduced.observation_group[o]] >= 0 for g, o in pairs)
+
+
+def test_recorded_fallback_follows_the_nearest_code_recorded_from_the_group(setup):
+    synth, reduced = setup
+    width = reduced.observation_index.width
+    weights = torch.randn(width, 3, generator=torch.Generator().manual_seed(0))
+    decode = lambda c: torch.as_tensor(c, dtype=torch.float32) @ weights
+    for decoder in (None, decode):
+        policy = MachinePolicy(reduced, identity_encoder, synth.decode_action, observation_decoder=decoder)
+        assert policy.fallback == "recorded"
+        rng = np.random.default_rng(2)
+        codes = rng.integers(-1, 2, (300, width)).astype(np.int8)
+        codes[:200] = reduced.observation_codes[rng.integers(0, len(reduced.observation_codes), 200)]  # recorded
+        groups = rng.integers(0, reduced.n_states, 300)
+        td = policy(TensorDict(observation=torch.as_tensor(codes).float(), is_init=torch.zeros(300, 1, dtype=torch.bool),
+                               machine_state=torch.as_tensor(groups), batch_size=[300]))
+        nxt = td["next", "machine_state"].numpy()
+        raw = reduced.observation_index.lookup(codes)
+        n_unknown = n_unrecorded = n_exact = 0
+        for row in range(300):
+            g, rec = groups[row], _recorded_from(reduced, groups[row])
+            if raw[row] >= 0 and raw[row] in rec:
+                assert nxt[row] == reduced.transition[g, reduced.observation_group[raw[row]]]
+                n_exact += 1
+                continue
+            n_unknown += raw[row] < 0
+            n_unrecorded += raw[row] >= 0
+            if len(rec) == 0:
+                assert nxt[row] == g
+                continue
+            if decoder is None:
+                dist = np.abs(reduced.observation_codes[rec].astype(int) - codes[row].astype(int)).sum(1)
+            else:
+                dist = ((decode(reduced.observation_codes[rec]) - decode(codes[row:row + 1])) ** 2).sum(1).numpy()
+            # the step followed one of the nearest recorded codes' transitions
+            targets = {int(reduced.transition[g, reduced.observation_group[o]]) for o in rec[np.isclose(dist, dist.min())]}
+            assert int(nxt[row]) in targets
+        assert policy.observation_fallbacks == n_unknown and policy.transition_fallbacks == n_unrecorded
+        assert n_unknown > 0 and n_unrecorded > 0 and n_exact > 0
+
+
+def test_recorded_fallback_survives_json_and_older_files_use_group_tables(setup, tmp_path):
+    from torchrl_a2.analysis.reduced import ReducedMooreMachine
+
+    synth, reduced = setup
+    back = ReducedMooreMachine.from_json(reduced.to_json())
+    np.testing.assert_array_equal(back.recorded_offsets, reduced.recorded_offsets)
+    np.testing.assert_array_equal(back.recorded_observations, reduced.recorded_observations)
+    d = reduced.to_dict()
+    del d["recorded_observations"]  # a reduced.json of an older version
+    old = ReducedMooreMachine.from_dict(d)
+    assert MachinePolicy(old, identity_encoder, synth.decode_action).fallback == "group"
+    with pytest.raises(ValueError, match="fallback='recorded' needs the codes recorded from each group"):
+        MachinePolicy(old, identity_encoder, synth.decode_action, fallback="recorded")
+    with pytest.raises(ValueError, match="fallback must be 'recorded' or 'group'"):
+        MachinePolicy(reduced, identity_encoder, synth.decode_action, fallback="nearest")

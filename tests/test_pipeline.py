@@ -3,7 +3,7 @@ import json
 import pytest
 
 from torchrl_a2.modules import DOBNet, DOBNetConfig, action_quantizer, hidden_quantizer, observation_quantizer, save_dobnet
-from torchrl_a2.pipeline import Run, StageMismatch, run_pipeline
+from torchrl_a2.pipeline import Run, StageMismatch, run_pipeline, run_stage
 from torchrl_a2.quantized import QuantizedDOBNet, load_quantized, save_quantized
 from torchrl_a2.extraction import extract_machine, record_quantized_codes
 
@@ -96,3 +96,60 @@ def test_a_rerun_stage_removes_the_temporary_files_a_kill_left(tmp_path):
     (folder / "kept.json").write_text("{}")
     run.fresh("machine")
     assert not stale.exists() and (folder / "kept.json").exists()
+
+
+def test_shipped_coarse_net_has_codes_that_repeat_and_a_machine_that_can_be_checked(tmp_path, monkeypatch):
+    """The shipped ``coarse`` net through the extract stage by name: its codes repeat, and its
+    machine, falling back through the transitions recorded from its state, agrees with the net far
+    more often than through the observation groups (measured on 20 held-out episodes)."""
+    from torchrl_a2.analysis.io import load_machine
+    from torchrl_a2.analysis.machine_policy import MachinePolicy
+    from torchrl_a2.envs import PlatformConfig
+    from torchrl_a2.extraction import _machine_as_policy, resolve_extract_config
+    from torchrl_a2.pretrained import load_pretrained
+
+    cfg = {"episodes": 60, "key_episodes": 10, "diagram_episodes": 0, "policy_episodes": 20}
+    summary_path = run_stage("extract", {"extract": cfg}, tmp_path / "run", "coarse", progress=False)
+    summary = json.loads(summary_path.read_text())
+    steps = 60 * 200
+    assert summary["distinct_codes"]["hidden_code"] < 0.7 * steps
+    assert summary["distinct_codes"]["observation_code"] < 0.4 * steps
+    fidelity = summary["machine_policy"]
+    assert fidelity["fallback"] == "recorded" and fidelity["action_agreement"] > 0.3
+    qnet = load_pretrained("coarse")
+    assert (qnet.oq.code_width, qnet.hq.code_width) == (12, 24)
+    reduced = load_machine(tmp_path / "run" / "machine" / "reduced.json")
+    original = MachinePolicy.from_quantized.__func__  # the same run with the observation-group fallback
+    monkeypatch.setattr(MachinePolicy, "from_quantized",
+                        classmethod(lambda cls, m, q, device=None: original(cls, m, q, device, fallback="group")))
+    group = _machine_as_policy(qnet, reduced, resolve_extract_config(cfg), PlatformConfig(), None)
+    assert group["action_agreement"] < fidelity["action_agreement"] / 2
+
+
+def test_pipeline_explains_the_shipped_quantized_net_it_names(tmp_path, monkeypatch, capsys):
+    import torchrl_a2.pipeline as pipeline
+    from torchrl_a2.cli import main
+
+    asked = []
+
+    class Asked(Exception):
+        pass
+
+    def shipped(name):
+        asked.append(name)
+        if name != "dobnet":
+            raise Asked
+        return tmp_path / "dobnet.pt"
+
+    monkeypatch.setattr(pipeline, "_shipped", shipped)
+    config = pipeline.default_config("coarse")
+    assert config["explain"] == "coarse" and "coarse" in config["description"]
+    with pytest.raises(Asked):
+        run_pipeline(tmp_path / "run", config, progress=False)
+    assert asked == ["dobnet", "coarse"] and not (tmp_path / "run").exists()
+    assert "explain" not in pipeline.default_config()  # the near-lossless net stays the default
+    with pytest.raises(ValueError, match=r"explain must be one of \['quantized', 'coarse'\].*'fine'"):
+        run_pipeline(tmp_path / "bad", {**config, "explain": "fine"}, progress=False)
+    assert main(["pipeline", "--out", str(tmp_path / "cli"), "--preset", "quick", "--explain", "coarse"]) == 2
+    assert "explain names a shipped quantized net" in capsys.readouterr().err
+    assert not (tmp_path / "cli").exists()

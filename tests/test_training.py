@@ -181,6 +181,11 @@ def test_coarse_codes_resume_to_the_same_net_and_refuse_bad_budgets(tmp_path, mo
         torch.testing.assert_close(p, q, msg=name)
     for bad, match in (({"hidden_code": 0}, "coarse.hidden_code must be a positive int"),
                        ({"observation_code": 2.5}, "coarse.observation_code must be a positive int"),
-                       ({"ramp": -1}, "coarse.ramp must be a non-negative int")):
+                       ({"ramp": -1}, "coarse.ramp must be a non-negative int"),
+                       ({"observation_code": 65}, r"coarse.observation_code \(65\) exceeds the 64 units of coarse.observation_cells"),
+                       ({"hidden_code": 8, "hidden_cells": (4,)}, r"coarse.hidden_code \(8\) exceeds the 4 units")):
         with pytest.raises(ValueError, match=match):
             CoarseCodeConfig(**bad)
+    with pytest.raises(ValueError, match=r"coarse.hidden_code \(9\) exceeds the 8 GRU units"):
+        train_coarse_codes(DOBNet(TINY), action_quantizer(seed=0), tmp_path / "c",
+                           CoarseCodeConfig(hidden_code=9, hidden_cells=(16,)), logger=None, progress=False)

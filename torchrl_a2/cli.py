@@ -16,7 +16,8 @@ REFERENCES = ("zero", "pd", "dob-pd", "dob-pd-lead", "teacher")
 
 
 def resolve_policy(name: str, env=None):
-    """A policy by name (``zero``, ``pd``, ``dob-pd``, ``dob-pd-lead``, ``teacher``, ``dobnet``, ``quantized``) or checkpoint path.
+    """A policy by name (``zero``, ``pd``, ``dob-pd``, ``dob-pd-lead``, ``teacher``, or a shipped net: ``dobnet``,
+    ``quantized``, ``coarse``) or checkpoint path.
 
     ``teacher`` needs ``env`` (it reads the env's true disturbance).
     """
@@ -126,11 +127,14 @@ def _cmd_stage(stage: str):
             return 0
         logger = None if getattr(args, "logger", "none") == "none" else args.logger
         if stage == "pipeline":
-            config = _load_config(args) if (args.config or args.preset) else pipeline.default_config()
+            config = (_load_config(args) if (args.config or args.preset)
+                      else pipeline.default_config(args.explain or "quantized"))
         else:
             config = {**_load_config(args), "source": "cli"}
         if args.seed is not None:
             config["seed"] = args.seed
+        if getattr(args, "explain", None) is not None:
+            config["explain"] = args.explain
         device = _device(args)
         if stage == "pipeline":
             pipeline.run_pipeline(args.out, config, force=args.force, logger=logger, progress=not args.no_progress,
@@ -179,6 +183,7 @@ LOGGERS = ["csv", "tensorboard", "wandb", "mlflow", "none"]
 def build_parser() -> argparse.ArgumentParser:
     from torchrl_a2 import __version__
     from torchrl_a2.presets import available_presets
+    from torchrl_a2.pretrained import QUANTIZED_PRETRAINED
 
     fmt = _HelpFormatter
     parser = argparse.ArgumentParser(prog="torchrl-a2", description=__doc__.splitlines()[0], formatter_class=fmt)
@@ -231,7 +236,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("extract", "Moore machine, minimization, key machine, cycles")
     p.add_argument("--out", required=True, help="run directory")
-    p.add_argument("--checkpoint", help="quantized DOB-net checkpoint (default: the shipped one)")
+    p.add_argument("--checkpoint", help="quantized DOB-net checkpoint, or a shipped name: quantized (the default), "
+                                        "coarse (coarse codes learned in the loop: a machine that can be checked)")
     p.add_argument("--force", action="store_true", help="redo the stage if its artifacts exist")
     common(p, logger=False)  # nothing is trained: there is nothing to log
     p.set_defaults(func=_cmd_stage("extract"))
@@ -260,6 +266,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default=None, choices=available_presets(),
                    help="retrain from scratch with this preset; without one: start from the shipped nets")
     p.add_argument("--config", help="a JSON config file")
+    p.add_argument("--explain", default=None, choices=QUANTIZED_PRETRAINED,
+                   help="the shipped quantized net a run from the shipped nets explains: quantized (near lossless, "
+                        "the default) or coarse (codes that repeat, a machine that can be checked)")
     p.add_argument("--logger", default="csv", choices=LOGGERS, help="TorchRL logger of the training stages")
     p.add_argument("--force", action="store_true", help="redo stages whose artifacts exist")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")

@@ -267,6 +267,6 @@ def _machine_as_policy(qnet, reduced, cfg, platform_cfg, device) -> dict:
     ms, ns = mres.summary(), nres.summary()
     return {"episodes": episodes, "R": ms["regulation_error"]["mean"], "reward": ms["reward"]["mean"],
             "network_R": ns["regulation_error"]["mean"], "network_reward": ns["reward"]["mean"],
-            "action_agreement": float(agreement),
+            "action_agreement": float(agreement), "fallback": machine.fallback,
             "fallback_fraction": float(stats["observation_fallbacks"] + stats["transition_fallbacks"]) / max(stats["steps"], 1),
             "stats": {k: float(v) for k, v in stats.items()}}

@@ -52,14 +52,21 @@ def load_config(preset: str | None, config_file: str | None = None) -> dict:
     return load_preset(preset)
 
 
-def default_config() -> dict:
-    """The embedded default of ``torchrl-a2 pipeline``: the paper preset's counts, shipped nets."""
+def default_config(explain: str = "quantized") -> dict:
+    """The embedded default of ``torchrl-a2 pipeline``: the paper preset's counts, shipped nets, and
+    the shipped quantized net it explains (``quantized``, near lossless, or ``coarse``)."""
     from torchrl_a2.presets import load_preset
 
     config = load_preset("paper")
-    config["name"] = "shipped"
-    config["description"] = "Evaluation, extraction and report of the shipped DOB-net and quantized DOB-net."
+    config["name"] = "shipped" if explain == "quantized" else f"shipped {explain}"
+    config["description"] = {
+        "quantized": "Evaluation, extraction and report of the shipped DOB-net and quantized DOB-net.",
+        "coarse": "Evaluation, extraction and report of the shipped DOB-net and the shipped coarse quantized "
+                  "DOB-net (OQ and HQ of 12 and 24 ternary units learned in the closed loop: codes that repeat)."
+    }.get(explain, f"The shipped DOB-net and the shipped {explain!r} quantized net.")
     config["source"] = "shipped"
+    if explain != "quantized":
+        config["explain"] = explain
     return config
 
 
@@ -114,6 +121,14 @@ def validate_config(config: dict) -> None:
     PlatformConfig.from_dict(config.get("platform", {}))
     if config.get("source") != "shipped":
         resolve_training_plan(config)
+    from torchrl_a2.pretrained import QUANTIZED_PRETRAINED
+    explained = config.get("explain", "quantized")
+    if explained not in QUANTIZED_PRETRAINED:
+        raise ValueError(f"explain must be one of {list(QUANTIZED_PRETRAINED)} (a shipped quantized net), "
+                         f"got {explained!r}")
+    if "explain" in config and config.get("source") != "shipped":
+        raise ValueError("explain names a shipped quantized net; a run that trains its own (a preset or a config "
+                         "without source 'shipped') explains the net it quantized")
     resolve_quantize_config(config)
     resolve_extract_config(config.get("extract", {}))
     from torchrl_a2.hybrid import HybridConfig
@@ -361,9 +376,10 @@ def run_pipeline(out, config: dict | None = None, force: bool = False, logger="c
     """Runs every stage the config asks for, on ``device`` (``cpu``, ``auto``, ``cuda[:N]``; each
     stage's record names the device it ran on); returns the path of ``report.md``.
 
-    ``config["source"] == "shipped"`` (the default) starts from the shipped checkpoints; any other
-    config trains the DOB-net (``train``) and quantizes it (``quantize``) first. The config is
-    checked whole before anything is written.
+    ``config["source"] == "shipped"`` (the default) starts from the shipped checkpoints, and explains
+    the shipped quantized net that ``config["explain"]`` names (``quantized``, the default, or
+    ``coarse``); any other config trains the DOB-net (``train``) and quantizes it (``quantize``)
+    first. The config is checked whole before anything is written.
     """
     config = config if config is not None else default_config()
     validate_config(config)
@@ -371,7 +387,7 @@ def run_pipeline(out, config: dict | None = None, force: bool = False, logger="c
     run = Run(out, config, force=force)
     t0 = time.perf_counter()
     if config.get("source") == "shipped":
-        dobnet, quantized = _shipped("dobnet"), _shipped("quantized")
+        dobnet, quantized = _shipped("dobnet"), _shipped(config.get("explain", "quantized"))
     else:
         dobnet = stage_train(run, logger, progress, device)
         quantized = stage_quantize(run, dobnet, logger, progress, device)
@@ -399,7 +415,8 @@ def rebuild_report(run_dir) -> Path:
 def run_stage(stage: str, config: dict, out, checkpoint=None, force: bool = False, logger="csv",
               progress: bool = True, device=None) -> Path:
     """The ``quantize``, ``extract`` or ``hybrid`` stage alone over the run directory ``out``, from
-    ``checkpoint`` (default: the shipped DOB-net, or for ``extract`` the shipped quantized net);
+    ``checkpoint`` (a path or a shipped name, e.g. ``coarse``; default: the shipped DOB-net, or for
+    ``extract`` the shipped quantized net);
     returns the stage's main output. ``hybrid`` runs the evaluation stage first where it has not run
     (its comparison reads it), with the shipped quantized net beside the DOB-net.
 
@@ -409,7 +426,11 @@ def run_stage(stage: str, config: dict, out, checkpoint=None, force: bool = Fals
         raise ValueError(f"unknown stage {stage!r}; run_stage runs 'quantize', 'extract' or 'hybrid'")
     kind, default = {"quantize": ("dobnet", "dobnet"), "extract": ("quantized_dobnet", "quantized"),
                      "hybrid": ("dobnet", "dobnet")}[stage]
-    checkpoint = Path(checkpoint) if checkpoint else _shipped(default)
+    from torchrl_a2.pretrained import PRETRAINED
+
+    if not checkpoint or (checkpoint in PRETRAINED and not Path(checkpoint).exists()):  # a file of that name wins
+        checkpoint = _shipped(checkpoint or default)
+    checkpoint = Path(checkpoint)
     load_checkpoint(checkpoint, kind)
     device = resolve_device(device)
     if stage == "quantize":

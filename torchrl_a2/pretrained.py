@@ -3,9 +3,13 @@
 * ``"dobnet"``: the continuous DOB-net (:class:`~torchrl_a2.modules.DOBNet`).
 * ``"quantized"``: the same net with near-lossless fitted quantizers (64-digit OQ, 640-digit HQ,
   81-action AQ), the net the default pipeline explains: it keeps the net's quality (R +6.7%), but
-  its codes never repeat, so its machine shows little structure. A net with coarse codes learned in
-  the closed loop (:func:`~torchrl_a2.training.train_coarse_codes`) is not shipped yet: the best one
-  made so far regulates worse than DOB+PD (docs/reproduction.md, "Coarse codes").
+  its codes never repeat, so its machine shows little structure and cannot be checked against it.
+* ``"coarse"``: the DOB-net retrained with coarse OQ and HQ learned in the closed loop (12 and 24
+  ternary units, :func:`~torchrl_a2.training.train_coarse_codes`), the same AQ. Its codes repeat
+  and its machine can be checked: extracted from 4,000 episodes it agrees with the net on 60% of
+  the steps of held-out episodes. It regulates worse than DOB+PD (R 3.16 against 1.41), which is
+  why the pipeline explains it only when asked (``torchrl-a2 pipeline --explain coarse``;
+  docs/reproduction.md, "Coarse codes").
 
 Examples:
     >>> net = load_pretrained("dobnet")
@@ -19,9 +23,11 @@ from __future__ import annotations
 from importlib import resources
 from pathlib import Path
 
-__all__ = ["pretrained_path", "load_pretrained", "pretrained_payload", "PRETRAINED"]
+__all__ = ["pretrained_path", "load_pretrained", "pretrained_payload", "PRETRAINED", "QUANTIZED_PRETRAINED"]
 
-PRETRAINED = {"dobnet": "dobnet.pt", "quantized": "quantized_dobnet.pt"}
+PRETRAINED = {"dobnet": "dobnet.pt", "quantized": "quantized_dobnet.pt", "coarse": "coarse_dobnet.pt"}
+#: The shipped quantized nets, which a pipeline from the shipped nets can explain (``explain``).
+QUANTIZED_PRETRAINED = ("quantized", "coarse")
 
 
 def pretrained_path(name: str) -> Path:
@@ -46,7 +52,7 @@ def _load(name: str, device=None):
 def load_pretrained(name: str = "dobnet", device=None):
     """Loads a shipped model on ``device`` (``cpu``, ``auto``, ``cuda[:N]``) and returns the module.
 
-    ``dobnet`` gives a :class:`~torchrl_a2.modules.DOBNet`; ``quantized`` a
+    ``dobnet`` gives a :class:`~torchrl_a2.modules.DOBNet`; ``quantized`` and ``coarse`` a
     :class:`~torchrl_a2.quantized.QuantizedDOBNet`. Its checkpoint payload (recipe, metrics) is
     :func:`pretrained_payload`.
     """

@@ -31,14 +31,26 @@ class MachinePolicy(TensorDictModuleBase):
     episodes; for a machine recorded without an initial state that is the group of ``h_0``,
     an approximation).
 
-    Per step: the encoded observation's raw code is looked up exactly. An unknown code
-    (*observation fallback*) is replaced by the nearest recorded code among the codes with a
-    recorded transition from the current group, else among all codes: nearest by decoded value
-    (Euclidean) when an ``observation_decoder`` is given, else by digit distance (L1). A
-    (group, observation group) pair never recorded (*transition fallback*) keeps the
-    current group. A group that never emitted an action (*action fallback*, e.g. an
-    initial group reached by a transition fallback) emits the all-zero action code.
-    :meth:`stats` reports the counts and their fractions of the steps.
+    Per step, with ``fallback="recorded"`` (the default for machines that keep the codes recorded
+    from each group): if the encoded observation's raw code was recorded from the current group,
+    the machine follows that recorded transition, exactly. Otherwise it follows the recorded
+    transition from the current group whose code is nearest to this one: by decoded value
+    (Euclidean) when an ``observation_decoder`` is given, else by digit distance (L1); ties go to
+    one of them, always the same. A code never recorded at all counts as an *observation
+    fallback*, a recorded code never recorded from this group as a *transition fallback*; a group
+    with no recorded transition keeps itself. Nearest codes are searched among the transitions
+    actually recorded from the group, not through the observation groups, which the minimizer
+    forms by merging codes that never conflict (its don't-cares): a code's group says little about
+    codes recorded from other states.
+
+    With ``fallback="group"`` (machines saved without those codes) the machine reads the group
+    tables: an unknown code is replaced by the nearest recorded code whose observation group has
+    a transition from the current group, and a (group, observation group) pair never recorded
+    keeps the current group.
+
+    A group that never emitted an action (*action fallback*, e.g. an initial group reached by a
+    fallback) emits the all-zero action code. :meth:`stats` reports the counts and their
+    fractions of the steps.
 
     Args:
         machine: the reduced machine.
@@ -51,6 +63,8 @@ class MachinePolicy(TensorDictModuleBase):
         in_keys: the observation and is-init keys.
         action_key: where the action is written.
         state_key: the machine-state key (read at the root, written under ``"next"``).
+        fallback: ``"recorded"`` or ``"group"`` (see above); default ``"recorded"`` when the
+            machine has its recorded codes per group, else ``"group"``.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -71,7 +85,7 @@ class MachinePolicy(TensorDictModuleBase):
                  action_decoder: Callable[[torch.Tensor], torch.Tensor], *,
                  in_keys: Sequence = ("observation", "is_init"), action_key="action", state_key="machine_state",
                  observation_decoder: Callable[[torch.Tensor], torch.Tensor] | None = None,
-                 observation_width: int | None = None):
+                 observation_width: int | None = None, fallback: str | None = None):
         super().__init__()
         if not isinstance(machine, ReducedMooreMachine):
             raise TypeError(f"MachinePolicy runs a ReducedMooreMachine, got {type(machine).__name__}")
@@ -79,6 +93,14 @@ class MachinePolicy(TensorDictModuleBase):
             raise ValueError(f"in_keys must be (observation key, is-init key), got {list(in_keys)}")
         if machine.n_states == 0 or machine.n_observations == 0:
             raise ValueError("the machine has no state or observation groups")
+        has_recorded = machine.recorded_offsets is not None
+        fallback = ("recorded" if has_recorded else "group") if fallback is None else fallback
+        if fallback not in ("recorded", "group"):
+            raise ValueError(f"fallback must be 'recorded' or 'group', got {fallback!r}")
+        if fallback == "recorded" and not has_recorded:
+            raise ValueError("fallback='recorded' needs the codes recorded from each group, which this machine was "
+                             "saved without (an older reduced.json?); use fallback='group'")
+        self.fallback = fallback
         self.machine = machine
         self.observation_encoder = observation_encoder
         self.action_decoder = action_decoder
@@ -97,6 +119,10 @@ class MachinePolicy(TensorDictModuleBase):
         # thermometer codes (digit distance) or decoded, with their k-d tree (decoded value).
         self._known_thermometer: torch.Tensor | None = None
         self._known_decoded: tuple | None = None
+        if fallback == "recorded":  # the recorded (group, code) pairs as sorted keys, and their groups
+            self._pair_group = np.repeat(np.arange(machine.n_states), np.diff(machine.recorded_offsets))
+            self._pair_keys = self._pair_group * len(machine.observation_codes) + machine.recorded_observations
+        self._recorded_tree: tuple | None = None  # (k-d tree, coordinates of the pairs, group spacing)
         self.reset_stats()
 
     @classmethod
@@ -169,6 +195,56 @@ class MachinePolicy(TensorDictModuleBase):
                                 default_value=float(self.initial_group), expand_specs=True)
 
     # ------------------------------------------------------------------ stepping
+    def _recorded_next(self, codes: np.ndarray, groups: np.ndarray) -> np.ndarray:
+        """Next group of each row (``fallback="recorded"``), counting the fallbacks."""
+        m = self.machine
+        n_obs = len(m.observation_codes)
+        raw = m.observation_index.lookup(codes)
+        pair_keys = self._pair_keys
+        keys = groups * n_obs + raw
+        if len(pair_keys):
+            pos = np.minimum(np.searchsorted(pair_keys, keys), len(pair_keys) - 1)
+            exact = (raw >= 0) & (pair_keys[pos] == keys)
+        else:  # a machine without a single recorded transition
+            exact = np.zeros(len(keys), dtype=bool)
+        self.observation_fallbacks += int((raw < 0).sum())
+        self.transition_fallbacks += int(((raw >= 0) & ~exact).sum())
+        chosen = np.where(exact, raw, -1)
+        search = ~exact & (m.recorded_offsets[groups + 1] > m.recorded_offsets[groups])
+        if search.any():
+            chosen[search] = self._nearest_recorded(codes[search], groups[search])
+        nxt = m.transition[groups, m.observation_group[np.maximum(chosen, 0)]]
+        return np.where(chosen >= 0, nxt, groups)  # nothing recorded from this group: stay in it
+
+    def _coordinates(self, codes: np.ndarray) -> np.ndarray:
+        """Where codes are compared: decoded observations, else thermometer codes (their squared
+        Euclidean distance is the digit distance)."""
+        if self.observation_decoder is not None:
+            return self._decode_observations(codes).double().numpy()
+        return _thermometer(codes).double().numpy()
+
+    def _nearest_recorded(self, codes: np.ndarray, groups: np.ndarray) -> np.ndarray:
+        """For each row, the raw code recorded from its group nearest to its code. One k-d tree over
+        all recorded pairs, the group as one more coordinate spaced wider than any distance within
+        a group, so the nearest point is in the row's group; rows for which it is not (a query far
+        outside the recorded values) are searched within their group exhaustively."""
+        from scipy.spatial import cKDTree
+
+        m = self.machine
+        if self._recorded_tree is None:
+            known = self._coordinates(m.observation_codes)
+            spacing = 4.0 * (np.linalg.norm(known.max(0) - known.min(0)) + 1.0)
+            coords = known[m.recorded_observations]
+            self._recorded_tree = (cKDTree(np.c_[coords, self._pair_group * spacing]), coords, spacing)
+        tree, coords, spacing = self._recorded_tree
+        query = self._coordinates(codes)
+        _, idx = tree.query(np.c_[query, groups * spacing], k=1)
+        idx = np.asarray(idx).reshape(-1)
+        for row in np.flatnonzero(self._pair_group[idx] != groups):
+            lo, hi = m.recorded_offsets[groups[row]], m.recorded_offsets[groups[row] + 1]
+            idx[row] = lo + int(np.argmin(((coords[lo:hi] - query[row]) ** 2).sum(1)))
+        return m.recorded_observations[idx]
+
     def _observation_groups(self, codes: np.ndarray, groups: np.ndarray) -> np.ndarray:
         raw = self.machine.observation_index.lookup(codes)
         unknown = np.flatnonzero(raw < 0)
@@ -255,12 +331,14 @@ class MachinePolicy(TensorDictModuleBase):
         with torch.no_grad():
             code = self.observation_encoder(obs)
         codes = _ternary_rows(code, self.machine.observation_index.width)
-        obs_group = self._observation_groups(codes, flat_state)
-
-        nxt = self.machine.transition[flat_state, obs_group]
-        missing = nxt < 0
-        nxt = np.where(missing, flat_state, nxt)  # never recorded: stay in the current group
-        self.transition_fallbacks += int(missing.sum())
+        if self.fallback == "recorded":
+            nxt = self._recorded_next(codes, flat_state)
+        else:
+            obs_group = self._observation_groups(codes, flat_state)
+            nxt = self.machine.transition[flat_state, obs_group]
+            missing = nxt < 0
+            nxt = np.where(missing, flat_state, nxt)  # never recorded: stay in the current group
+            self.transition_fallbacks += int(missing.sum())
         nxt_t = torch.as_tensor(nxt, device=self.group_action.device)
         action_index = self.group_action[nxt_t]
         no_action = action_index < 0

@@ -81,7 +81,8 @@ class ReducedMooreMachine(MachineGraph):
     def __init__(self, *, hidden_codes, state_group, observation_codes, observation_group, action_codes,
                  group_action, transition, transition_count, group_count, episode_group_index,
                  episode_offsets, has_initial, lower_bound, observation_lower_bound,
-                 group_mean_action=None, stats=None, source: MooreMachine | None = None):
+                 group_mean_action=None, stats=None, source: MooreMachine | None = None,
+                 recorded_offsets=None, recorded_observations=None):
         self.hidden_codes = np.asarray(hidden_codes, dtype=np.int8)
         self.state_group = np.asarray(state_group, dtype=np.int64)
         self.observation_codes = np.asarray(observation_codes, dtype=np.int8)
@@ -99,6 +100,16 @@ class ReducedMooreMachine(MachineGraph):
         self.group_mean_action = None if group_mean_action is None else np.asarray(group_mean_action, dtype=np.float64)
         self.stats = dict(stats or {})
         self.source = source
+        # The raw observation codes recorded from each group (CSR: group g's are
+        # recorded_observations[recorded_offsets[g]:recorded_offsets[g + 1]], sorted), for a
+        # machine policy that follows recorded transitions; None for machines saved without them.
+        self.recorded_offsets = None if recorded_offsets is None else np.asarray(recorded_offsets, dtype=np.int64)
+        self.recorded_observations = (None if recorded_observations is None
+                                      else np.asarray(recorded_observations, dtype=np.int64))
+        if self.recorded_offsets is not None and (len(self.recorded_offsets) != self.n_states + 1
+                                                  or self.recorded_offsets[-1] != len(self.recorded_observations)):
+            raise ValueError(f"recorded_offsets must have {self.n_states + 1} entries ending at "
+                             f"{len(self.recorded_observations)}, got {len(self.recorded_offsets)}")
         self._hidden_index: CodeIndex | None = None
         self._observation_index: CodeIndex | None = None
         self._action_index: CodeIndex | None = None
@@ -126,6 +137,8 @@ class ReducedMooreMachine(MachineGraph):
         defined = machine.state_action >= 0
         group_action[state_group[defined]] = machine.state_action[defined]
         group_count = np.bincount(state_group, weights=machine.state_count, minlength=n_groups).astype(np.int64)
+        pairs = np.unique(g_src * len(observation_group) + machine.transition_observation)  # sorted by group, code
+        recorded_offsets = np.searchsorted(pairs // len(observation_group), np.arange(n_groups + 1))
         return cls(hidden_codes=machine.hidden_codes, state_group=state_group,
                    observation_codes=machine.observation_codes, observation_group=observation_group,
                    action_codes=machine.action_codes, group_action=group_action, transition=transition,
@@ -133,7 +146,8 @@ class ReducedMooreMachine(MachineGraph):
                    episode_group_index=state_group[machine.episode_state_index],
                    episode_offsets=machine.episode_offsets, has_initial=machine.has_initial, lower_bound=lower_bound,
                    observation_lower_bound=observation_lower_bound,
-                   group_mean_action=_group_mean_action(machine, state_group), stats=stats, source=machine)
+                   group_mean_action=_group_mean_action(machine, state_group), stats=stats, source=machine,
+                   recorded_offsets=recorded_offsets, recorded_observations=pairs % len(observation_group))
 
     # ------------------------------------------------------------------ sizes and bounds
     @property
@@ -369,6 +383,9 @@ class ReducedMooreMachine(MachineGraph):
         # Sparse transitions: (group, observation group, successor, count).
         g, x = np.nonzero(self.transition >= 0)
         out["transitions"] = np.stack([g, x, self.transition[g, x], self.transition_count[g, x]], 1).tolist()
+        if self.recorded_offsets is not None:
+            out["recorded_observations"] = {"offsets": self.recorded_offsets.tolist(),
+                                            "observations": self.recorded_observations.tolist()}
         out["group_mean_action"] = None if self.group_mean_action is None else [
             [None if np.isnan(v) else float(v) for v in row] for row in self.group_mean_action]
         return out
@@ -384,6 +401,7 @@ class ReducedMooreMachine(MachineGraph):
             t = np.asarray(d["transitions"], dtype=np.int64)
             transition[t[:, 0], t[:, 1]] = t[:, 2]
             count[t[:, 0], t[:, 1]] = t[:, 3]
+        recorded = d.get("recorded_observations") or {}
         gma = d.get("group_mean_action")
         if gma is not None:
             gma = np.array([[np.nan if v is None else v for v in row] for row in gma], dtype=np.float64)
@@ -392,7 +410,8 @@ class ReducedMooreMachine(MachineGraph):
                    action_codes=codes["action_codes"], group_action=d["group_action"], transition=transition,
                    transition_count=count, group_count=d["group_count"], episode_group_index=d["episode_group_index"],
                    episode_offsets=d["episode_offsets"], has_initial=d["has_initial"], lower_bound=d["lower_bound"],
-                   observation_lower_bound=d["observation_lower_bound"], group_mean_action=gma, stats=d.get("stats"))
+                   observation_lower_bound=d["observation_lower_bound"], group_mean_action=gma, stats=d.get("stats"),
+                   recorded_offsets=recorded.get("offsets"), recorded_observations=recorded.get("observations"))
 
     def to_json(self, path: str | Path | None = None) -> str:
         """JSON text of the machine (without its source); also written to ``path`` when given."""

@@ -121,11 +121,11 @@ def _machine_section(machine_dir: Path) -> list[str]:
     if mp:
         lines += [
             "## The machine as a policy", "",
-            "The reduced machine run closed-loop (encode the observation, map it to its group, follow the "
-            "transition, decode the state's action). It never asks the network: an unseen observation code falls back "
-            "to the recorded code whose OQ-decoded observation is nearest, among those with a transition from the "
-            "current state; an unseen transition keeps the state. Measured on episodes the machine was not "
-            "extracted from (seeds disjoint from the recorded ones), beside the network on the same episodes.", "",
+            "The reduced machine run closed-loop (encode the observation, follow the transition recorded for its "
+            "code from the current state, decode the new state's action). It never asks the network: "
+            + _FALLBACK_TEXT[mp.get("fallback", "group")]
+            + " Measured on episodes the machine was not extracted from (seeds disjoint from the recorded ones), "
+            "beside the network on the same episodes.", "",
             "| | machine | quantized net |", "| --- | ---: | ---: |",
             f"| mean R | {mp['R']:.3f} | {mp['network_R']:.3f} |",
             f"| mean reward | {mp['reward']:.1f} | {mp['network_reward']:.1f} |",
@@ -196,6 +196,16 @@ def _hybrid_section(hybrid_dir: Path) -> list[str]:
     ] + (["Modes against the disturbance's phase (first sinusoid of each axis):", "",
            "![modes against the disturbance phase](figures/hybrid_modes.png)", ""]
           if (hybrid_dir / "modes.pt").exists() else [])
+
+
+#: What the machine policy does where it falls back, per ``MachinePolicy(fallback=...)``.
+_FALLBACK_TEXT = {
+    "recorded": "where the observation code was never recorded from the current state, it follows the transition "
+                "recorded from that state whose code's OQ-decoded observation is nearest (a fallback).",
+    "group": "an observation code never recorded is replaced by the nearest recorded code (OQ-decoded) whose "
+             "observation group has a transition from the current state, and a transition never recorded keeps "
+             "the state (fallbacks).",
+}
 
 
 def build_report(run_dir) -> Path:

@@ -97,6 +97,11 @@ class CoarseCodeConfig:
         object.__setattr__(self, "observation_cells", tuple(int(c) for c in self.observation_cells))
         object.__setattr__(self, "hidden_cells", tuple(int(c) for c in self.hidden_cells))
         object.__setattr__(self, "window", tuple(int(c) for c in self.window))
+        for code, cells in (("observation_code", "observation_cells"), ("hidden_code", "hidden_cells")):
+            width = getattr(self, cells)[-1] if getattr(self, cells) else None
+            if width is not None and getattr(self, code) > width:
+                raise ValueError(f"coarse.{code} ({getattr(self, code)}) exceeds the {width} units of "
+                                 f"coarse.{cells}' last layer, which the code layer reads")
 
 
 class _LoopStep:
@@ -188,6 +193,9 @@ def train_coarse_codes(net: DOBNet, action_quantizer: Quantizer, run_dir, config
     device = resolve_device(device)
     config = config if config is not None else CoarseCodeConfig()
     platform = platform if platform is not None else PlatformConfig()
+    if config.hidden_code > net.config.hidden_size:
+        raise ValueError(f"coarse.hidden_code ({config.hidden_code}) exceeds the {net.config.hidden_size} GRU units "
+                         "it quantizes")
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)

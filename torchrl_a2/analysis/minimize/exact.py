@@ -16,6 +16,13 @@ class _Unsat(Exception):
     pass
 
 
+class _TooLarge(Exception):
+    """The encoding would exceed its clause budget (a Python list of clauses: ~0.2 KB each)."""
+
+
+MAX_CLAUSES = 4_000_000
+
+
 def _expand_ranges(first: np.ndarray, count: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(row, value) for every value in [first[row], first[row] + count[row])."""
     row = np.repeat(np.arange(len(first)), count)
@@ -40,6 +47,9 @@ class _CoverModel:
                  gap: int, deadline: float):
         self.clauses: list[list[int]] = []
         self._layout(machine.state_action, cliques, gap)
+        estimate = self._clause_estimate(machine, ip, iq)
+        if estimate > MAX_CLAUSES:  # refused before a single clause is built
+            raise _TooLarge(estimate)
         self._choice_clauses()
         self._clique_clauses(cliques)
         self._incompatibility_clauses(ip, iq)
@@ -81,6 +91,19 @@ class _CoverModel:
         self.start = start
         self.size = {c: len(cliques[c]) + gap for c in classes}
         self.state_class = act
+
+    def _clause_estimate(self, machine: MooreMachine, ip: np.ndarray, iq: np.ndarray) -> int:
+        """About how many clauses the model will have: the choice clauses (one per state and its
+        pairwise at-most-one, a sequential counter of about 3 per colour for don't-cares), one per
+        colour of each same-class incompatible pair, and the closure rows with about as many
+        at-most-one pairs."""
+        count, act = self.count, self.state_class
+        chosen = count[self.has_var & (act >= 0)]
+        choice = int((1 + chosen * (chosen - 1) // 2).sum()) + int((1 + 3 * count[self.dc]).sum())
+        same = (act[ip] >= 0) & (act[ip] == act[iq]) & self.has_var[ip]
+        incompatible = int(count[ip[same]].sum())
+        closure = int((count[machine.transition_state] * count[machine.transition_next]).sum())
+        return choice + incompatible + 2 * closure
 
     def _x_lit(self, states: np.ndarray, colours: np.ndarray) -> np.ndarray:
         """Literal 'state has colour' (0 = constant true: a fixed state)."""
@@ -276,6 +299,10 @@ def _sat_residue(machine, ip, iq, cliques, lower, upper, deadline, max_gap, log,
             continue
         except TimeoutError:
             log.append({"gap": gap, "status": "timeout (encoding)", "seconds": time.perf_counter() - started})
+            break
+        except _TooLarge as err:  # larger gaps only grow: the greedy cover and the clique bound stand
+            log.append({"gap": gap, "status": "skipped (encoding too large)", "clauses_estimate": err.args[0],
+                        "clause_limit": MAX_CLAUSES, "seconds": time.perf_counter() - started})
             break
         phases = model.phases(hint, cliques) if hint is not None else None
         status, assignment = _solve_with_timeout(model.clauses, deadline, phases)

@@ -160,13 +160,21 @@ class _ObservationRefiner:
         """Evidence per (observation group, block, successor block), and successors per
         (block, raw observation) for the closure checks."""
         labels, colour, obs = self.labels, self.colour, self.obs
-        self.support = np.zeros((self.n_colours, self.n_blocks, self.n_blocks), dtype=np.int64)
-        np.add.at(self.support, (colour[obs], labels[self.src], labels[self.dst]), 1)
-        self.row_total = self.support.sum(2)
+        # Sparse: at most one entry per transition, where a dense (group, block, block) table
+        # outgrows memory (4,726 x 635 x 635 counts, 14 GiB, at 4,000 episodes of a coarse net).
+        keys, counts = np.unique(self._support_key(colour[obs], labels[self.src], labels[self.dst]),
+                                 return_counts=True)
+        self.support: dict[int, int] = dict(zip(keys.tolist(), counts.tolist()))
+        self.row_total = np.zeros((self.n_colours, self.n_blocks), dtype=np.int64)
+        np.add.at(self.row_total, (colour[obs], labels[self.src]), 1)
         self.key_next: dict[int, dict[int, int]] = {}
         for k, d_b in zip((labels[self.src] * self.n_obs + obs).tolist(), labels[self.dst].tolist()):
             inner = self.key_next.setdefault(k, {})
             inner[d_b] = inner.get(d_b, 0) + 1
+
+    def _support_key(self, x, b, d):
+        """Key of the evidence count of (observation group x, block b, successor block d)."""
+        return (x * self.n_blocks + b) * self.n_blocks + d
 
     def _round(self) -> int:
         """One pass over the movable states; returns how many moved."""
@@ -231,24 +239,24 @@ class _ObservationRefiner:
 
     def _score(self, b: int, here: int, outs: list, ins: list) -> int:
         """Agreeing minus disagreeing evidence of ``r``'s transitions if it sat in block ``b``."""
-        support, row_total, total = self.support, self.row_total, 0
+        support, row_total, key, total = self.support, self.row_total, self._support_key, 0
         own = 1 if b == here else 0
         for x, _, d_b in outs:
-            agree = support[x, b, d_b] - own
+            agree = support.get(key(x, b, d_b), 0) - own
             total += agree - (row_total[x, b] - own - agree)
         for x, s_b in ins:
-            agree = support[x, s_b, b] - own
+            agree = support.get(key(x, s_b, b), 0) - own
             total += agree - (row_total[x, s_b] - own - agree)
         return total
 
     def _move(self, r: int, here: int, choice: int) -> None:
         """Moves ``r`` from block ``here`` to ``choice``: evidence, closure tables, label."""
         labels, colour, obs, key_next, n_obs = self.labels, self.colour, self.obs, self.key_next, self.n_obs
-        support, row_total = self.support, self.row_total
+        support, row_total, key = self.support, self.row_total, self._support_key
         for t in self.out_of[r]:
             x, d_b = int(colour[obs[t]]), int(labels[self.dst[t]])
-            support[x, here, d_b] -= 1
-            support[x, choice, d_b] += 1
+            support[key(x, here, d_b)] -= 1
+            support[key(x, choice, d_b)] = support.get(key(x, choice, d_b), 0) + 1
             row_total[x, here] -= 1
             row_total[x, choice] += 1
             k_old, k_new = here * n_obs + int(obs[t]), choice * n_obs + int(obs[t])
@@ -259,8 +267,8 @@ class _ObservationRefiner:
             inner[d_b] = inner.get(d_b, 0) + 1
         for t in self.in_of[r]:
             x, s_b = int(colour[obs[t]]), int(labels[self.src[t]])
-            support[x, s_b, here] -= 1
-            support[x, s_b, choice] += 1
+            support[key(x, s_b, here)] -= 1
+            support[key(x, s_b, choice)] = support.get(key(x, s_b, choice), 0) + 1
             k = s_b * n_obs + int(obs[t])
             key_next[k][here] -= 1
             if not key_next[k][here]:

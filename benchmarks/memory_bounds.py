@@ -1,0 +1,144 @@
+"""How much regulation needs a fine memory: the bounds behind the code-budget trade-off.
+
+A machine with few states cannot hold a fine memory, and a fine memory is what regulating this
+platform rests on. Three measurements, on 200 validation episodes (seed 1) unless noted:
+
+* ``grid``: the disturbance observer + PD with lead (kp 0.25, kd 1, lead 4: the best of a small
+  grid) reading its observation rounded to a grid of step ``s``, with the distinct grid cells it
+  visits in 20,000 steps (100 episodes), jointly and per axis. The observer differences
+  velocities, so a rounding error ``s`` becomes ``s / dt = 20 s`` in its estimate.
+* ``memoryless``: the best policy without memory, an MLP of the observation and the previous
+  action (``9 -> 128 -> 128 -> 3``, tanh), trained by backpropagation through the dynamics (the
+  loss of :mod:`torchrl_a2.training.backprop`, 64 episodes an iteration, Adam 1e-3 cosine to 5e-5).
+  A Moore machine whose only memory is its action is such a policy.
+* ``states``: a machine with ``k`` ternary state units learned the same way, from scratch:
+  ``s_t = round(tanh(f(o_t, a_{t-1}, s_{t-1})))`` (straight-through), ``a_t = 2 tanh(g(s_t))``,
+  with the distinct states it visits in 20,000 steps.
+
+    python benchmarks/memory_bounds.py --json benchmarks/results/memory_bounds.json   # ~40 min, one thread
+    python benchmarks/memory_bounds.py --parts grid --json /tmp/grid.json             # 30 s
+"""
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import torch
+
+from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
+from torchrl_a2.evaluation import evaluation_episodes
+from torchrl_a2.training.backprop import closed_loop_norms, regulation_loss
+
+torch.set_num_threads(1)
+parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+parser.add_argument("--parts", nargs="*", default=["grid", "memoryless", "states"])
+parser.add_argument("--grid-steps", type=float, nargs="*", default=[0.0, 0.01, 0.02, 0.05, 0.1])
+parser.add_argument("--memoryless-iterations", type=int, default=2000)
+parser.add_argument("--state-units", type=int, nargs="*", default=[4, 8])
+parser.add_argument("--state-iterations", type=int, default=1500)
+parser.add_argument("--json", required=True)
+args = parser.parse_args()
+
+platform = PlatformConfig()
+validation = evaluation_episodes(200, seed=1, config=platform)
+start = validation.reset()
+
+
+def validation_R(step) -> float:
+    with torch.no_grad():
+        norms = closed_loop_norms(step, start["observation"], validation.disturbance_params, platform)
+    return norms[:, 150:201].max(1).values.mean().item()
+
+
+def distinct(rows: torch.Tensor) -> int:
+    return len(torch.unique(rows, dim=0))
+
+
+def grid_dob_pd(step_size: float, kp: float = 0.25, kd: float = 1.0, lead: float = 4.0) -> dict:
+    def rounded(x):
+        return x if step_size == 0 else torch.round(x / step_size) * step_size
+
+    seen = []
+
+    def step(observation, prev_action, state):
+        q, v = rounded(observation[:, :3]), rounded(observation[:, 3:])
+        seen.append(torch.cat([q, v], 1))
+        prev_v, prev_d = (v.clone(), torch.zeros_like(v)) if state is None else state
+        d_hat = (v - prev_v) / platform.dt - prev_action
+        action = (-(kp * q + kd * v) - d_hat - lead * (d_hat - prev_d)).clamp(-2, 2)
+        return action, (v.clone(), d_hat)
+
+    R = validation_R(step)
+    cells = torch.stack(seen, 1)[:100]  # [100 episodes, 200 steps, 6]
+    return {"step": step_size, "R": R, "joint_cells": distinct(cells.reshape(-1, 6)),
+            "per_axis_cells": distinct(cells[..., [0, 3]].reshape(-1, 2))}
+
+
+def train(step, params, iterations: int, log_every: int = 100, codes=None) -> list:
+    optimizer = torch.optim.Adam(params, lr=1e-3)
+    schedule = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda i: 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(i, iterations) / iterations)))
+    curve, t0 = [], time.perf_counter()
+    for it in range(iterations + 1):
+        if it % log_every == 0 or it == iterations:
+            if codes is not None:
+                codes.clear()
+            point = {"iteration": it, "R": validation_R(step), "wall_s": time.perf_counter() - t0}
+            if codes is not None:
+                point["distinct_states"] = distinct(torch.stack(codes, 1)[:100].reshape(-1, codes[0].shape[-1]))
+            curve.append(point)
+            print(json.dumps(point), flush=True)
+        if it == iterations:
+            break
+        if codes is not None:
+            codes.clear()
+        env = DisturbedPlatformEnv(64, platform, seed=1000 + it)
+        td = env.reset()
+        loss = regulation_loss(closed_loop_norms(step, td["observation"], env.disturbance_params, platform),
+                               (150, 200), 0.05)
+        optimizer.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        optimizer.step()
+        schedule.step()
+    return curve
+
+
+def memoryless(iterations: int) -> list:
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(9, 128), torch.nn.Tanh(), torch.nn.Linear(128, 128), torch.nn.Tanh(),
+                              torch.nn.Linear(128, 3))
+
+    def step(observation, prev_action, state):
+        return 2 * torch.tanh(net(torch.cat([observation, prev_action / 2], -1))), state
+    return train(step, list(net.parameters()), iterations)
+
+
+def state_machine(units: int, iterations: int) -> list:
+    torch.manual_seed(0)
+    f = torch.nn.Sequential(torch.nn.Linear(9 + units, 128), torch.nn.Tanh(), torch.nn.Linear(128, 128), torch.nn.Tanh(),
+                            torch.nn.Linear(128, units))
+    g = torch.nn.Sequential(torch.nn.Linear(units, 64), torch.nn.Tanh(), torch.nn.Linear(64, 3))
+    codes = []
+
+    def step(observation, prev_action, state):
+        state = observation.new_zeros(observation.shape[0], units) if state is None else state
+        c = torch.tanh(f(torch.cat([observation, prev_action / 2, state], -1)))
+        state = c + (torch.round(c) - c).detach()  # ternary, straight-through
+        codes.append(state.detach())
+        return 2 * torch.tanh(g(state)), state
+    return train(step, list(f.parameters()) + list(g.parameters()), iterations, codes=codes)
+
+
+out = json.loads(Path(args.json).read_text()) if Path(args.json).exists() else {}
+if "grid" in args.parts:
+    out["grid"] = [grid_dob_pd(s) for s in args.grid_steps]
+    for row in out["grid"]:
+        print(json.dumps(row))
+if "memoryless" in args.parts:
+    out["memoryless"] = memoryless(args.memoryless_iterations)
+if "states" in args.parts:
+    out["states"] = {str(k): state_machine(k, args.state_iterations) for k in args.state_units}
+Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+Path(args.json).write_text(json.dumps(out, indent=1))
