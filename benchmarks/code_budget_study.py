@@ -65,6 +65,12 @@ def extraction(path: Path, episodes: int) -> tuple[dict, float]:
     return summary, time.perf_counter() - t
 
 
+def growth_entry(fidelity: dict, reduced_states: int, seconds: float) -> dict:
+    """One recorded-data size of a rung's fidelity growth."""
+    return {**{k: fidelity[k] for k in ("action_agreement", "fallback_fraction", "R", "network_R", "fallback")},
+            "reduced_states": reduced_states, "extract_s": seconds}
+
+
 def save() -> None:
     """After every measurement, atomically: an interrupted study resumes where it stopped."""
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
@@ -106,15 +112,10 @@ for spec in args.rung:
         for n in args.fidelity_episodes:
             if str(n) not in growth and n == row["machine"]["recorded_episodes"]:  # the row's own extraction
                 m = row["machine"]
-                growth[str(n)] = {**{k: m["fidelity"][k] for k in ("action_agreement", "fallback_fraction", "R",
-                                                                   "network_R", "fallback")},
-                                  "reduced_states": m["reduced_states"], "extract_s": m["extract_s"]}
+                growth[str(n)] = growth_entry(m["fidelity"], m["reduced_states"], m["extract_s"])
             if str(n) not in growth:
                 summary, seconds = extraction(path, n)
-                mp = summary["machine_policy"]
-                growth[str(n)] = {**{k: mp[k] for k in ("action_agreement", "fallback_fraction", "R", "network_R",
-                                                        "fallback")},
-                                  "reduced_states": summary["sizes"]["reduced_states"], "extract_s": seconds}
+                growth[str(n)] = growth_entry(summary["machine_policy"], summary["sizes"]["reduced_states"], seconds)
                 save()
     save()
     print(name, json.dumps({k: row[k] for k in ("R", "reward")}), json.dumps(row["machine"]["fidelity"]))

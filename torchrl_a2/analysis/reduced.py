@@ -8,7 +8,7 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
-from ._codes import CodeIndex, codes_to_strs, strs_to_codes
+from ._codes import CodeIndex, codes_to_strs, strs_to_codes, unique_int
 from ._data import read_rollouts
 from .machine import Edges, MachineGraph
 from .io import check_type, dump_json, load_json
@@ -137,7 +137,7 @@ class ReducedMooreMachine(MachineGraph):
         defined = machine.state_action >= 0
         group_action[state_group[defined]] = machine.state_action[defined]
         group_count = np.bincount(state_group, weights=machine.state_count, minlength=n_groups).astype(np.int64)
-        pairs = np.unique(g_src * len(observation_group) + machine.transition_observation)  # sorted by group, code
+        pairs = unique_int(g_src * len(observation_group) + machine.transition_observation)  # sorted by group, code
         recorded_offsets = np.searchsorted(pairs // len(observation_group), np.arange(n_groups + 1))
         return cls(hidden_codes=machine.hidden_codes, state_group=state_group,
                    observation_codes=machine.observation_codes, observation_group=observation_group,

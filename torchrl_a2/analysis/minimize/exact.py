@@ -100,10 +100,14 @@ class _CoverModel:
         count, act = self.count, self.state_class
         chosen = count[self.has_var & (act >= 0)]
         choice = int((1 + chosen * (chosen - 1) // 2).sum()) + int((1 + 3 * count[self.dc]).sum())
-        same = (act[ip] >= 0) & (act[ip] == act[iq]) & self.has_var[ip]
-        incompatible = int(count[ip[same]].sum())
+        incompatible = int(count[ip[self._same_class(ip, iq)]].sum())
         closure = int((count[machine.transition_state] * count[machine.transition_next]).sum())
         return choice + incompatible + 2 * closure
+
+    def _same_class(self, ip: np.ndarray, iq: np.ndarray) -> np.ndarray:
+        """Which incompatible pairs lie within one action class and have a colour to choose."""
+        act = self.state_class
+        return (act[ip] >= 0) & (act[ip] == act[iq]) & self.has_var[ip]
 
     def _x_lit(self, states: np.ndarray, colours: np.ndarray) -> np.ndarray:
         """Literal 'state has colour' (0 = constant true: a fixed state)."""
@@ -141,8 +145,7 @@ class _CoverModel:
 
     def _incompatibility_clauses(self, ip: np.ndarray, iq: np.ndarray) -> None:
         """Directly incompatible pairs within a class (redundant, helps propagation)."""
-        act = self.state_class
-        same = (act[ip] >= 0) & (act[ip] == act[iq]) & self.has_var[ip]
+        same = self._same_class(ip, iq)
         pi, qi = ip[same], iq[same]
         row, colour = _expand_ranges(self.first[pi], self.count[pi])
         lp, lq = self._x_lit(pi[row], colour), self._x_lit(qi[row], colour)

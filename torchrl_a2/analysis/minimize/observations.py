@@ -162,9 +162,9 @@ class _ObservationRefiner:
         labels, colour, obs = self.labels, self.colour, self.obs
         # Sparse: at most one entry per transition, where a dense (group, block, block) table
         # outgrows memory (4,726 x 635 x 635 counts, 14 GiB, at 4,000 episodes of a coarse net).
-        keys, counts = np.unique(self._support_key(colour[obs], labels[self.src], labels[self.dst]),
-                                 return_counts=True)
-        self.support: dict[int, int] = dict(zip(keys.tolist(), counts.tolist()))
+        keys = self._support_key(colour[obs], labels[self.src], labels[self.dst])
+        first, _, counts = unique_inverse(keys, return_counts=True)
+        self.support: dict[int, int] = dict(zip(keys[first].tolist(), counts.tolist()))
         self.row_total = np.zeros((self.n_colours, self.n_blocks), dtype=np.int64)
         np.add.at(self.row_total, (colour[obs], labels[self.src]), 1)
         self.key_next: dict[int, dict[int, int]] = {}
