@@ -1,7 +1,7 @@
 """How much regulation needs a fine memory: the bounds behind the code-budget trade-off.
 
 A machine with few states cannot hold a fine memory, and a fine memory is what regulating this
-platform rests on. Three measurements, on 200 validation episodes (seed 1) unless noted:
+platform rests on. Five measurements, on 200 validation episodes (seed 1) unless noted:
 
 * ``grid``: the disturbance observer + PD with lead (kp 0.25, kd 1, lead 4: the best of a small
   grid) reading its observation rounded to a grid of step ``s``, with the distinct grid cells it
@@ -14,9 +14,18 @@ platform rests on. Three measurements, on 200 validation episodes (seed 1) unles
 * ``states``: a machine with ``k`` ternary state units learned the same way, from scratch:
   ``s_t = round(tanh(f(o_t, a_{t-1}, s_{t-1})))`` (straight-through), ``a_t = 2 tanh(g(s_t))``,
   with the distinct states it visits in 20,000 steps.
+* ``coded``: the same machine reading an ``m``-unit ternary code of the observation instead of the
+  observation (``--observation-units``; a Moore machine over observation codes, as A² extracts), with
+  the distinct observation codes it sees in 20,000 steps.
+* ``annealed``: the ``states`` machine with its code blended in from the continuous signal over
+  the first half, as ``train_coarse_codes`` blends its quantizers.
 
     python benchmarks/memory_bounds.py --json benchmarks/results/memory_bounds.json   # ~40 min, one thread
     python benchmarks/memory_bounds.py --parts grid --json /tmp/grid.json             # 30 s
+    python benchmarks/memory_bounds.py --parts states --state-units 16 32 --json benchmarks/results/memory_bounds.json
+    python benchmarks/memory_bounds.py --parts coded --state-units 16 --observation-units 12 24 \
+        --json benchmarks/results/memory_bounds.json                                  # ~9 min a width, one thread
+    python benchmarks/memory_bounds.py --parts annealed --state-units 16 --json benchmarks/results/memory_bounds.json
 """
 import argparse
 import json
@@ -36,6 +45,7 @@ parser.add_argument("--parts", nargs="*", default=["grid", "memoryless", "states
 parser.add_argument("--grid-steps", type=float, nargs="*", default=[0.0, 0.01, 0.02, 0.05, 0.1])
 parser.add_argument("--memoryless-iterations", type=int, default=2000)
 parser.add_argument("--state-units", type=int, nargs="*", default=[4, 8])
+parser.add_argument("--observation-units", type=int, nargs="*", default=[12])
 parser.add_argument("--state-iterations", type=int, default=1500)
 parser.add_argument("--json", required=True)
 args = parser.parse_args()
@@ -75,24 +85,34 @@ def grid_dob_pd(step_size: float, kp: float = 0.25, kd: float = 1.0, lead: float
             "per_axis_cells": distinct(cells[..., [0, 3]].reshape(-1, 2))}
 
 
-def train(step, params, iterations: int, log_every: int = 100, codes=None) -> list:
+def train(step, params, iterations: int, log_every: int = 100, codes=None, observation_codes=None, alpha=None,
+          blend=None) -> list:
     optimizer = torch.optim.Adam(params, lr=1e-3)
     schedule = torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda i: 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(i, iterations) / iterations)))
     curve, t0 = [], time.perf_counter()
     for it in range(iterations + 1):
         if it % log_every == 0 or it == iterations:
-            if codes is not None:
-                codes.clear()
+            for seen in (codes, observation_codes):
+                if seen is not None:
+                    seen.clear()
+            if blend is not None:
+                blend["alpha"] = 1.0  # validation reads the codes alone
             point = {"iteration": it, "R": validation_R(step), "wall_s": time.perf_counter() - t0}
             if codes is not None:
                 point["distinct_states"] = distinct(torch.stack(codes, 1)[:100].reshape(-1, codes[0].shape[-1]))
+            if observation_codes is not None:
+                point["distinct_observation_codes"] = distinct(
+                    torch.stack(observation_codes, 1)[:100].reshape(-1, observation_codes[0].shape[-1]))
             curve.append(point)
             print(json.dumps(point), flush=True)
         if it == iterations:
             break
-        if codes is not None:
-            codes.clear()
+        for seen in (codes, observation_codes):
+            if seen is not None:
+                seen.clear()
+        if alpha is not None:
+            blend["alpha"] = alpha(it)
         env = DisturbedPlatformEnv(64, platform, seed=1000 + it)
         td = env.reset()
         loss = regulation_loss(closed_loop_norms(step, td["observation"], env.disturbance_params, platform),
@@ -115,20 +135,41 @@ def memoryless(iterations: int) -> list:
     return train(step, list(net.parameters()), iterations)
 
 
-def state_machine(units: int, iterations: int) -> list:
+def ternary(x: torch.Tensor, alpha: float = 1.0) -> torch.Tensor:
+    c = torch.tanh(x)
+    return c + alpha * (torch.round(c) - c).detach()  # straight-through; alpha < 1 blends toward the code
+
+
+def state_machine(units: int, iterations: int, observation_units: int = 0, anneal: bool = False) -> list:
+    """``observation_units`` > 0: the machine reads a ternary code of the observation, not the observation.
+
+    ``anneal``: the codes are blended from the continuous signal over the first half (``alpha`` 0 to 1),
+    as ``train_coarse_codes`` does; the second half and every validation point use the codes alone.
+    """
     torch.manual_seed(0)
-    f = torch.nn.Sequential(torch.nn.Linear(9 + units, 128), torch.nn.Tanh(), torch.nn.Linear(128, 128), torch.nn.Tanh(),
+    width = observation_units or 9
+    encoder = torch.nn.Sequential(torch.nn.Linear(6, 64), torch.nn.Tanh(), torch.nn.Linear(64, observation_units)) \
+        if observation_units else None
+    f = torch.nn.Sequential(torch.nn.Linear(width + units, 128), torch.nn.Tanh(), torch.nn.Linear(128, 128), torch.nn.Tanh(),
                             torch.nn.Linear(128, units))
     g = torch.nn.Sequential(torch.nn.Linear(units, 64), torch.nn.Tanh(), torch.nn.Linear(64, 3))
-    codes = []
+    codes, observation_codes = [], []
+    blend = {"alpha": 1.0}
 
     def step(observation, prev_action, state):
         state = observation.new_zeros(observation.shape[0], units) if state is None else state
-        c = torch.tanh(f(torch.cat([observation, prev_action / 2, state], -1)))
-        state = c + (torch.round(c) - c).detach()  # ternary, straight-through
+        if encoder is None:
+            inputs = torch.cat([observation, prev_action / 2], -1)
+        else:  # a Moore machine over observation codes: the previous action is a function of the state
+            inputs = ternary(encoder(observation), blend["alpha"])
+            observation_codes.append(inputs.detach())
+        state = ternary(f(torch.cat([inputs, state], -1)), blend["alpha"])
         codes.append(state.detach())
         return 2 * torch.tanh(g(state)), state
-    return train(step, list(f.parameters()) + list(g.parameters()), iterations, codes=codes)
+    params = list(f.parameters()) + list(g.parameters()) + (list(encoder.parameters()) if encoder else [])
+    alpha = (lambda it: min(1.0, 2 * it / iterations)) if anneal else None
+    return train(step, params, iterations, codes=codes, observation_codes=observation_codes if encoder else None,
+                 alpha=alpha, blend=blend)
 
 
 out = json.loads(Path(args.json).read_text()) if Path(args.json).exists() else {}
@@ -139,6 +180,17 @@ if "grid" in args.parts:
 if "memoryless" in args.parts:
     out["memoryless"] = memoryless(args.memoryless_iterations)
 if "states" in args.parts:
-    out["states"] = {str(k): state_machine(k, args.state_iterations) for k in args.state_units}
+    states = out.setdefault("states", {})  # one entry per width: a run for other widths keeps these
+    for k in args.state_units:
+        states[str(k)] = state_machine(k, args.state_iterations)
+if "coded" in args.parts:
+    coded = out.setdefault("coded", {})
+    for k in args.state_units:
+        for m in args.observation_units:
+            coded[f"{m}/{k}"] = state_machine(k, args.state_iterations, observation_units=m)
+if "annealed" in args.parts:  # the states machine, its code blended in over the first half
+    annealed = out.setdefault("annealed", {})
+    for k in args.state_units:
+        annealed[str(k)] = state_machine(k, args.state_iterations, anneal=True)
 Path(args.json).parent.mkdir(parents=True, exist_ok=True)
 Path(args.json).write_text(json.dumps(out, indent=1))
