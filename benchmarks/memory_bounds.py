@@ -26,6 +26,8 @@ platform rests on. Five measurements, on 200 validation episodes (seed 1) unless
     python benchmarks/memory_bounds.py --parts coded --state-units 16 --observation-units 12 24 \
         --json benchmarks/results/memory_bounds.json                                  # ~9 min a width, one thread
     python benchmarks/memory_bounds.py --parts annealed --state-units 16 --json benchmarks/results/memory_bounds.json
+    python benchmarks/memory_bounds.py --parts states --state-units 16 --lr 3e-4 --tag _lr3e-4 --json ...
+    python benchmarks/memory_bounds.py --parts states --state-units 16 --episodes 128 --tag _ep128 --json ...
 """
 import argparse
 import json
@@ -47,6 +49,9 @@ parser.add_argument("--memoryless-iterations", type=int, default=2000)
 parser.add_argument("--state-units", type=int, nargs="*", default=[4, 8])
 parser.add_argument("--observation-units", type=int, nargs="*", default=[12])
 parser.add_argument("--state-iterations", type=int, default=1500)
+parser.add_argument("--lr", type=float, default=1e-3, help="Adam's learning rate (cosine to 5%% of it)")
+parser.add_argument("--episodes", type=int, default=64, help="episodes an iteration")
+parser.add_argument("--tag", default="", help="suffix of the entries' keys (a run with other --lr / --episodes)")
 parser.add_argument("--json", required=True)
 args = parser.parse_args()
 
@@ -87,7 +92,7 @@ def grid_dob_pd(step_size: float, kp: float = 0.25, kd: float = 1.0, lead: float
 
 def train(step, params, iterations: int, log_every: int = 100, codes=None, observation_codes=None, alpha=None,
           blend=None) -> list:
-    optimizer = torch.optim.Adam(params, lr=1e-3)
+    optimizer = torch.optim.Adam(params, lr=args.lr)
     schedule = torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda i: 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(i, iterations) / iterations)))
     curve, t0 = [], time.perf_counter()
@@ -113,7 +118,7 @@ def train(step, params, iterations: int, log_every: int = 100, codes=None, obser
                 seen.clear()
         if alpha is not None:
             blend["alpha"] = alpha(it)
-        env = DisturbedPlatformEnv(64, platform, seed=1000 + it)
+        env = DisturbedPlatformEnv(args.episodes, platform, seed=1000 + it)
         td = env.reset()
         loss = regulation_loss(closed_loop_norms(step, td["observation"], env.disturbance_params, platform),
                                (150, 200), 0.05)
@@ -182,15 +187,15 @@ if "memoryless" in args.parts:
 if "states" in args.parts:
     states = out.setdefault("states", {})  # one entry per width: a run for other widths keeps these
     for k in args.state_units:
-        states[str(k)] = state_machine(k, args.state_iterations)
+        states[f"{k}{args.tag}"] = state_machine(k, args.state_iterations)
 if "coded" in args.parts:
     coded = out.setdefault("coded", {})
     for k in args.state_units:
         for m in args.observation_units:
-            coded[f"{m}/{k}"] = state_machine(k, args.state_iterations, observation_units=m)
+            coded[f"{m}/{k}{args.tag}"] = state_machine(k, args.state_iterations, observation_units=m)
 if "annealed" in args.parts:  # the states machine, its code blended in over the first half
     annealed = out.setdefault("annealed", {})
     for k in args.state_units:
-        annealed[str(k)] = state_machine(k, args.state_iterations, anneal=True)
+        annealed[f"{k}{args.tag}"] = state_machine(k, args.state_iterations, anneal=True)
 Path(args.json).parent.mkdir(parents=True, exist_ok=True)
 Path(args.json).write_text(json.dumps(out, indent=1))
