@@ -216,16 +216,13 @@ def test_exact_stage_closes_the_greedy_gap():
     assert reduced.proven_minimal and reduced.verify(synth.data).ok
 
 
-def test_an_encoding_over_its_clause_budget_is_skipped_and_the_greedy_cover_stands(monkeypatch):
-    from torchrl_a2.analysis.minimize import exact
-
+def test_an_encoding_over_its_clause_budget_is_skipped_and_the_greedy_cover_stands():
     synth = synthetic_machine_data(n_states=30, n_actions=20, n_symbols=6, n_episodes=40, n_steps=60,
                                    hidden_codes_per_state=80, observation_codes_per_symbol=200, seed=7)
     mmn = MooreMachine.from_rollouts(synth.data)
-    monkeypatch.setattr(exact, "MAX_CLAUSES", 1000)  # the full model needs far more
-    reduced = minimize(mmn)
+    reduced = minimize(mmn, max_clauses=1000)  # the full model needs far more
     assert [e["status"] for e in reduced.stats["sat"]] == ["skipped (encoding too large)"]
-    assert reduced.stats["sat"][0]["clauses_estimate"] > 1000
+    assert reduced.stats["sat"][0]["clauses_estimate"] > 1000 == reduced.stats["sat"][0]["clause_limit"]
     assert reduced.n_states == reduced.stats["greedy_states"] > reduced.lower_bound
     assert not reduced.proven_minimal and reduced.verify(synth.data).ok
 
@@ -237,8 +234,8 @@ def test_the_clause_estimate_tracks_the_model_it_guards(monkeypatch):
     seen = []
     build = exact._CoverModel.__init__
 
-    def recorded(self, machine, ip, iq, cliques, gap, deadline):
-        build(self, machine, ip, iq, cliques, gap, deadline)
+    def recorded(self, machine, ip, iq, cliques, gap, deadline, max_clauses):
+        build(self, machine, ip, iq, cliques, gap, deadline, max_clauses)
         seen.append((self._clause_estimate(machine, ip, iq), len(self.clauses)))
 
     monkeypatch.setattr(exact._CoverModel, "__init__", recorded)
@@ -323,3 +320,14 @@ def test_observation_entries_without_integer_keys_are_the_same(monkeypatch):
     monkeypatch.setattr(observations, "_MAX_KEY", 0)
     sorted_columns = observations._observation_entries(50, t_obs, g_src, g_dst, 9)
     assert all(np.array_equal(a, b) for a, b in zip(keyed, sorted_columns))
+
+
+@pytest.mark.parametrize("bad", [0, -5, 2.5, True, "4000000"])
+def test_a_clause_budget_that_is_not_a_positive_integer_is_refused(bad):
+    from torchrl_a2.extraction import ExtractConfig
+
+    synth = synthetic_machine_data(n_states=4, n_actions=3, n_episodes=4, n_steps=10, seed=0)
+    with pytest.raises(ValueError, match="max_clauses must be a positive integer"):
+        minimize(MooreMachine.from_rollouts(synth.data), max_clauses=bad)
+    with pytest.raises(ValueError, match="extract.minimize_max_clauses must be a positive int"):
+        ExtractConfig.from_dict({"minimize_max_clauses": bad})

@@ -15,6 +15,7 @@ from torchrl.modules import set_recurrent_mode
 
 from torchrl_a2.analysis import MooreMachine, RecordsWriter, compact_records, minimize, record_codes
 from torchrl_a2.analysis._codes import unique_int
+from torchrl_a2.analysis.minimize import MAX_CLAUSES
 from torchrl_a2.analysis.diagrams import episode_to_dot, kmmn_to_dot, render, write_dot
 from torchrl_a2.analysis.keymachine import KeyMooreMachine
 from torchrl_a2.analysis.machine_policy import MachinePolicy, action_agreement
@@ -38,6 +39,9 @@ class ExtractConfig:
         threshold: attention fraction a key state must reach (the paper: 85%).
         seed: the recorded episodes' seed; the machine runs as a policy on ``seed + 1``'s episodes.
         minimize_time_limit: seconds for the minimization's exact search.
+        minimize_max_clauses: the exact search's clause budget (:func:`~torchrl_a2.analysis.minimize`'s
+            ``max_clauses``, about 0.2 KB of memory a clause): a larger encoding is skipped, and the
+            greedy cover and the proven lower bound stand.
         diagram_episodes: per-episode diagrams drawn.
         policy_episodes: episodes the reduced machine runs closed-loop beside the network.
         sweep: thresholds of the key-state count sweep.
@@ -55,6 +59,7 @@ class ExtractConfig:
     threshold: float = 0.85
     seed: int = 30000
     minimize_time_limit: float = 20.0
+    minimize_max_clauses: int = MAX_CLAUSES
     diagram_episodes: int = 8
     policy_episodes: int = 100
     sweep: tuple = (0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 1.0)
@@ -66,7 +71,8 @@ class ExtractConfig:
         return config_from_section(cls, section, "extract")
 
     def __post_init__(self):
-        check_int_options(self, "extract", positive=("episodes", "key_episodes", "policy_episodes", "json_state_limit"),
+        check_int_options(self, "extract", positive=("episodes", "key_episodes", "policy_episodes", "json_state_limit",
+                                                   "minimize_max_clauses"),
                           non_negative=("seed", "diagram_episodes"))
         if self.key_episodes > self.episodes:
             raise ValueError(f"extract.key_episodes ({self.key_episodes}) must be at most extract.episodes "
@@ -148,7 +154,7 @@ def extract_machine(quantized_path, out_dir, config: dict, platform: dict | None
     timing["build_s"] = time.perf_counter() - t
     step("minimizing")
     t = time.perf_counter()
-    reduced = minimize(mmn, time_limit=cfg.minimize_time_limit)
+    reduced = minimize(mmn, time_limit=cfg.minimize_time_limit, max_clauses=cfg.minimize_max_clauses)
     timing["minimize_s"] = time.perf_counter() - t
     report = reduced.verify(data)
     json_written = mmn.n_states <= cfg.json_state_limit

@@ -48,14 +48,14 @@ import numpy as np
 
 from .._codes import unique_int, unique_inverse
 from ..moore import MooreMachine
-from .exact import _sat_residue
+from .exact import MAX_CLAUSES, _sat_residue
 from .incompatibility import (_class_cliques, _incompatible_from_constraints, _shared_observation_constraints,
                               incompatible_pairs, state_lower_bound)
 from .merging import _greedy_closed_partition, _repair_for_observations, closed_partition_is_valid
 from .observations import _colour_observations, _observation_clique, _refine_for_observations
 from ..reduced import ReducedMooreMachine
 
-__all__ = ["minimize", "incompatible_pairs", "state_lower_bound", "closed_partition_is_valid"]
+__all__ = ["minimize", "MAX_CLAUSES", "incompatible_pairs", "state_lower_bound", "closed_partition_is_valid"]
 
 
 # ====================================================================== entry point
@@ -73,7 +73,7 @@ def _relabel_by_first_visit(labels: np.ndarray, visit_order: np.ndarray) -> np.n
 
 
 def minimize(machine: MooreMachine, *, time_limit: float = 20.0, exact: bool = True,
-             max_gap: int = 6, max_group: int | None = 64) -> ReducedMooreMachine:
+             max_gap: int = 6, max_group: int | None = 64, max_clauses: int = MAX_CLAUSES) -> ReducedMooreMachine:
     """Reduces a recorded Moore machine to a closed cover with as few states as it can prove.
 
     The result always reproduces every recorded transition and action (it is verified
@@ -91,6 +91,10 @@ def minimize(machine: MooreMachine, *, time_limit: float = 20.0, exact: bool = T
             (observation, action) to derive incompatibilities; ``None`` pairs them all. The
             pairs grow with the square of a code's frequency; a subset keeps the lower
             bound valid, possibly weaker. Closure itself always uses every transition.
+        max_clauses: the SAT stage's clause budget. Each encoding's clauses are estimated
+            before any is built (about 0.2 KB each as Python lists); one over the budget is
+            skipped (``"skipped (encoding too large)"`` in ``stats["sat"]``), and the greedy
+            cover and the lower bound stand.
 
     Details of the run (times, bounds of each stage, SAT answers) are in ``result.stats``.
     The procedure is deterministic.
@@ -106,13 +110,15 @@ def minimize(machine: MooreMachine, *, time_limit: float = 20.0, exact: bool = T
         raise TypeError(f"minimize() takes a MooreMachine, got {type(machine).__name__}")
     if machine.n_states == 0:
         raise ValueError("cannot minimize an empty machine (no states)")
+    if isinstance(max_clauses, bool) or not isinstance(max_clauses, (int, np.integer)) or max_clauses < 1:
+        raise ValueError(f"max_clauses must be a positive integer, got {max_clauses!r}")
     t0 = time.perf_counter()
     stats: dict = {"raw_states": machine.n_states, "raw_observations": machine.n_observations}
     ip, iq, cliques, lower = _lower_bound(machine, max_group, stats)
     labels, confident, upper = _upper_bound(machine, time_limit, stats)
     if exact and upper > lower:
         labels, upper, lower = _exact_residue(machine, ip, iq, cliques, lower, upper, labels, confident,
-                                              time_limit, max_gap, stats)
+                                              time_limit, max_gap, stats, max_clauses)
     stats.setdefault("sat", [])
     state_group, obs_group, obs_lower = _observation_groups(machine, labels, time_limit, stats)
     stats["seconds_total"] = time.perf_counter() - t0
@@ -150,13 +156,14 @@ def _upper_bound(machine: MooreMachine, time_limit: float, stats: dict):
     return labels, confident, upper
 
 
-def _exact_residue(machine, ip, iq, cliques, lower, upper, labels, confident, time_limit, max_gap, stats):
+def _exact_residue(machine, ip, iq, cliques, lower, upper, labels, confident, time_limit, max_gap, stats,
+                   max_clauses):
     """Step 4: SAT for ``lower + k`` blocks; a smaller cover replaces the greedy one (its
     unconstrained states placed again by observation evidence), UNSAT answers raise ``lower``."""
     sat_log: list = []
     t3 = time.perf_counter()
     sat_labels, lower = _sat_residue(machine, ip, iq, cliques, lower, upper, t3 + time_limit, max_gap, sat_log,
-                                     hint=labels)
+                                     hint=labels, max_clauses=max_clauses)
     if sat_labels is not None and closed_partition_is_valid(machine, sat_labels):
         n_sat = len(unique_int(sat_labels))
         if n_sat < upper:

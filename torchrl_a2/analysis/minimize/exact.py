@@ -20,7 +20,7 @@ class _TooLarge(Exception):
     """The encoding would exceed its clause budget (a Python list of clauses: ~0.2 KB each)."""
 
 
-MAX_CLAUSES = 4_000_000
+MAX_CLAUSES = 4_000_000  # the default budget: about 1 GB of Python clause lists
 
 
 def _expand_ranges(first: np.ndarray, count: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -44,11 +44,11 @@ class _CoverModel:
     """
 
     def __init__(self, machine: MooreMachine, ip: np.ndarray, iq: np.ndarray, cliques: dict,
-                 gap: int, deadline: float):
+                 gap: int, deadline: float, max_clauses: int = MAX_CLAUSES):
         self.clauses: list[list[int]] = []
         self._layout(machine.state_action, cliques, gap)
         estimate = self._clause_estimate(machine, ip, iq)
-        if estimate > MAX_CLAUSES:  # refused before a single clause is built
+        if estimate > max_clauses:  # refused before a single clause is built
             raise _TooLarge(estimate)
         self._choice_clauses()
         self._clique_clauses(cliques)
@@ -285,7 +285,8 @@ def _solve_with_timeout(clauses, deadline: float, phases=None, solver_name: str 
         return status, (solver.get_model() if status else None)
 
 
-def _sat_residue(machine, ip, iq, cliques, lower, upper, deadline, max_gap, log, hint=None):
+def _sat_residue(machine, ip, iq, cliques, lower, upper, deadline, max_gap, log, hint=None,
+                 max_clauses: int = MAX_CLAUSES):
     """Ascending SAT search for closed covers with lower + gap states.
 
     Returns (labels or None, proven lower bound).
@@ -295,7 +296,7 @@ def _sat_residue(machine, ip, iq, cliques, lower, upper, deadline, max_gap, log,
             break
         started = time.perf_counter()
         try:
-            model = _CoverModel(machine, ip, iq, cliques, gap, deadline)
+            model = _CoverModel(machine, ip, iq, cliques, gap, deadline, max_clauses)
         except _Unsat:
             log.append({"gap": gap, "status": "unsat (encoding)", "seconds": time.perf_counter() - started})
             lower = max(lower, sum(len(v) for v in cliques.values()) + gap + 1)
@@ -305,7 +306,7 @@ def _sat_residue(machine, ip, iq, cliques, lower, upper, deadline, max_gap, log,
             break
         except _TooLarge as err:  # larger gaps only grow: the greedy cover and the clique bound stand
             log.append({"gap": gap, "status": "skipped (encoding too large)", "clauses_estimate": err.args[0],
-                        "clause_limit": MAX_CLAUSES, "seconds": time.perf_counter() - started})
+                        "clause_limit": max_clauses, "seconds": time.perf_counter() - started})
             break
         phases = model.phases(hint, cliques) if hint is not None else None
         status, assignment = _solve_with_timeout(model.clauses, deadline, phases)
