@@ -163,7 +163,7 @@ def _exact_residue(machine, ip, iq, cliques, lower, upper, labels, confident, ti
     sat_log: list = []
     t3 = time.perf_counter()
     sat_labels, lower = _sat_residue(machine, ip, iq, cliques, lower, upper, t3 + time_limit, max_gap, sat_log,
-                                     hint=labels, max_clauses=max_clauses)
+                                     max_clauses, hint=labels)
     if sat_labels is not None and closed_partition_is_valid(machine, sat_labels):
         n_sat = len(unique_int(sat_labels))
         if n_sat < upper:

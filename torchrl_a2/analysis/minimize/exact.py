@@ -20,7 +20,7 @@ class _TooLarge(Exception):
     """The encoding would exceed its clause budget (a Python list of clauses: ~0.2 KB each)."""
 
 
-MAX_CLAUSES = 4_000_000  # the default budget: about 1 GB of Python clause lists
+MAX_CLAUSES = 4_000_000  # minimize()'s default budget: about 1 GB of Python clause lists
 
 
 def _expand_ranges(first: np.ndarray, count: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -44,7 +44,7 @@ class _CoverModel:
     """
 
     def __init__(self, machine: MooreMachine, ip: np.ndarray, iq: np.ndarray, cliques: dict,
-                 gap: int, deadline: float, max_clauses: int = MAX_CLAUSES):
+                 gap: int, deadline: float, max_clauses: int):
         self.clauses: list[list[int]] = []
         self._layout(machine.state_action, cliques, gap)
         estimate = self._clause_estimate(machine, ip, iq)
@@ -285,8 +285,7 @@ def _solve_with_timeout(clauses, deadline: float, phases=None, solver_name: str 
         return status, (solver.get_model() if status else None)
 
 
-def _sat_residue(machine, ip, iq, cliques, lower, upper, deadline, max_gap, log, hint=None,
-                 max_clauses: int = MAX_CLAUSES):
+def _sat_residue(machine, ip, iq, cliques, lower, upper, deadline, max_gap, log, max_clauses: int, hint=None):
     """Ascending SAT search for closed covers with lower + gap states.
 
     Returns (labels or None, proven lower bound).
