@@ -37,8 +37,10 @@ from pathlib import Path
 
 import torch
 
+from torchrl_a2.artifacts import atomic_write_json
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import evaluation_episodes
+from torchrl_a2.modules.quantization import ternary_round
 from torchrl_a2.training.backprop import closed_loop_norms, regulation_loss
 
 torch.set_num_threads(1)
@@ -90,17 +92,19 @@ def grid_dob_pd(step_size: float, kp: float = 0.25, kd: float = 1.0, lead: float
             "per_axis_cells": distinct(cells[..., [0, 3]].reshape(-1, 2))}
 
 
-def train(step, params, iterations: int, log_every: int = 100, codes=None, observation_codes=None, alpha=None,
+def train(step, params, iterations: int, log_every: int = 100, codes=None, observation_codes=None,
           blend=None) -> list:
+    """``blend``: the machine's ``{"alpha": ...}``, ramped 0 to 1 over the first half (1 at every
+    validation point); None keeps the codes alone throughout."""
+    recorded = [seen for seen in (codes, observation_codes) if seen is not None]
     optimizer = torch.optim.Adam(params, lr=args.lr)
     schedule = torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda i: 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(i, iterations) / iterations)))
     curve, t0 = [], time.perf_counter()
     for it in range(iterations + 1):
         if it % log_every == 0 or it == iterations:
-            for seen in (codes, observation_codes):
-                if seen is not None:
-                    seen.clear()
+            for seen in recorded:
+                seen.clear()
             if blend is not None:
                 blend["alpha"] = 1.0  # validation reads the codes alone
             point = {"iteration": it, "R": validation_R(step), "wall_s": time.perf_counter() - t0}
@@ -113,11 +117,10 @@ def train(step, params, iterations: int, log_every: int = 100, codes=None, obser
             print(json.dumps(point), flush=True)
         if it == iterations:
             break
-        for seen in (codes, observation_codes):
-            if seen is not None:
-                seen.clear()
-        if alpha is not None:
-            blend["alpha"] = alpha(it)
+        for seen in recorded:  # training steps record too; only the validation's codes are counted
+            seen.clear()
+        if blend is not None:
+            blend["alpha"] = min(1.0, 2 * it / iterations)
         env = DisturbedPlatformEnv(args.episodes, platform, seed=1000 + it)
         td = env.reset()
         loss = regulation_loss(closed_loop_norms(step, td["observation"], env.disturbance_params, platform),
@@ -142,7 +145,7 @@ def memoryless(iterations: int) -> list:
 
 def ternary(x: torch.Tensor, alpha: float = 1.0) -> torch.Tensor:
     c = torch.tanh(x)
-    return c + alpha * (torch.round(c) - c).detach()  # straight-through; alpha < 1 blends toward the code
+    return c + alpha * (ternary_round(c) - c)  # straight-through; alpha < 1 blends toward the code
 
 
 def state_machine(units: int, iterations: int, observation_units: int = 0, anneal: bool = False) -> list:
@@ -172,30 +175,38 @@ def state_machine(units: int, iterations: int, observation_units: int = 0, annea
         codes.append(state.detach())
         return 2 * torch.tanh(g(state)), state
     params = list(f.parameters()) + list(g.parameters()) + (list(encoder.parameters()) if encoder else [])
-    alpha = (lambda it: min(1.0, 2 * it / iterations)) if anneal else None
     return train(step, params, iterations, codes=codes, observation_codes=observation_codes if encoder else None,
-                 alpha=alpha, blend=blend)
+                 blend=blend if anneal else None)
 
 
 out = json.loads(Path(args.json).read_text()) if Path(args.json).exists() else {}
+
+
+def save() -> None:  # after every measurement, atomically: an interrupted run keeps what it measured
+    atomic_write_json(args.json, out)
+
+
 if "grid" in args.parts:
     out["grid"] = [grid_dob_pd(s) for s in args.grid_steps]
     for row in out["grid"]:
         print(json.dumps(row))
+    save()
 if "memoryless" in args.parts:
     out["memoryless"] = memoryless(args.memoryless_iterations)
+    save()
 if "states" in args.parts:
     states = out.setdefault("states", {})  # one entry per width: a run for other widths keeps these
     for k in args.state_units:
         states[f"{k}{args.tag}"] = state_machine(k, args.state_iterations)
+        save()
 if "coded" in args.parts:
     coded = out.setdefault("coded", {})
     for k in args.state_units:
         for m in args.observation_units:
             coded[f"{m}/{k}{args.tag}"] = state_machine(k, args.state_iterations, observation_units=m)
+            save()
 if "annealed" in args.parts:  # the states machine, its code blended in over the first half
     annealed = out.setdefault("annealed", {})
     for k in args.state_units:
         annealed[f"{k}{args.tag}"] = state_machine(k, args.state_iterations, anneal=True)
-Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-Path(args.json).write_text(json.dumps(out, indent=1))
+        save()
