@@ -37,7 +37,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_a2.artifacts import atomic_write_json
+from torchrl_a2.artifacts import atomic_write_json, read_json
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import evaluation_episodes
 from torchrl_a2.modules.quantization import ternary_round
@@ -179,7 +179,7 @@ def state_machine(units: int, iterations: int, observation_units: int = 0, annea
                  blend=blend if anneal else None)
 
 
-out = json.loads(Path(args.json).read_text()) if Path(args.json).exists() else {}
+out = read_json(args.json, "memory-bounds results") if Path(args.json).exists() else {}  # merged into, never lost
 
 
 def save() -> None:  # after every measurement, atomically: an interrupted run keeps what it measured
