@@ -29,6 +29,8 @@ _EXPORTS = {
     "DisturbanceObserverPD": "torchrl_a2.controllers", "SaturatedPD": "torchrl_a2.controllers",
     "HybridController": "torchrl_a2.controllers", "fit_hybrid": "torchrl_a2.hybrid",
     "HybridConfig": "torchrl_a2.hybrid",
+    "AxisMooreNet": "torchrl_a2.modules", "AxisMooreNetConfig": "torchrl_a2.modules",
+    "imitate_axis_machine": "torchrl_a2.training",
 }
 
 __all__ = ["__version__", *_EXPORTS]

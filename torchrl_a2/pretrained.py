@@ -2,14 +2,20 @@
 
 * ``"dobnet"``: the continuous DOB-net (:class:`~torchrl_a2.modules.DOBNet`).
 * ``"quantized"``: the same net with near-lossless fitted quantizers (64-digit OQ, 640-digit HQ,
-  81-action AQ), the net the default pipeline explains: it keeps the net's quality (R +6.7%), but
-  its codes never repeat, so its machine shows little structure and cannot be checked against it.
+  81-action AQ): it keeps the net's quality (R +6.7%), but its codes never repeat, so its machine
+  shows little structure and cannot be checked against it (``--explain quantized``).
 * ``"coarse"``: the DOB-net retrained with coarse OQ and HQ learned in the closed loop (12 and 24
   ternary units, :func:`~torchrl_a2.training.train_coarse_codes`), the same AQ. Its codes repeat
   and its machine can be checked: extracted from 4,000 episodes it agrees with the net on 60% of
   the steps of held-out episodes. It regulates worse than DOB+PD (R 3.16 against 1.41), which is
   why the pipeline explains it only when asked (``torchrl-a2 pipeline --explain coarse``;
   docs/reproduction.md, "Coarse codes").
+* ``"axis_machine"``: a Moore machine network shared by the three axes
+  (:class:`~torchrl_a2.modules.AxisMooreNet`: an 8-digit observation code, 8 ternary state units,
+  9 action levels), trained to imitate the DOB-net (:func:`~torchrl_a2.training.imitate_axis_machine`),
+  the net the default pipeline explains. It beats DOB+PD (R 1.363 against 1.409), and its machine,
+  extracted from 4,000 episodes, picks its action on 99.7% of the steps of held-out episodes
+  (docs/reproduction.md, "A Moore machine network per axis").
 
 Examples:
     >>> net = load_pretrained("dobnet")
@@ -23,11 +29,15 @@ from __future__ import annotations
 from importlib import resources
 from pathlib import Path
 
-__all__ = ["pretrained_path", "load_pretrained", "pretrained_payload", "PRETRAINED", "QUANTIZED_PRETRAINED"]
+__all__ = ["pretrained_path", "load_pretrained", "pretrained_payload", "PRETRAINED", "QUANTIZED_PRETRAINED",
+           "EXPLAINABLE_PRETRAINED"]
 
-PRETRAINED = {"dobnet": "dobnet.pt", "quantized": "quantized_dobnet.pt", "coarse": "coarse_dobnet.pt"}
-#: The shipped quantized nets, which a pipeline from the shipped nets can explain (``explain``).
+PRETRAINED = {"dobnet": "dobnet.pt", "quantized": "quantized_dobnet.pt", "coarse": "coarse_dobnet.pt",
+              "axis_machine": "axis_machine.pt"}
+#: The shipped quantized DOB-nets.
 QUANTIZED_PRETRAINED = ("quantized", "coarse")
+#: The shipped nets a pipeline from the shipped nets can explain (``explain``).
+EXPLAINABLE_PRETRAINED = (*QUANTIZED_PRETRAINED, "axis_machine")
 
 
 def pretrained_path(name: str) -> Path:
@@ -45,6 +55,9 @@ def _load(name: str, device=None):
     if name == "dobnet":
         from torchrl_a2.modules import load_dobnet
         return load_dobnet(path, device=device)
+    if name == "axis_machine":
+        from torchrl_a2.modules import load_axis_machine
+        return load_axis_machine(path, device=device)
     from torchrl_a2.quantized import load_quantized
     return load_quantized(path, device=device)
 
@@ -53,7 +66,8 @@ def load_pretrained(name: str = "dobnet", device=None):
     """Loads a shipped model on ``device`` (``cpu``, ``auto``, ``cuda[:N]``) and returns the module.
 
     ``dobnet`` gives a :class:`~torchrl_a2.modules.DOBNet`; ``quantized`` and ``coarse`` a
-    :class:`~torchrl_a2.quantized.QuantizedDOBNet`. Its checkpoint payload (recipe, metrics) is
+    :class:`~torchrl_a2.quantized.QuantizedDOBNet`; ``axis_machine`` an
+    :class:`~torchrl_a2.modules.AxisMooreNet`. Its checkpoint payload (recipe, metrics) is
     :func:`pretrained_payload`.
     """
     return _load(name, device)[0]

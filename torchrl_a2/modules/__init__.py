@@ -25,3 +25,12 @@ __all__ += [
     "QuantizedRNNModule", "observation_quantizer", "action_quantizer", "hidden_quantizer", "BalancedTernaryQuantizer",
     "DEFAULT_CODE_KEYS", "save_quantizer", "load_quantizer",
 ]
+from torchrl_a2.modules.axis_machine import (
+    AxisMooreNet,
+    AxisMooreNetConfig,
+    AxisMooreNetPolicy,
+    load_axis_machine,
+    save_axis_machine,
+)
+
+__all__ += ["AxisMooreNet", "AxisMooreNetConfig", "AxisMooreNetPolicy", "save_axis_machine", "load_axis_machine"]

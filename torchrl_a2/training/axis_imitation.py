@@ -1,0 +1,172 @@
+"""Training an :class:`~torchrl_a2.modules.AxisMooreNet` by imitating a continuous DOB-net (DAgger).
+
+Every iteration the machine regulates fresh episodes in the differentiable closed loop
+(:func:`~torchrl_a2.training.closed_loop_norms`); the continuous net, run on the same observations
+and applied actions, labels every step with its action, and the machine is fitted to those labels
+(mean squared error), the gradient running through its states straight through their rounding and
+not through the dynamics. A machine learned from the task loss instead (the gradient through the
+dynamics) levels off near R 1.9 however many state units it has (``benchmarks/memory_bounds.py``);
+the per-step labels carry what its memory has to hold.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+import time
+
+import torch
+from tqdm.auto import tqdm
+
+from torchrl_a2.devices import on_device, resolve_device
+from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
+from torchrl_a2.evaluation import evaluation_episodes
+from torchrl_a2.modules import AxisMooreNet, BalancedTernaryQuantizer, DOBNet
+from torchrl_a2.training.backprop import closed_loop_norms
+from torchrl_a2.training.common import (ResumableState, cosine_lr, evaluation_metrics, isolated_rng, log_record,
+                                        make_logger, require_positive)
+
+__all__ = ["AxisImitationConfig", "imitate_axis_machine", "fit_axis_observation_quantizer"]
+
+
+@dataclass(frozen=True)
+class AxisImitationConfig:
+    """Recipe of :func:`imitate_axis_machine`.
+
+    Args:
+        iterations: gradient steps, each on ``episodes`` fresh closed-loop episodes of 200 steps.
+        lr, lr_min: Adam's learning rate, cosine-decayed to ``lr_min``.
+        grad_clip: gradient-norm clip.
+        eval_every: iterations between evaluations (R on ``eval_episodes`` fixed episodes of
+            ``eval_seed``, through the TorchRL env); the best evaluated machine is the one returned.
+        checkpoint_every: iterations between resumable saves.
+        seed: seeds the iterations' episodes (``seed * 1_000_003 + iteration``).
+    """
+
+    iterations: int = 1500
+    episodes: int = 64
+    lr: float = 1e-3
+    lr_min: float = 5e-5
+    grad_clip: float = 1.0
+    eval_every: int = 100
+    eval_episodes: int = 200
+    eval_seed: int = 10_000
+    checkpoint_every: int = 100
+    seed: int = 0
+
+    def __post_init__(self):
+        require_positive(self, "iterations", "episodes", "eval_every", "eval_episodes", "checkpoint_every")
+        if not 0 < self.lr_min <= self.lr:
+            raise ValueError(f"lr and lr_min must satisfy 0 < lr_min <= lr, got {self.lr} and {self.lr_min}")
+
+
+def fit_axis_observation_quantizer(teacher: DOBNet, code_width: int = 8, episodes: int = 200, seed: int = 2,
+                                   platform: PlatformConfig | None = None) -> BalancedTernaryQuantizer:
+    """A balanced-ternary OQ of one axis's ``[position, velocity]``, fitted on the closed loop of
+    ``teacher`` (``episodes`` episodes of ``seed``, the three axes pooled).
+
+    Examples:
+        >>> from torchrl_a2.modules import DOBNetConfig
+        >>> net = DOBNet(DOBNetConfig(hidden_size=8, head_cells=(8,)))
+        >>> oq = fit_axis_observation_quantizer(net, code_width=6, episodes=4)
+        >>> oq.in_features, oq.code_width
+        (2, 6)
+    """
+    platform = platform if platform is not None else PlatformConfig()
+    env = evaluation_episodes(episodes, seed=seed, config=platform, device=next(teacher.parameters()).device)
+    seen = []
+
+    def step(observation, prev_action, state):
+        seen.append(observation)
+        features, state = teacher.observe_sequence(observation.unsqueeze(1), prev_action.unsqueeze(1), state)
+        return teacher.act(features[:, 0]), state
+
+    with torch.no_grad():
+        closed_loop_norms(step, env.reset()["observation"], env.disturbance_params, platform)
+    x = torch.stack(seen, 1)
+    axis = torch.stack([x[..., :3], x[..., 3:]], -1).reshape(-1, 2).cpu()
+    return BalancedTernaryQuantizer.fit(axis, code_width, role="observation")
+
+
+@isolated_rng
+def imitate_axis_machine(net: AxisMooreNet, teacher: DOBNet, run_dir, config: AxisImitationConfig | None = None,
+                         platform: PlatformConfig | None = None, logger: str | None = "csv", progress: bool = True,
+                         resume: bool = True, name: str = "axis_imitation", device=None) -> dict:
+    """Trains ``net`` in place to act as ``teacher`` does (left unchanged); returns the best evaluation.
+
+    Writes ``run_dir/<name>_state.pt`` (resumable, atomic) and logs under ``run_dir/logs``. At the
+    end ``net`` holds the weights of its best evaluation (lowest R).
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_a2.modules import AxisMooreNetConfig, DOBNetConfig
+        >>> teacher = DOBNet(DOBNetConfig(hidden_size=8, head_cells=(8,)))
+        >>> oq = fit_axis_observation_quantizer(teacher, code_width=6, episodes=4)
+        >>> net = AxisMooreNet(oq, AxisMooreNetConfig(state_units=3, cells=(16,), action_cells=(8,)))
+        >>> cfg = AxisImitationConfig(iterations=2, episodes=4, eval_every=1, eval_episodes=4)
+        >>> out = imitate_axis_machine(net, teacher, tempfile.mkdtemp(), cfg, logger=None, progress=False)
+        >>> out["iteration"] in (1, 2), sorted(out)[:2]
+        (True, ['episodes', 'eval_R'])
+    """
+    device = resolve_device(device)
+    config = config if config is not None else AxisImitationConfig()
+    platform = platform if platform is not None else PlatformConfig()
+    net.to(device)
+    teacher = on_device(teacher, device)
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    state = ResumableState(run_dir / f"{name}_state.pt", f"{name}_state",
+                           {name: asdict(config), "net": net.config.to_dict(), "observation": net.oq.to_config(),
+                            "platform": platform.to_dict()}, device)
+    params = [p for p in net.parameters() if p.requires_grad]
+    optimizer = torch.optim.Adam(params, lr=config.lr)
+    torch.manual_seed(config.seed)
+    start, frames, history, elapsed, best = 0, 0, [], 0.0, None
+    if resume and state.exists():
+        payload = state.load(net, optimizer)
+        start, frames, history, elapsed, best = (payload["iteration"], payload["frames"], payload["history"],
+                                                 payload["elapsed"], payload["best"])
+    log = make_logger(logger, run_dir / "logs", name)
+    losses: list[torch.Tensor] = []
+    bound = platform.bound_tensor(device)
+
+    def step(observation, prev_action, carried):
+        machine_state, teacher_state = (None, None) if carried is None else carried
+        observation, prev_action = observation.detach(), prev_action.detach()  # not through the dynamics
+        with torch.no_grad():  # the label: the teacher's action after the same observations and actions
+            features, teacher_state = teacher.observe_sequence(observation.unsqueeze(1), prev_action.unsqueeze(1),
+                                                               teacher_state)
+            target = torch.maximum(torch.minimum(teacher.act(features[:, 0]), bound), -bound)
+        action, machine_state, _ = net.step(observation, prev_action, machine_state)
+        losses.append((action - target).pow(2).mean())
+        return action, (machine_state, teacher_state)
+
+    bar = tqdm(range(start, config.iterations), desc=name, disable=not progress, initial=start,
+               total=config.iterations)
+    t0 = time.perf_counter() - elapsed
+    for it in bar:
+        for group in optimizer.param_groups:
+            group["lr"] = cosine_lr(it, config.iterations, config.lr, config.lr_min)
+        env = DisturbedPlatformEnv(config.episodes, platform, device=device, seed=config.seed * 1_000_003 + it)
+        losses.clear()
+        closed_loop_norms(step, env.reset()["observation"], env.disturbance_params, platform)
+        loss = torch.stack(losses).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
+        optimizer.step()
+        frames += config.episodes * platform.max_steps
+        record = {"iteration": it + 1, "frames": frames, "wall_s": time.perf_counter() - t0, "loss": loss.item()}
+        if (it + 1) % config.eval_every == 0 or it + 1 == config.iterations:
+            with torch.no_grad():
+                record.update(evaluation_metrics(net.policy, platform, config.eval_episodes, config.eval_seed, device))
+            history.append(record)
+            if best is None or record["eval_R"] < best["record"]["eval_R"]:
+                best = {"record": record, "state_dict": {k: v.detach().clone() for k, v in net.state_dict().items()}}
+        log_record(log, name, record, frames)
+        bar.set_postfix(loss=f"{record['loss']:.4f}", R=f"{best['record']['eval_R'] if best else float('nan'):.3f}")
+        if (it + 1) % config.checkpoint_every == 0 or it + 1 == config.iterations:
+            state.save(it + 1, net, optimizer, frames=frames, history=history, elapsed=record["wall_s"], best=best)
+    if best is None:
+        raise RuntimeError(f"{name}: no evaluation was recorded (iterations {config.iterations})")
+    net.load_state_dict(best["state_dict"])
+    return {**best["record"], "history": history}
