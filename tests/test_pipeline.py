@@ -48,7 +48,7 @@ def test_pipeline_on_given_checkpoints_skips_and_refuses(tmp_path, monkeypatch):
     dpath, qpath = _tiny_checkpoints(tmp_path)
     import torchrl_a2.pipeline as pipeline
     monkeypatch.setattr(pipeline, "_shipped", lambda name: dpath if name == "dobnet" else qpath)
-    config = pipeline.default_config()
+    config = pipeline.default_config("quantized")
     config["evaluate"] = {"episodes": 4, "seed": 0}
     config["extract"] = {"episodes": 6, "key_episodes": 4, "diagram_episodes": 2, "policy_episodes": 4,
                          "minimize_time_limit": 2.0}
@@ -147,9 +147,30 @@ def test_pipeline_explains_the_shipped_quantized_net_it_names(tmp_path, monkeypa
     with pytest.raises(Asked):
         run_pipeline(tmp_path / "run", config, progress=False)
     assert asked == ["dobnet", "coarse"] and not (tmp_path / "run").exists()
-    assert "explain" not in pipeline.default_config()  # the near-lossless net stays the default
-    with pytest.raises(ValueError, match=r"explain must be one of \['quantized', 'coarse'\].*'fine'"):
+    assert pipeline.default_config()["explain"] == "axis_machine"  # the machine that can be checked
+    assert "explain" not in pipeline.default_config("quantized")
+    with pytest.raises(ValueError, match=r"explain must be one of \['quantized', 'coarse', 'axis_machine'\].*'fine'"):
         run_pipeline(tmp_path / "bad", {**config, "explain": "fine"}, progress=False)
     assert main(["pipeline", "--out", str(tmp_path / "cli"), "--preset", "quick", "--explain", "coarse"]) == 2
-    assert "explain names a shipped quantized net" in capsys.readouterr().err
+    assert "explain names a shipped net" in capsys.readouterr().err
     assert not (tmp_path / "cli").exists()
+
+
+def test_pipeline_explains_the_shipped_axis_machine(tmp_path):
+    """``explain: axis_machine``: the per-axis Moore machine network is evaluated beside the DOB-net
+    and the near-lossless quantized net, and its machine is read off its axis-episodes."""
+    import torchrl_a2.pipeline as pipeline
+
+    config = pipeline.default_config("axis_machine")
+    config["evaluate"] = {"episodes": 16, "seed": 0, "references": ["dob-pd"]}
+    config["extract"] = {"episodes": 20, "key_episodes": 10, "diagram_episodes": 1, "policy_episodes": 8}
+    config["hybrid"] = {"enabled": False}
+    report = run_pipeline(tmp_path / "run", config, progress=False).read_text()
+    metrics = json.loads((tmp_path / "run" / "evaluation" / "metrics.json").read_text())
+    assert {"dobnet", "quantized", "axis_machine", "dob-pd"} <= set(metrics["policies"])
+    summary = json.loads((tmp_path / "run" / "machine" / "summary.json").read_text())
+    assert summary["per_axis"] and summary["axis_episodes"] == 60 and summary["sizes"]["conflicts"] == 0
+    assert summary["sizes"]["verified"] and summary["machine_policy"]["episodes"] == 8
+    # one machine per axis: its codes repeat within an axis far more than the axes' joint tuples
+    assert summary["distinct_codes"]["hidden_code"] < summary["distinct_codes_joint"]["hidden_code"]
+    assert "per-axis Moore machine network" in report and "60 axis-episodes" in report

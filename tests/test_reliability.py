@@ -358,7 +358,7 @@ _PIPELINE_SCRIPT = textwrap.dedent("""
 
 def _shipped_config(extract):
     from torchrl_a2.pipeline import default_config
-    config = default_config()
+    config = default_config("quantized")
     config["platform"] = {"max_steps": 40}
     config["evaluate"] = {"episodes": 4, "seed": 0}
     config["extract"] = extract

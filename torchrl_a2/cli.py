@@ -47,6 +47,9 @@ def resolve_policy(name: str, env=None):
     if kind == "hybrid_controller":
         from torchrl_a2.hybrid import load_hybrid
         return load_hybrid(path)
+    if kind == "axis_moore_net":
+        from torchrl_a2.modules import load_axis_machine
+        return load_axis_machine(path)[0].policy
     raise CheckpointError(f"{path} holds a {kind!r} checkpoint, not a policy")
 
 
@@ -128,7 +131,7 @@ def _cmd_stage(stage: str):
         logger = None if getattr(args, "logger", "none") == "none" else args.logger
         if stage == "pipeline":
             config = (_load_config(args) if (args.config or args.preset)
-                      else pipeline.default_config(args.explain or "quantized"))
+                      else pipeline.default_config(args.explain or pipeline.DEFAULT_EXPLAIN))
         else:
             config = {**_load_config(args), "source": "cli"}
         if args.seed is not None:
@@ -183,7 +186,7 @@ LOGGERS = ["csv", "tensorboard", "wandb", "mlflow", "none"]
 def build_parser() -> argparse.ArgumentParser:
     from torchrl_a2 import __version__
     from torchrl_a2.presets import available_presets
-    from torchrl_a2.pretrained import QUANTIZED_PRETRAINED
+    from torchrl_a2.pretrained import EXPLAINABLE_PRETRAINED
 
     fmt = _HelpFormatter
     parser = argparse.ArgumentParser(prog="torchrl-a2", description=__doc__.splitlines()[0], formatter_class=fmt)
@@ -236,8 +239,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("extract", "Moore machine, minimization, key machine, cycles")
     p.add_argument("--out", required=True, help="run directory")
-    p.add_argument("--checkpoint", help="quantized DOB-net checkpoint, or a shipped name: quantized (the default), "
-                                        "coarse (coarse codes learned in the loop: a machine that can be checked)")
+    p.add_argument("--checkpoint", help="quantized DOB-net or per-axis Moore machine network checkpoint, or a shipped "
+                                        "name: quantized (the default), coarse (coarse codes learned in the loop) or "
+                                        "axis_machine (the per-axis Moore machine network)")
     p.add_argument("--force", action="store_true", help="redo the stage if its artifacts exist")
     common(p, logger=False)  # nothing is trained: there is nothing to log
     p.set_defaults(func=_cmd_stage("extract"))
@@ -266,9 +270,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default=None, choices=available_presets(),
                    help="retrain from scratch with this preset; without one: start from the shipped nets")
     p.add_argument("--config", help="a JSON config file")
-    p.add_argument("--explain", default=None, choices=QUANTIZED_PRETRAINED,
-                   help="the shipped quantized net a run from the shipped nets explains: quantized (near lossless, "
-                        "the default) or coarse (codes that repeat, a machine that can be checked)")
+    p.add_argument("--explain", default=None, choices=EXPLAINABLE_PRETRAINED,
+                   help="the shipped net a run from the shipped nets explains: axis_machine (the default: the "
+                        "per-axis Moore machine network, a machine that can be checked), quantized (the near-lossless "
+                        "quantized DOB-net) or coarse (a quantized DOB-net whose codes repeat)")
     p.add_argument("--logger", default="csv", choices=LOGGERS, help="TorchRL logger of the training stages")
     p.add_argument("--force", action="store_true", help="redo stages whose artifacts exist")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")

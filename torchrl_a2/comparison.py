@@ -21,6 +21,7 @@ POLICY_LABELS = {
     "teacher": "teacher (knows the future disturbance)",
     "dobnet": "DOB-net (continuous)", "quantized_oq_aq": "quantized DOB-net with HQ removed (OQ + AQ)",
     "quantized": "quantized DOB-net (OQ + AQ + HQ)",
+    "axis_machine": "per-axis Moore machine network",
 }
 
 
@@ -40,9 +41,10 @@ def resolve_references(section: dict) -> tuple[str, ...]:
 
 
 def compare_policies(out_dir, dobnet_path, quantized_path, config: dict, platform: dict, progress: bool = True,
-                 example_episodes: int = 8, device=None) -> dict:
+                 example_episodes: int = 8, device=None, axis_machine_path=None) -> dict:
     """Evaluates the references, the DOB-net and the quantized DOB-net on the same episodes, on
-    ``device`` (``cpu``, ``auto``, ``cuda[:N]``).
+    ``device`` (``cpu``, ``auto``, ``cuda[:N]``), and the per-axis Moore machine network of
+    ``axis_machine_path`` where one is given.
 
     Writes ``metrics.json`` (summaries), ``episodes.pt`` (per-episode reward and R of each policy,
     and ``example_episodes`` full trajectories of the continuous and quantized nets).
@@ -57,6 +59,9 @@ def compare_policies(out_dir, dobnet_path, quantized_path, config: dict, platfor
                   for name in resolve_references(config)}
     policies = {**references, "dobnet": net.policy, "quantized_oq_aq": qnet.with_hidden(None).policy,
                 "quantized": qnet.policy}
+    if axis_machine_path is not None:
+        from torchrl_a2.modules import load_axis_machine
+        policies["axis_machine"] = load_axis_machine(axis_machine_path, device=device)[0].policy
     summaries, per_episode, examples = {}, {}, {}
     for name, policy in tqdm(policies.items(), desc="evaluate", disable=not progress):
         res = evaluate(policy, platform_cfg, episodes=episodes, seed=seed,

@@ -15,7 +15,7 @@ from pathlib import Path
 
 
 from torchrl_a2.artifacts import ArtifactError, MissingArtifact, atomic_write_json, file_digest, read_json
-from torchrl_a2.checkpoint import load_checkpoint
+from torchrl_a2.checkpoint import CheckpointError, load_checkpoint
 from torchrl_a2.devices import resolve_device
 
 __all__ = ["Run", "StageMismatch", "load_config", "default_config", "validate_config", "apply_run_seed",
@@ -52,20 +52,29 @@ def load_config(preset: str | None, config_file: str | None = None) -> dict:
     return load_preset(preset)
 
 
-def default_config(explain: str = "quantized") -> dict:
+#: The shipped net the default pipeline explains: the per-axis Moore machine network, whose machine
+#: can be checked against it (``quantized``, the near-lossless quantized DOB-net, on request).
+DEFAULT_EXPLAIN = "axis_machine"
+
+
+def default_config(explain: str = DEFAULT_EXPLAIN) -> dict:
     """The embedded default of ``torchrl-a2 pipeline``: the paper preset's counts, shipped nets, and
-    the shipped quantized net it explains (``quantized``, near lossless, or ``coarse``)."""
+    the shipped net it explains (``axis_machine``, the default: the per-axis Moore machine network;
+    ``quantized``, the near-lossless quantized DOB-net; or ``coarse``)."""
     from torchrl_a2.presets import load_preset
 
     config = load_preset("paper")
-    config["name"] = "shipped" if explain == "quantized" else f"shipped {explain}"
+    config["name"] = "shipped" if explain == DEFAULT_EXPLAIN else f"shipped {explain}"
     config["description"] = {
+        "axis_machine": "Evaluation, extraction and report of the shipped per-axis Moore machine network (a "
+                        "ternary-state machine shared by the three axes, trained to imitate the shipped DOB-net), "
+                        "beside the shipped DOB-net and quantized DOB-net.",
         "quantized": "Evaluation, extraction and report of the shipped DOB-net and quantized DOB-net.",
         "coarse": "Evaluation, extraction and report of the shipped DOB-net and the shipped coarse quantized "
                   "DOB-net (OQ and HQ of 12 and 24 ternary units learned in the closed loop: codes that repeat)."
-    }.get(explain, f"The shipped DOB-net and the shipped {explain!r} quantized net.")
+    }.get(explain, f"The shipped DOB-net and the shipped {explain!r} net.")
     config["source"] = "shipped"
-    if explain != "quantized":
+    if explain != "quantized":  # a config without "explain" explains the quantized net, as before
         config["explain"] = explain
     return config
 
@@ -121,13 +130,13 @@ def validate_config(config: dict) -> None:
     PlatformConfig.from_dict(config.get("platform", {}))
     if config.get("source") != "shipped":
         resolve_training_plan(config)
-    from torchrl_a2.pretrained import QUANTIZED_PRETRAINED
+    from torchrl_a2.pretrained import EXPLAINABLE_PRETRAINED
     explained = config.get("explain", "quantized")
-    if explained not in QUANTIZED_PRETRAINED:
-        raise ValueError(f"explain must be one of {list(QUANTIZED_PRETRAINED)} (a shipped quantized net), "
+    if explained not in EXPLAINABLE_PRETRAINED:
+        raise ValueError(f"explain must be one of {list(EXPLAINABLE_PRETRAINED)} (a shipped net), "
                          f"got {explained!r}")
     if "explain" in config and config.get("source") != "shipped":
-        raise ValueError("explain names a shipped quantized net; a run that trains its own (a preset or a config "
+        raise ValueError("explain names a shipped net; a run that trains its own (a preset or a config "
                          "without source 'shipped') explains the net it quantized")
     resolve_quantize_config(config)
     resolve_extract_config(config.get("extract", {}))
@@ -304,24 +313,35 @@ def stage_quantize(run: Run, checkpoint: Path, logger="csv", progress=True, devi
     return _stage(run, "quantize", inputs, ["quantize/quantized_dobnet.pt"], work)
 
 
-def stage_evaluate(run: Run, dobnet: Path, quantized: Path, progress=True, device=None) -> Path:
+def stage_evaluate(run: Run, dobnet: Path, quantized: Path, progress=True, device=None,
+                   axis_machine: Path | None = None) -> Path:
     from torchrl_a2.comparison import compare_policies
 
     cfg = run.config.get("evaluate", {})
     inputs = {"evaluate": cfg, "platform": run.config.get("platform"), "dobnet": _file_digest(dobnet),
               "quantized": _file_digest(quantized)}
+    if axis_machine is not None:
+        inputs["axis_machine"] = _file_digest(axis_machine)
 
     def work(folder):
-        compare_policies(folder, dobnet, quantized, cfg, run.config.get("platform", {}), progress=progress, device=device)
+        compare_policies(folder, dobnet, quantized, cfg, run.config.get("platform", {}), progress=progress, device=device,
+                         axis_machine_path=axis_machine)
         return {"device": str(device or "cpu")}
     return _stage(run, "evaluate", inputs, ["evaluation/metrics.json", "evaluation/episodes.pt"], work)
 
 
+def _is_axis_machine(path: Path) -> bool:
+    return load_checkpoint(path)["kind"] == "axis_moore_net"
+
+
 def stage_extract(run: Run, quantized: Path, progress=True, device=None) -> Path:
+    """The machine of ``quantized``: a quantized DOB-net or a per-axis Moore machine network."""
     from torchrl_a2.extraction import extract_machine
 
     cfg = apply_run_seed(run.config).get("extract", {})
     inputs = {"extract": cfg, "platform": run.config.get("platform"), "quantized": _file_digest(quantized)}
+    if _is_axis_machine(quantized):
+        from torchrl_a2.axis_extraction import extract_axis_machine as extract_machine  # noqa: F811
 
     def work(folder):
         summary = extract_machine(quantized, folder, cfg, run.config.get("platform", {}), progress=progress,
@@ -377,22 +397,27 @@ def run_pipeline(out, config: dict | None = None, force: bool = False, logger="c
     stage's record names the device it ran on); returns the path of ``report.md``.
 
     ``config["source"] == "shipped"`` (the default) starts from the shipped checkpoints, and explains
-    the shipped quantized net that ``config["explain"]`` names (``quantized``, the default, or
-    ``coarse``); any other config trains the DOB-net (``train``) and quantizes it (``quantize``)
-    first. The config is checked whole before anything is written.
+    the shipped net that ``config["explain"]`` names (:func:`default_config`'s ``axis_machine``, the
+    per-axis Moore machine network, evaluated beside the quantized DOB-net; ``quantized``, also when
+    the key is absent; or ``coarse``); any other config trains the DOB-net (``train``) and quantizes
+    it (``quantize``) first. The config is checked whole before anything is written.
     """
     config = config if config is not None else default_config()
     validate_config(config)
     device = resolve_device(device)
     run = Run(out, config, force=force)
     t0 = time.perf_counter()
+    axis_machine = None
     if config.get("source") == "shipped":
-        dobnet, quantized = _shipped("dobnet"), _shipped(config.get("explain", "quantized"))
+        dobnet, explained = _shipped("dobnet"), _shipped(config.get("explain", "quantized"))
+        quantized = explained
+        if config.get("explain") == "axis_machine":  # evaluated beside the near-lossless quantized net
+            axis_machine, quantized = explained, _shipped("quantized")
     else:
         dobnet = stage_train(run, logger, progress, device)
-        quantized = stage_quantize(run, dobnet, logger, progress, device)
-    stage_evaluate(run, dobnet, quantized, progress, device)
-    stage_extract(run, quantized, progress, device)
+        quantized = explained = stage_quantize(run, dobnet, logger, progress, device)
+    stage_evaluate(run, dobnet, quantized, progress, device, axis_machine=axis_machine)
+    stage_extract(run, explained, progress, device)
     from torchrl_a2.hybrid import HybridConfig
     if HybridConfig.from_dict(config.get("hybrid")).enabled:
         stage_hybrid(run, dobnet, progress, device)
@@ -424,14 +449,18 @@ def run_stage(stage: str, config: dict, out, checkpoint=None, force: bool = Fals
     """
     if stage not in ("quantize", "extract", "hybrid"):
         raise ValueError(f"unknown stage {stage!r}; run_stage runs 'quantize', 'extract' or 'hybrid'")
-    kind, default = {"quantize": ("dobnet", "dobnet"), "extract": ("quantized_dobnet", "quantized"),
+    kind, default = {"quantize": ("dobnet", "dobnet"), "extract": (("quantized_dobnet", "axis_moore_net"), "quantized"),
                      "hybrid": ("dobnet", "dobnet")}[stage]
     from torchrl_a2.pretrained import PRETRAINED
 
     if not checkpoint or (checkpoint in PRETRAINED and not Path(checkpoint).exists()):  # a file of that name wins
         checkpoint = _shipped(checkpoint or default)
     checkpoint = Path(checkpoint)
-    load_checkpoint(checkpoint, kind)
+    kinds = kind if isinstance(kind, tuple) else (kind,)
+    found = load_checkpoint(checkpoint)["kind"]
+    if found not in kinds:
+        raise CheckpointError(f"{checkpoint} holds a {found!r} checkpoint, expected "
+                              + " or ".join(repr(k) for k in kinds))
     device = resolve_device(device)
     if stage == "quantize":
         from torchrl_a2.training.quantize import resolve_quantize_config

@@ -71,10 +71,18 @@ def _cycle_table(c: dict) -> list[str]:
 def _machine_section(machine_dir: Path) -> list[str]:
     s = json.loads((machine_dir / "summary.json").read_text())
     z = s["sizes"]
+    net = s.get("net", "fully quantized DOB-net")
+    recorded = f"Recorded from {s['episodes']} episodes x {s['steps']} steps of the {net}."
+    if s.get("per_axis"):
+        joint = s["distinct_codes_joint"]
+        recorded += (f" One machine runs every axis, so each episode's x, y and z axes are three runs of it: "
+                     f"{s['axis_episodes']} axis-episodes, codes counted per axis (jointly, the three axes' tuple "
+                     f"at each step: {joint['hidden_code']} hidden, {joint['observation_code']} observation and "
+                     f"{joint['action_code']} action codes). The key machine studies the x axes.")
     lines = [
         "## Moore machine network",
         "",
-        f"Recorded from {s['episodes']} episodes x {s['steps']} steps of the fully quantized DOB-net.",
+        recorded,
         "",
         "| quantity | ours | paper |", "| --- | ---: | ---: |",
         f"| distinct hidden codes (raw MMN states) | {z['raw_states']} | {PAPER['raw_states']} |",
@@ -126,7 +134,7 @@ def _machine_section(machine_dir: Path) -> list[str]:
             + _FALLBACK_TEXT[mp.get("fallback", "group")]
             + " Measured on episodes the machine was not extracted from (seeds disjoint from the recorded ones), "
             "beside the network on the same episodes.", "",
-            "| | machine | quantized net |", "| --- | ---: | ---: |",
+            "| | machine | network |", "| --- | ---: | ---: |",
             f"| mean R | {mp['R']:.3f} | {mp['network_R']:.3f} |",
             f"| mean reward | {mp['reward']:.1f} | {mp['network_reward']:.1f} |",
             f"| step-level action agreement | {mp['action_agreement']:.1%} | - |",
