@@ -6,7 +6,8 @@ One machine, shared by the three axes: a balanced-ternary code of the axis's pos
 (`torchrl_a2.training.imitate_axis_machine`); the best of the evaluations every 100 iterations
 (200 episodes of seed 10000, through the TorchRL env) is saved.
 
-    python benchmarks/train_axis_machine.py --out runs/axis                  # ~25 min, one thread
+    python benchmarks/train_axis_machine.py --out runs/axis                  # the shipped one: ~30 min, one thread
+    python benchmarks/train_axis_machine.py --out runs/axis8 --observation-digits 8 --action-digits 2
     python benchmarks/axis_machine_study.py --checkpoint runs/axis/axis_machine.pt --json ...
 """
 import argparse
@@ -24,8 +25,8 @@ torch.set_num_threads(1)
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 parser.add_argument("--out", required=True, help="run directory (resumes an interrupted run)")
 parser.add_argument("--state-units", type=int, default=8)
-parser.add_argument("--observation-digits", type=int, default=8, help="digits of the per-axis observation code")
-parser.add_argument("--action-digits", type=int, default=2)
+parser.add_argument("--observation-digits", type=int, default=10, help="digits of the per-axis observation code")
+parser.add_argument("--action-digits", type=int, default=3, help="digits of the action code (3 ** digits levels)")
 parser.add_argument("--iterations", type=int, default=1500)
 parser.add_argument("--seed", type=int, default=0)
 args = parser.parse_args()

@@ -96,14 +96,18 @@ def test_policy_resets_its_state_on_a_new_episode():
 
 def test_bad_input_is_refused_by_name():
     net = _net()
-    with pytest.raises(ValueError, match=r"'observation' \[\.\.\., 6\]"):
+    with pytest.raises(ValueError, match=r"'observation' \[B, 6\]"):
         net.step(torch.zeros(2, 5), torch.zeros(2, 3), None)
+    with pytest.raises(ValueError, match=r"'observation' \[B, 6\]"):
+        net.step(torch.zeros(2, 4, 6), torch.zeros(2, 4, 3), None)
+    with pytest.raises(ValueError, match=r"state must be \[B, 3, 3\]"):
+        net.step(torch.zeros(2, 6), torch.zeros(2, 3), torch.zeros(2, 3, 5))
     with pytest.raises(ValueError, match="'observation' of shape .* NaN"):
         net.step(torch.full((2, 6), float("nan")), torch.zeros(2, 3), None)
     with pytest.raises(ValueError, match="in_features 2"):
         AxisMooreNet(BalancedTernaryQuantizer.fit(torch.randn(50, 3), code_width=4), TINY)
     for field, value in (("state_units", 0), ("state_units", True), ("action_digits", 5), ("action_digits", 1.5),
-                         ("bound", 0.0)):
+                         ("bound", 0.0), ("bound", "2")):
         with pytest.raises(ValueError, match=field):
             AxisMooreNetConfig(**{field: value})
 
@@ -186,3 +190,12 @@ def test_axis_machine_policy_refuses_other_nets_and_bad_observations():
         policy(TensorDict(observation=torch.full((3, 2), float("nan")), is_init=init, batch_size=[3]))
     td = policy(TensorDict(observation=records["observation"][:3, 0], is_init=init, batch_size=[3]))
     torch.testing.assert_close(td["action"], records["action"][:3, 0])  # recorded step: the net's action
+
+
+def test_extraction_refuses_a_platform_of_another_saturation(tmp_path):
+    from torchrl_a2.axis_extraction import extract_axis_machine
+
+    save_axis_machine(tmp_path / "axis.pt", _net())
+    with pytest.raises(ValueError, match=r"action_bound is \[1.5, 1.5, 1.5\]"):
+        extract_axis_machine(tmp_path / "axis.pt", tmp_path / "m", {"episodes": 4, "key_episodes": 2},
+                             platform={"action_bound": 1.5, "max_steps": 20}, progress=False)

@@ -38,6 +38,7 @@ from torchrl_a2.analysis.machine_policy import MachinePolicy
 from torchrl_a2.analysis.reduced import ReducedMooreMachine
 from torchrl_a2.analysis.switching import AxisSwitchingReport, analyse_cycles
 from torchrl_a2.artifacts import atomic_write_json, atomic_write_text, save_torch
+from torchrl_a2.devices import on_device
 from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.evaluation import evaluate, evaluation_episodes
 from torchrl_a2.modules import AxisMooreNet, load_axis_machine
@@ -55,18 +56,19 @@ def _per_axis(x: torch.Tensor) -> torch.Tensor:
     return x.permute(2, 0, 1, 3).reshape(3 * e, t, x.shape[-1])
 
 
-def record_axis_codes(net: AxisMooreNet, episodes: int, seed: int, platform: PlatformConfig | None = None,
-                      device=None) -> tuple[TensorDict, TensorDict]:
-    """The net's codes in ``episodes`` fixed-seed episodes (:func:`~torchrl_a2.evaluation.evaluate`'s).
+def record_axis_codes(net: AxisMooreNet, episodes: int, seed: int,
+                      platform: PlatformConfig | None = None) -> tuple[TensorDict, TensorDict]:
+    """The net's codes in ``episodes`` fixed-seed episodes (:func:`~torchrl_a2.evaluation.evaluate`'s),
+    recorded on the CPU (a copy of the net is moved there if it lives elsewhere).
 
     Returns the axis-episodes ``[3E, T]`` in the analysis's layout (axis-major; ``hidden_code`` with
     the extra unit, the all-zero initial state flagged, the initial action code of the zero action,
     and per-axis ``action``, ``observation`` and ``disturbance``) and the rollout ``[E, T]`` itself.
     """
     platform = platform if platform is not None else PlatformConfig()
+    net = on_device(net, torch.device("cpu"))
     with torch.no_grad():
-        rollout = evaluate(net.policy, platform, episodes=episodes, seed=seed, return_trajectories=True,
-                           device=device).rollout.cpu()
+        rollout = evaluate(net.policy, platform, episodes=episodes, seed=seed, return_trajectories=True).rollout
     e, t = rollout.shape
     hidden = _per_axis(rollout["hidden_code"])
     obs = rollout["observation"]
@@ -115,9 +117,10 @@ def axis_machine_fidelity(net: AxisMooreNet, reduced: ReducedMooreMachine, episo
     The machine acts alone (it never asks the network); the network runs alongside on the very
     observations and applied actions of the machine's loop, and a step agrees when both pick the
     same action. The network's own R is measured on the same episodes in its own closed loop.
-    Returns the agreement, the fallback fractions, and R and reward of both.
+    Returns the agreement, the fallback fractions, and R and reward of both. Runs on the CPU.
     """
     platform = platform if platform is not None else PlatformConfig()
+    net = on_device(net, torch.device("cpu"))
     machine = axis_machine_policy(net, reduced)
     env = evaluation_episodes(episodes, seed=seed, config=platform)
     start = env.reset()["observation"]
@@ -167,7 +170,10 @@ def extract_axis_machine(checkpoint, out_dir, config: dict, platform: dict | Non
     and the reduced machine run on every axis of ``extract.policy_episodes`` held-out episodes.
 
     Writes the files ``extract_machine`` writes (``records/`` holds the axis-episodes);
-    ``summary.json`` counts codes per axis and jointly (the three axes' tuple at each step).
+    ``summary.json`` counts codes per axis and jointly (the three axes' tuple at each step). Runs on
+    the CPU whatever ``device`` (a small net; the records are built in memory, not streamed).
+    Refuses a platform whose saturation is not the net's: the clipped previous action would then
+    not be the state's own, and the recorded machine not a function of its codes.
     """
     from torchrl_a2.extraction import _try_render, resolve_extract_config
 
@@ -177,8 +183,12 @@ def extract_axis_machine(checkpoint, out_dir, config: dict, platform: dict | Non
     platform_cfg = PlatformConfig.from_dict(platform or {})
     net, _ = load_axis_machine(checkpoint)
     net.eval()
+    bound = platform_cfg.bound_tensor()
+    if not bool(torch.allclose(bound, torch.full_like(bound, net.config.bound))):
+        raise ValueError(f"{checkpoint}: the net's actions span +-{net.config.bound} but the platform's action_bound "
+                         f"is {bound.tolist()}; extract it on a platform of its own saturation")
     timing = {}
-    bar = tqdm(total=5, desc="extract", disable=not progress, bar_format="{desc}: {n}/{total} steps {postfix}")
+    bar = tqdm(total=4, desc="extract", disable=not progress, bar_format="{desc}: {n}/{total} steps {postfix}")
 
     def step(name: str) -> None:
         bar.update()
@@ -193,14 +203,16 @@ def extract_axis_machine(checkpoint, out_dir, config: dict, platform: dict | Non
     timing["record_s"] = time.perf_counter() - t
     step("building and minimizing the machine")
     t = time.perf_counter()
-    mmn = MooreMachine.from_rollouts(data, on_conflict="majority")  # none: the state is a function of the codes
+    mmn = MooreMachine.from_rollouts(data, on_conflict="majority")  # none expected: the summary counts them
     timing["build_s"] = time.perf_counter() - t
     t = time.perf_counter()
     reduced = minimize(mmn, time_limit=cfg.minimize_time_limit, max_clauses=cfg.minimize_max_clauses)
     timing["minimize_s"] = time.perf_counter() - t
     report = reduced.verify(data)
-    mmn.to_json(out / "mmn.json")
-    reduced.to_json(out / "reduced.json")
+    json_written = mmn.n_states <= cfg.json_state_limit
+    if json_written:
+        mmn.to_json(out / "mmn.json")
+        reduced.to_json(out / "reduced.json")
 
     step("key machine, cycles and diagrams")
     key = KeyMooreMachine.from_machine(reduced, episodes=cfg.key_episodes, threshold=cfg.threshold)
@@ -250,7 +262,9 @@ def extract_axis_machine(checkpoint, out_dir, config: dict, platform: dict | Non
         "timing": timing,
         "rendered": rendered,
         "device": "cpu",
-        "machine_json": ["mmn.json", "reduced.json"],
+        "machine_json": (["mmn.json", "reduced.json"] if json_written else
+                         f"not written: {mmn.n_states} raw states, above extract.json_state_limit "
+                         f"({cfg.json_state_limit}); rebuild the machine from records/"),
     }
     summary["cycles"]["cyclic_episodes"] = cycles.n_cyclic
     summary["cycles"]["paper_cyclic_episodes"] = cycles.n_recurrent

@@ -343,10 +343,12 @@ def stage_extract(run: Run, quantized: Path, progress=True, device=None) -> Path
     if _is_axis_machine(quantized):
         from torchrl_a2.axis_extraction import extract_axis_machine as extract_machine  # noqa: F811
 
+    axis = _is_axis_machine(quantized)  # a small net, extracted on the CPU
+
     def work(folder):
         summary = extract_machine(quantized, folder, cfg, run.config.get("platform", {}), progress=progress,
                                   device=device)
-        return {"summary": summary, "device": str(device or "cpu")}
+        return {"summary": summary, "device": "cpu" if axis else str(device or "cpu")}
     return _stage(run, "extract", inputs, ["machine/summary.json", "machine/kmmn.json"], work)
 
 

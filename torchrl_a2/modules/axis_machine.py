@@ -7,7 +7,9 @@ velocity and ``a`` its previous action:
 * observation code ``c_t = OQ(o_t)`` (a fitted :class:`~torchrl_a2.modules.BalancedTernaryQuantizer`
   or any :class:`~torchrl_a2.modules.Quantizer` of width 2);
 * state ``s_t = round(tanh(f(OQ.decode(c_t), a_{t-1}, s_{t-1})))``, ``state_units`` ternary units
-  (``s_0 = 0``); the previous action is ``s_{t-1}``'s, so ``s_t`` is a function of ``(s_{t-1}, c_t)``;
+  from the all-zero state; the previous action is ``s_{t-1}``'s (the zero action before the first
+  step, which the initial state emits), so on a platform of the net's saturation ``s_t`` is a
+  function of ``(s_{t-1}, c_t)``;
 * action ``a_t`` = ``bound * tanh(g(s_t))`` snapped to one of ``3 ** action_digits`` evenly spaced
   levels in ``[-bound, bound]``, its code the level's index in balanced ternary.
 
@@ -65,8 +67,8 @@ class AxisMooreNetConfig:
             for c in cells:
                 _positive_int(f"{name} entries", c)
             object.__setattr__(self, name, cells)
-        if not self.bound > 0:
-            raise ValueError(f"bound must be > 0, got {self.bound!r}")
+        if isinstance(self.bound, bool) or not isinstance(self.bound, (int, float)) or not self.bound > 0:
+            raise ValueError(f"bound must be a number > 0, got {self.bound!r}")
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -132,10 +134,14 @@ class AxisMooreNet(nn.Module):
         index = ((code.to(self._place.dtype) + 1) * self._place).sum(-1).round().long()
         return self.action_levels[index.clamp(0, len(self.action_levels) - 1)].unsqueeze(-1)
 
-    def _check(self, observation: torch.Tensor, prev_action: torch.Tensor) -> None:
-        if observation.shape[-1] != 6 or prev_action.shape[-1] != 3:
-            raise ValueError(f"AxisMooreNet reads 'observation' [..., 6] and 'prev_action' [..., 3], got "
+    def _check(self, observation: torch.Tensor, prev_action: torch.Tensor, state: torch.Tensor | None) -> None:
+        b = observation.shape[0] if observation.dim() else 0
+        if observation.dim() != 2 or observation.shape[-1] != 6 or tuple(prev_action.shape) != (b, 3):
+            raise ValueError(f"AxisMooreNet.step reads 'observation' [B, 6] and 'prev_action' [B, 3], got "
                              f"{list(observation.shape)} and {list(prev_action.shape)}")
+        if state is not None and tuple(state.shape) != (b, 3, self.state_units):
+            raise ValueError(f"AxisMooreNet.step: the state must be [B, 3, {self.state_units}] = "
+                             f"{[b, 3, self.state_units]}, got {list(state.shape)}")
         for key, value in (("observation", observation), ("prev_action", prev_action)):
             if bool(torch.isnan(value).any()):
                 raise ValueError(f"AxisMooreNet: {key!r} of shape {list(value.shape)} holds NaN")
@@ -144,7 +150,7 @@ class AxisMooreNet(nn.Module):
         """One step for a batch: ``observation [B, 6]``, ``prev_action [B, 3]``, ``state [B, 3, k]``
         (None: the initial state). Returns ``(action [B, 3], state [B, 3, k], codes)``, ``codes``
         holding ``observation_code``, ``hidden_code`` (the new state) and ``action_code``, per axis."""
-        self._check(observation, prev_action)
+        self._check(observation, prev_action, state)
         b = observation.shape[0]
         state = self.initial_state(b, observation.device) if state is None else state
         axis_obs = torch.stack([observation[:, :3], observation[:, 3:]], -1).reshape(b * 3, 2)
