@@ -8,7 +8,7 @@ machine. :func:`record_axis_codes` lays them out as the analysis reads a recordi
 network on the same episodes.
 
 Examples:
-    >>> from torchrl_a2.analysis import MooreMachine, RecordsWriter, compact_records, minimize
+    >>> from torchrl_a2.analysis import MooreMachine, minimize
     >>> from torchrl_a2.modules import AxisMooreNet, AxisMooreNetConfig, BalancedTernaryQuantizer
     >>> from torchrl_a2.envs import PlatformConfig
     >>> oq = BalancedTernaryQuantizer.fit(torch.randn(500, 2), code_width=6, role="observation")
@@ -31,16 +31,14 @@ import torch
 from tensordict import TensorDict
 from tqdm.auto import tqdm
 
-from torchrl_a2.analysis import MooreMachine, RecordsWriter, compact_records, minimize
-from torchrl_a2.analysis.diagrams import episode_to_dot, kmmn_to_dot, write_dot
-from torchrl_a2.analysis.keymachine import KeyMooreMachine
-from torchrl_a2.analysis.machine_policy import MachinePolicy
+from torchrl_a2.analysis import RecordsWriter, compact_records
+from torchrl_a2.analysis.machine_policy import MachinePolicy, action_agreement, check_code_widths
 from torchrl_a2.analysis.reduced import ReducedMooreMachine
-from torchrl_a2.analysis.switching import AxisSwitchingReport, analyse_cycles
-from torchrl_a2.artifacts import atomic_write_json, atomic_write_text, save_torch
+from torchrl_a2.artifacts import atomic_write_json
 from torchrl_a2.devices import on_device
 from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.evaluation import evaluate, evaluation_episodes
+from torchrl_a2.extraction import build_machine, key_machine_and_diagrams, machine_summary, resolve_extract_config
 from torchrl_a2.modules import AxisMooreNet, load_axis_machine
 from torchrl_a2.training.backprop import closed_loop_norms
 
@@ -91,12 +89,8 @@ def axis_machine_policy(net: AxisMooreNet, reduced: ReducedMooreMachine, **kwarg
     """``reduced`` run as a policy of one axis with the net's OQ and action levels: it reads an axis's
     ``[position, velocity]`` and writes its action ``[..., 1]`` (``kwargs`` go to ``MachinePolicy``).
     Refuses a machine recorded with other code widths, naming both."""
-    widths = {"observation": (reduced.observation_index.width, net.observation_code_width),
-              "action": (reduced.action_codes.shape[1], net.action_code_width)}
-    for role, (recorded, given) in widths.items():
-        if recorded != given:
-            raise ValueError(f"the machine's {role} codes have width {recorded} but the net writes width {given}: "
-                             f"the machine was recorded from another net")
+    check_code_widths(reduced, net.observation_code_width, net.action_code_width, writer="the net",
+                      why="the machine was recorded from another net")
 
     def encode(obs):
         return net.oq.encode(obs)
@@ -124,7 +118,7 @@ def axis_machine_fidelity(net: AxisMooreNet, reduced: ReducedMooreMachine, episo
     machine = axis_machine_policy(net, reduced)
     env = evaluation_episodes(episodes, seed=seed, config=platform)
     start = env.reset()["observation"]
-    agree = []
+    machine_actions, net_actions = [], []
 
     def machine_step(observation, prev_action, carried):
         e = observation.shape[0]
@@ -137,7 +131,8 @@ def axis_machine_fidelity(net: AxisMooreNet, reduced: ReducedMooreMachine, episo
         td = machine(td)
         action = td["action"].reshape(e, 3).to(observation.dtype)
         net_action, net_state, _ = net.step(observation, prev_action, net_state)
-        agree.append((action - net_action).abs() < 1e-4)
+        machine_actions.append(action)
+        net_actions.append(net_action)
         return action, (td["next", "machine_state"], net_state)
 
     def net_step(observation, prev_action, state):
@@ -150,7 +145,10 @@ def axis_machine_fidelity(net: AxisMooreNet, reduced: ReducedMooreMachine, episo
     stats = machine.stats()
     lo, hi = 150 * platform.max_steps // 200, platform.max_steps
     m_R, n_R = (n[:, lo:hi + 1].max(1).values.mean().item() for n in (m_norms, n_norms))
-    return {"episodes": episodes, "seed": seed, "action_agreement": torch.stack(agree).float().mean().item(),
+    # one machine per axis: a step of the machine is an axis-step
+    agreement = action_agreement(torch.stack(machine_actions).unsqueeze(-1), torch.stack(net_actions).unsqueeze(-1),
+                                 atol=1e-4)
+    return {"episodes": episodes, "seed": seed, "action_agreement": agreement,
             "fallback_fraction": (stats["observation_fallbacks"] + stats["transition_fallbacks"]) / max(stats["steps"], 1),
             "observation_fallback_fraction": stats["observation_fallback_fraction"],
             "transition_fallback_fraction": stats["transition_fallback_fraction"],
@@ -175,8 +173,6 @@ def extract_axis_machine(checkpoint, out_dir, config: dict, platform: dict | Non
     Refuses a platform whose saturation is not the net's: the clipped previous action would then
     not be the state's own, and the recorded machine not a function of its codes.
     """
-    from torchrl_a2.extraction import _try_render, resolve_extract_config
-
     cfg = resolve_extract_config(config)
     out = Path(out_dir)
     (out / "episodes").mkdir(parents=True, exist_ok=True)
@@ -188,7 +184,7 @@ def extract_axis_machine(checkpoint, out_dir, config: dict, platform: dict | Non
         raise ValueError(f"{checkpoint}: the net's actions span +-{net.config.bound} but the platform's action_bound "
                          f"is {bound.tolist()}; extract it on a platform of its own saturation")
     timing = {}
-    bar = tqdm(total=4, desc="extract", disable=not progress, bar_format="{desc}: {n}/{total} steps {postfix}")
+    bar = tqdm(total=6, desc="extract", disable=not progress, bar_format="{desc}: {n}/{total} steps {postfix}")
 
     def step(name: str) -> None:
         bar.update()
@@ -201,37 +197,10 @@ def extract_axis_machine(checkpoint, out_dir, config: dict, platform: dict | Non
     writer.write(compact_records(data))
     writer.close()
     timing["record_s"] = time.perf_counter() - t
-    step("building and minimizing the machine")
-    t = time.perf_counter()
-    mmn = MooreMachine.from_rollouts(data, on_conflict="majority")  # none expected: the summary counts them
-    timing["build_s"] = time.perf_counter() - t
-    t = time.perf_counter()
-    reduced = minimize(mmn, time_limit=cfg.minimize_time_limit, max_clauses=cfg.minimize_max_clauses)
-    timing["minimize_s"] = time.perf_counter() - t
-    report = reduced.verify(data)
-    json_written = mmn.n_states <= cfg.json_state_limit
-    if json_written:
-        mmn.to_json(out / "mmn.json")
-        reduced.to_json(out / "reduced.json")
-
-    step("key machine, cycles and diagrams")
-    key = KeyMooreMachine.from_machine(reduced, episodes=cfg.key_episodes, threshold=cfg.threshold)
-    key.to_json(out / "kmmn.json")
-    cycles = analyse_cycles(key)
-    atomic_write_text(out / "key_states.md", key.key_state_table(markdown=True) + "\n")
-    dot = kmmn_to_dot(key, title="KMMN of the per-axis Moore machine network (x axis)")
-    write_dot(dot, out / "kmmn.dot")
-    rendered = _try_render(dot, out / "kmmn.svg")
-    for e in range(min(cfg.diagram_episodes, cfg.key_episodes)):
-        ep = episode_to_dot(key, e, cycle=cycles.cycle_of(e))
-        write_dot(ep, out / "episodes" / f"episode_{e:02d}.dot")
-        if rendered:
-            _try_render(ep, out / "episodes" / f"episode_{e:02d}.svg")
+    mmn, reduced, report, json_written = build_machine(data, out, cfg, timing, step)
     # The key machine studies the x axes (axis-episode e is episode e's x axis); the figure draws all three.
-    save_torch(out / "synchronisation.pt", [
-        {"episode": e, "disturbance": rollout["disturbance"][e].clone(), "action": rollout["action"][e].clone(),
-         "key_steps": [int(k) - 1 for k in key.key_steps(e) if k >= 1]}
-        for e in range(min(cfg.diagram_episodes, cfg.key_episodes))])
+    key, cycles, rendered = key_machine_and_diagrams(
+        reduced, out, cfg, "KMMN of the per-axis Moore machine network (x axis)", rollout, step)
 
     step(f"the machine as a policy on {cfg.policy_episodes} held-out episodes")
     t = time.perf_counter()
@@ -244,32 +213,17 @@ def extract_axis_machine(checkpoint, out_dir, config: dict, platform: dict | Non
     summary = {
         "net": NET_LABEL, "per_axis": True,
         "episodes": cfg.episodes, "axis_episodes": int(data.shape[0]), "steps": int(data.shape[1]),
-        "sizes": {
-            "raw_states": int(mmn.n_states), "raw_observations": int(mmn.n_observations),
-            "actions_used": int(mmn.n_actions), "action_code_space": len(net.action_levels),
-            "reduced_states": int(reduced.n_states), "state_lower_bound": int(reduced.lower_bound),
-            "proven_minimal": bool(reduced.proven_minimal), "observation_groups": int(reduced.n_observations),
-            "observation_lower_bound": int(reduced.observation_lower_bound),
-            "observation_proven_minimal": bool(reduced.observation_proven_minimal),
-            "verified": bool(report.ok), "conflicts": len(mmn.conflicts), "minimize_seconds": timing["minimize_s"],
-        },
+        **machine_summary(mmn, reduced, report, key, cycles, cfg, timing["minimize_s"], json_written,
+                          action_code_space=len(net.action_levels),
+                          studied_actions=rollout["action"][:cfg.key_episodes],
+                          bound=float(platform_cfg.bound_tensor().min())),
         "distinct_codes": {k: v["per_axis"] for k, v in codes.items()},
         "distinct_codes_joint": {k: v["joint"] for k, v in codes.items()},
-        "key": {"threshold": cfg.threshold, "episodes": cfg.key_episodes, "states": key.to_dict()["key_states"],
-                "sweep": {str(k): int(v) for k, v in key.threshold_sweep(cfg.sweep).items()}},
-        "cycles": {**cycles.to_dict(), "episodes": cycles.n_episodes},
         "machine_policy": policy_stats,
         "timing": timing,
         "rendered": rendered,
         "device": "cpu",
-        "machine_json": (["mmn.json", "reduced.json"] if json_written else
-                         f"not written: {mmn.n_states} raw states, above extract.json_state_limit "
-                         f"({cfg.json_state_limit}); rebuild the machine from records/"),
     }
-    summary["cycles"]["cyclic_episodes"] = cycles.n_cyclic
-    summary["cycles"]["paper_cyclic_episodes"] = cycles.n_recurrent
-    summary["cycles"]["axis"] = AxisSwitchingReport.from_actions(
-        rollout["action"][:cfg.key_episodes].numpy(), bound=float(platform_cfg.bound_tensor().min())).to_dict()
     atomic_write_json(out / "summary.json", summary)
     step("done")
     bar.close()

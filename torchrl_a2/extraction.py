@@ -147,8 +147,37 @@ def extract_machine(quantized_path, out_dir, config: dict, platform: dict | None
     data = record_quantized_codes(qnet, cfg.episodes, cfg.seed, platform_cfg, device, path=out / "records",
                                   progress=progress)
     timing["record_s"] = time.perf_counter() - t
-    step("building the MMN")
+    mmn, reduced, report, json_written = build_machine(data, out, cfg, timing, step)
+    key, cycles, rendered = key_machine_and_diagrams(reduced, out, cfg, "KMMN of the quantized DOB-net", data, step)
 
+    step(f"the machine as a policy on {cfg.policy_episodes} held-out episodes")
+    t = time.perf_counter()
+    policy_stats = _machine_as_policy(qnet, reduced, cfg, platform_cfg, device)
+    timing["machine_policy_s"] = time.perf_counter() - t
+    summary = {
+        "episodes": cfg.episodes, "steps": int(data["mask"].shape[1]),
+        **machine_summary(mmn, reduced, report, key, cycles, cfg, timing["minimize_s"], json_written,
+                          action_code_space=3 ** int(qnet.aq.code_width),
+                          studied_actions=data["action"][torch.as_tensor(key.episodes, dtype=torch.long)],
+                          bound=float(platform_cfg.bound_tensor().min())),
+        "distinct_codes": distinct_step_codes(mmn, data),
+        "machine_policy": policy_stats,
+        "timing": timing,
+        "rendered": rendered,
+        "device": str(device),
+    }
+    atomic_write_json(out / "summary.json", summary)
+    step("done")
+    bar.close()
+    return summary["sizes"]
+
+
+def build_machine(data, out: Path, cfg: ExtractConfig, timing: dict, step) -> tuple:
+    """The MMN of the records ``data``, minimized and verified on them; ``mmn.json`` and
+    ``reduced.json`` written into ``out`` up to ``cfg.json_state_limit`` raw states. Records the
+    build and minimization seconds in ``timing``; ``step(name)`` reports progress. Returns
+    ``(mmn, reduced, verification report, whether the JSON was written)``."""
+    step("building the MMN")
     t = time.perf_counter()
     mmn = MooreMachine.from_rollouts(data, on_conflict="majority")
     timing["build_s"] = time.perf_counter() - t
@@ -161,69 +190,64 @@ def extract_machine(quantized_path, out_dir, config: dict, platform: dict | None
     if json_written:
         mmn.to_json(out / "mmn.json")
         reduced.to_json(out / "reduced.json")
+    return mmn, reduced, report, json_written
 
+
+def key_machine_and_diagrams(reduced, out: Path, cfg: ExtractConfig, title: str, episodes, step) -> tuple:
+    """The key machine of ``reduced``'s first ``cfg.key_episodes`` episodes and their cycles, written
+    into ``out`` (``kmmn.json``, ``key_states.md``, ``kmmn.dot``/``.svg``, ``episodes/*``), and
+    ``synchronisation.pt`` of the diagrammed episodes, whose ``disturbance`` and ``action`` [T, 3]
+    are ``episodes[e]``'s. Returns ``(key, cycles, rendered)``."""
     step("key machine and cycles")
     key = KeyMooreMachine.from_machine(reduced, episodes=cfg.key_episodes, threshold=cfg.threshold)
     key.to_json(out / "kmmn.json")
     cycles = analyse_cycles(key)
     atomic_write_text(out / "key_states.md", key.key_state_table(markdown=True) + "\n")
     step("diagrams")
-    dot = kmmn_to_dot(key, title="KMMN of the quantized DOB-net")
+    dot = kmmn_to_dot(key, title=title)
     write_dot(dot, out / "kmmn.dot")
     rendered = _try_render(dot, out / "kmmn.svg")
-    for e in range(min(cfg.diagram_episodes, cfg.key_episodes)):
+    drawn = range(min(cfg.diagram_episodes, cfg.key_episodes))
+    for e in drawn:
         ep = episode_to_dot(key, e, cycle=cycles.cycle_of(e))
         write_dot(ep, out / "episodes" / f"episode_{e:02d}.dot")
         if rendered:
             _try_render(ep, out / "episodes" / f"episode_{e:02d}.svg")
-
     # Synchronisation: disturbances and controls of the diagrammed episodes, key-state firings marked.
-    sync = []
-    for e in range(min(cfg.diagram_episodes, cfg.key_episodes)):
-        # Cloned: a view of a memory-mapped record would save the whole record with it.
-        sync.append({"episode": e, "disturbance": data["disturbance"][e].clone(), "action": data["action"][e].clone(),
-                     # positions in the state sequence: 0 is the initial state, k is step k - 1
-                     "key_steps": [int(k) - 1 for k in key.key_steps(e) if k >= 1]})
-    save_torch(out / "synchronisation.pt", sync)
+    # Cloned: a view of a memory-mapped record would save the whole record with it.
+    save_torch(out / "synchronisation.pt", [
+        {"episode": e, "disturbance": episodes["disturbance"][e].clone(), "action": episodes["action"][e].clone(),
+         # positions in the state sequence: 0 is the initial state, k is step k - 1
+         "key_steps": [int(k) - 1 for k in key.key_steps(e) if k >= 1]} for e in drawn])
+    return key, cycles, rendered
 
-    step(f"the machine as a policy on {cfg.policy_episodes} held-out episodes")
-    t = time.perf_counter()
-    policy_stats = _machine_as_policy(qnet, reduced, cfg, platform_cfg, device)
-    timing["machine_policy_s"] = time.perf_counter() - t
-    codes = distinct_step_codes(mmn, data)
-    summary = {
-        "episodes": cfg.episodes, "steps": int(data["mask"].shape[1]),
+
+def machine_summary(mmn, reduced, report, key, cycles, cfg: ExtractConfig, minimize_seconds: float,
+                    json_written: bool, action_code_space: int, studied_actions, bound: float) -> dict:
+    """The ``sizes``, ``key``, ``cycles`` and ``machine_json`` entries of an extraction's
+    ``summary.json``; the per-axis cycles are counted on ``studied_actions`` [key episodes, T, 3]."""
+    out = {
         "sizes": {
             "raw_states": int(mmn.n_states), "raw_observations": int(mmn.n_observations),
-            "actions_used": int(mmn.n_actions), "action_code_space": 3 ** int(qnet.aq.code_width),
+            "actions_used": int(mmn.n_actions), "action_code_space": int(action_code_space),
             "reduced_states": int(reduced.n_states), "state_lower_bound": int(reduced.lower_bound),
             "proven_minimal": bool(reduced.proven_minimal), "observation_groups": int(reduced.n_observations),
             "observation_lower_bound": int(reduced.observation_lower_bound),
             "observation_proven_minimal": bool(reduced.observation_proven_minimal),
-            "verified": bool(report.ok), "conflicts": len(mmn.conflicts), "minimize_seconds": timing["minimize_s"],
+            "verified": bool(report.ok), "conflicts": len(mmn.conflicts), "minimize_seconds": minimize_seconds,
         },
-        "distinct_codes": codes,
         "key": {"threshold": cfg.threshold, "episodes": cfg.key_episodes,
                 "states": key.to_dict()["key_states"],
                 "sweep": {str(k): int(v) for k, v in key.threshold_sweep(cfg.sweep).items()}},
         "cycles": {**cycles.to_dict(), "episodes": cycles.n_episodes},
-        "machine_policy": policy_stats,
-        "timing": timing,
-        "rendered": rendered,
-        "device": str(device),
         "machine_json": (["mmn.json", "reduced.json"] if json_written else
                          f"not written: {mmn.n_states} raw states, above extract.json_state_limit "
                          f"({cfg.json_state_limit}); rebuild the machine from records/"),
     }
-    summary["cycles"]["cyclic_episodes"] = cycles.n_cyclic
-    summary["cycles"]["paper_cyclic_episodes"] = cycles.n_recurrent
-    studied = data["action"][torch.as_tensor(key.episodes, dtype=torch.long)]
-    summary["cycles"]["axis"] = AxisSwitchingReport.from_actions(
-        studied, bound=float(platform_cfg.bound_tensor().min())).to_dict()
-    atomic_write_json(out / "summary.json", summary)
-    step("done")
-    bar.close()
-    return summary["sizes"]
+    out["cycles"]["cyclic_episodes"] = cycles.n_cyclic
+    out["cycles"]["paper_cyclic_episodes"] = cycles.n_recurrent
+    out["cycles"]["axis"] = AxisSwitchingReport.from_actions(studied_actions, bound=bound).to_dict()
+    return out
 
 
 def distinct_step_codes(mmn: MooreMachine, records) -> dict:

@@ -18,7 +18,7 @@ from tensordict.nn import TensorDictModuleBase
 
 from .reduced import ReducedMooreMachine
 
-__all__ = ["MachinePolicy", "action_agreement"]
+__all__ = ["MachinePolicy", "action_agreement", "check_code_widths"]
 
 
 class MachinePolicy(TensorDictModuleBase):
@@ -134,12 +134,8 @@ class MachinePolicy(TensorDictModuleBase):
         lookups are NumPy). Refuses a machine recorded with other quantizers (other code widths),
         naming both widths.
         """
-        widths = {"observation": (machine.observation_index.width, qnet.oq.code_width),
-                  "action": (machine.action_codes.shape[1], qnet.aq.code_width)}
-        for role, (recorded, given) in widths.items():
-            if recorded != given:
-                raise ValueError(f"the machine's {role} codes have width {recorded} but the net's {role} quantizer "
-                                 f"writes width {given}: the machine was recorded with other quantizers")
+        check_code_widths(machine, qnet.oq.code_width, qnet.aq.code_width, writer="the net's {role} quantizer",
+                          why="the machine was recorded with other quantizers")
 
         from torchrl_a2.devices import module_device, on_device, resolve_device
 
@@ -375,6 +371,18 @@ def _ternary_rows(code: torch.Tensor, width: int) -> np.ndarray:
     if ((rows < -1) | (rows > 1)).any():
         raise ValueError("the observation encoder must return ternary codes in {-1, 0, 1}")
     return rows.astype(np.int8)
+
+
+def check_code_widths(machine: ReducedMooreMachine, observation_width: int, action_width: int, writer: str,
+                      why: str) -> None:
+    """Refuses to run ``machine`` with codes of other widths than it was recorded with, naming both:
+    ``writer`` (formatted with ``role``) is what writes the codes now, ``why`` what a mismatch means."""
+    widths = {"observation": (machine.observation_index.width, observation_width),
+              "action": (machine.action_codes.shape[1], action_width)}
+    for role, (recorded, given) in widths.items():
+        if recorded != given:
+            raise ValueError(f"the machine's {role} codes have width {recorded} but {writer.format(role=role)} "
+                             f"writes width {given}: {why}")
 
 
 def action_agreement(machine_actions, network_actions, atol: float = 1e-6, mask=None) -> float:
