@@ -1,4 +1,5 @@
 import importlib
+from dataclasses import replace
 
 import pytest
 import torch
@@ -6,13 +7,14 @@ from tensordict import TensorDict
 
 from torchrl_a2.analysis import MooreMachine, minimize
 from torchrl_a2.checkpoint import CheckpointError
-from torchrl_a2.envs import PlatformConfig
-from torchrl_a2.evaluation import evaluate, evaluation_episodes
+from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
+from torchrl_a2.evaluation import evaluate, evaluation_episodes, regulation_window
 from torchrl_a2.modules import (AxisMooreNet, AxisMooreNetConfig, BalancedTernaryQuantizer, DOBNet, DOBNetConfig,
                                 load_axis_machine, save_axis_machine, save_dobnet)
 from torchrl_a2.pretrained import load_pretrained
 from torchrl_a2.training import (AxisImitationConfig, closed_loop_norms, fit_axis_observation_quantizer,
                                  imitate_axis_machine)
+from torchrl_a2.training.backprop import regulation_loss
 
 axis_module = importlib.import_module("torchrl_a2.training.axis_imitation")
 TINY = AxisMooreNetConfig(state_units=3, cells=(16,), action_cells=(8,))
@@ -144,10 +146,11 @@ def test_imitation_moves_the_machine_to_the_teacher_and_leaves_the_global_rng(tm
     assert out["eval_R"] == best
 
 
-def test_imitation_resumes_to_the_same_weights(tmp_path, monkeypatch):
+@pytest.mark.parametrize("cfg", [CFG, replace(CFG, task_weight=0.5)], ids=["imitation", "with-task-loss"])
+def test_imitation_resumes_to_the_same_weights(tmp_path, monkeypatch, cfg):
     teacher = _teacher()
     straight = _net()
-    imitate_axis_machine(straight, teacher, tmp_path / "a", CFG, PLATFORM, logger=None, progress=False)
+    imitate_axis_machine(straight, teacher, tmp_path / "a", cfg, PLATFORM, logger=None, progress=False)
     original = axis_module.cosine_lr
 
     def interrupt(step, *args):
@@ -158,10 +161,10 @@ def test_imitation_resumes_to_the_same_weights(tmp_path, monkeypatch):
     resumed = _net()
     monkeypatch.setattr(axis_module, "cosine_lr", interrupt)
     with pytest.raises(KeyboardInterrupt):
-        imitate_axis_machine(resumed, teacher, tmp_path / "b", CFG, PLATFORM, logger=None, progress=False)
+        imitate_axis_machine(resumed, teacher, tmp_path / "b", cfg, PLATFORM, logger=None, progress=False)
     monkeypatch.setattr(axis_module, "cosine_lr", original)
     fresh = _net()
-    imitate_axis_machine(fresh, teacher, tmp_path / "b", CFG, PLATFORM, logger=None, progress=False)
+    imitate_axis_machine(fresh, teacher, tmp_path / "b", cfg, PLATFORM, logger=None, progress=False)
     for p, q in zip(straight.parameters(), fresh.parameters()):
         torch.testing.assert_close(p, q)
 
@@ -171,6 +174,26 @@ def test_imitation_config_refuses_bad_values():
         AxisImitationConfig(iterations=0)
     with pytest.raises(ValueError, match="lr_min"):
         AxisImitationConfig(lr=1e-3, lr_min=1e-2)
+    for bad in (-0.1, float("nan"), True):
+        with pytest.raises(ValueError, match="task_weight"):
+            AxisImitationConfig(task_weight=bad)
+
+
+def test_task_weight_adds_the_regulation_loss_of_the_same_rollout(tmp_path):
+    """The first iteration's loss with ``task_weight`` w is the imitation loss plus w times the
+    smooth regulation error of the very episodes the machine regulated."""
+    teacher, cfg, losses = _teacher(), replace(CFG, iterations=1, eval_every=1), {}
+    for w in (0.0, 2.0):
+        out = imitate_axis_machine(_net(), teacher, tmp_path / str(w), replace(cfg, task_weight=w), PLATFORM,
+                                   logger=None, progress=False)
+        losses[w] = out["history"][0]["loss"]
+    net, env = _net(), DisturbedPlatformEnv(cfg.episodes, PLATFORM, seed=cfg.seed * 1_000_003)
+    with torch.no_grad():
+        norms = closed_loop_norms(lambda o, a, s: net.step(o, a, s)[:2], env.reset()["observation"],
+                                  env.disturbance_params, PLATFORM)
+    task = regulation_loss(norms, regulation_window(PLATFORM.max_steps), temperature=0.05).item()
+    assert task > 0
+    assert losses[2.0] - losses[0.0] == pytest.approx(2.0 * task, rel=1e-4)
 
 
 def test_axis_machine_policy_refuses_other_nets_and_bad_observations():

@@ -13,8 +13,8 @@ from torchrl.modules.utils import get_primers_from_module
 from torchrl_a2.devices import on_device, resolve_device
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 
-__all__ = ["EvaluationResult", "evaluate", "evaluation_episodes", "regulation_error", "make_policy_env",
-           "state_trajectory"]
+__all__ = ["EvaluationResult", "evaluate", "evaluation_episodes", "regulation_error", "regulation_window",
+           "make_policy_env", "state_trajectory"]
 
 
 def make_policy_env(env: EnvBase, policy) -> TransformedEnv:
@@ -36,6 +36,17 @@ def regulation_error(states: torch.Tensor, start: int = 150, stop: int = 200) ->
     if states.shape[1] <= stop:
         raise ValueError(f"states cover t = 0..{states.shape[1] - 1}, need t up to {stop}")
     return states[:, start:stop + 1].norm(dim=-1).max(1).values
+
+
+def regulation_window(steps: int) -> tuple[int, int]:
+    """The steps ``(start, stop)`` over which :func:`evaluate` takes R in episodes of ``steps``
+    steps: the last quarter, ``(150, 200)`` for the platform's 200.
+
+    Examples:
+        >>> regulation_window(200), regulation_window(40)
+        ((150, 200), (30, 40))
+    """
+    return 150 * steps // 200, steps
 
 
 def evaluation_episodes(episodes: int, seed: int = 0, config: PlatformConfig | None = None,
@@ -152,7 +163,7 @@ def evaluate(
             td = env.rollout(steps, chunk_policy, break_when_any_done=False)
         states = state_trajectory(td)
         rewards.append(td["next", "reward"].sum((1, 2)))
-        errors.append(regulation_error(states, 150 * steps // 200, steps))
+        errors.append(regulation_error(states, *regulation_window(steps)))
         bound = td["next", "prev_action"].abs().amax().clamp_min(1e-6)
         saturation.append((td["next", "prev_action"].abs() >= 0.999 * bound).float().mean((1, 2)))
         if return_trajectories:

@@ -11,10 +11,11 @@
   why the pipeline explains it only when asked (``torchrl-a2 pipeline --explain coarse``;
   docs/reproduction.md, "Coarse codes").
 * ``"axis_machine"``: a Moore machine network shared by the three axes
-  (:class:`~torchrl_a2.modules.AxisMooreNet`: a 10-digit observation code, 8 ternary state units,
-  27 action levels), trained to imitate the DOB-net (:func:`~torchrl_a2.training.imitate_axis_machine`),
-  the net the default pipeline explains. It beats DOB+PD (R 1.194 against 1.409), and its machine,
-  extracted from 4,000 episodes, picks its action on 97.8% of the steps of held-out episodes
+  (:class:`~torchrl_a2.modules.AxisMooreNet`: an 8-digit observation code, 8 ternary state units,
+  27 action levels), trained to imitate the DOB-net, then finetuned with the task loss added
+  (:func:`~torchrl_a2.training.imitate_axis_machine`, ``task_weight``); the net the default pipeline
+  explains. It beats DOB+PD (R 1.110 against 1.409), and its machine, extracted from 4,000
+  episodes, picks its action on 99.3% of the steps of held-out episodes
   (docs/reproduction.md, "A Moore machine network per axis").
 
 Examples:

@@ -179,9 +179,9 @@ def _hybrid_section(hybrid_dir: Path) -> list[str]:
         "## Hybrid controller read off the network", "",
         "The DOB-net's control, read as a hybrid controller: each axis is in one of three modes (saturated low, "
         "linear, saturated high: where the network's action on that axis is at or beyond "
-        f"{fit['level']:.0%} of the bound, or in between). The modes are per axis rather than the key machine's "
-        "states: the key states are corners of the action box, which these modes name axis by axis, and the "
-        "extracted machine does not yet reproduce the network (see its fidelity above).", "",
+        f"{fit['level']:.0%} of the bound, or in between). The modes are read off the DOB-net itself, axis by "
+        "axis, not off the extracted machine's states: the controller is fitted to the continuous network's "
+        "closed loop whichever net the machine above explains.", "",
         "Switching rule, per axis i, from the mode xi_i(t-1) it is in: xi_i(t) = argmax over k of "
         "(w[i, xi_i(t-1), k] . z_i(t) + b[i, xi_i(t-1), k]), where z_i is the axis's "
         + ", ".join(feats) + " (the disturbance observer d_hat = M (v_t - v_{t-1}) / dt + g - u_{t-1} reads only "

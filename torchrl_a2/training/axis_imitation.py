@@ -4,13 +4,17 @@ Every iteration the machine regulates fresh episodes in the differentiable close
 (:func:`~torchrl_a2.training.closed_loop_norms`); the continuous net, run on the same observations
 and applied actions, labels every step with its action, and the machine is fitted to those labels
 (mean squared error), the gradient running through its states straight through their rounding and
-not through the dynamics. A machine learned from the task loss instead (the gradient through the
+not through the dynamics. A machine learned from the task loss alone (the gradient through the
 dynamics) levels off near R 1.9 however many state units it has (``benchmarks/memory_bounds.py``);
-the per-step labels carry what its memory has to hold.
+the per-step labels carry what its memory has to hold. Once imitation has laid the memory out, a
+finetune with the task loss added (``task_weight``: the smooth regulation error of
+:func:`~torchrl_a2.training.backprop.regulation_loss`, the whole loss then differentiated through the
+dynamics) regulates better than the teacher's labels alone take it.
 """
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+import math
 from pathlib import Path
 import time
 
@@ -19,13 +23,15 @@ from tqdm.auto import tqdm
 
 from torchrl_a2.devices import on_device, resolve_device
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
-from torchrl_a2.evaluation import evaluation_episodes
+from torchrl_a2.evaluation import evaluation_episodes, regulation_window
 from torchrl_a2.modules import AxisMooreNet, BalancedTernaryQuantizer, DOBNet
-from torchrl_a2.training.backprop import closed_loop_norms
+from torchrl_a2.training.backprop import BackpropConfig, closed_loop_norms, regulation_loss
 from torchrl_a2.training.common import (ResumableState, cosine_lr, evaluation_metrics, isolated_rng, log_record,
                                         make_logger, require_positive)
 
 __all__ = ["AxisImitationConfig", "imitate_axis_machine", "fit_axis_observation_quantizer"]
+
+TASK = BackpropConfig()  # the task loss's temperature and max weight
 
 
 @dataclass(frozen=True)
@@ -40,6 +46,11 @@ class AxisImitationConfig:
             ``eval_seed``, through the TorchRL env); the best evaluated machine is the one returned.
         checkpoint_every: iterations between resumable saves.
         seed: seeds the iterations' episodes (``seed * 1_000_003 + iteration``).
+        task_weight: weight of the task loss beside the imitation loss, 0 for none; above 0 the
+            gradient runs through the dynamics too. The task loss is
+            :func:`~torchrl_a2.training.backprop.regulation_loss` over R's window
+            (:func:`~torchrl_a2.evaluation.regulation_window`), with :class:`BackpropConfig`'s
+            temperature and max weight.
     """
 
     iterations: int = 1500
@@ -52,9 +63,13 @@ class AxisImitationConfig:
     eval_seed: int = 10_000
     checkpoint_every: int = 100
     seed: int = 0
+    task_weight: float = 0.0
 
     def __post_init__(self):
         require_positive(self, "iterations", "episodes", "eval_every", "eval_episodes", "checkpoint_every")
+        w = self.task_weight
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) or w < 0:
+            raise ValueError(f"task_weight must be a finite number >= 0, got {w!r}")
         if not 0 < self.lr_min <= self.lr:
             raise ValueError(f"lr and lr_min must satisfy 0 < lr_min <= lr, got {self.lr} and {self.lr_min}")
 
@@ -131,10 +146,11 @@ def imitate_axis_machine(net: AxisMooreNet, teacher: DOBNet, run_dir, config: Ax
 
     def step(observation, prev_action, carried):
         machine_state, teacher_state = (None, None) if carried is None else carried
-        observation, prev_action = observation.detach(), prev_action.detach()  # not through the dynamics
+        if not config.task_weight:  # imitation alone: not through the dynamics
+            observation, prev_action = observation.detach(), prev_action.detach()
         with torch.no_grad():  # the label: the teacher's action after the same observations and actions
-            features, teacher_state = teacher.observe_sequence(observation.unsqueeze(1), prev_action.unsqueeze(1),
-                                                               teacher_state)
+            features, teacher_state = teacher.observe_sequence(observation.detach().unsqueeze(1),
+                                                               prev_action.detach().unsqueeze(1), teacher_state)
             target = torch.maximum(torch.minimum(teacher.act(features[:, 0]), bound), -bound)
         action, machine_state, _ = net.step(observation, prev_action, machine_state)
         losses.append((action - target).pow(2).mean())
@@ -148,8 +164,11 @@ def imitate_axis_machine(net: AxisMooreNet, teacher: DOBNet, run_dir, config: Ax
             group["lr"] = cosine_lr(it, config.iterations, config.lr, config.lr_min)
         env = DisturbedPlatformEnv(config.episodes, platform, device=device, seed=config.seed * 1_000_003 + it)
         losses.clear()
-        closed_loop_norms(step, env.reset()["observation"], env.disturbance_params, platform)
+        norms = closed_loop_norms(step, env.reset()["observation"], env.disturbance_params, platform)
         loss = torch.stack(losses).mean()
+        if config.task_weight:
+            window = regulation_window(platform.max_steps)
+            loss = loss + config.task_weight * regulation_loss(norms, window, TASK.temperature, TASK.max_weight)
         optimizer.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
