@@ -7,8 +7,10 @@ import torch
 from torchrl_a2.sweep import expand_sweep, run_configuration
 
 TINY = {"evaluate": {"episodes": 8, "seed": 0, "references": ["dob-pd"]},
+        # The minimizer's time limit must not bind (about 1 s here), or the byte-equality below would
+        # depend on how loaded the machine is: its improvement passes stop where the clock says.
         "extract": {"episodes": 6, "key_episodes": 4, "diagram_episodes": 0, "policy_episodes": 4,
-                    "minimize_time_limit": 2.0},
+                    "minimize_time_limit": 30.0},
         "hybrid": {"episodes": 24, "rounds": 1, "validation_episodes": 8, "min_steps": 10, "figure_episodes": 2}}
 SWEEP = {"name": "tiny", "base": TINY, "grid": {"extract.seed": [30000, 31000]}}
 
