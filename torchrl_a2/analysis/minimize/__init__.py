@@ -97,7 +97,9 @@ def minimize(machine: MooreMachine, *, time_limit: float = 20.0, exact: bool = T
             cover and the lower bound stand.
 
     Details of the run (times, bounds of each stage, SAT answers) are in ``result.stats``.
-    The procedure is deterministic.
+    The procedure is deterministic as long as no ``time_limit`` binds; where one does (a
+    ``"timeout"`` in ``stats["sat"]``, or an improvement pass cut short on a loaded machine), the
+    result is still verified and its bounds still proven, but another run may stop elsewhere.
 
     Examples:
         >>> from torchrl_a2.analysis import MooreMachine, minimize, synthetic_machine_data
