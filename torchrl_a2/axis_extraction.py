@@ -29,7 +29,6 @@ import time
 
 import torch
 from tensordict import TensorDict
-from tqdm.auto import tqdm
 
 from torchrl_a2.analysis import RecordsWriter, compact_records
 from torchrl_a2.analysis.machine_policy import MachinePolicy, action_agreement, check_code_widths
@@ -38,7 +37,8 @@ from torchrl_a2.artifacts import atomic_write_json
 from torchrl_a2.devices import on_device
 from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.evaluation import evaluate, evaluation_episodes
-from torchrl_a2.extraction import build_machine, key_machine_and_diagrams, machine_summary, resolve_extract_config
+from torchrl_a2.extraction import (build_machine, extract_progress, key_machine_and_diagrams, machine_summary,
+                                  resolve_extract_config)
 from torchrl_a2.modules import AxisMooreNet, load_axis_machine
 from torchrl_a2.training.backprop import closed_loop_norms
 
@@ -184,13 +184,7 @@ def extract_axis_machine(checkpoint, out_dir, config: dict, platform: dict | Non
         raise ValueError(f"{checkpoint}: the net's actions span +-{net.config.bound} but the platform's action_bound "
                          f"is {bound.tolist()}; extract it on a platform of its own saturation")
     timing = {}
-    bar = tqdm(total=6, desc="extract", disable=not progress, bar_format="{desc}: {n}/{total} steps {postfix}")
-
-    def step(name: str) -> None:
-        bar.update()
-        bar.set_postfix_str(name)
-
-    bar.set_postfix_str(f"recording {cfg.episodes} episodes")
+    bar, step = extract_progress(progress, cfg.episodes)
     t = time.perf_counter()
     data, rollout = record_axis_codes(net, cfg.episodes, cfg.seed, platform_cfg)  # on the CPU: a small net
     writer = RecordsWriter(out / "records", int(data.shape[0]))  # int8 codes, memory-mapped, as extract_machine's

@@ -135,13 +135,7 @@ def extract_machine(quantized_path, out_dir, config: dict, platform: dict | None
     device = resolve_device(device)
     qnet, _ = load_quantized(quantized_path, device=device)
     timing = {}
-    bar = tqdm(total=6, desc="extract", disable=not progress, bar_format="{desc}: {n}/{total} steps {postfix}")
-
-    def step(name: str) -> None:
-        bar.update()
-        bar.set_postfix_str(name)
-
-    bar.set_postfix_str(f"recording {cfg.episodes} episodes")
+    bar, step = extract_progress(progress, cfg.episodes)
     t = time.perf_counter()
     (out / "records.pt").unlink(missing_ok=True)  # the in-memory records of older versions
     data = record_quantized_codes(qnet, cfg.episodes, cfg.seed, platform_cfg, device, path=out / "records",
@@ -170,6 +164,18 @@ def extract_machine(quantized_path, out_dir, config: dict, platform: dict | None
     step("done")
     bar.close()
     return summary["sizes"]
+
+
+def extract_progress(progress: bool, episodes: int):
+    """The extract stage's progress bar over its six steps and ``step(name)``, which advances it."""
+    bar = tqdm(total=6, desc="extract", disable=not progress, bar_format="{desc}: {n}/{total} steps {postfix}")
+
+    def step(name: str) -> None:
+        bar.update()
+        bar.set_postfix_str(name)
+
+    bar.set_postfix_str(f"recording {episodes} episodes")
+    return bar, step
 
 
 def build_machine(data, out: Path, cfg: ExtractConfig, timing: dict, step) -> tuple:
