@@ -27,7 +27,7 @@ from torchrl_a2.evaluation import evaluation_episodes, regulation_window
 from torchrl_a2.modules import AxisMooreNet, BalancedTernaryQuantizer, DOBNet
 from torchrl_a2.training.backprop import BackpropConfig, closed_loop_norms, regulation_loss
 from torchrl_a2.training.common import (ResumableState, cosine_lr, evaluation_metrics, isolated_rng, log_record,
-                                        make_logger, require_positive)
+                                        make_logger, require_lr_range, require_positive)
 
 __all__ = ["AxisImitationConfig", "imitate_axis_machine", "fit_axis_observation_quantizer"]
 
@@ -70,8 +70,7 @@ class AxisImitationConfig:
         w = self.task_weight
         if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) or w < 0:
             raise ValueError(f"task_weight must be a finite number >= 0, got {w!r}")
-        if not 0 < self.lr_min <= self.lr:
-            raise ValueError(f"lr and lr_min must satisfy 0 < lr_min <= lr, got {self.lr} and {self.lr_min}")
+        require_lr_range(self)
 
 
 def fit_axis_observation_quantizer(teacher: DOBNet, code_width: int = 8, episodes: int = 200, seed: int = 2,

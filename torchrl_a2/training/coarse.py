@@ -34,7 +34,7 @@ from torchrl_a2.quantized import QuantizedDOBNet
 from torchrl_a2.presets import check_int_options
 from torchrl_a2.training.backprop import closed_loop_norms, regulation_loss
 from torchrl_a2.training.common import (ResumableState, cosine_lr, evaluation_metrics, isolated_rng, log_record,
-                                        make_logger)
+                                        make_logger, require_lr_range)
 
 __all__ = ["CoarseCodeConfig", "train_coarse_codes"]
 
@@ -90,8 +90,7 @@ class CoarseCodeConfig:
         check_int_options(self, "coarse", positive=("observation_code", "hidden_code", "pretrain_episodes", "iterations",
                                                     "episodes", "eval_every", "eval_episodes", "checkpoint_every"),
                           non_negative=("pretrain_steps", "ramp"))
-        if not 0 < self.lr_min <= self.lr:
-            raise ValueError(f"coarse.lr and coarse.lr_min must satisfy 0 < lr_min <= lr, got {self.lr}, {self.lr_min}")
+        require_lr_range(self, "coarse.")
         if not 0 <= self.window[0] <= self.window[1]:
             raise ValueError(f"coarse.window must satisfy 0 <= start <= stop, got {self.window}")
         object.__setattr__(self, "observation_cells", tuple(int(c) for c in self.observation_cells))

@@ -93,6 +93,14 @@ def evaluation_metrics(policy, platform, episodes: int, seed: int, device=None) 
     return {"eval_R": res["regulation_error"]["mean"], "eval_reward": res["reward"]["mean"], "episodes": res["episodes"]}
 
 
+def require_lr_range(config, prefix: str = "") -> None:
+    """Raises ``ValueError`` naming ``lr`` and ``lr_min`` (after ``prefix``) unless ``0 < lr_min <= lr``,
+    the cosine schedule's range."""
+    if not 0 < config.lr_min <= config.lr:
+        raise ValueError(f"{prefix}lr and {prefix}lr_min must satisfy 0 < lr_min <= lr, got {config.lr} and "
+                         f"{config.lr_min}")
+
+
 def require_positive(config, *names: str) -> None:
     """Raises ``ValueError`` naming the first of ``config``'s fields ``names`` that is below 1."""
     for name in names:
