@@ -20,6 +20,7 @@ def fitted():
     return net, *fit_hybrid(net, HybridConfig(**TINY_HYBRID), progress=False)
 
 
+@pytest.mark.slow
 def test_fit_reads_a_regulating_controller_off_the_net_reproducibly(fitted):
     net, ctrl, fit = fitted
     hybrid = evaluate(ctrl, episodes=64, seed=0, return_trajectories=True)
@@ -83,6 +84,7 @@ def test_bad_input_is_refused_naming_the_key_and_shape(fitted, tmp_path):
         load_hybrid(pretrained_path("dobnet"))
 
 
+@pytest.mark.slow
 def test_hybrid_command_and_pipeline_stage_write_summary_and_report(tmp_path):
     from torchrl_a2.cli import main
     from torchrl_a2.pipeline import default_config, run_pipeline

@@ -44,6 +44,7 @@ def test_extract_machine_artifacts(tmp_path):
         extract_machine(qpath, tmp_path / "m2", {"episdes": 3})
 
 
+@pytest.mark.slow
 def test_pipeline_on_given_checkpoints_skips_and_refuses(tmp_path, monkeypatch):
     dpath, qpath = _tiny_checkpoints(tmp_path)
     import torchrl_a2.pipeline as pipeline
@@ -98,6 +99,7 @@ def test_a_rerun_stage_removes_the_temporary_files_a_kill_left(tmp_path):
     assert not stale.exists() and (folder / "kept.json").exists()
 
 
+@pytest.mark.slow
 def test_shipped_coarse_net_has_codes_that_repeat_and_a_machine_that_can_be_checked(tmp_path, monkeypatch):
     """The shipped ``coarse`` net through the extract stage by name: its codes repeat, and its
     machine, falling back through the transitions recorded from its state, agrees with the net far
@@ -156,6 +158,7 @@ def test_pipeline_explains_the_shipped_quantized_net_it_names(tmp_path, monkeypa
     assert not (tmp_path / "cli").exists()
 
 
+@pytest.mark.slow
 def test_pipeline_explains_the_shipped_axis_machine(tmp_path):
     """``explain: axis_machine``: the per-axis Moore machine network is evaluated beside the DOB-net
     and the near-lossless quantized net, and its machine is read off its axis-episodes."""

@@ -72,6 +72,7 @@ def test_train_decreases_loss_and_is_deterministic(data):
     assert mse == again
 
 
+@pytest.mark.slow
 def test_refine_codebook_finds_every_cluster():
     # 27 tight clusters on a grid: the k-means optimum uses every code at the noise's MSE (0.0025).
     g = torch.Generator().manual_seed(0)

@@ -318,6 +318,7 @@ def _same(a: dict, b: dict) -> bool:
     return True
 
 
+@pytest.mark.slow
 def test_same_seed_same_artifacts_and_another_seed_differs(tmp_path):
     from torchrl_a2.pipeline import run_pipeline
     config = {**_tiny_run_config(), "seed": 3}
@@ -366,6 +367,7 @@ def _shipped_config(extract):
     return config
 
 
+@pytest.mark.slow
 def test_pipeline_killed_during_extraction_resumes_to_the_same_report(tmp_path, monkeypatch):
     dpath, qpath = _tiny_checkpoints(tmp_path)
     config = _shipped_config({**TINY_EXTRACT, "episodes": 100, "policy_episodes": 50})
@@ -391,6 +393,7 @@ def test_pipeline_killed_during_extraction_resumes_to_the_same_report(tmp_path, 
     assert _same(whole, resumed) and whole["report.md"]
 
 
+@pytest.mark.slow
 def test_corrupted_artifact_is_detected_and_the_stage_redone_or_refused(tmp_path, monkeypatch, capsys):
     import torchrl_a2.pipeline as pipeline
     dpath, qpath = _tiny_checkpoints(tmp_path)
@@ -439,6 +442,7 @@ def test_a_write_that_fails_midway_leaves_the_previous_file(tmp_path, monkeypatc
     assert sorted(p.name for p in tmp_path.iterdir()) == ["metrics.json", "net.pt"]  # no temporary file left
 
 
+@pytest.mark.slow
 def test_figures_choose_no_backend_and_draw_into_given_axes(tmp_path):
     import subprocess
     import sys

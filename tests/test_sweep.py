@@ -24,6 +24,7 @@ def test_a_wrong_sweep_is_refused_naming_the_option():
         expand_sweep({"grid": {"seed": [0]}, "grids": {}})
 
 
+@pytest.mark.slow
 def test_sweep_on_local_ray_equals_the_runs_one_after_another(tmp_path):
     ray = pytest.importorskip("ray")
     from torchrl_a2.cli import main

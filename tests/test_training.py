@@ -55,6 +55,7 @@ def test_teacher_near_optimal_on_short_horizon():
         RecedingHorizonTeacher(PlatformConfig(mass=((1, 0, 0), (0, 2, 0), (0, 0, 1))))
 
 
+@pytest.mark.slow
 def test_distill_is_deterministic_and_resumes(tmp_path, monkeypatch):
     a = DOBNet(TINY)
     torch.manual_seed(0)
@@ -91,6 +92,7 @@ def test_resume_refuses_other_config(tmp_path):
         distill(DOBNet(TINY), tmp_path, other, logger=None, progress=False)
 
 
+@pytest.mark.slow
 def test_backprop_lowers_the_loss(tmp_path):
     net = DOBNet(TINY)
     cfg = BackpropConfig(iterations=30, episodes=16, lr=3e-3, eval_every=30, eval_episodes=16, checkpoint_every=30)
@@ -112,6 +114,7 @@ def test_a2c_and_ppo_run(tmp_path):
         train_actor_critic(net.actor, net.critic, tmp_path / "x", ActorCriticConfig(rollout_steps=30), model=net)
 
 
+@pytest.mark.slow
 def test_a2c_collects_in_worker_processes_reproducibly(tmp_path):
     """``num_workers=2``: MultiSyncCollector batches of [envs, T]; the same seed, the same weights."""
     weights = []
@@ -138,6 +141,7 @@ def test_a2c_collects_in_worker_processes_reproducibly(tmp_path):
         ActorCriticConfig(envs=3, num_workers=2)
 
 
+@pytest.mark.slow
 def test_train_recipe_writes_checkpoint(tmp_path):
     preset = load_preset("quick")
     preset["net"] = {"hidden_size": 8, "head_cells": [8], "critic_cells": [8], "aux_horizons": [0]}
@@ -150,6 +154,7 @@ def test_train_recipe_writes_checkpoint(tmp_path):
     assert payload["recipe"]["stages"] == ["distill", "backprop"]
 
 
+@pytest.mark.slow
 def test_coarse_codes_resume_to_the_same_net_and_refuse_bad_budgets(tmp_path, monkeypatch):
     from torchrl_a2.modules import action_quantizer
     from torchrl_a2.training import CoarseCodeConfig, train_coarse_codes
