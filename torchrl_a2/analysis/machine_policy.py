@@ -116,13 +116,13 @@ class MachinePolicy(TensorDictModuleBase):
         self.register_buffer("action_codes", torch.as_tensor(codes, dtype=torch.float32), persistent=False)
         self.observation_decoder, self.observation_width = observation_decoder, observation_width
         # The recorded observation codes for the nearest-code fallback, built on first use: as
-        # thermometer codes (digit distance) or decoded, with their k-d tree (decoded value).
+        # thermometer codes (digit distance) or decoded (decoded value).
         self._known_thermometer: torch.Tensor | None = None
-        self._known_decoded: tuple | None = None
+        self._known_decoded: np.ndarray | None = None
         if fallback == "recorded":  # the recorded (group, code) pairs as sorted keys, and their groups
             self._pair_group = np.repeat(np.arange(machine.n_states), np.diff(machine.recorded_offsets))
             self._pair_keys = self._pair_group * len(machine.observation_codes) + machine.recorded_observations
-        self._recorded_tree: tuple | None = None  # (k-d tree, coordinates of the pairs, group spacing)
+        self._recorded_coordinates: np.ndarray | None = None  # where each recorded pair's code is compared
         self.reset_stats()
 
     @classmethod
@@ -220,25 +220,20 @@ class MachinePolicy(TensorDictModuleBase):
         return _thermometer(codes).double().numpy()
 
     def _nearest_recorded(self, codes: np.ndarray, groups: np.ndarray) -> np.ndarray:
-        """For each row, the raw code recorded from its group nearest to its code. One k-d tree over
-        all recorded pairs, the group as one more coordinate spaced wider than any distance within
-        a group, so the nearest point is in the row's group; rows for which it is not (a query far
-        outside the recorded values) are searched within their group exhaustively."""
-        from scipy.spatial import cKDTree
-
+        """For each row, the raw code recorded from its group nearest to its code (ties: the first
+        recorded). Searched exhaustively per group, one distance matrix for all the rows of a group.
+        No k-d tree: SciPy's tree build crashed (SIGSEGV) in processes with flush-to-zero set, and a
+        library cannot assume its caller's floating-point mode."""
         m = self.machine
-        if self._recorded_tree is None:
-            known = self._coordinates(m.observation_codes)
-            spacing = 4.0 * (np.linalg.norm(known.max(0) - known.min(0)) + 1.0)
-            coords = known[m.recorded_observations]
-            self._recorded_tree = (cKDTree(np.c_[coords, self._pair_group * spacing]), coords, spacing)
-        tree, coords, spacing = self._recorded_tree
+        if self._recorded_coordinates is None:
+            self._recorded_coordinates = self._coordinates(m.observation_codes)[m.recorded_observations]
+        coords = self._recorded_coordinates
         query = self._coordinates(codes)
-        _, idx = tree.query(np.c_[query, groups * spacing], k=1)
-        idx = np.asarray(idx).reshape(-1)
-        for row in np.flatnonzero(self._pair_group[idx] != groups):
-            lo, hi = m.recorded_offsets[groups[row]], m.recorded_offsets[groups[row] + 1]
-            idx[row] = lo + int(np.argmin(((coords[lo:hi] - query[row]) ** 2).sum(1)))
+        idx = np.empty(len(groups), dtype=np.int64)
+        for g in np.unique(groups):
+            rows = np.flatnonzero(groups == g)
+            lo, hi = m.recorded_offsets[g], m.recorded_offsets[g + 1]
+            idx[rows] = lo + nearest_rows(query[rows], coords[lo:hi])
         return m.recorded_observations[idx]
 
     def _observation_groups(self, codes: np.ndarray, groups: np.ndarray) -> np.ndarray:
@@ -267,31 +262,18 @@ class MachinePolicy(TensorDictModuleBase):
         best[none] = dist[none].argmin(1)
         return best.numpy()
 
-    def _nearest_decoded(self, codes: np.ndarray, groups: np.ndarray, k: int = 32) -> np.ndarray:
-        """For each unknown code, the recorded code whose decoded observation is nearest (Euclidean)
-        among those whose observation group has a transition from the row's current group, else
-        among all. A k-d tree over the decoded recorded codes gives each query its ``k`` nearest;
-        a row with no allowed code among them is searched exhaustively over its allowed codes."""
-        from scipy.spatial import cKDTree
-
+    def _nearest_decoded(self, codes: np.ndarray, groups: np.ndarray) -> np.ndarray:
+        """For each unknown code, the recorded code whose decoded observation is nearest (Euclidean;
+        ties: the lowest index) among those whose observation group has a transition from the row's
+        current group, else among all. Exhaustive, in blocks of rows (see :func:`nearest_rows`)."""
         if self._known_decoded is None:
-            known = self._decode_observations(self.machine.observation_index.codes).double().numpy()
-            self._known_decoded = (known, cKDTree(known))
-        known, tree = self._known_decoded
+            self._known_decoded = self._decode_observations(self.machine.observation_index.codes).double().numpy()
+        known = self._known_decoded
         query = self._decode_observations(codes).double().numpy()
-        k = min(k, len(known))
-        _, nearest = tree.query(query, k=k)
-        nearest = nearest.reshape(len(query), k)
         defined = self.machine.transition[groups] >= 0  # [n, n_groups]
-        allowed = np.take_along_axis(defined, self.machine.observation_group[nearest], 1)
-        best = nearest[np.arange(len(query)), allowed.argmax(1)]
-        for row in np.flatnonzero(~allowed.any(1)):
-            members = np.flatnonzero(defined[row][self.machine.observation_group])
-            if len(members):
-                best[row] = members[np.argmin(((known[members] - query[row]) ** 2).sum(1))]
-            else:  # no transition at all from this group: the nearest code overall
-                best[row] = nearest[row, 0]
-        return best
+        allowed = defined[:, self.machine.observation_group]  # [n, n_known]
+        allowed[~allowed.any(1)] = True  # no transition at all from this group: the nearest code overall
+        return nearest_rows(query, known, allowed)
 
     def _decode_observations(self, codes: np.ndarray) -> torch.Tensor:
         # In blocks: the recorded codes of thousands of episodes decode to millions of rows.
@@ -355,6 +337,37 @@ def _most_common_first_group(machine: ReducedMooreMachine) -> int:
     if len(first) == 0:
         return 0
     return int(np.argmax(np.bincount(first, minlength=machine.n_states)))  # ties: lowest group
+
+
+def nearest_rows(query: np.ndarray, points: np.ndarray, allowed: np.ndarray | None = None,
+                 block: int = 1 << 22) -> np.ndarray:
+    """Index of the nearest row of ``points`` ``[P, D]`` to each row of ``query`` ``[Q, D]``
+    (Euclidean, computed from differences in float64; ties: the lowest index), among the points
+    ``allowed`` ``[Q, P]`` marks for that row when given (each row must allow at least one).
+
+    Exhaustive, ``block`` distances at a time, so memory stays bounded and the answer does not
+    depend on the caller's floating-point mode (flush-to-zero included) or on a tree's build.
+
+    Examples:
+        >>> nearest_rows(np.array([[0.0, 0.9], [5.0, 5.0]]), np.array([[0.0, 0.0], [0.0, 1.0], [4.0, 4.0]]))
+        array([1, 2])
+        >>> nearest_rows(np.array([[0.0, 0.9]]), np.array([[0.0, 0.0], [0.0, 1.0]]), np.array([[True, False]]))
+        array([0])
+    """
+    query, points = np.asarray(query, dtype=np.float64), np.asarray(points, dtype=np.float64)
+    if len(points) == 0:
+        raise ValueError("nearest_rows: no points to search")
+    out = np.empty(len(query), dtype=np.int64)
+    step = max(1, block // len(points))
+    p = torch.from_numpy(points)
+    for start in range(0, len(query), step):
+        q = torch.from_numpy(query[start:start + step])
+        dist = torch.cdist(q, p, compute_mode="donot_use_mm_for_euclid_dist")
+        if allowed is not None:
+            dist = dist.masked_fill(~torch.from_numpy(np.asarray(allowed[start:start + step], dtype=bool)),
+                                    float("inf"))
+        out[start:start + step] = dist.argmin(1).numpy()
+    return out
 
 
 def _thermometer(codes: np.ndarray) -> torch.Tensor:
