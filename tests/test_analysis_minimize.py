@@ -331,3 +331,29 @@ def test_a_clause_budget_that_is_not_a_positive_integer_is_refused(bad):
         minimize(MooreMachine.from_rollouts(synth.data), max_clauses=bad)
     with pytest.raises(ValueError, match="extract.minimize_max_clauses must be a positive int"):
         ExtractConfig.from_dict({"minimize_max_clauses": bad})
+
+
+def test_a_work_budget_binds_at_the_same_point_whatever_the_clock():
+    """Counted in operations (merge attempts, SAT conflicts), a budget gives the same machine on a
+    fast or a slow machine: a small one binds, the result says so, and a rerun matches it."""
+    synth = synthetic_machine_data(n_states=30, n_actions=20, n_symbols=6, n_episodes=40, n_steps=60,
+                                   hidden_codes_per_state=80, observation_codes_per_symbol=200, seed=7)
+    mmn = MooreMachine.from_rollouts(synth.data)
+    full = minimize(mmn, time_limit=600.0)
+    assert full.stats["budget_bound"] is None and full.proven_minimal
+    assert all(r["operations"] <= r["operation_limit"] and r["bound"] is None for r in full.stats["budget"].values())
+    assert full.stats["budget"]["sat"]["operations"] > 5  # the exact stage needed conflicts
+    assert full.stats["budget"]["repair"]["operations"] > 100
+    runs = [minimize(mmn, time_limit=600.0, work_limit=20) for _ in range(2)]
+    assert runs[0] == runs[1] and runs[0].observation_lower_bound == runs[1].observation_lower_bound
+    assert runs[0].stats["budget_bound"] == "operations"
+    assert runs[0].stats["budget"]["repair"] == {"operations": 21, "operation_limit": 20, "seconds_limit": 600.0,
+                                                 "bound": "operations"}
+    assert runs[0].verify(synth.data).ok and runs[0].n_states == full.n_states
+
+
+@pytest.mark.parametrize("bad", [0, -5, 2.5, True, "many"])
+def test_work_limit_is_refused_unless_a_positive_integer(bad):
+    synth = synthetic_machine_data(n_states=4, n_actions=3, n_symbols=3, n_episodes=5, n_steps=10, seed=1)
+    with pytest.raises(ValueError, match="work_limit must be a positive integer"):
+        minimize(MooreMachine.from_rollouts(synth.data), work_limit=bad)

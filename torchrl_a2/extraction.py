@@ -15,7 +15,8 @@ from torchrl.modules import set_recurrent_mode
 
 from torchrl_a2.analysis import MooreMachine, RecordsWriter, compact_records, minimize, record_codes
 from torchrl_a2.analysis._codes import unique_int
-from torchrl_a2.analysis.minimize import MAX_CLAUSES
+from torchrl_a2.analysis.minimize import MAX_CLAUSES, WORK_LIMIT
+from torchrl_a2.analysis.minimize.budget import check_work_limit
 from torchrl_a2.analysis.diagrams import episode_to_dot, kmmn_to_dot, render, write_dot
 from torchrl_a2.analysis.keymachine import KeyMooreMachine
 from torchrl_a2.analysis.machine_policy import MachinePolicy, action_agreement
@@ -38,7 +39,10 @@ class ExtractConfig:
         key_episodes: episodes studied for the key states (the paper: 20).
         threshold: attention fraction a key state must reach (the paper: 85%).
         seed: the recorded episodes' seed; the machine runs as a policy on ``seed + 1``'s episodes.
-        minimize_time_limit: seconds for the minimization's exact search.
+        minimize_time_limit: seconds for each minimization step: a safety net behind the work limit.
+        minimize_work_limit: operations for each minimization step (merge attempts, SAT conflicts;
+            :func:`~torchrl_a2.analysis.minimize`'s ``work_limit``): the same recording and limit give
+            the same machine on any machine; ``None``: seconds only.
         minimize_max_clauses: the exact search's clause budget (:func:`~torchrl_a2.analysis.minimize`'s
             ``max_clauses``, about 0.2 KB of memory a clause): a larger encoding is skipped, and the
             greedy cover and the proven lower bound stand.
@@ -59,6 +63,7 @@ class ExtractConfig:
     threshold: float = 0.85
     seed: int = 30000
     minimize_time_limit: float = 20.0
+    minimize_work_limit: int | None = WORK_LIMIT
     minimize_max_clauses: int = MAX_CLAUSES
     diagram_episodes: int = 8
     policy_episodes: int = 100
@@ -81,6 +86,7 @@ class ExtractConfig:
             raise ValueError(f"extract.threshold must be in (0, 1], got {self.threshold!r}")
         if not float(self.minimize_time_limit) > 0:
             raise ValueError(f"extract.minimize_time_limit must be > 0 seconds, got {self.minimize_time_limit!r}")
+        check_work_limit("extract.minimize_work_limit", self.minimize_work_limit)
 
 
 def resolve_extract_config(config: dict | None) -> ExtractConfig:
@@ -189,7 +195,8 @@ def build_machine(data, out: Path, cfg: ExtractConfig, timing: dict, step) -> tu
     timing["build_s"] = time.perf_counter() - t
     step("minimizing")
     t = time.perf_counter()
-    reduced = minimize(mmn, time_limit=cfg.minimize_time_limit, max_clauses=cfg.minimize_max_clauses)
+    reduced = minimize(mmn, time_limit=cfg.minimize_time_limit, work_limit=cfg.minimize_work_limit,
+                       max_clauses=cfg.minimize_max_clauses)
     timing["minimize_s"] = time.perf_counter() - t
     report = reduced.verify(data)
     json_written = mmn.n_states <= cfg.json_state_limit

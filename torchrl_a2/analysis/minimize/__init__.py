@@ -48,6 +48,7 @@ import numpy as np
 
 from .._codes import unique_int, unique_inverse
 from ..moore import MooreMachine
+from .budget import WorkBudget, check_work_limit
 from .exact import MAX_CLAUSES, _sat_residue
 from .incompatibility import (_class_cliques, _incompatible_from_constraints, _shared_observation_constraints,
                               incompatible_pairs, state_lower_bound)
@@ -55,7 +56,13 @@ from .merging import _greedy_closed_partition, _repair_for_observations, closed_
 from .observations import _colour_observations, _observation_clique, _refine_for_observations
 from ..reduced import ReducedMooreMachine
 
-__all__ = ["minimize", "MAX_CLAUSES", "incompatible_pairs", "state_lower_bound", "closed_partition_is_valid"]
+__all__ = ["minimize", "MAX_CLAUSES", "WORK_LIMIT", "WorkBudget", "incompatible_pairs", "state_lower_bound",
+           "closed_partition_is_valid"]
+
+#: minimize()'s default operation budget per step (merge attempts, candidate moves, clique steps,
+#: SAT conflicts): it binds before the default 20 s on this project's machines, so results do not
+#: depend on the machine's speed or load.
+WORK_LIMIT = 2_000_000
 
 
 # ====================================================================== entry point
@@ -72,8 +79,9 @@ def _relabel_by_first_visit(labels: np.ndarray, visit_order: np.ndarray) -> np.n
     return rank[dense]
 
 
-def minimize(machine: MooreMachine, *, time_limit: float = 20.0, exact: bool = True,
-             max_gap: int = 6, max_group: int | None = 64, max_clauses: int = MAX_CLAUSES) -> ReducedMooreMachine:
+def minimize(machine: MooreMachine, *, time_limit: float = 20.0, work_limit: int | None = WORK_LIMIT,
+             exact: bool = True, max_gap: int = 6, max_group: int | None = 64,
+             max_clauses: int = MAX_CLAUSES) -> ReducedMooreMachine:
     """Reduces a recorded Moore machine to a closed cover with as few states as it can prove.
 
     The result always reproduces every recorded transition and action (it is verified
@@ -82,8 +90,11 @@ def minimize(machine: MooreMachine, *, time_limit: float = 20.0, exact: bool = T
 
     Args:
         machine: the recorded machine.
-        time_limit: seconds for the exact SAT stage (and for each improvement pass: block
-            merging, observation clique); the bounds found when it runs out are reported.
+        time_limit: seconds for each step (block merging, the exact SAT stage, the observation
+            refinement and clique): a safety net behind ``work_limit``.
+        work_limit: operations for each step (merge attempts, SAT conflicts, candidate moves,
+            clique steps; :class:`WorkBudget`); ``None``: seconds only. The bounds found when a
+            budget runs out are reported, and ``stats["budget"]`` says which limit bound where.
         exact: run the SAT stage when the greedy bound is above the lower bound.
         max_gap: the largest ``k`` for which the SAT stage asks for ``lower bound + k``
             states (larger models grow quickly).
@@ -97,9 +108,10 @@ def minimize(machine: MooreMachine, *, time_limit: float = 20.0, exact: bool = T
             cover and the lower bound stand.
 
     Details of the run (times, bounds of each stage, SAT answers) are in ``result.stats``.
-    The procedure is deterministic as long as no ``time_limit`` binds; where one does (a
-    ``"timeout"`` in ``stats["sat"]``, or an improvement pass cut short on a loaded machine), the
-    result is still verified and its bounds still proven, but another run may stop elsewhere.
+    The same machine, ``work_limit`` and options give the same result on any machine, as long as
+    no ``time_limit`` binds (``stats["budget_bound"]`` is then ``None`` or ``"operations"``); where
+    one does (``"time"``), the result is still verified and its bounds still proven, but another
+    run may stop elsewhere.
 
     Examples:
         >>> from torchrl_a2.analysis import MooreMachine, minimize, synthetic_machine_data
@@ -114,15 +126,27 @@ def minimize(machine: MooreMachine, *, time_limit: float = 20.0, exact: bool = T
         raise ValueError("cannot minimize an empty machine (no states)")
     if isinstance(max_clauses, bool) or not isinstance(max_clauses, (int, np.integer)) or max_clauses < 1:
         raise ValueError(f"max_clauses must be a positive integer, got {max_clauses!r}")
+    check_work_limit("work_limit", work_limit)
+    if isinstance(time_limit, bool) or not isinstance(time_limit, (int, float)) or not time_limit > 0:
+        raise ValueError(f"time_limit must be a number of seconds > 0, got {time_limit!r}")
+
+    def budget(step: str, cap: float | None = None) -> WorkBudget:  # one a step, from when it starts
+        b = WorkBudget(work_limit, time_limit if cap is None else min(cap, time_limit))
+        budgets[step] = b
+        return b
+    budgets: dict = {}
     t0 = time.perf_counter()
     stats: dict = {"raw_states": machine.n_states, "raw_observations": machine.n_observations}
     ip, iq, cliques, lower = _lower_bound(machine, max_group, stats)
-    labels, confident, upper = _upper_bound(machine, time_limit, stats)
+    labels, confident, upper = _upper_bound(machine, budget("greedy"), stats)
     if exact and upper > lower:
         labels, upper, lower = _exact_residue(machine, ip, iq, cliques, lower, upper, labels, confident,
-                                              time_limit, max_gap, stats, max_clauses)
+                                              budget, max_gap, stats, max_clauses)
     stats.setdefault("sat", [])
-    state_group, obs_group, obs_lower = _observation_groups(machine, labels, time_limit, stats)
+    state_group, obs_group, obs_lower = _observation_groups(machine, labels, budget, stats)
+    stats["budget"] = {step: b.record() for step, b in budgets.items()}
+    bounds = {b.bound for b in budgets.values()}
+    stats["budget_bound"] = "time" if "time" in bounds else ("operations" if "operations" in bounds else None)
     stats["seconds_total"] = time.perf_counter() - t0
     reduced = ReducedMooreMachine.from_partition(machine, state_group, obs_group, min(lower, upper), obs_lower,
                                                  stats=stats)
@@ -147,10 +171,10 @@ def _lower_bound(machine: MooreMachine, max_group, stats: dict):
     return ip, iq, cliques, lower
 
 
-def _upper_bound(machine: MooreMachine, time_limit: float, stats: dict):
+def _upper_bound(machine: MooreMachine, budget: WorkBudget, stats: dict):
     """Step 3: the greedy closed cover, its confident blocks, and its size."""
     t2 = time.perf_counter()
-    labels, confident = _greedy_closed_partition(machine, t2 + time_limit)
+    labels, confident = _greedy_closed_partition(machine, budget)
     if not closed_partition_is_valid(machine, labels):
         raise RuntimeError("internal error: the greedy partition is not a closed cover")
     upper = len(unique_int(labels))
@@ -158,13 +182,15 @@ def _upper_bound(machine: MooreMachine, time_limit: float, stats: dict):
     return labels, confident, upper
 
 
-def _exact_residue(machine, ip, iq, cliques, lower, upper, labels, confident, time_limit, max_gap, stats,
+def _exact_residue(machine, ip, iq, cliques, lower, upper, labels, confident, budget, max_gap, stats,
                    max_clauses):
     """Step 4: SAT for ``lower + k`` blocks; a smaller cover replaces the greedy one (its
-    unconstrained states placed again by observation evidence), UNSAT answers raise ``lower``."""
+    unconstrained states placed again by observation evidence), UNSAT answers raise ``lower``.
+    ``budget(step)`` starts a step's budget."""
+    sat_budget = budget("sat")
     sat_log: list = []
     t3 = time.perf_counter()
-    sat_labels, lower = _sat_residue(machine, ip, iq, cliques, lower, upper, t3 + time_limit, max_gap, sat_log,
+    sat_labels, lower = _sat_residue(machine, ip, iq, cliques, lower, upper, sat_budget, max_gap, sat_log,
                                      max_clauses, hint=labels)
     if sat_labels is not None and closed_partition_is_valid(machine, sat_labels):
         n_sat = len(unique_int(sat_labels))
@@ -173,7 +199,7 @@ def _exact_residue(machine, ip, iq, cliques, lower, upper, labels, confident, ti
             # The solver places unconstrained states anywhere: place them again by
             # observation evidence, keeping the solver's count.
             try:
-                repaired = _repair_for_observations(machine, sat_labels, confident, t3 + 2 * time_limit)
+                repaired = _repair_for_observations(machine, sat_labels, confident, budget("repair"))
             except TimeoutError:
                 repaired = None
             if repaired is not None and len(unique_int(repaired)) <= n_sat:
@@ -184,13 +210,14 @@ def _exact_residue(machine, ip, iq, cliques, lower, upper, labels, confident, ti
     return labels, upper, lower
 
 
-def _observation_groups(machine: MooreMachine, labels: np.ndarray, time_limit: float, stats: dict):
+def _observation_groups(machine: MooreMachine, labels: np.ndarray, budget, stats: dict):
     """Step 5: state groups numbered by first visit, moved where the observation groups shrink;
-    the observation groups of the final state groups, and their lower bound."""
+    the observation groups of the final state groups, and their lower bound.
+    ``budget(step, cap)`` starts a step's budget (``cap``: at most that many seconds)."""
     t4 = time.perf_counter()
     visit_order = machine.episode_state_index
     refined, history = _refine_for_observations(machine, _relabel_by_first_visit(labels, visit_order),
-                                                t4 + time_limit)
+                                                budget("refine"))
     state_group = _relabel_by_first_visit(refined, visit_order)
     n_groups = int(state_group.max()) + 1
     g_src = state_group[machine.transition_state]
@@ -199,7 +226,7 @@ def _observation_groups(machine: MooreMachine, labels: np.ndarray, time_limit: f
     obs_group, n_obs_groups = _colour_observations(
         machine.n_observations, machine.transition_observation, g_src, g_dst, n_groups)
     obs_lower = _observation_clique(machine.n_observations, machine.transition_observation, g_src, g_dst,
-                                    n_groups, time.perf_counter() + min(time_limit, 10.0))
+                                    n_groups, budget("clique", cap=10.0))
     stats["observation_refinement"] = history
     if len(machine.episode_observation_index):
         obs_group = _relabel_by_first_visit(obs_group, machine.episode_observation_index)

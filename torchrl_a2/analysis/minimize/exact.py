@@ -8,6 +8,7 @@ import numpy as np
 
 from .._codes import unique_int, unique_inverse
 from ..moore import MooreMachine
+from .budget import WorkBudget
 from .incompatibility import _pairs_in_runs
 
 
@@ -44,7 +45,7 @@ class _CoverModel:
     """
 
     def __init__(self, machine: MooreMachine, ip: np.ndarray, iq: np.ndarray, cliques: dict,
-                 gap: int, deadline: float, max_clauses: int):
+                 gap: int, budget: WorkBudget, max_clauses: int):
         self.clauses: list[list[int]] = []
         self._layout(machine.state_action, cliques, gap)
         estimate = self._clause_estimate(machine, ip, iq)
@@ -53,10 +54,10 @@ class _CoverModel:
         self._choice_clauses()
         self._clique_clauses(cliques)
         self._incompatibility_clauses(ip, iq)
-        if time.perf_counter() > deadline:
+        if budget.exhausted():
             raise TimeoutError
         self._closure_clauses(machine)
-        if time.perf_counter() > deadline:
+        if budget.exhausted():
             raise TimeoutError
         if gap > 0:
             self._gap_clauses(cliques, gap)
@@ -263,39 +264,48 @@ class _CoverModel:
         return labels
 
 
-def _solve_with_timeout(clauses, deadline: float, phases=None, solver_name: str = "g4"):
-    """Returns (status, model): status True/False, or None when the time ran out.
+def _solve_within(clauses, budget: WorkBudget, phases=None, solver_name: str = "g4"):
+    """Returns (status, model): status True/False, or None when the budget ran out. The solver's
+    conflicts are the budget's operations (a conflict budget binds at the same point on any
+    machine); the seconds are a safety net (an interrupt from a timer).
 
     ``phases``: literals the solver tries first (a hint, not a constraint).
     """
     from pysat.solvers import Solver
 
-    remaining = deadline - time.perf_counter()
-    if remaining <= 0:
+    remaining = budget.remaining_seconds()
+    if remaining <= 0 or budget.exhausted():
         return None, None
     with Solver(name=solver_name, bootstrap_with=clauses) as solver:
         if phases:
             solver.set_phases(phases)
+        conflicts = budget.remaining_operations()
+        if conflicts is not None:
+            solver.conf_budget(max(conflicts, 1))
         timer = threading.Timer(remaining, solver.interrupt)
         timer.start()
         try:
             status = solver.solve_limited(expect_interrupt=True)
         finally:
             timer.cancel()
+        budget.spend(solver.accum_stats().get("conflicts", 0))
+        if status is None and budget.bound is None:
+            budget.bound = "time" if budget.remaining_seconds() <= 0 else "operations"
         return status, (solver.get_model() if status else None)
 
 
-def _sat_residue(machine, ip, iq, cliques, lower, upper, deadline, max_gap, log, max_clauses: int, hint=None):
+def _sat_residue(machine, ip, iq, cliques, lower, upper, budget: WorkBudget, max_gap, log, max_clauses: int,
+                hint=None):
     """Ascending SAT search for closed covers with lower + gap states.
 
     Returns (labels or None, proven lower bound).
     """
     for gap in range(0, min(max_gap, upper - lower - 1) + 1):
-        if time.perf_counter() > deadline:
+        if budget.exhausted():
             break
         started = time.perf_counter()
         try:
-            model = _CoverModel(machine, ip, iq, cliques, gap, deadline, max_clauses)
+            model = _CoverModel(machine, ip, iq, cliques, gap, budget, max_clauses)
         except _Unsat:
             log.append({"gap": gap, "status": "unsat (encoding)", "seconds": time.perf_counter() - started})
             lower = max(lower, sum(len(v) for v in cliques.values()) + gap + 1)
@@ -308,7 +318,7 @@ def _sat_residue(machine, ip, iq, cliques, lower, upper, deadline, max_gap, log,
                         "clause_limit": max_clauses, "seconds": time.perf_counter() - started})
             break
         phases = model.phases(hint, cliques) if hint is not None else None
-        status, assignment = _solve_with_timeout(model.clauses, deadline, phases)
+        status, assignment = _solve_within(model.clauses, budget, phases)
         log.append({"gap": gap, "status": {True: "sat", False: "unsat", None: "timeout"}[status],
                     "variables": model.top, "clauses": len(model.clauses),
                     "seconds": time.perf_counter() - started})

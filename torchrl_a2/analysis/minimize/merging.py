@@ -1,12 +1,11 @@
 """Step 3: the upper bound, evidence-driven state merging with closure (a closed cover)."""
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
 from .._codes import unique_int, unique_inverse
 from ..moore import MooreMachine
+from .budget import WorkBudget
 from .observations import _colour_observations
 
 
@@ -191,7 +190,7 @@ class _Blocks:
                 self.promote(v)
 
 
-def _greedy_closed_partition(machine: MooreMachine, deadline: float) -> tuple[np.ndarray, np.ndarray]:
+def _greedy_closed_partition(machine: MooreMachine, budget: WorkBudget) -> tuple[np.ndarray, np.ndarray]:
     """Evidence-driven merging with closure.
 
     Returns a block label per raw state and the mask of the states placed on evidence
@@ -244,12 +243,12 @@ def _greedy_closed_partition(machine: MooreMachine, deadline: float) -> tuple[np
     roots = m.roots()
     confident = np.array(m.red, dtype=bool)[roots]
     blocks.place_by_observations(machine, deferred)
-    _merge_blocks(m, blocks.reds, deadline)
+    _merge_blocks(m, blocks.reds, budget)
     return m.roots(), confident
 
 
 def _repair_for_observations(machine: MooreMachine, labels: np.ndarray, confident: np.ndarray,
-                             deadline: float) -> np.ndarray:
+                             budget: WorkBudget) -> np.ndarray:
     """Re-places, in a closed cover, the states placed without evidence.
 
     The confident states keep their blocks (merging subsets of a closed cover's blocks
@@ -266,12 +265,13 @@ def _repair_for_observations(machine: MooreMachine, labels: np.ndarray, confiden
         else:
             first_of[b] = v
             blocks.promote(v)
-        if time.perf_counter() > deadline:
+        budget.spend()
+        if budget.exhausted():
             raise TimeoutError
     rest = np.flatnonzero(~confident)
     order = rest[np.argsort(machine.state_action[rest] < 0, kind="stable")].tolist()
     blocks.place_by_observations(machine, order)
-    _merge_blocks(m, blocks.reds, deadline)
+    _merge_blocks(m, blocks.reds, budget)
     return m.roots()
 
 
@@ -320,9 +320,10 @@ class _ObservationEvidence:
         return total
 
 
-def _merge_blocks(m: _ClosedMerger, reds: set, deadline: float) -> None:
-    """Merges whole blocks of one action while some merge stays consistent (best first)."""
-    while time.perf_counter() < deadline:
+def _merge_blocks(m: _ClosedMerger, reds: set, budget: WorkBudget) -> None:
+    """Merges whole blocks of one action while some merge stays consistent (best first), each
+    trial merge one operation of ``budget``; a pass, once started, is finished."""
+    while not budget.exhausted():
         roots = sorted({m.find(r) for r in reds})
         reds.clear()
         reds.update(roots)
@@ -336,6 +337,7 @@ def _merge_blocks(m: _ClosedMerger, reds: set, deadline: float) -> None:
             for i in range(len(group)):
                 for j in range(i + 1, len(group)):
                     s = m.trial(group[i], group[j])
+                    budget.spend()
                     if s > best[0]:
                         best = (s, group[i], group[j])
         if best[0] < 0:

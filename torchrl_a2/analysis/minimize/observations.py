@@ -1,12 +1,11 @@
 """Step 5: observation groups for fixed state blocks, and their lower bound."""
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
 from .._codes import unique_int, unique_inverse
 from ..moore import MooreMachine
+from .budget import WorkBudget
 
 
 _MAX_KEY = 2 ** 62  # combined integer keys stay below this (int64)
@@ -93,7 +92,7 @@ def _colour_observations(n_obs: int, t_obs: np.ndarray, g_src: np.ndarray, g_dst
     return colour, max(n_colours, 1)
 
 
-def _refine_for_observations(machine: MooreMachine, labels: np.ndarray, deadline: float,
+def _refine_for_observations(machine: MooreMachine, labels: np.ndarray, budget: WorkBudget,
                              max_rounds: int = 4) -> tuple[np.ndarray, list]:
     """Moves single raw states between blocks of their action to shrink the observation groups.
 
@@ -109,7 +108,7 @@ def _refine_for_observations(machine: MooreMachine, labels: np.ndarray, deadline
     Returns (labels, history of the number of observation groups).
     """
     refiner = _ObservationRefiner(machine, labels)
-    return refiner.run(deadline, max_rounds)
+    return refiner.run(budget, max_rounds)
 
 
 class _ObservationRefiner:
@@ -141,14 +140,17 @@ class _ObservationRefiner:
         self.colour, self.n_colours = _colour_observations(self.n_obs, self.obs, self.labels[self.src],
                                                            self.labels[self.dst], self.n_blocks)
 
-    def run(self, deadline: float, max_rounds: int) -> tuple[np.ndarray, list]:
+    def run(self, budget: WorkBudget, max_rounds: int) -> tuple[np.ndarray, list]:
+        """Up to ``max_rounds`` rounds, each a pass over the movable states (that many operations
+        of ``budget``); a round, once started, is finished."""
         history = [self.n_colours]
         if not self.candidates:
             return self.labels, history
         best = (self.n_colours, self.labels.copy())
         for _ in range(max_rounds):
-            if time.perf_counter() > deadline or not self._round():
+            if budget.exhausted() or not self._round():
                 break
+            budget.spend(len(self.candidates))
             self._colour()
             history.append(self.n_colours)
             if self.n_colours >= best[0]:
@@ -277,7 +279,7 @@ class _ObservationRefiner:
         labels[r] = choice
 
 
-def _observation_clique(n_obs, t_obs, g_src, g_dst, n_groups, deadline) -> int:
+def _observation_clique(n_obs, t_obs, g_src, g_dst, n_groups, budget: WorkBudget) -> int:
     """Size of a clique of pairwise incompatible raw observations (greedy): a lower bound."""
     if len(t_obs) == 0:
         return 1 if n_obs else 0
@@ -306,7 +308,8 @@ def _observation_clique(n_obs, t_obs, g_src, g_dst, n_groups, deadline) -> int:
     candidates = np.ones(n_obs, dtype=bool)
     for o in clique:
         candidates &= incompatible_with(o)
-    while candidates.any() and time.perf_counter() < deadline:
+    while candidates.any() and not budget.exhausted():
+        budget.spend()
         pick = np.flatnonzero(candidates)
         o = int(pick[np.argmax(n_entries[pick])])
         clique.append(o)
