@@ -14,7 +14,8 @@ One file, top to bottom, nothing of the package's own training or env code: only
    ``mask``), the Moore machine, its minimization and verification, the key machine, cycles and a DOT file,
    and the reduced machine run closed-loop in CartPole in place of the network.
 
-    python examples/analyze_other_policy.py              # about 1.5 minutes of one CPU core
+    python examples/analyze_other_policy.py              # about a minute of one CPU core
+    python examples/analyze_other_policy.py --full       # the longer run (twice the PPO frames): about 2 minutes
     python examples/analyze_other_policy.py --frames 1024 --max-steps 60 --qbn-steps 50 --episodes 8   # smoke run
 
 The GRU needs no memory on CartPole (the observation is the full state), so the machine mostly
@@ -42,7 +43,9 @@ from torchrl_a2.training.qbn import train_quantizer
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 parser.add_argument("--env", default="CartPole-v1", help="a gymnasium id with a discrete action space")
 parser.add_argument("--seed", type=int, default=0)
-parser.add_argument("--frames", type=int, default=40_000, help="PPO training frames")
+parser.add_argument("--full", action="store_true", help="the longer run: 40k PPO frames, 3000 QBN steps, 20 s "
+                    "for minimize() (the defaults: 20k, 1500, 5 s)")
+parser.add_argument("--frames", type=int, default=None, help="PPO training frames (default 20k; --full 40k)")
 parser.add_argument("--num-envs", type=int, default=8, help="envs stepped together (SerialEnv)")
 parser.add_argument("--rollout-len", type=int, default=64, help="steps per env per PPO batch")
 parser.add_argument("--epochs", type=int, default=4, help="PPO epochs per batch")
@@ -53,15 +56,17 @@ parser.add_argument("--eval-episodes", type=int, default=16)
 parser.add_argument("--qbn-episodes", type=int, default=16, help="episodes recorded to train OQ and HQ")
 parser.add_argument("--obs-code", type=int, default=16, help="OQ code width")
 parser.add_argument("--hidden-code", type=int, default=32, help="HQ code width")
-parser.add_argument("--qbn-steps", type=int, default=3000, help="gradient steps per quantizer")
+parser.add_argument("--qbn-steps", type=int, default=None, help="gradient steps per quantizer (default 1500; --full 3000)")
 parser.add_argument("--episodes", type=int, default=32, help="episodes recorded for the Moore machine")
-parser.add_argument("--time-limit", type=float, default=20.0, help="seconds for minimize()")
-parser.add_argument("--out", default="runs/example_other_policy", help="where the DOT/SVG diagrams go")
+parser.add_argument("--time-limit", type=float, default=None, help="seconds for minimize() (default 5; --full 20)")
+parser.add_argument("--out", default="runs/analyze_other_policy", help="where the DOT/SVG diagrams go")
 parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest for these small nets)")
 args = parser.parse_args()
+for name, quick, full in (("frames", 20_000, 40_000), ("qbn_steps", 1500, 3000), ("time_limit", 5.0, 20.0)):
+    if getattr(args, name) is None:
+        setattr(args, name, full if args.full else quick)
 
 torch.set_num_threads(args.threads)  # 1 thread is ~10x faster than 2 for these small nets
-torch.set_flush_denormal(True)  # denormal floats slowed training by ~25% here
 torch.manual_seed(args.seed)
 start = time.perf_counter()
 

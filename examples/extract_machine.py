@@ -1,7 +1,7 @@
 """Steps six to nine on the shipped quantized DOB-net: record codes, build the Moore machine network,
 minimize it (verified, with a lower bound), keep the key states, find the cyclic switchings, draw them.
 
-    python examples/extract_machine.py --episodes 400 --out runs/example_extract
+    python examples/extract_machine.py --episodes 400 --out runs/extract_machine
 """
 import argparse
 from pathlib import Path
@@ -13,13 +13,14 @@ from torchrl_a2.analysis.diagrams import kmmn_to_dot, render, write_dot
 from torchrl_a2.analysis.keymachine import KeyMooreMachine
 from torchrl_a2.analysis.switching import analyse_cycles
 from torchrl_a2.envs import DisturbedPlatformEnv
+from torchrl_a2.extraction import recorded_steps, tree_warning
 from torchrl_a2.pretrained import load_pretrained
 
 parser = argparse.ArgumentParser()
 parser.add_argument("--episodes", type=int, default=400, help="recorded episodes (paper: 400)")
 parser.add_argument("--key-episodes", type=int, default=20, help="episodes studied for key states (paper: 20)")
 parser.add_argument("--threshold", type=float, default=0.85, help="attention fraction of a key state (paper: 85%)")
-parser.add_argument("--out", default="runs/example_extract")
+parser.add_argument("--out", default="runs/extract_machine", help="directory the diagrams go to")
 args = parser.parse_args()
 torch.set_num_threads(1)
 out = Path(args.out)
@@ -38,6 +39,11 @@ reduced = minimize(mmn, time_limit=20.0)
 print(f"states {mmn.n_states} -> {reduced.n_states} (lower bound {reduced.lower_bound}, "
       f"proven minimal: {reduced.proven_minimal}); observations {mmn.n_observations} -> {reduced.n_observations}")
 print("verified on the data:", bool(reduced.verify(data)))
+# A machine whose states are not revisited (more raw states than half the recorded steps) only replays
+# the recording: it is said here, with what it means and what to do.
+warning = tree_warning(mmn.n_states, recorded_steps(mmn), reduced.n_states)
+if warning:
+    print("warning:", warning)
 
 # 4. Key states: visited by >= 85% of the first 20 episodes; relay states in between are skipped.
 key = KeyMooreMachine.from_machine(reduced, episodes=args.key_episodes, threshold=args.threshold)

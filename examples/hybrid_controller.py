@@ -8,6 +8,7 @@ its change. Everything is fitted to the network's closed loop (the network never
     python examples/hybrid_controller.py --episodes 64 --rounds 1 --eval-episodes 64
 """
 import argparse
+from pathlib import Path
 
 import torch
 
@@ -22,7 +23,7 @@ parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 parser.add_argument("--episodes", type=int, default=400, help="closed-loop episodes of the network to fit on")
 parser.add_argument("--rounds", type=int, default=2, help="imitation rounds on the controller's own closed loop")
 parser.add_argument("--eval-episodes", type=int, default=1000)
-parser.add_argument("--out", default="hybrid_controller.pt")
+parser.add_argument("--out", default="runs/hybrid_controller", help="directory the controller is written to")
 args = parser.parse_args()
 
 # Fit: the network's closed loop, then rounds of imitation on the controller's own.
@@ -44,8 +45,11 @@ print("episode 0, x axis, first 40 modes:", "".join("-=+"[m] for m in modes[:40,
       f"({AXIS_MODES[0]} -, {AXIS_MODES[1]} =, {AXIS_MODES[2]} +)")
 
 # Saved without pickled code, loaded back, and compared on the same fixed-seed episodes.
-save_hybrid(args.out, ctrl, fit)
-ctrl = load_hybrid(args.out)
+path = Path(args.out) / "controller.pt"
+path.parent.mkdir(parents=True, exist_ok=True)
+save_hybrid(path, ctrl, fit)
+print("wrote", path)
+ctrl = load_hybrid(path)
 for name, policy in [("hybrid controller", ctrl), ("DOB-net", net.policy),
                      ("DOB + PD with lead (tuned)", make_reference("dob-pd-lead")), ("DOB + PD", make_reference("dob-pd"))]:
     s = evaluate(policy, episodes=args.eval_episodes, seed=0).summary()

@@ -18,7 +18,7 @@ from torchrl_a2.training import ImitationConfig, imitate
 from torchrl_a2.training.qbn import collect_rollout_data, fit_balanced_ternary, refine_codebook, train_quantizer
 
 parser = argparse.ArgumentParser()
-parser.add_argument("--out", default="runs/example_quantize")
+parser.add_argument("--out", default="runs/quantize_dobnet", help="directory the quantized net and its finetuning state go to")
 parser.add_argument("--episodes", type=int, default=50, help="episodes recorded for the quantizers (paper: 400)")
 parser.add_argument("--eval-episodes", type=int, default=100, help="fixed-seed episodes each net is measured on")
 parser.add_argument("--imitation-episodes", type=int, default=64, help="closed-loop episodes per imitation round")

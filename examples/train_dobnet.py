@@ -1,7 +1,7 @@
 """Step one: train a DOB-net (distillation from the privileged teacher, then backprop through the
 dynamics) and compare it with the classical references on the same episodes.
 
-    python examples/train_dobnet.py --out runs/example_train --rounds 4 --iterations 20
+    python examples/train_dobnet.py --out runs/train_dobnet --rounds 4 --iterations 20
 """
 import argparse
 
@@ -13,7 +13,7 @@ from torchrl_a2.modules import DOBNet, DOBNetConfig, save_dobnet
 from torchrl_a2.training import BackpropConfig, DistillConfig, backprop_finetune, distill
 
 parser = argparse.ArgumentParser()
-parser.add_argument("--out", default="runs/example_train")
+parser.add_argument("--out", default="runs/train_dobnet", help="directory the net and its training state go to")
 parser.add_argument("--rounds", type=int, default=4, help="DAgger rounds (the shipped net used 60)")
 parser.add_argument("--iterations", type=int, default=20, help="backprop iterations (the shipped net used 800)")
 parser.add_argument("--episodes", type=int, default=200, help="evaluation episodes")

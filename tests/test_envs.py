@@ -132,15 +132,20 @@ def test_gymnasium_same_trajectory_as_torchrl():
         states.append(td["next", "observation"][0].clone())
         rewards.append(td["next", "reward"].item())
         td = td["next"].clone()
-    genv = gym.make("torchrl_a2/DisturbedPlatform-v0")
-    obs, info = genv.reset(seed=11)
-    for k, a in enumerate(actions):
-        obs, r, term, trunc, info = genv.step(a.numpy())
-        np.testing.assert_array_equal(obs["observation"], states[k].numpy())  # one step function: bit-identical
-        assert r == pytest.approx(rewards[k], abs=1e-5)
-    assert trunc and not term
-    with pytest.raises(ValueError, match="shape"):
-        genv.step(np.zeros(4, dtype=np.float32))
+    # In newtons, as the TorchRL env; normalized (the default), a / bound: bound 2 keeps it bit-exact.
+    for kwargs, scale in (({"normalize_action": False}, 1.0), ({}, 0.5)):
+        genv = gym.make("torchrl_a2/DisturbedPlatform-v0", **kwargs)
+        obs, info = genv.reset(seed=11)
+        for k, a in enumerate(actions):
+            obs, r, term, trunc, info = genv.step(a.numpy() * scale)
+            np.testing.assert_array_equal(obs["observation"], states[k].numpy())  # one step function: bit-identical
+            assert r == pytest.approx(rewards[k], abs=1e-5)
+            assert obs in genv.observation_space
+        assert trunc and not term
+        with pytest.raises(ValueError, match="shape"):
+            genv.step(np.zeros(4, dtype=np.float32))
+        with pytest.raises(RuntimeError, match="episode ended.*call reset"):
+            genv.unwrapped.step(np.zeros(3, dtype=np.float32))
 
 
 def test_gymnasium_options_and_wrapper():
@@ -151,6 +156,12 @@ def test_gymnasium_options_and_wrapper():
     wrapped = GymWrapper(genv.unwrapped)
     td = wrapped.rollout(3)
     assert td["observation"].shape == (3, 6) and td["prev_action"].shape == (3, 3)
+    with pytest.raises(ValueError, match="initial_position range"):
+        genv.reset(options={"initial_state": np.full(6, 5.0)})
+    with pytest.raises(ValueError, match="amplitudes sum to more"):
+        genv.reset(options={"disturbance_params": {**params, "amplitude": np.full((3, 1), 9.0)}})
+    with pytest.raises(ValueError, match="unknown reset option.*'initial_sate'"):
+        genv.reset(options={"initial_sate": np.zeros(6)})
 
 
 def test_disturbance_value_over_a_time_grid_matches_pointwise():

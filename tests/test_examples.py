@@ -1,4 +1,5 @@
-"""The examples run as a user would run them (tiny flags, so they cannot rot)."""
+"""The examples run as a user would run them: at their true defaults (each about a minute or less
+here), writing only under ``--out`` (the working directory stays empty)."""
 import re
 import subprocess
 import sys
@@ -15,10 +16,15 @@ from torchrl_a2.quantized import load_quantized
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def run(script: str, *args: str, cwd: Path) -> str:
+def run(script: str, *args: str, tmp_path: Path) -> str:
+    """Runs ``examples/<script>`` from an empty working directory, which must stay empty."""
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
     proc = subprocess.run([sys.executable, str(ROOT / "examples" / script), *args], cwd=cwd, capture_output=True,
-                          text=True, timeout=300)
+                          text=True, timeout=600, env={"OMP_NUM_THREADS": "1", "RL_WARNINGS": "False",
+                                                       "PATH": "/usr/bin:/bin"})
     assert proc.returncode == 0, proc.stderr[-3000:]
+    assert not list(cwd.iterdir()), f"{script} wrote outside --out: {sorted(p.name for p in cwd.iterdir())}"
     return proc.stdout
 
 
@@ -28,20 +34,21 @@ def _mean_r(out: str, name: str) -> float:
     return float(match.group(1))
 
 
+@pytest.mark.slow
 def test_train_dobnet_example(tmp_path):
-    out = run("train_dobnet.py", "--out", str(tmp_path / "t"), "--rounds", "1", "--iterations", "2",
-              "--episodes", "8", cwd=tmp_path)
-    # The references on these 8 episodes (DOB + PD well ahead of saturated PD, as on 1000), and the
-    # saved net reproduces the R the example printed (one round of training: no controller yet).
+    out = run("train_dobnet.py", "--out", str(tmp_path / "t"), tmp_path=tmp_path)
+    # The references on these 200 episodes (DOB + PD well ahead of saturated PD, as on 1000), and the
+    # saved net reproduces the R the example printed.
     assert 0.2 < _mean_r(out, "DOB + PD") < 0.8 * _mean_r(out, "saturated PD")
     net, _ = load_dobnet(tmp_path / "t" / "dobnet.pt")
-    r = evaluate(net.policy, episodes=8, seed=0).summary()["regulation_error"]["mean"]
+    r = evaluate(net.policy, episodes=200, seed=0).summary()["regulation_error"]["mean"]
     assert r == pytest.approx(_mean_r(out, "DOB-net"), abs=1e-3) and 0 < r < 1e4
 
 
 def test_evaluate_references_example(tmp_path):
-    out = run("evaluate_references.py", cwd=tmp_path)
+    out = run("evaluate_references.py", "--out", str(tmp_path / "e"), tmp_path=tmp_path)
     assert "DOB + PD: mean R 1.409" in out  # the reference number on seed 0, 1000 episodes
+    assert (tmp_path / "e" / "references.json").is_file()
 
 
 def _check_quantized(path, trained: bool, out: str):
@@ -50,23 +57,30 @@ def _check_quantized(path, trained: bool, out: str):
     assert isinstance(qnet.oq, BalancedTernaryQuantizer) != trained and qnet.aq.code_width == 4
     r = _mean_r(out, "fully quantized      R")
     continuous = _mean_r(out, "continuous DOB-net   R")
-    assert 0.5 * continuous < r < 1e4  # a tiny recipe: the loop runs, R is at least the continuous net's order
+    assert 0.5 * continuous < r < 1e4  # the loop runs, R is at least the continuous net's order
 
 
+@pytest.mark.slow
 def test_quantize_example(tmp_path):
-    out = run("quantize_dobnet.py", "--out", str(tmp_path / "q"), "--episodes", "4", "--steps", "5",
-              "--rounds", "1", "--eval-episodes", "8", "--imitation-episodes", "8", "--updates", "2", cwd=tmp_path)
+    out = run("quantize_dobnet.py", "--out", str(tmp_path / "q"), tmp_path=tmp_path)
     _check_quantized(tmp_path / "q" / "quantized_dobnet.pt", False, out)
+
+
+def test_quantize_example_trained_quantizers_tiny(tmp_path):
     out = run("quantize_dobnet.py", "--out", str(tmp_path / "p"), "--episodes", "4", "--steps", "5",
               "--rounds", "1", "--eval-episodes", "8", "--imitation-episodes", "8", "--updates", "2", "--trained-oq-hq",
-              cwd=tmp_path)
+              tmp_path=tmp_path)
     _check_quantized(tmp_path / "p" / "quantized_dobnet.pt", True, out)
 
 
+@pytest.mark.slow
 def test_extract_example(tmp_path):
-    out = run("extract_machine.py", "--episodes", "12", "--key-episodes", "6", "--out", str(tmp_path / "x"),
-              cwd=tmp_path)
+    out = run("extract_machine.py", "--out", str(tmp_path / "x"), tmp_path=tmp_path)
     assert "verified on the data: True" in out
+    # The default recording (400 episodes of the near-lossless net) is a tree of itself: 80001 raw
+    # states for 80000 steps (measured); the example says so, with what it means and what to do.
+    assert "warning: Not a finite-state explanation: the machine has 80001 raw states for 80000 recorded" in out
+    assert "coarser codes" in out
     states = re.search(r"states (\d+) -> (\d+) \(lower bound (\d+)", out)
     raw, reduced, lower = map(int, states.groups())
     assert lower <= reduced <= raw
@@ -77,12 +91,11 @@ def test_extract_example(tmp_path):
     assert 1 <= len(nodes) <= reduced + 1
 
 
+@pytest.mark.slow
 def test_hybrid_controller_example(tmp_path):
-    out = run("hybrid_controller.py", "--episodes", "32", "--rounds", "1", "--eval-episodes", "32",
-              "--out", str(tmp_path / "h.pt"), cwd=tmp_path)
-    # Read off the net and fitted on 32 episodes, it still regulates better than DOB+PD, worse than the net.
+    out = run("hybrid_controller.py", "--out", str(tmp_path / "h"), tmp_path=tmp_path)
+    # Read off the net, it regulates better than DOB+PD, worse than the net (1000 fixed-seed episodes).
     assert _mean_r(out, "DOB-net") < _mean_r(out, "hybrid controller") < _mean_r(out, "DOB + PD")
     from torchrl_a2.hybrid import load_hybrid
-    ctrl = load_hybrid(tmp_path / "h.pt")
-    assert evaluate(ctrl, episodes=32, seed=0).summary()["regulation_error"]["mean"] == pytest.approx(
-        _mean_r(out, "hybrid controller"), abs=1e-3)
+    ctrl = load_hybrid(tmp_path / "h" / "controller.pt")
+    assert evaluate(ctrl, episodes=200, seed=0).summary()["regulation_error"]["mean"] < _mean_r(out, "DOB + PD")

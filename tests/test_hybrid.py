@@ -102,6 +102,9 @@ def test_hybrid_command_and_pipeline_stage_write_summary_and_report(tmp_path):
     assert summary["episodes"] == 16 and set(summary["regulation_error"]) >= {"mean", "median", "q10", "q90"}
     assert set(summary["compared"]) >= {"dobnet", "quantized", "dob-pd", "dob-pd-lead"}
     assert summary["parameters"]["hybrid"] == 150 < summary["parameters"]["network"]
+    from torchrl_a2.artifacts import SCHEMA_VERSION
+    assert summary["schema_version"] == SCHEMA_VERSION  # and the evaluation's, which it compares with
+    assert json.loads((out / "evaluation" / "metrics.json").read_text())["schema_version"] == SCHEMA_VERSION
     assert (out / "stages" / "evaluate.json").exists()  # the comparison's evaluation ran first
     assert main(["hybrid", "--out", str(tmp_path / "x"), "--checkpoint", str(tmp_path / "missing.pt")]) == 2
     assert main(["evaluate", "--policy", str(out / "hybrid" / "controller.pt"), "--episodes", "16", "--json",

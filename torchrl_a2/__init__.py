@@ -5,6 +5,9 @@ stays light):
 
     >>> from torchrl_a2 import DisturbedPlatformEnv, DOBNet, insert_quantizers, MooreMachine, minimize
     >>> from torchrl_a2 import KeyMooreMachine, evaluate, load_pretrained
+    >>> from torchrl_a2 import A2Error, errors  # every error the package raises on purpose
+
+Importing it registers the gymnasium twin ``torchrl_a2/DisturbedPlatform-v0`` (200 steps an episode).
 """
 from __future__ import annotations
 
@@ -31,9 +34,19 @@ _EXPORTS = {
     "HybridConfig": "torchrl_a2.hybrid",
     "AxisMooreNet": "torchrl_a2.modules", "AxisMooreNetConfig": "torchrl_a2.modules",
     "imitate_axis_machine": "torchrl_a2.training",
+    "A2Error": "torchrl_a2.errors",
 }
 
-__all__ = ["__version__", *_EXPORTS]
+__all__ = ["__version__", "errors", *_EXPORTS]
+
+# The package's error types (one hierarchy under ``A2Error``): a module that imports nothing.
+from torchrl_a2 import errors  # noqa: E402
+
+# The gymnasium twin, registered on import (``gym.make("torchrl_a2:torchrl_a2/DisturbedPlatform-v0")``
+# works from a process that never imported the package): a string entry point, so no torch is loaded.
+from torchrl_a2.envs.registration import register_gymnasium as _register_gymnasium  # noqa: E402
+
+_register_gymnasium()
 
 
 def __getattr__(name: str):

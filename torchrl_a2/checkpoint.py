@@ -1,7 +1,9 @@
 """Checkpoints: state dicts with their config, written atomically, refused when they do not match."""
 from __future__ import annotations
 
+import dataclasses
 import json
+import math
 from pathlib import Path
 
 import torch
@@ -9,7 +11,8 @@ from tensordict import TensorDictBase
 
 from torchrl_a2.artifacts import ArtifactError, atomic_write_json, atomic_write_text, load_torch, save_torch
 
-__all__ = ["save_checkpoint", "load_checkpoint", "atomic_write_text", "atomic_write_json", "CheckpointError"]
+__all__ = ["save_checkpoint", "load_checkpoint", "atomic_write_text", "atomic_write_json", "CheckpointError",
+           "MissingCheckpoint", "check_config_fields", "probe_module", "build_module"]
 
 FORMAT = "torchrl_a2"
 
@@ -70,9 +73,42 @@ class MissingCheckpoint(CheckpointError, FileNotFoundError):
     """The checkpoint file does not exist."""
 
 
+# Where each kind of checkpoint keeps what its loader reads: dotted paths into the payload and the
+# type each must have (None: any), checked before the loader looks, so it reads them without a
+# KeyError or an AttributeError.
+_REQUIRED = {
+    "dobnet": (("config.net", dict), ("state_dict", dict)),
+    "quantized_dobnet": (("config.net", dict), ("state_dict", dict)),
+    "axis_moore_net": (("config.net", dict), ("config.observation", dict), ("state_dict", dict)),
+    "qbn": (("state_dict", dict),),
+    "hybrid_controller": (("config.bound", None), ("config.dt", None), ("state", dict), ("state.law", torch.Tensor),
+                          ("state.guard_weight", torch.Tensor), ("state.guard_bias", torch.Tensor),
+                          ("state.mass", None), ("state.gravity", None)),
+}
+# Config sections a kind may leave out, but that are an object (or null) when there.
+_OPTIONAL = {"quantized_dobnet": ("observation", "action", "hidden")}
+# The payload entries that hold weights (state dicts, a controller's tensors): every floating tensor
+# in them must be finite. A resumable training state keeps its model's under "model".
+_WEIGHTS = ("state_dict", "model", "state")
+
+
 def load_checkpoint(path, kind: str | None = None, expect_config: dict | None = None) -> dict:
     """Loads a checkpoint (tensors and plain containers only); raises :class:`CheckpointError` naming
-    the file and the mismatch."""
+    the file and the mismatch.
+
+    Besides its format, kind and config, the payload's structure is checked (the entries the loader
+    of its kind reads are there, state dicts map names to tensors) and every weight must be finite:
+    a single ``inf`` or ``NaN`` is refused, naming the parameter.
+
+    Examples:
+        >>> import tempfile, os, torch
+        >>> p = os.path.join(tempfile.mkdtemp(), "net.pt")
+        >>> save_checkpoint(p, "demo", {}, {"state_dict": {"w": torch.tensor([1.0, float("inf")])}})
+        >>> load_checkpoint(p)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        torchrl_a2.checkpoint.CheckpointError: .../net.pt: weight 'state_dict.w' holds 1 non-finite value(s) (inf or NaN) of 2; refused
+    """
     path = Path(path)
     try:
         payload = load_torch(path)  # weights_only=True: a crafted pickle is refused, never run
@@ -84,8 +120,165 @@ def load_checkpoint(path, kind: str | None = None, expect_config: dict | None = 
         raise CheckpointError(f"{path} is not a torchrl_a2 checkpoint")
     if kind is not None and payload.get("kind") != kind:
         raise CheckpointError(f"{path} holds a {payload.get('kind')!r} checkpoint, expected {kind!r}")
+    _check_structure(path, payload)
     if expect_config is not None:
         mismatch = _diff(expect_config, payload.get("config", {}))
         if mismatch:
             raise CheckpointError(f"{path} was written for another config: " + "; ".join(mismatch))
+    _check_weights(path, payload)
     return payload
+
+
+def _check_structure(path: Path, payload: dict) -> None:
+    """A string ``kind``, an object ``config``, the entries the loader of that kind reads, and
+    state dicts (``state_dict``, ``model``) that map parameter names to tensors."""
+    found = payload.get("kind")
+    if not isinstance(found, str):
+        raise CheckpointError(f"{path}: 'kind' must be a string, found {type(found).__name__}")
+    if not isinstance(payload.get("config", {}), dict):
+        raise CheckpointError(f"{path}: 'config' must be a dict, found {type(payload['config']).__name__}")
+    for dotted, kind in _REQUIRED.get(found, ()):
+        node = payload
+        for i, part in enumerate(dotted.split(".")):
+            if not isinstance(node, dict) or part not in node:
+                where = ".".join(dotted.split(".")[:i]) or "the payload"
+                raise CheckpointError(f"{path}: a {found!r} checkpoint needs {dotted!r}, "
+                                      f"which {where} does not hold")
+            node = node[part]
+        if kind is not None and not isinstance(node, kind):
+            raise CheckpointError(f"{path}: {dotted!r} must be a {kind.__name__}, found {type(node).__name__}")
+    for section in _OPTIONAL.get(found, ()):
+        value = payload.get("config", {}).get(section)
+        if value is not None and not isinstance(value, dict):
+            raise CheckpointError(f"{path}: 'config.{section}' must be a dict or None, found {type(value).__name__}")
+    for key in ("state_dict", "model"):
+        if key in payload:
+            sd = payload[key]
+            if not isinstance(sd, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor)
+                                                   for k, v in sd.items()):
+                raise CheckpointError(f"{path}: {key!r} must map parameter names to tensors")
+
+
+def _check_weights(path: Path, payload: dict) -> None:
+    """Refuses a weight (floating tensor under :data:`_WEIGHTS`) holding inf or NaN, naming it."""
+    for name, tensor in _tensors(payload, _WEIGHTS):
+        if (tensor.is_floating_point() or tensor.is_complex()) and tensor.numel():
+            bad = int((~torch.isfinite(tensor)).sum())
+            if bad:
+                raise CheckpointError(f"{path}: weight {name!r} holds {bad} non-finite value(s) (inf or NaN) "
+                                      f"of {tensor.numel()}; refused")
+
+
+def _tensors(obj, keys=None, prefix: str = ""):
+    """``(dotted name, tensor)`` of every tensor in ``obj`` (under ``keys`` at the top level)."""
+    if isinstance(obj, torch.Tensor):
+        yield prefix, obj
+    elif isinstance(obj, dict):
+        for k, v in obj.items():
+            if keys is None or k in keys:
+                yield from _tensors(v, None, f"{prefix}.{k}" if prefix else str(k))
+    elif isinstance(obj, (list, tuple)):
+        for i, v in enumerate(obj):
+            yield from _tensors(v, None, f"{prefix}[{i}]")
+
+
+# What building a module from a config's values may raise on values no release wrote.
+_BUILD_ERRORS = (TypeError, ValueError, KeyError, IndexError, AttributeError, RuntimeError, OverflowError,
+                 ZeroDivisionError)
+
+
+def _what(value) -> str:
+    return f"the {type(value).__name__} {value!r}"[:120]
+
+
+def check_config_fields(path, section: str, values, config_cls) -> None:
+    """Refuses (:class:`CheckpointError`, naming the file and the field) a checkpoint's config
+    section ``section`` (e.g. ``config.net``) whose entries are not the fields of the dataclass
+    ``config_cls``, or whose values are not of their kind: an int field a positive int, a float
+    field a finite number, a tuple field a list of non-negative ints. Nothing is built."""
+    if not isinstance(values, dict):
+        raise CheckpointError(f"{path}: field {section!r} must be an object, got {_what(values)}")
+    fields = {f.name: f for f in dataclasses.fields(config_cls)}
+    unknown = sorted(set(values) - set(fields), key=str)
+    if unknown:
+        raise CheckpointError(f"{path}: field {section!r} holds unknown entries {unknown}; expected some of "
+                              f"{sorted(fields)}")
+    for name, value in values.items():
+        default, where = fields[name].default, f"{section}.{name}"
+        if isinstance(default, bool):
+            ok, expected = isinstance(value, bool), "a bool"
+        elif isinstance(default, int):
+            ok = isinstance(value, int) and not isinstance(value, bool) and value >= 1
+            expected = "a positive int"
+        elif isinstance(default, float):
+            ok = (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value))
+            expected = "a finite number"
+        elif isinstance(default, tuple):
+            ok = isinstance(value, (list, tuple)) and all(
+                isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in value)
+            expected = "a list of non-negative ints"
+        else:
+            continue
+        if not ok:
+            raise CheckpointError(f"{path}: field {where!r} must be {expected}, got {_what(value)}")
+
+
+def probe_module(path, build, section: str):
+    """``build()`` run on the meta device (no memory allocated, whatever sizes the config holds):
+    the module's skeleton, or a :class:`CheckpointError` naming the file and ``section``, the
+    config field it is built from."""
+    import warnings
+
+    try:
+        with torch.device("meta"), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # a probe: e.g. torch's notice on a zero-width layer, refused after
+            return build()
+    except CheckpointError:
+        raise
+    except _BUILD_ERRORS as err:
+        raise CheckpointError(f"{path}: field {section!r} does not describe a module: {err}") from err
+
+
+def build_module(path, build, state_dict: dict, section: str, sections: dict | None = None):
+    """``build()``'s module with the checkpoint's ``state_dict`` loaded, the config values it is
+    built from checked first (:class:`CheckpointError` naming the file and ``section``, the config
+    field it reads; ``sections`` maps a weight-name prefix to the field of its submodule): it is
+    built on the meta device (:func:`probe_module`), its weights' names and shapes compared with
+    the file's, and only then built for real, so no allocation is sized by a number of the file
+    before it is checked.
+
+    Examples:
+        >>> import torch
+        >>> sd = torch.nn.Linear(2, 3).state_dict()
+        >>> build_module("net.pt", lambda: torch.nn.Linear(2, 3), sd, "config.net").out_features
+        3
+        >>> build_module("net.pt", lambda: torch.nn.Linear(2, 10 ** 12), sd, "config.net")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        torchrl_a2.checkpoint.CheckpointError: net.pt: the weights do not match field 'config.net': weight 'state_dict.weight' has shape [3, 2] in the file, but the config makes it [1000000000000, 2]
+    """
+    probe = probe_module(path, build, section)
+    field = lambda name: next((f for prefix, f in (sections or {}).items() if name.startswith(prefix)),  # noqa: E731
+                              section)
+    expected = {k: tuple(v.shape) for k, v in probe.state_dict().items()}
+    del probe
+    found = {k: tuple(v.shape) for k, v in state_dict.items()}
+    missing, unexpected = sorted(set(expected) - set(found)), sorted(set(found) - set(expected))
+    if missing or unexpected:
+        names = missing or unexpected
+        raise CheckpointError(f"{path}: the weights do not match field {field(names[0])!r}: "
+                              + "; ".join(f"{what} {names[:3]}" + (f" and {len(names) - 3} more" if len(names) > 3
+                                                                    else "")
+                                          for what, names in (("missing", missing), ("unexpected", unexpected))
+                                          if names))
+    for name in expected:
+        if expected[name] != found[name]:
+            raise CheckpointError(f"{path}: the weights do not match field {field(name)!r}: weight "
+                                  f"'state_dict.{name}' has shape {list(found[name])} in the file, but the config "
+                                  f"makes it {list(expected[name])}")
+    try:
+        module = build()
+        module.load_state_dict(state_dict)
+    except _BUILD_ERRORS as err:
+        raise CheckpointError(f"{path}: the weights do not match field {section!r}: {err}") from err
+    return module

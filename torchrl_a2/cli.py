@@ -69,6 +69,9 @@ def _cmd_evaluate(args) -> int:
     from torchrl_a2.evaluation import evaluate
 
     torch.set_num_threads(1)
+    if args.json and args.json != "-":  # a path that cannot be written is refused before the evaluation runs
+        from torchrl_a2.pipeline import check_output_file
+        check_output_file(args.json, "--json")
     device = _device(args)
     rows = {}
     for name in args.policy:
@@ -97,6 +100,26 @@ def _load_config(args) -> dict:
     return load_config(getattr(args, "preset", None), getattr(args, "config", None))
 
 
+def _resolved(args, config: dict) -> dict:
+    """``config`` with ``--seed`` and every ``--set`` applied (a wrong path or type: ``ValueError``, exit 2)."""
+    from torchrl_a2.presets.overrides import apply_overrides
+
+    if args.seed is not None:
+        config = {**config, "seed": args.seed}
+    return apply_overrides(config, getattr(args, "overrides", None) or [])
+
+
+def _print_config(config: dict) -> int:
+    """``--print-config``: the resolved config, checked, as JSON on stdout; nothing runs."""
+    import json
+
+    from torchrl_a2.pipeline import validate_config
+
+    validate_config(config)
+    print(json.dumps(config, indent=2))
+    return 0
+
+
 def _cmd_train(args) -> int:
     import torch
     from torchrl_a2.training.recipes import train_dobnet
@@ -104,17 +127,50 @@ def _cmd_train(args) -> int:
     torch.set_num_threads(1)
     from torchrl_a2.pipeline import apply_run_seed, validate_config
 
-    preset = _load_config(args)
-    if args.seed is not None:
-        preset["seed"] = args.seed
+    preset = _resolved(args, _load_config(args))
+    if args.print_config:
+        return _print_config(preset)
     validate_config({**preset, "source": "cli"})  # a bad option is refused before anything is written
+    from torchrl_a2.artifacts import DirectoryLock
+    from torchrl_a2.pipeline import check_output_directory
+
+    # --out: new, empty, or a training directory (which resumes); a file, a directory of something
+    # else or a symlink out of it is refused before anything is written.
+    check_output_directory(args.out, "training directory (dobnet.pt, logs, *_state.pt)", _train_entry)
     device = _device(args)
-    _, metrics = train_dobnet(apply_run_seed(preset), args.out, logger=args.logger, progress=not args.no_progress,
-                              device=device)
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    lock = DirectoryLock(args.out).acquire()  # one training at a time in a directory (the second refused)
+    try:
+        check_output_directory(args.out, "training directory (dobnet.pt, logs, *_state.pt)", _train_entry)
+        _, metrics = train_dobnet(apply_run_seed(preset), args.out, logger=args.logger,
+                                  progress=not args.no_progress, device=device)
+    finally:
+        lock.release()
     ev = metrics["evaluation"]
     print(f"wrote {Path(args.out) / 'dobnet.pt'}: mean R {ev['regulation_error']['mean']:.3f}, "
           f"mean reward {ev['reward']['mean']:.1f} on {ev['episodes']} episodes")
     return 0
+
+
+def _train_entry(name: str) -> bool:
+    """Whether an entry of a directory is one ``torchrl-a2 train --out`` writes."""
+    from torchrl_a2.pipeline import TRAIN_ENTRIES
+    return name in TRAIN_ENTRIES or name.endswith("_state.pt")
+
+
+def _stage_config(args, stage: str) -> dict:
+    """The config a stage command runs: the preset or file (``pipeline`` without either: its embedded
+    default), then ``--explain``, ``--seed`` and ``--set``."""
+    from torchrl_a2 import pipeline
+
+    if stage == "pipeline":
+        config = (_load_config(args) if (args.config or args.preset)
+                  else pipeline.default_config(args.explain or pipeline.DEFAULT_EXPLAIN))
+    else:
+        config = {**_load_config(args), "source": "cli"}
+    if getattr(args, "explain", None) is not None:
+        config["explain"] = args.explain
+    return _resolved(args, config)
 
 
 def _cmd_stage(stage: str):
@@ -129,19 +185,14 @@ def _cmd_stage(stage: str):
             print(f"wrote {pipeline.rebuild_report(args.run_dir)}")
             return 0
         logger = None if getattr(args, "logger", "none") == "none" else args.logger
-        if stage == "pipeline":
-            config = (_load_config(args) if (args.config or args.preset)
-                      else pipeline.default_config(args.explain or pipeline.DEFAULT_EXPLAIN))
-        else:
-            config = {**_load_config(args), "source": "cli"}
-        if args.seed is not None:
-            config["seed"] = args.seed
-        if getattr(args, "explain", None) is not None:
-            config["explain"] = args.explain
+        config = _stage_config(args, stage)
+        if args.print_config:
+            return _print_config(config)
         device = _device(args)
         if stage == "pipeline":
             pipeline.run_pipeline(args.out, config, force=args.force, logger=logger, progress=not args.no_progress,
                                   device=device)
+            _print_warnings(Path(args.out) / "machine" / "summary.json")
             return 0
         out = pipeline.run_stage(stage, config, args.out, args.checkpoint, force=args.force, logger=logger,
                                  progress=not args.no_progress, device=device)
@@ -154,14 +205,32 @@ def _cmd_stage(stage: str):
                   f"{summary['parameters']['hybrid']} parameters")
         else:
             print(json.dumps(json.loads(out.read_text()).get("sizes", {}), indent=2))
+            _print_warnings(out)
         return 0
     return run
 
 
+def _print_warnings(summary_path: Path) -> None:
+    """The ``warnings`` of an extraction's ``summary.json`` (e.g. a machine that is only a tree of its
+    recording), each on stderr as ``warning: ...``; nothing for a summary without any (a previous
+    release's too) or where there is none."""
+    import json
+
+    if not summary_path.is_file():
+        return
+    try:
+        warnings = json.loads(summary_path.read_text()).get("warnings", [])
+    except (ValueError, AttributeError):  # the stage wrote it just now; a damaged one is the report's to refuse
+        return
+    for warning in warnings if isinstance(warnings, list) else []:
+        print(f"warning: {warning}", file=sys.stderr)
+
+
 def _cmd_sweep(args) -> int:
-    from torchrl_a2.sweep import load_sweep, require_ray, run_sweep
+    from torchrl_a2.sweep import check_sweep_directory, load_sweep, require_ray, run_sweep
 
     sweep = load_sweep(args.config)  # a wrong grid is refused before Ray starts
+    check_sweep_directory(args.out, sweep)  # and so is a wrong --out
     require_ray()
     path = run_sweep(sweep, args.out, address=args.address, num_cpus=args.num_cpus, progress=not args.no_progress)
     print((Path(args.out) / "summary.md").read_text(), end="")
@@ -219,6 +288,17 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--no-progress", action="store_true", help="no progress bars")
         seed_option(p)
         device_option(p)
+        config_options(p)
+
+    def out_option(p):
+        p.add_argument("--out", help="run directory (required unless --print-config)")
+
+    def config_options(p):
+        p.add_argument("--set", dest="overrides", action="append", default=None, metavar="PATH=VALUE",
+                       help="override one field of the resolved config: a dotted path and a JSON value, e.g. "
+                            "--set train.backprop.lr=3e-4 (repeatable; checked against the field's type)")
+        p.add_argument("--print-config", action="store_true",
+                       help="print the resolved config (preset or file, --seed, --set) as JSON and exit")
 
     def seed_option(p):
         p.add_argument("--seed", type=int, default=None,
@@ -226,19 +306,19 @@ def build_parser() -> argparse.ArgumentParser:
                             "the evaluation episodes stay fixed")
 
     p = add("train", "train a DOB-net (step one)")
-    p.add_argument("--out", required=True, help="run directory")
+    out_option(p)
     common(p)
     p.set_defaults(func=_cmd_train)
 
     p = add("quantize", "steps two to four: OQ/AQ, finetuning, HQ")
-    p.add_argument("--out", required=True, help="run directory")
+    out_option(p)
     p.add_argument("--checkpoint", help="DOB-net checkpoint (default: the shipped one)")
     p.add_argument("--force", action="store_true", help="redo the stage if its artifacts exist")
     common(p)
     p.set_defaults(func=_cmd_stage("quantize"))
 
     p = add("extract", "Moore machine, minimization, key machine, cycles")
-    p.add_argument("--out", required=True, help="run directory")
+    out_option(p)
     p.add_argument("--checkpoint", help="quantized DOB-net or per-axis Moore machine network checkpoint, or a shipped "
                                         "name: quantized (the default), coarse (coarse codes learned in the loop) or "
                                         "axis_machine (the per-axis Moore machine network)")
@@ -247,7 +327,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_stage("extract"))
 
     p = add("hybrid", "the hybrid controller read off the DOB-net: modes, switching, feedback per mode")
-    p.add_argument("--out", required=True, help="run directory")
+    out_option(p)
     p.add_argument("--checkpoint", help="DOB-net checkpoint (default: the shipped one)")
     p.add_argument("--force", action="store_true", help="redo the stage if its artifacts exist")
     common(p, logger=False)  # nothing is trained by gradient: there is nothing to log
@@ -266,7 +346,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_stage("report"))
 
     p = add("pipeline", "the whole method over a run directory")
-    p.add_argument("--out", required=True, help="run directory")
+    out_option(p)
     p.add_argument("--preset", default=None, choices=available_presets(),
                    help="retrain from scratch with this preset; without one: start from the shipped nets")
     p.add_argument("--config", help="a JSON config file")
@@ -279,6 +359,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     seed_option(p)
     device_option(p)
+    config_options(p)
     p.set_defaults(func=_cmd_stage("pipeline"))
     return parser
 
@@ -287,7 +368,10 @@ def main(argv: list[str] | None = None) -> int:
     from torchrl_a2.artifacts import ArtifactError
     from torchrl_a2.pipeline import MissingStageOutput
 
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if hasattr(args, "print_config") and not args.print_config and not args.out:
+        parser.error(f"{args.command}: the following arguments are required: --out")
     try:
         if getattr(args, "logger", None):
             from torchrl_a2.training.common import check_logger

@@ -5,7 +5,7 @@ from pathlib import Path
 
 from tqdm.auto import tqdm
 
-from torchrl_a2.artifacts import atomic_write_json, save_torch
+from torchrl_a2.artifacts import SCHEMA_VERSION, atomic_write_json, save_torch
 from torchrl_a2.controllers import make_reference
 from torchrl_a2.devices import resolve_device
 from torchrl_a2.envs import PlatformConfig
@@ -74,5 +74,6 @@ def compare_policies(out_dir, dobnet_path, quantized_path, config: dict, platfor
     out_dir.mkdir(parents=True, exist_ok=True)
     save_torch(out_dir / "episodes.pt",
                {"per_episode": per_episode, "examples": examples, "episodes": episodes, "seed": seed})
-    atomic_write_json(out_dir / "metrics.json", {"episodes": episodes, "seed": seed, "policies": summaries})
+    atomic_write_json(out_dir / "metrics.json", {"schema_version": SCHEMA_VERSION, "episodes": episodes, "seed": seed,
+                                                 "policies": summaries})
     return summaries

@@ -21,14 +21,15 @@ from torchrl_a2.analysis.diagrams import episode_to_dot, kmmn_to_dot, render, wr
 from torchrl_a2.analysis.keymachine import KeyMooreMachine
 from torchrl_a2.analysis.machine_policy import MachinePolicy, action_agreement
 from torchrl_a2.analysis.switching import AxisSwitchingReport, analyse_cycles
-from torchrl_a2.artifacts import atomic_write_json, atomic_write_text, save_torch
+from torchrl_a2.artifacts import SCHEMA_VERSION, atomic_write_json, atomic_write_text, save_torch
 from torchrl_a2.devices import on_device, resolve_device
 from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.evaluation import evaluate, evaluation_episodes
 from torchrl_a2.presets import check_int_options, config_from_section
 from torchrl_a2.quantized import QuantizedDOBNet, load_quantized
 
-__all__ = ["ExtractConfig", "resolve_extract_config", "record_quantized_codes", "extract_machine"]
+__all__ = ["ExtractConfig", "resolve_extract_config", "record_quantized_codes", "extract_machine", "recorded_steps",
+           "tree_warning"]
 
 @dataclass(frozen=True)
 class ExtractConfig:
@@ -238,7 +239,10 @@ def key_machine_and_diagrams(reduced, out: Path, cfg: ExtractConfig, title: str,
 def machine_summary(mmn, reduced, report, key, cycles, cfg: ExtractConfig, minimize_seconds: float,
                     json_written: bool, action_code_space: int, studied_actions, bound: float) -> dict:
     """The ``sizes``, ``key``, ``cycles`` and ``machine_json`` entries of an extraction's
-    ``summary.json``; the per-axis cycles are counted on ``studied_actions`` [key episodes, T, 3]."""
+    ``summary.json``; the per-axis cycles are counted on ``studied_actions`` [key episodes, T, 3].
+    Also its ``schema_version`` and ``warnings`` (:func:`tree_warning`, for a machine whose states
+    are not revisited: ``sizes.tree_of_recording``)."""
+    steps = recorded_steps(mmn)
     out = {
         "sizes": {
             "raw_states": int(mmn.n_states), "raw_observations": int(mmn.n_observations),
@@ -248,6 +252,7 @@ def machine_summary(mmn, reduced, report, key, cycles, cfg: ExtractConfig, minim
             "observation_lower_bound": int(reduced.observation_lower_bound),
             "observation_proven_minimal": bool(reduced.observation_proven_minimal),
             "verified": bool(report.ok), "conflicts": len(mmn.conflicts), "minimize_seconds": minimize_seconds,
+            "recorded_steps": steps, "tree_of_recording": is_tree_of_recording(mmn.n_states, steps),
         },
         "key": {"threshold": cfg.threshold, "episodes": cfg.key_episodes,
                 "states": key.to_dict()["key_states"],
@@ -257,10 +262,48 @@ def machine_summary(mmn, reduced, report, key, cycles, cfg: ExtractConfig, minim
                          f"not written: {mmn.n_states} raw states, above extract.json_state_limit "
                          f"({cfg.json_state_limit}); rebuild the machine from records/"),
     }
+    warning = tree_warning(int(mmn.n_states), steps, int(reduced.n_states))
+    out["warnings"] = [warning] if warning else []
+    out["schema_version"] = SCHEMA_VERSION
     out["cycles"]["cyclic_episodes"] = cycles.n_cyclic
     out["cycles"]["paper_cyclic_episodes"] = cycles.n_recurrent
     out["cycles"]["axis"] = AxisSwitchingReport.from_actions(studied_actions, bound=bound).to_dict()
     return out
+
+
+def recorded_steps(mmn: MooreMachine) -> int:
+    """The recorded steps ``mmn`` was built from (its episodes' state sequences, less their initial states)."""
+    episodes = len(mmn.episode_offsets) - 1
+    return int(len(mmn.episode_state_index) - (episodes if mmn.has_initial else 0))
+
+
+def is_tree_of_recording(raw_states: int, steps: int) -> bool:
+    """Whether a machine of ``raw_states`` raw states, built from ``steps`` recorded steps, revisits
+    too few states to be a finite-state explanation: more raw states than half the steps."""
+    return bool(steps > 0 and raw_states > steps / 2)
+
+
+def tree_warning(raw_states: int, steps: int, reduced_states: int | None = None) -> str | None:
+    """The warning that a machine is only a tree of its recording (:func:`is_tree_of_recording`),
+    with what it means and what to do; ``None`` for a machine whose states are revisited.
+
+    Examples:
+        >>> tree_warning(20, 1000) is None
+        True
+        >>> tree_warning(80001, 80000, 78).split(":")[0]
+        'Not a finite-state explanation'
+    """
+    if not is_tree_of_recording(raw_states, steps):
+        return None
+    reduced = f" ({reduced_states} states once minimized)" if reduced_states is not None else ""
+    return (f"Not a finite-state explanation: the machine has {raw_states} raw states for {steps} recorded steps "
+            f"(more than one new state for every two steps: the policy's hidden codes almost never repeat). It is a "
+            f"tree of the recording: it replays these episodes, and its size{reduced} says how few states replay "
+            f"them, not how the policy works; minimal or not, it says nothing of an episode it was not built from. "
+            f"To get a machine whose states repeat: coarser codes (fewer or coarser hidden units, e.g. the shipped "
+            f"'coarse' net), the machine-network route (a Moore machine network trained to imitate the policy, e.g. "
+            f"the shipped 'axis_machine'), or more episodes (extract.episodes), checking that the raw states stop "
+            f"growing with them.")
 
 
 def distinct_step_codes(mmn: MooreMachine, records) -> dict:

@@ -28,8 +28,8 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
-from torchrl_a2.artifacts import atomic_write_json, save_torch
-from torchrl_a2.checkpoint import load_checkpoint, save_checkpoint
+from torchrl_a2.artifacts import SCHEMA_VERSION, atomic_write_json, save_torch
+from torchrl_a2.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from torchrl_a2.devices import module_device, resolve_device
 from torchrl_a2.controllers.classical import mass_matrix
 from torchrl_a2.controllers.hybrid import AXIS_MODES, FEATURES, LINEAR, HybridController, axis_modes, hybrid_features
@@ -316,7 +316,7 @@ def run_hybrid(dobnet_path, out_dir, config: dict | None, platform: dict | None,
     save_torch(out / "modes.pt", {"phase": disturbance_phase(episodes, seed, platform_cfg, n_fig), "modes": modes[:n_fig],
                                   "network_modes": net_modes[:n_fig], "disturbance": td["disturbance"][:n_fig]})
     summary = {
-        "episodes": episodes, "seed": seed, **res.summary(),
+        "schema_version": SCHEMA_VERSION, "episodes": episodes, "seed": seed, **res.summary(),
         "fit": fit, "fit_s": fit_s, "evaluate_s": time.perf_counter() - t,
         "switches_per_episode": float(_switches(modes).double().mean()),
         "network_switches_per_episode": float(_switches(net_modes).double().mean()),
@@ -344,5 +344,26 @@ def save_hybrid(path, controller: HybridController, fit: dict | None = None) -> 
 def load_hybrid(path, device=None) -> HybridController:
     """A :class:`HybridController` from :func:`save_hybrid`'s file, on ``device`` (other kinds refused
     by name)."""
+    device = resolve_device(device)
     payload = load_checkpoint(path, "hybrid_controller")
-    return HybridController.from_dict({**payload["state"], **payload["config"]}).to(resolve_device(device))
+    for name in ("bound", "dt"):  # what the controller computes with: refused by name, not silently cast
+        value = payload["config"][name]
+        if (isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value)
+                or value <= 0):
+            raise CheckpointError(f"{path}: field 'config.{name}' must be a finite number > 0, got {value!r}")
+    state = payload["state"]
+    for name in ("mass", "gravity"):
+        if not isinstance(state[name], (int, float, list, tuple, torch.Tensor)) or isinstance(state[name], bool):
+            raise CheckpointError(f"{path}: field 'state.{name}' must be a number or a tensor, got "
+                                  f"{type(state[name]).__name__}")
+    try:
+        controller = HybridController.from_dict({**state, **payload["config"]})
+    except (ValueError, TypeError, KeyError, RuntimeError, IndexError) as err:
+        raise CheckpointError(f"{path}: field 'state' does not describe a hybrid controller: {err}") from err
+    for name in ("mass", "gravity"):
+        if not bool(torch.isfinite(getattr(controller, name)).all()):
+            raise CheckpointError(f"{path}: field 'state.{name}' holds NaN or infinite values")
+    if tuple(controller.gravity.shape) != (3,):
+        raise CheckpointError(f"{path}: field 'state.gravity' must hold 3 numbers, got shape "
+                              f"{list(controller.gravity.shape)}")
+    return controller.to(device)

@@ -4,22 +4,32 @@ Every stage records what it was run with in ``stages/<stage>.json`` (written las
 a stage whose record matches the current config and whose artifacts exist is skipped; one whose
 record differs is refused unless ``force`` (a run directory never silently mixes two configs);
 an interrupted stage has no record and runs again (training stages resume from their state files).
+
+A run directory is new, empty or a run of the same config (:class:`Run` refuses anything else, by
+name); one process at a time works in it (a ``flock`` on ``stages/.lock``, the second refused at
+once). Stage records carry a ``schema_version`` (:data:`~torchrl_a2.artifacts.SCHEMA_VERSION`):
+records without one, of the releases before it, are read as they are; a newer one is refused.
 """
 from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 import time
 from pathlib import Path
 
 
-from torchrl_a2.artifacts import ArtifactError, MissingArtifact, atomic_write_json, file_digest, read_json
+from torchrl_a2.artifacts import (SCHEMA_VERSION, ArtifactError, DirectoryLock, MissingArtifact, atomic_write_json,
+                                  check_schema, file_digest, read_json)
+from torchrl_a2.errors import RunDirectoryError, RunLocked
 from torchrl_a2.checkpoint import CheckpointError, load_checkpoint
 from torchrl_a2.devices import resolve_device
 
-__all__ = ["Run", "StageMismatch", "load_config", "default_config", "validate_config", "apply_run_seed",
-           "run_pipeline", "run_stage", "rebuild_report", "STAGES"]
+__all__ = ["Run", "StageMismatch", "RunDirectoryError", "RunLocked", "check_run_directory", "check_output_directory",
+           "check_output_file", "config_difference",
+           "read_run_config", "load_config", "default_config", "validate_config", "apply_run_seed", "run_pipeline",
+           "run_stage", "rebuild_report", "STAGES"]
 
 STAGES = ("train", "quantize", "evaluate", "extract", "hybrid", "report")
 # The folder of each stage's artifacts: every file in it is checksummed in the stage's record.
@@ -31,8 +41,9 @@ class MissingStageOutput(MissingArtifact):
     """A stage's input is missing: an earlier stage has not run (the CLI exits 1: the work cannot go on)."""
 
 
-class StageMismatch(ValueError):
-    """A run directory holds another configuration's artifacts."""
+class StageMismatch(RunDirectoryError):
+    """A run directory holds another configuration's artifacts (a :class:`RunDirectoryError`, so an
+    :class:`~torchrl_a2.errors.A2Error` and a ``ValueError``)."""
 
 
 def _file_digest(path: Path) -> str:
@@ -152,6 +163,173 @@ def validate_config(config: dict) -> None:
     resolve_references(ev)
 
 
+#: What a run directory holds (besides dot files): a directory holding anything else and no
+#: ``config.json`` is not a run, and is refused.
+RUN_ENTRIES = frozenset({"config.json", "stages", "report.md", "figures", *STAGE_DIRS.values()})
+#: What ``torchrl-a2 train --out DIR`` writes into ``DIR`` (``*_state.pt`` too): a stage may start a run there.
+TRAIN_ENTRIES = frozenset({"dobnet.pt", "logs"})
+
+
+def _ours(name: str) -> bool:
+    """Whether an entry of a directory is one a run or ``torchrl-a2 train`` writes."""
+    return name in RUN_ENTRIES or name in TRAIN_ENTRIES or name.endswith("_state.pt")
+
+
+def _flatten(obj, prefix: str = "") -> dict:
+    """A JSON value as ``{dotted key: leaf}`` (lists are leaves)."""
+    if isinstance(obj, dict):
+        out = {}
+        for k, v in obj.items():
+            out.update(_flatten(v, f"{prefix}{k}."))
+        return out
+    return {prefix.rstrip("."): obj}
+
+
+def config_difference(old: dict, new: dict, limit: int = 4) -> str:
+    """The options in which the run config ``new`` differs from ``old``, the run directory's, in words.
+
+    Examples:
+        >>> config_difference({"name": "a", "extract": {"episodes": 6}}, {"name": "b", "extract": {}})
+        "extract.episodes: 6 in the run directory, not set in this run; name: 'a' in the run directory, 'b' in this run"
+    """
+    a, b = _flatten(json.loads(json.dumps(old, default=str))), _flatten(json.loads(json.dumps(new, default=str)))
+    missing = object()
+    keys = sorted(k for k in set(a) | set(b) if a.get(k, missing) != b.get(k, missing))
+    show = lambda d, k: repr(d[k]) if k in d else "not set"  # noqa: E731
+    words = [f"{k or '(the whole config)'}: {show(a, k)} in the run directory, {show(b, k)} in this run"
+             for k in keys[:limit]]
+    more = f" (and {len(keys) - limit} more)" if len(keys) > limit else ""
+    return "; ".join(words) + more if words else "the same options, in another layout (an empty section)"
+
+
+def check_run_directory(root: Path) -> None:
+    """Refuses (:class:`RunDirectoryError`) a run directory ``root`` that is an existing file, a
+    directory that is neither empty nor a run (nor what ``torchrl-a2 train`` writes), or a run
+    holding a symlink out of it."""
+    if os.path.lexists(root) and not root.is_dir():
+        what = (f"a symlink to {os.readlink(root)}, which is not a directory" if root.is_symlink()
+                else "an existing file, not a directory")
+        raise RunDirectoryError(f"--out {root} is {what}: a run directory must be a directory (new, empty, or "
+                                f"a run's); choose another --out")
+    if not root.is_dir():
+        return
+    names = sorted(p.name for p in root.iterdir() if not p.name.startswith("."))
+    if (root / "sweep.json").exists() and "config.json" not in names:
+        raise RunDirectoryError(f"{root} holds a sweep (sweep.json), not a run: its runs are in {root / 'runs'}; "
+                                f"choose another --out, or one of the sweep's run directories")
+    foreign = [n for n in names if not _ours(n)]
+    if foreign and "config.json" not in names:
+        shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
+        raise RunDirectoryError(f"{root} is not empty and holds no torchrl-a2 run (no config.json; it holds "
+                                f"{shown}): refusing to write into it; choose a new or empty --out")
+    _refuse_links_out(root)
+
+
+def check_output_directory(root, what: str, ours, option: str = "--out") -> None:
+    """Refuses (:class:`RunDirectoryError`, naming the problem) an output directory ``root`` of a
+    command that writes outside :class:`Run` (``torchrl-a2 train --out``, ``sweep --out``): an
+    existing file (or a symlink to something that is not a directory), a non-empty directory
+    holding an entry that ``ours(name)`` does not accept (a directory of something else), or one
+    whose entries hold a symlink that leads out of it. ``what`` names the directory in the message
+    (e.g. ``"training directory"``). A new or empty directory, or one of the same kind, passes.
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> d = pathlib.Path(tempfile.mkdtemp())
+        >>> _ = (d / "notes.txt").write_text("mine")
+        >>> check_output_directory(d, "training directory", TRAIN_ENTRIES.__contains__)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        torchrl_a2.errors.RunDirectoryError: --out ... is not empty and is not a training directory (it holds notes.txt): refusing to write into it; choose a new or empty --out
+    """
+    root = Path(root)
+    if os.path.lexists(root) and not root.is_dir():
+        kind = (f"a symlink to {os.readlink(root)}, which is not a directory" if root.is_symlink()
+                else "an existing file, not a directory")
+        raise RunDirectoryError(f"{option} {root} is {kind}: a {what} must be a directory (new, empty, or one "
+                                f"of a previous run of the same command); choose another {option}")
+    if not root.is_dir():
+        return
+    names = sorted(p.name for p in root.iterdir() if not p.name.startswith("."))
+    foreign = [n for n in names if not ours(n)]
+    if foreign:
+        shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
+        raise RunDirectoryError(f"{option} {root} is not empty and is not a {what} (it holds {shown}): refusing "
+                                f"to write into it; choose a new or empty {option}")
+    _refuse_links_out(root, names, option)
+
+
+def check_output_file(path, option: str) -> None:
+    """Refuses (:class:`RunDirectoryError`) a file a command is to write (``torchrl-a2 evaluate
+    --json PATH``) that is an existing directory, a symlink (writing would replace the link, or
+    write where it leads), or whose folder is an existing file."""
+    path = Path(path)
+    if path.is_symlink():
+        raise RunDirectoryError(f"{option} {path} is a symlink to {os.readlink(path)}: refusing to write through "
+                                f"or over a link; pass the file itself, or another path")
+    if path.is_dir():
+        raise RunDirectoryError(f"{option} {path} is an existing directory, not a file: pass a file path (e.g. "
+                                f"{path / 'metrics.json'})")
+    for parent in path.parents:
+        if os.path.lexists(parent):
+            if not parent.is_dir():
+                raise RunDirectoryError(f"{option} {path}: {parent} is an existing file, not a directory; choose "
+                                        f"another {option}")
+            break
+
+
+def _refuse_links_out(root: Path, names=None, option: str = "--out") -> None:
+    """Refuses a symlink, among what a run writes in ``root`` (or among ``names``), that leads out of ``root``."""
+    base = root.resolve()
+    for name in sorted(RUN_ENTRIES if names is None else names):
+        top = root / name
+        paths = [top] if not top.is_dir() or top.is_symlink() else [top, *sorted(top.rglob("*"))]
+        for path in paths:
+            if path.is_symlink() and not Path(os.path.realpath(path)).is_relative_to(base):
+                raise RunDirectoryError(
+                    f"{path} is a symlink to {os.path.realpath(path)}, outside the run directory {root}: a run "
+                    f"reads and writes only inside its directory; replace the link by a copy, or choose "
+                    f"another {option}")
+
+
+def read_run_config(root: Path, force: bool = False) -> dict | None:
+    """The config of the run in ``root`` (``None`` if it has none yet; a damaged one too under
+    ``force``, which starts the run over); refuses one that is not a JSON object, by name."""
+    path = root / "config.json"
+    if not path.exists():
+        return None
+    try:
+        old = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        if force:
+            return None
+        raise RunDirectoryError(f"{path} is not valid JSON ({err}): the run directory's config is damaged; use "
+                                f"--force to start the run over in it, or choose another --out") from err
+    if not isinstance(old, dict):
+        if force:
+            return None
+        raise RunDirectoryError(f"{path} holds a JSON {type(old).__name__}, not a run config (a JSON object): "
+                                f"{root} is not a torchrl-a2 run directory, or its config.json was replaced; use "
+                                f"--force to start the run over in it, or choose another --out")
+    return old
+
+
+def check_record(rec, path: Path, stage: str) -> dict:
+    """A stage record read from ``path``, checked: its schema, and the fields a run reads."""
+    if not isinstance(rec, dict):
+        raise ArtifactError(f"{path}: a stage record must be a JSON object, got a {type(rec).__name__}; delete "
+                            f"it to redo the {stage!r} stage")
+    check_schema(rec, path, "stage record")
+    for field, kind, expected in (("fingerprint", str, "a string"), ("outputs", dict, "an object")):
+        if not isinstance(rec.get(field, {} if field == "outputs" else None), kind):
+            raise ArtifactError(f"{path}: field {field!r} must be {expected}, got {rec.get(field)!r}; delete the "
+                                f"record to redo the {stage!r} stage")
+    if not all(isinstance(v, str) for v in rec.get("outputs", {}).values()):
+        raise ArtifactError(f"{path}: field 'outputs' must map file names to SHA-256 strings; delete the record "
+                            f"to redo the {stage!r} stage")
+    return rec
+
+
 class Run:
     """A run directory: its resolved config, stage records and artifact paths.
 
@@ -160,32 +338,73 @@ class Run:
     stage wrote; a file that no longer matches (truncated, corrupted, edited) makes the stage
     run again, and a stage reading it refuses it by name.
 
+    The directory must be new, empty, or a run of the same config (another config is refused
+    unless ``force``; an existing file, a directory of something else, or a symlink out of the
+    run is refused: :func:`check_run_directory`). One process at a time works in it: a ``Run``
+    holds the directory's lock (:class:`~torchrl_a2.artifacts.DirectoryLock`, a non-blocking
+    ``flock``) from its start, or from its first write for a new directory, until :meth:`close`
+    (a ``with`` block) or its process ends; a second process's ``Run`` is refused at once
+    (:class:`~torchrl_a2.errors.RunLocked`, naming the holder).
+
     Examples:
         >>> import tempfile
-        >>> run = Run(tempfile.mkdtemp(), {"name": "demo"})
-        >>> run.is_done("evaluate", {"episodes": 10})
+        >>> with Run(tempfile.mkdtemp(), {"name": "demo"}) as run:
+        ...     run.is_done("evaluate", {"episodes": 10})
         False
     """
 
     def __init__(self, root, config: dict, force: bool = False):
+        if not isinstance(config, dict):
+            raise RunDirectoryError(f"a run config must be a JSON object, got a {type(config).__name__}")
         self.root, self.config, self.force = Path(root), config, force
         self._claimed = False
-        path = self.root / "config.json"
-        if path.exists():
+        self._lock = DirectoryLock(self.root, "stages/.lock")  # beside the records, no stage's output
+        self._check()  # before the lock: a refused run writes nothing, not even a lock file
+        if self.root.is_dir():
+            self._lock.acquire()
             try:
-                old = json.loads(path.read_text())
-            except json.JSONDecodeError:
-                old = None
-            if old is not None and _fingerprint(old) != _fingerprint(config) and not force:
-                raise StageMismatch(
-                    f"{self.root} holds a run with another config ({path}: name {old.get('name')!r}); "
-                    f"use --force to replace its artifacts or choose another --out")
+                self._check()  # again under the lock: another run may have claimed the directory meanwhile
+            except BaseException:
+                self._lock.release()
+                raise
+
+    def _check(self) -> None:
+        """Refuses a directory that is not this run's (see :func:`check_run_directory`) or another config's."""
+        check_run_directory(self.root)
+        old = read_run_config(self.root, self.force)
+        if old is not None and _fingerprint(old) != _fingerprint(self.config) and not self.force:
+            raise StageMismatch(f"{self.root} holds a run with another config ({self.root / 'config.json'}: "
+                                f"{config_difference(old, self.config)}); use --force to replace its artifacts or "
+                                f"choose another --out")
+
+    def close(self) -> None:
+        """Releases the run directory's lock (also at the end of a ``with`` block, or of the process)."""
+        self._lock.release()
+
+    def __enter__(self) -> "Run":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self):
+        lock = getattr(self, "_lock", None)
+        if lock is not None:
+            try:
+                lock.release()
+            except Exception:  # noqa: BLE001 - at interpreter exit; the kernel drops the lock anyway
+                pass
 
     def _claim(self) -> None:
         """Writes ``config.json`` when the first stage starts (not before: a refused run writes nothing)."""
-        if not self._claimed:
-            atomic_write_json(self.root / "config.json", self.config)
-            self._claimed = True
+        if self._claimed:
+            return
+        if not self._lock.held:  # a new directory: made and locked now, then checked again under the lock
+            self.root.mkdir(parents=True, exist_ok=True)
+            self._lock.acquire()
+            self._check()
+        atomic_write_json(self.root / "config.json", self.config)
+        self._claimed = True
 
     def path(self, *parts) -> Path:
         return self.root.joinpath(*parts)
@@ -194,8 +413,15 @@ class Run:
         return self.path("stages", f"{stage}.json")
 
     def record(self, stage: str) -> dict | None:
+        """``stage``'s record (``None`` if it has not run), checked (:func:`check_record`)."""
         p = self._record_path(stage)
-        return json.loads(p.read_text()) if p.exists() else None
+        if not p.exists():
+            return None
+        try:
+            rec = json.loads(p.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise ArtifactError(f"{p} is not valid JSON ({err}); delete it to redo the {stage!r} stage") from err
+        return check_record(rec, p, stage)
 
     def is_done(self, stage: str, inputs: dict, outputs: list[str] = ()) -> bool:
         """Whether ``stage`` ran with these inputs and its outputs exist and match their checksums.
@@ -257,7 +483,8 @@ class Run:
             for f in sorted(self.path(folder).rglob("*")):
                 if f.is_file() and not any(part.startswith(".") for part in f.relative_to(self.root).parts):
                     outputs[str(f.relative_to(self.root))] = file_digest(f)
-        atomic_write_json(self._record_path(stage), {"stage": stage, "fingerprint": _fingerprint(inputs),
+        atomic_write_json(self._record_path(stage), {"schema_version": SCHEMA_VERSION, "stage": stage,
+                                                     "fingerprint": _fingerprint(inputs),
                                                      "inputs": inputs, "seconds": seconds, "outputs": outputs,
                                                      **info})
 
@@ -278,7 +505,9 @@ def _stage(run: Run, stage: str, inputs: dict, outputs: list[str], work) -> Path
     its (kept or, under ``force``, emptied) folder and records it; returns its first output."""
     out = run.path(outputs[0])
     if run.is_done(stage, inputs, outputs):
-        _progress(f"{stage}: up to date ({out})")
+        legacy = "schema_version" not in run.record(stage)
+        _progress(f"{stage}: up to date ({out}" + ("; recorded by a release before schema 2, read as it is)"
+                                                   if legacy else ")"))
         return out
     t = time.perf_counter()
     info = work(run.fresh(STAGE_DIRS[stage]))
@@ -407,7 +636,12 @@ def run_pipeline(out, config: dict | None = None, force: bool = False, logger="c
     config = config if config is not None else default_config()
     validate_config(config)
     device = resolve_device(device)
-    run = Run(out, config, force=force)
+    with Run(out, config, force=force) as run:
+        return _run_stages(run, config, logger, progress, device)
+
+
+def _run_stages(run: Run, config: dict, logger, progress, device) -> Path:
+    """:func:`run_pipeline`'s stages over the (locked) ``run``; the path of ``report.md``."""
     t0 = time.perf_counter()
     axis_machine = None
     if config.get("source") == "shipped":
@@ -434,9 +668,12 @@ def run_pipeline(out, config: dict | None = None, force: bool = False, logger="c
 def rebuild_report(run_dir) -> Path:
     """``report.md`` of an existing run directory, drawn again from its (checksum-verified) artifacts."""
     root = Path(run_dir)
-    if not (root / "config.json").exists():
-        raise FileNotFoundError(f"{root} is not a torchrl-a2 run directory (no config.json)")
-    return stage_report(Run(root, json.loads((root / "config.json").read_text())))
+    check_run_directory(root)
+    config = read_run_config(root) if root.is_dir() else None
+    if config is None:
+        raise MissingArtifact(f"{root} is not a torchrl-a2 run directory (no config.json)")
+    with Run(root, config) as run:
+        return stage_report(run)
 
 
 def run_stage(stage: str, config: dict, out, checkpoint=None, force: bool = False, logger="csv",
@@ -472,7 +709,12 @@ def run_stage(stage: str, config: dict, out, checkpoint=None, force: bool = Fals
         resolve_extract_config(apply_run_seed(config).get("extract", {}))
     else:
         validate_config({**config, "source": "shipped"})
-    run = Run(out, config, force=force)
+    with Run(out, config, force=force) as run:
+        return _one_stage(stage, run, checkpoint, logger, progress, device)
+
+
+def _one_stage(stage: str, run: Run, checkpoint: Path, logger, progress, device) -> Path:
+    """:func:`run_stage`'s work over the (locked) ``run``: ``stage``'s main output."""
     if stage == "quantize":
         return stage_quantize(run, checkpoint, logger, progress, device)
     if stage == "extract":

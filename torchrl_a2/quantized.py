@@ -8,7 +8,7 @@ from tensordict import TensorDict
 from torch import nn
 from torchrl.modules import set_recurrent_mode
 
-from torchrl_a2.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from torchrl_a2.checkpoint import build_module, check_config_fields, load_checkpoint, probe_module, save_checkpoint
 from torchrl_a2.devices import module_device, resolve_device
 from torchrl_a2.graph import insert_quantizers
 from torchrl_a2.modules import DOBNet, DOBNetConfig
@@ -140,11 +140,14 @@ def load_quantized(path, device=None) -> tuple[QuantizedDOBNet, dict]:
     device = resolve_device(device)
     payload = load_checkpoint(path, "quantized_dobnet")
     cfg = payload["config"]
-    try:
-        net = DOBNet(DOBNetConfig(**cfg["net"]))
-        build = lambda c: None if c is None else Quantizer.from_config(c)  # noqa: E731
-        qnet = QuantizedDOBNet(net, build(cfg.get("observation")), build(cfg.get("action")), build(cfg.get("hidden")))
-        qnet.load_state_dict(payload["state_dict"])
-    except (TypeError, KeyError, RuntimeError, ValueError) as err:
-        raise CheckpointError(f"{path}: the weights do not match the config stored with them: {err}") from err
+    check_config_fields(path, "config.net", cfg["net"], DOBNetConfig)  # a wrong value named before anything is built
+    quantizer = lambda c: None if c is None else Quantizer.from_config(c)  # noqa: E731
+    for role in ("observation", "action", "hidden"):  # each section's own error names it
+        probe_module(path, lambda: quantizer(cfg.get(role)), f"config.{role}")
+
+    def build():
+        return QuantizedDOBNet(DOBNet(DOBNetConfig(**cfg["net"])), quantizer(cfg.get("observation")),
+                               quantizer(cfg.get("action")), quantizer(cfg.get("hidden")))
+    qnet = build_module(path, build, payload["state_dict"], "config.net",
+                        {"oq.": "config.observation", "aq.": "config.action", "hq.": "config.hidden"})
     return qnet.to(device), payload

@@ -37,7 +37,7 @@ def as_code_array(value: Any, name: str, ndim: int | None = None) -> np.ndarray:
         bad = ((block < -1) | (block > 1)) if arr.dtype == np.int8 else ~np.isin(block, (-1, 0, 1))
         if bad.any():
             bad_count += int(bad.sum())
-            example = block[bad][0] if example is None else example
+            example = block[bad][0].item() if example is None else example  # a plain number in the message
     if bad_count:
         raise ValueError(
             f"`{name}` must hold ternary codes in {{-1, 0, 1}}, found {example!r} "

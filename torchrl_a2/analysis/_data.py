@@ -7,6 +7,8 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
+from torchrl_a2.errors import RecordsError
+
 from ._codes import as_code_array, unique_inverse
 
 # A private module: the package imports its names explicitly; users call the analysis subpackage.
@@ -66,13 +68,13 @@ def _episodes_from_flat(data: TensorDictBase) -> TensorDictBase:
         if ids is not None:
             break
     if ids is None:
-        raise ValueError(
+        raise RecordsError(
             "a flat TensorDict of shape [N] needs an episode id key, ('collector', 'traj_ids') "
             "or 'episode'; otherwise pass a TensorDict of shape [episodes, steps]"
         )
     ids = _to_numpy(ids).reshape(len(data))
     if len(ids) == 0:
-        raise ValueError("empty data: the TensorDict has no steps")
+        raise RecordsError("empty data: the TensorDict has no steps")
     first, inverse = unique_inverse(ids)
     unique = ids[first]
     rank = np.empty(len(unique), dtype=np.int64)
@@ -103,12 +105,21 @@ def _episodes_from_flat(data: TensorDictBase) -> TensorDictBase:
 
 def _width(arr: np.ndarray, key: str, shape_prefix: tuple) -> int:
     if arr.ndim != len(shape_prefix) + 1 or tuple(arr.shape[:-1]) != shape_prefix:
-        raise ValueError(
+        raise RecordsError(
             f"`{key}` must have shape {list(shape_prefix) + ['D']}, got {list(arr.shape)}"
         )
     if arr.shape[-1] == 0:
-        raise ValueError(f"`{key}` has code width 0")
+        raise RecordsError(f"`{key}` has code width 0")
     return arr.shape[-1]
+
+
+def _codes_of(value, key: str) -> np.ndarray:
+    """:func:`as_code_array` of a recorded key; codes that are not ternary are refused as a
+    :class:`~torchrl_a2.errors.RecordsError` (a ``ValueError``) naming the key."""
+    try:
+        return as_code_array(value, key)
+    except ValueError as err:
+        raise RecordsError(f"recorded rollouts: {err}") from err
 
 
 def read_rollouts(data: TensorDictBase, require_actions: bool = True) -> Rollouts:
@@ -129,7 +140,7 @@ def read_rollouts(data: TensorDictBase, require_actions: bool = True) -> Rollout
     if data.batch_dims == 1 and not episode_major:
         data = _episodes_from_flat(data)
     if data.batch_dims != 2 and not episode_major:
-        raise ValueError(
+        raise RecordsError(
             f"rollout data must have batch shape [episodes, steps], got {list(data.batch_size)}"
         )
     if episode_major:
@@ -137,11 +148,11 @@ def read_rollouts(data: TensorDictBase, require_actions: bool = True) -> Rollout
     else:
         n_ep, n_t = data.batch_size
     if n_ep == 0 or n_t == 0:
-        raise ValueError(f"empty data: {n_ep} episodes of {n_t} steps")
+        raise RecordsError(f"empty data: {n_ep} episodes of {n_t} steps")
     needed = CODE_KEYS if require_actions else CODE_KEYS[:2]
     missing = [k for k in needed if k not in data.keys()]
     if missing:
-        raise ValueError(
+        raise RecordsError(
             f"rollout data is missing key(s) {missing}; it holds {sorted(map(str, data.keys()))}"
         )
     mask = data.get("mask", None)
@@ -152,18 +163,18 @@ def read_rollouts(data: TensorDictBase, require_actions: bool = True) -> Rollout
         if mask.shape == (n_ep, n_t, 1):
             mask = mask[..., 0]
         if mask.shape != (n_ep, n_t):
-            raise ValueError(f"`mask` must have shape [{n_ep}, {n_t}], got {list(mask.shape)}")
+            raise RecordsError(f"`mask` must have shape [{n_ep}, {n_t}], got {list(mask.shape)}")
         mask = mask.astype(bool)
     lengths = mask.sum(1)
     if (lengths == 0).any():
         bad = np.flatnonzero(lengths == 0)
-        raise ValueError(
+        raise RecordsError(
             f"episode(s) {bad[:10].tolist()} have no valid steps (mask all False); drop them"
         )
     prefix = np.arange(n_t)[None, :] < lengths[:, None]
     if not np.array_equal(prefix, mask):
         bad = np.flatnonzero((prefix != mask).any(1))
-        raise ValueError(
+        raise RecordsError(
             f"`mask` must mark a prefix of each episode (valid steps first, then padding); "
             f"episode(s) {bad[:10].tolist()} have gaps"
         )
@@ -172,7 +183,7 @@ def read_rollouts(data: TensorDictBase, require_actions: bool = True) -> Rollout
     for key in CODE_KEYS:
         if key not in data.keys():
             continue
-        arr = as_code_array(data.get(key), key)
+        arr = _codes_of(data.get(key), key)
         _width(arr, key, (n_ep, n_t))
         arr = arr.reshape(n_ep * n_t, -1)
         # Every step valid (the usual case): keep the view, so a memory-mapped record is not copied.
@@ -185,7 +196,7 @@ def read_rollouts(data: TensorDictBase, require_actions: bool = True) -> Rollout
         value = data.get(key, None)
         if value is None:
             continue
-        arr = as_code_array(value, key)
+        arr = _codes_of(value, key)
         # A [E, T] TensorDict cannot hold [E, D] entries: accept them expanded over the
         # steps ([E, T, D], step 0 is read) or, in a batch-[E] TensorDict, as [E, D].
         if arr.ndim == 3 and arr.shape[:2] == (n_ep, n_t):
@@ -193,7 +204,7 @@ def read_rollouts(data: TensorDictBase, require_actions: bool = True) -> Rollout
         width = _width(arr, key, (n_ep,))
         expected = codes[width_of].shape[1]
         if width != expected:
-            raise ValueError(
+            raise RecordsError(
                 f"inconsistent code widths: `{key}` has width {width}, `{width_of}` has {expected}"
             )
         setattr(out, key, np.ascontiguousarray(arr))

@@ -11,16 +11,17 @@ state sequence read as its sequence of groups).
 """
 from __future__ import annotations
 
+import math
 from collections import deque
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Iterable, Sequence
 
 import numpy as np
 
 
-from .io import check_type, dump_json, load_json
-from ._codes import str_to_code
+from .io import (MachineFileError, as_ints, check_type, dump_json, is_int, read_field, read_ints, read_machine)
+from ._codes import str_to_code, unique_int
 from .machine import Edges, MachineGraph
 from .moore import MooreMachine
 from .reduced import ReducedMooreMachine
@@ -425,6 +426,18 @@ class KeyMooreMachine(MachineGraph):
         return (f"KeyMooreMachine(n_key_states={self.n_key_states}, n_episodes={self.n_episodes}, "
                 f"threshold={self.threshold}, structural={self.structural})")
 
+    # ------------------------------------------------------------------ AALpy
+    def to_aalpy(self, initial: int | None = None):
+        """This machine as an ``aalpy.automata.MooreMachine`` (:func:`~torchrl_a2.analysis.exchange.to_aalpy`)."""
+        from .exchange import to_aalpy
+        return to_aalpy(self, initial)
+
+    @classmethod
+    def from_aalpy(cls, automaton) -> "KeyMooreMachine":
+        """An AALpy ``MooreMachine`` read back as a KeyMooreMachine (:func:`~torchrl_a2.analysis.exchange.key_from_aalpy`)."""
+        from .exchange import key_from_aalpy
+        return key_from_aalpy(automaton)
+
     # ------------------------------------------------------------------ equality / JSON
     def to_dict(self) -> dict:
         def trans(ts):
@@ -444,18 +457,29 @@ class KeyMooreMachine(MachineGraph):
 
     @classmethod
     def from_dict(cls, d: dict) -> "KeyMooreMachine":
+        """The KMMN :meth:`to_dict` wrote; every field is checked first (:class:`MachineFileError`
+        naming the field and what was expected): key states, visits and transitions must index the
+        states and key states the file holds."""
         check_type(d, "KeyMooreMachine")
-        keys = [KeyState(k["index"], k["state"], k["attention"], k["initial"],
-                         None if k["action_code"] is None else tuple(k["action_code"]),
-                         None if k["action"] is None else tuple(float(v) for v in k["action"]),
-                         k.get("hidden_code")) for k in d["key_states"]]
+        machine_type = d.get("machine_type", "MooreMachine")
+        if machine_type not in ("MooreMachine", "ReducedMooreMachine"):
+            raise MachineFileError(f"field 'machine_type': expected 'MooreMachine' or 'ReducedMooreMachine', "
+                                   f"got {machine_type!r}"[:200])
+        threshold = _read_threshold(d)
+        episodes = read_ints(d, "episodes", lo=0)
+        if len(unique_int(episodes)) != len(episodes):
+            raise MachineFileError("field 'episodes': an episode is listed twice")
+        attention = read_ints(d, "attention", lo=0, hi=len(episodes) + 1)
+        initial_states = read_ints(d, "initial_states", lo=0, hi=len(attention))
+        keys = _read_key_states(d, attention)
+        visits, steps = _read_key_visits(d, len(episodes), len(keys))
         structural = d.get("structural_transitions")
-        return cls(keys, attention=d["attention"], initial_states=d["initial_states"], episodes=d["episodes"],
-                   threshold=d["threshold"], episode_key_visits=d["episode_key_visits"],
-                   episode_key_steps=d["episode_key_steps"],
-                   observed_transitions=[KeyTransition(**t) for t in d["observed_transitions"]],
-                   structural_transitions=None if structural is None else [KeyTransition(**t) for t in structural],
-                   machine_type=d.get("machine_type", "MooreMachine"))
+        return cls(keys, attention=attention, initial_states=initial_states, episodes=episodes.tolist(),
+                   threshold=threshold, episode_key_visits=visits, episode_key_steps=steps,
+                   observed_transitions=_read_transitions(d, "observed_transitions", len(keys)),
+                   structural_transitions=None if structural is None else _read_transitions(
+                       d, "structural_transitions", len(keys)),
+                   machine_type=machine_type)
 
     def to_json(self, path: str | Path | None = None) -> str:
         """JSON text of the KMMN; also written (atomically) to ``path`` when given."""
@@ -463,8 +487,9 @@ class KeyMooreMachine(MachineGraph):
 
     @classmethod
     def from_json(cls, text_or_path: str | Path) -> "KeyMooreMachine":
-        """Reads :meth:`to_json` output: JSON text or the path of a file holding it."""
-        return cls.from_dict(load_json(text_or_path))
+        """Reads :meth:`to_json` output: JSON text or the path of a file holding it (a malformed file
+        is refused by name)."""
+        return read_machine(cls, text_or_path)
 
     def __eq__(self, other) -> bool:
         if type(other) is not type(self):
@@ -472,6 +497,84 @@ class KeyMooreMachine(MachineGraph):
         return self.to_dict() == other.to_dict()
 
     __hash__ = None
+
+
+# ---------------------------------------------------------------------- reading JSON
+def _read_threshold(d: dict) -> float:
+    value = read_field(d, "threshold", "a number in (0, 1]")
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 < value <= 1.0:
+        raise MachineFileError(f"field 'threshold': expected a number in (0, 1], got {value!r}"[:200])
+    return float(value)
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _read_key_state(k, i: int, attention: np.ndarray) -> KeyState:
+    """Key state ``i``: its own index, a state of the machine (once), its attention as recorded."""
+    key = f"key_states[{i}]"
+    if not isinstance(k, dict) or set(k) - {f.name for f in fields(KeyState)}:
+        raise MachineFileError(f"field {key!r}: expected an object with the fields of a KeyState")
+    state = read_field(k, "state", "a state")
+    if not is_int(state) or not 0 <= state < len(attention):
+        raise MachineFileError(f"field {key + '.state'!r}: expected a state in [0, {len(attention)}), got {state!r}"[:200])
+    if read_field(k, "index", "its position") != i or type(k["index"]) is not int:
+        raise MachineFileError(f"field {key + '.index'!r}: expected {i}, got {k['index']!r}"[:200])
+    if read_field(k, "attention", "an integer") != attention[state] or type(k["attention"]) is not int:
+        raise MachineFileError(f"field {key + '.attention'!r}: expected {int(attention[state])} (attention[{state}]), "
+                               f"got {k['attention']!r}"[:200])
+    initial = read_field(k, "initial", "true or false")
+    code, action, hidden = k.get("action_code"), k.get("action"), k.get("hidden_code")
+    if (not isinstance(initial, bool) or not (code is None or (isinstance(code, list) and all(
+            is_int(v) and -1 <= v <= 1 for v in code))) or not (action is None or (isinstance(action, list) and all(
+            _is_number(v) for v in action))) or not (hidden is None or (isinstance(hidden, str) and set(hidden) <= set("-0+")))):
+        raise MachineFileError(f"field {key!r}: expected initial true/false, action_code null or trits, action null "
+                               f"or finite numbers, hidden_code null or a '-0+' string")
+    return KeyState(i, state, int(attention[state]), initial, None if code is None else tuple(code),
+                    None if action is None else tuple(float(v) for v in action), hidden)
+
+
+def _read_key_states(d: dict, attention: np.ndarray) -> list[KeyState]:
+    items = read_field(d, "key_states", "a list of key states")
+    if not isinstance(items, list):
+        raise MachineFileError(f"field 'key_states': expected a list, got {type(items).__name__}")
+    keys = [_read_key_state(k, i, attention) for i, k in enumerate(items)]
+    if len({k.state for k in keys}) != len(keys):
+        raise MachineFileError("field 'key_states': a state is listed twice")
+    for attr in ("action_code", "action"):
+        if len({len(getattr(k, attr)) for k in keys if getattr(k, attr) is not None}) > 1:
+            raise MachineFileError(f"field 'key_states': every {attr} must have the same width")
+    return keys
+
+
+def _read_key_visits(d: dict, n_episodes: int, n_keys: int) -> tuple[list, list]:
+    """Per studied episode, the key indices visited and the positions of those visits."""
+    out = []
+    for name, hi in (("episode_key_visits", n_keys), ("episode_key_steps", None)):
+        items = read_field(d, name, "one list per studied episode")
+        if not isinstance(items, list) or len(items) != n_episodes:
+            raise MachineFileError(f"field {name!r}: expected {n_episodes} lists (one per studied episode)")
+        out.append([as_ints(v, f"{name}[{e}]", lo=0, hi=hi) for e, v in enumerate(items)])
+    if any(len(v) != len(s) for v, s in zip(*out)):
+        raise MachineFileError("fields 'episode_key_visits', 'episode_key_steps': expected one step per visit")
+    return out[0], out[1]
+
+
+def _read_transitions(d: dict, name: str, n_keys: int) -> list[KeyTransition]:
+    """Key transitions: objects of a KeyTransition's integer fields, between key indices."""
+    items = read_field(d, name, "a list of transitions")
+    names = [f.name for f in fields(KeyTransition)]
+    if not isinstance(items, list):
+        raise MachineFileError(f"field {name!r}: expected a list, got {type(items).__name__}")
+    out = []
+    for i, t in enumerate(items):
+        if not isinstance(t, dict) or sorted(t) != sorted(names) or not all(is_int(t[n]) and t[n] >= 0 for n in names):
+            raise MachineFileError(f"field '{name}[{i}]': expected an object of non-negative integers {names}")
+        if t["source"] >= n_keys or t["target"] >= n_keys:
+            raise MachineFileError(f"field '{name}[{i}]': source and target must be key indices < {n_keys}")
+        out.append(KeyTransition(**t))
+    return out
 
 
 def _observed_transitions(visits: list[np.ndarray], steps: list[np.ndarray]) -> list[KeyTransition]:

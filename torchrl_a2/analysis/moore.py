@@ -10,7 +10,8 @@ from tensordict import TensorDictBase
 
 from ._codes import codes_to_strs, strs_to_codes, unique_int, unique_inverse, unique_rows, unique_rows_of
 from ._data import Rollouts, read_rollouts
-from .io import check_type, dump_json, load_json
+from .io import (MachineFileError, as_ints, check_type, dump_json, read_bool, read_field, read_ints,
+                 read_codes, read_machine, read_mean_action, read_offsets)
 from .machine import Edges, MachineGraph
 
 __all__ = ["MooreMachine", "Conflict", "recorded_transitions"]
@@ -322,6 +323,17 @@ class MooreMachine(MachineGraph):
 
     __hash__ = None
 
+    def to_aalpy(self, initial: int | None = None):
+        """This machine as an ``aalpy.automata.MooreMachine`` (:func:`~torchrl_a2.analysis.exchange.to_aalpy`)."""
+        from .exchange import to_aalpy
+        return to_aalpy(self, initial)
+
+    @classmethod
+    def from_aalpy(cls, automaton) -> "MooreMachine":
+        """An AALpy ``MooreMachine`` read back as a MooreMachine (:func:`~torchrl_a2.analysis.exchange.from_aalpy`)."""
+        from .exchange import from_aalpy
+        return from_aalpy(automaton)
+
     def to_dict(self) -> dict:
         out = {"type": "MooreMachine", "version": 1, "has_initial": self.has_initial}
         for k in ("hidden_codes", "observation_codes", "action_codes"):
@@ -337,16 +349,18 @@ class MooreMachine(MachineGraph):
 
     @classmethod
     def from_dict(cls, d: dict) -> "MooreMachine":
+        """The machine :meth:`to_dict` wrote; every field is checked first (:class:`MachineFileError`
+        naming the field and what was expected), so a malformed file is refused before use."""
         check_type(d, "MooreMachine")
-        codes = {k: strs_to_codes(d[k]["codes"], d[k]["width"])
-                 for k in ("hidden_codes", "observation_codes", "action_codes")}
-        arrays = {k: np.asarray(d[k], dtype=np.int64) for k in cls._ARRAYS[3:]}
-        conflicts = [Conflict(c["kind"], c["state"], c["observation"], tuple(c["values"]), tuple(c["counts"]))
-                     for c in d.get("conflicts", [])]
-        sma = d.get("state_mean_action")
-        if sma is not None:
-            sma = np.array([[np.nan if v is None else v for v in row] for row in sma], dtype=np.float64)
-        return cls(**codes, **arrays, has_initial=d["has_initial"], conflicts=conflicts, state_mean_action=sma)
+        has_initial = read_bool(d, "has_initial")
+        codes = {k: read_codes(d, k) for k in ("hidden_codes", "observation_codes", "action_codes")}
+        n_states, n_obs, n_actions = (len(codes[k]) for k in ("hidden_codes", "observation_codes", "action_codes"))
+        arrays = {"state_action": read_ints(d, "state_action", length=n_states, lo=-1, hi=n_actions),
+                  "state_count": read_ints(d, "state_count", length=n_states, lo=0),
+                  **_read_transitions(d, n_states, n_obs), **_read_episodes(d, n_states, n_obs)}
+        conflicts = _read_conflicts(d, n_states, n_obs, n_actions)
+        sma = read_mean_action(d, "state_mean_action", n_states)
+        return cls(**codes, **arrays, has_initial=has_initial, conflicts=conflicts, state_mean_action=sma)
 
     def to_json(self, path: str | Path | None = None) -> str:
         """JSON text of the machine; also written to ``path`` when given."""
@@ -354,4 +368,54 @@ class MooreMachine(MachineGraph):
 
     @classmethod
     def from_json(cls, text_or_path: str | Path) -> "MooreMachine":
-        return cls.from_dict(load_json(text_or_path))
+        """Reads :meth:`to_json` output (JSON text or a path), refusing a malformed file by name."""
+        return read_machine(cls, text_or_path)
+
+
+# ---------------------------------------------------------------------- reading JSON
+def _read_transitions(d: dict, n_states: int, n_obs: int) -> dict:
+    """The recorded transitions: four lists of one length, states and observations in range, each
+    (state, observation) pair once, counts non-negative."""
+    n = read_field(d, "transition_state", "a list of states")
+    n = len(n) if isinstance(n, list) else -1
+    out = {"transition_state": read_ints(d, "transition_state", lo=0, hi=n_states),
+           "transition_observation": read_ints(d, "transition_observation", length=n, lo=0, hi=n_obs),
+           "transition_next": read_ints(d, "transition_next", length=n, lo=0, hi=n_states),
+           "transition_count": read_ints(d, "transition_count", length=n, lo=0)}
+    pairs = out["transition_state"] * max(n_obs, 1) + out["transition_observation"]
+    if len(unique_int(pairs)) != len(pairs):
+        raise MachineFileError("fields 'transition_state', 'transition_observation': a (state, observation) "
+                               "pair is listed twice (a recorded pair has one successor)")
+    return out
+
+
+def _read_episodes(d: dict, n_states: int, n_obs: int) -> dict:
+    """The per-episode sequences: offsets into the state sequence, one observation fewer per episode."""
+    states = read_ints(d, "episode_state_index", lo=0, hi=n_states)
+    offsets = read_offsets(d, "episode_offsets", len(states))
+    n_read = len(states) - (len(offsets) - 1)  # an episode of k states reads k - 1 observations
+    observations = read_ints(d, "episode_observation_index", length=n_read, lo=0, hi=n_obs)
+    return {"episode_state_index": states, "episode_offsets": offsets, "episode_observation_index": observations}
+
+
+def _read_conflicts(d: dict, n_states: int, n_obs: int, n_actions: int) -> list[Conflict]:
+    """The conflicts kept by majority: kinds, states, observations and values in range."""
+    items = d.get("conflicts", [])
+    if not isinstance(items, list):
+        raise MachineFileError(f"field 'conflicts': expected a list, got {type(items).__name__}")
+    out = []
+    for i, c in enumerate(items):
+        key = f"conflicts[{i}]"
+        kind = read_field(c, "kind", "'action' or 'transition'") if isinstance(c, dict) else None
+        if kind not in ("action", "transition"):
+            raise MachineFileError(f"field {key!r}: expected an object of kind 'action' or 'transition'")
+        action = kind == "action"
+        state = as_ints([read_field(c, "state", "a state")], f"{key}.state", lo=0, hi=n_states)[0]
+        obs = as_ints([read_field(c, "observation", "an observation")], f"{key}.observation",
+                      lo=-1 if action else 0, hi=0 if action else n_obs)[0]
+        values = as_ints(read_field(c, "values", "a list"), f"{key}.values", lo=0, hi=n_actions if action else n_states)
+        counts = as_ints(read_field(c, "counts", "a list"), f"{key}.counts", lo=0)
+        if len(values) != len(counts):
+            raise MachineFileError(f"field {key!r}: expected as many counts as values")
+        out.append(Conflict(kind, int(state), int(obs), tuple(values.tolist()), tuple(counts.tolist())))
+    return out

@@ -11,7 +11,8 @@ from tensordict import TensorDictBase
 from ._codes import CodeIndex, codes_to_strs, strs_to_codes, unique_int
 from ._data import read_rollouts
 from .machine import Edges, MachineGraph
-from .io import check_type, dump_json, load_json
+from .io import (MAX_DENSE_CELLS, MachineFileError, as_ints, check_type, dump_json, read_bool, read_field, read_int,
+                 read_ints, read_codes, read_machine, read_mean_action, read_offsets)
 from .moore import MooreMachine, recorded_transitions
 
 __all__ = ["ReducedMooreMachine", "VerificationReport"]
@@ -369,6 +370,17 @@ class ReducedMooreMachine(MachineGraph):
 
     __hash__ = None
 
+    def to_aalpy(self, initial: int | None = None):
+        """This machine as an ``aalpy.automata.MooreMachine`` (:func:`~torchrl_a2.analysis.exchange.to_aalpy`)."""
+        from .exchange import to_aalpy
+        return to_aalpy(self, initial)
+
+    @classmethod
+    def from_aalpy(cls, automaton) -> "ReducedMooreMachine":
+        """An AALpy ``MooreMachine`` read back as a ReducedMooreMachine (:func:`~torchrl_a2.analysis.exchange.reduced_from_aalpy`)."""
+        from .exchange import reduced_from_aalpy
+        return reduced_from_aalpy(automaton)
+
     def to_dict(self) -> dict:
         out = {"type": "ReducedMooreMachine", "version": 1, "has_initial": self.has_initial,
                "lower_bound": self.lower_bound, "observation_lower_bound": self.observation_lower_bound,
@@ -392,26 +404,21 @@ class ReducedMooreMachine(MachineGraph):
 
     @classmethod
     def from_dict(cls, d: dict) -> "ReducedMooreMachine":
+        """The machine :meth:`to_dict` wrote; every field is checked first (:class:`MachineFileError`
+        naming the field and what was expected): ``transition_shape`` must match the group lists
+        given before its table is allocated, and every index must be in range."""
         check_type(d, "ReducedMooreMachine")
-        codes = {k: strs_to_codes(d[k]["codes"], d[k]["width"]) for k in ("hidden_codes", "observation_codes", "action_codes")}
-        shape = tuple(d["transition_shape"])
-        transition = np.full(shape, -1, dtype=np.int64)
-        count = np.zeros(shape, dtype=np.int64)
-        if d["transitions"]:
-            t = np.asarray(d["transitions"], dtype=np.int64)
-            transition[t[:, 0], t[:, 1]] = t[:, 2]
-            count[t[:, 0], t[:, 1]] = t[:, 3]
-        recorded = d.get("recorded_observations") or {}
-        gma = d.get("group_mean_action")
-        if gma is not None:
-            gma = np.array([[np.nan if v is None else v for v in row] for row in gma], dtype=np.float64)
-        return cls(hidden_codes=codes["hidden_codes"], state_group=d["state_group"],
-                   observation_codes=codes["observation_codes"], observation_group=d["observation_group"],
-                   action_codes=codes["action_codes"], group_action=d["group_action"], transition=transition,
-                   transition_count=count, group_count=d["group_count"], episode_group_index=d["episode_group_index"],
-                   episode_offsets=d["episode_offsets"], has_initial=d["has_initial"], lower_bound=d["lower_bound"],
-                   observation_lower_bound=d["observation_lower_bound"], group_mean_action=gma, stats=d.get("stats"),
-                   recorded_offsets=recorded.get("offsets"), recorded_observations=recorded.get("observations"))
+        has_initial = read_bool(d, "has_initial")
+        codes = {k: read_codes(d, k) for k in ("hidden_codes", "observation_codes", "action_codes")}
+        groups = _read_groups(d, len(codes["hidden_codes"]), len(codes["observation_codes"]), len(codes["action_codes"]))
+        n_groups, n_obs_groups = groups["transition"].shape
+        episode_groups = read_ints(d, "episode_group_index", lo=0, hi=n_groups)
+        return cls(**codes, **groups, episode_group_index=episode_groups,
+                   episode_offsets=read_offsets(d, "episode_offsets", len(episode_groups)), has_initial=has_initial,
+                   lower_bound=read_int(d, "lower_bound", 0, n_groups),
+                   observation_lower_bound=read_int(d, "observation_lower_bound", 0, n_obs_groups),
+                   group_mean_action=read_mean_action(d, "group_mean_action", n_groups), stats=_read_stats(d),
+                   **_read_recorded(d, n_groups, len(codes["observation_codes"])))
 
     def to_json(self, path: str | Path | None = None) -> str:
         """JSON text of the machine (without its source); also written to ``path`` when given."""
@@ -419,7 +426,75 @@ class ReducedMooreMachine(MachineGraph):
 
     @classmethod
     def from_json(cls, text_or_path: str | Path) -> "ReducedMooreMachine":
-        return cls.from_dict(load_json(text_or_path))
+        """Reads :meth:`to_json` output (JSON text or a path), refusing a malformed file by name."""
+        return read_machine(cls, text_or_path)
+
+
+# ---------------------------------------------------------------------- reading JSON
+def _read_shape(d: dict, n_groups: int, observation_group: np.ndarray) -> tuple[int, int]:
+    """``transition_shape``: [groups, observation groups], checked against the lists actually given
+    (``group_action`` has one entry per group, observation groups are numbered from 0) and
+    against :data:`~torchrl_a2.analysis.io.MAX_DENSE_CELLS` before any table is allocated."""
+    shape = read_field(d, "transition_shape", "[groups, observation groups]")
+    n_obs_groups = int(observation_group.max()) + 1 if len(observation_group) else 0
+    expected = [n_groups, n_obs_groups]
+    if shape != expected or not all(type(v) is int for v in shape):
+        raise MachineFileError(f"field 'transition_shape': expected {expected} (the {n_groups} entries of "
+                               f"'group_action', the observation groups of 'observation_group'), got {shape!r}"[:300])
+    if n_groups * n_obs_groups > MAX_DENSE_CELLS:
+        raise MachineFileError(f"field 'transition_shape': {shape} is {n_groups * n_obs_groups} cells, more than "
+                               f"the {MAX_DENSE_CELLS} a reduced machine may hold")
+    return n_groups, n_obs_groups
+
+
+def _read_groups(d: dict, n_raw: int, n_raw_obs: int, n_actions: int) -> dict:
+    """Group memberships, actions and counts, and the dense transition table built from the sparse
+    ``transitions`` rows (each in range, each (group, observation group) pair once)."""
+    group_action = read_ints(d, "group_action", lo=-1, hi=n_actions)
+    n_groups = len(group_action)
+    observation_group = read_ints(d, "observation_group", length=n_raw_obs, lo=0)
+    n_groups, n_obs_groups = _read_shape(d, n_groups, observation_group)
+    state_group = read_ints(d, "state_group", length=n_raw, lo=0, hi=n_groups)
+    if n_raw and int(state_group.max()) + 1 != n_groups:
+        raise MachineFileError(f"field 'state_group': expected groups numbered 0 to {n_groups - 1} (one per "
+                               f"entry of 'group_action'), found {int(state_group.max()) + 1} groups")
+    rows = as_ints(read_field(d, "transitions", "rows [group, observation group, successor, count]"),
+                   "transitions", ndim=2, width=4, lo=0)
+    for col, (name, bound) in enumerate((("group", n_groups), ("observation group", n_obs_groups),
+                                         ("successor", n_groups))):
+        if len(rows) and int(rows[:, col].max()) >= bound:
+            raise MachineFileError(f"field 'transitions': a {name} is {int(rows[:, col].max())}, expected < {bound}")
+    if len(unique_int(rows[:, 0] * max(n_obs_groups, 1) + rows[:, 1])) != len(rows):
+        raise MachineFileError("field 'transitions': a (group, observation group) pair is listed twice")
+    transition = np.full((n_groups, n_obs_groups), -1, dtype=np.int64)
+    count = np.zeros((n_groups, n_obs_groups), dtype=np.int64)
+    transition[rows[:, 0], rows[:, 1]] = rows[:, 2]
+    count[rows[:, 0], rows[:, 1]] = rows[:, 3]
+    return {"state_group": state_group, "observation_group": observation_group, "group_action": group_action,
+            "transition": transition, "transition_count": count,
+            "group_count": read_ints(d, "group_count", length=n_groups, lo=0)}
+
+
+def _read_recorded(d: dict, n_groups: int, n_raw_obs: int) -> dict:
+    """The optional raw observations recorded from each group (CSR offsets and observation ids)."""
+    recorded = d.get("recorded_observations")
+    if recorded is None:
+        return {}
+    if not isinstance(recorded, dict):
+        raise MachineFileError("field 'recorded_observations': expected an object with 'offsets' and 'observations'")
+    observations = read_ints(recorded, "observations", lo=0, hi=n_raw_obs)
+    offsets = read_ints(recorded, "offsets", length=n_groups + 1, lo=0)
+    if offsets[0] != 0 or offsets[-1] != len(observations) or (np.diff(offsets) < 0).any():
+        raise MachineFileError(f"field 'recorded_observations.offsets': expected non-decreasing offsets from 0 "
+                               f"to {len(observations)}")
+    return {"recorded_offsets": offsets, "recorded_observations": observations}
+
+
+def _read_stats(d: dict) -> dict | None:
+    stats = d.get("stats")
+    if stats is not None and not isinstance(stats, dict):
+        raise MachineFileError(f"field 'stats': expected an object or null, got {type(stats).__name__}")
+    return stats
 
 
 def _group_mean_action(machine: MooreMachine, state_group: np.ndarray) -> np.ndarray | None:

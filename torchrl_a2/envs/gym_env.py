@@ -16,10 +16,9 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_a2.envs.platform import PlatformConfig, platform_step
+from torchrl_a2.envs.registration import GYM_ID, register_gymnasium
 
 __all__ = ["DisturbedPlatformGymEnv", "register_gymnasium", "GYM_ID"]
-
-GYM_ID = "torchrl_a2/DisturbedPlatform-v0"
 
 
 class DisturbedPlatformGymEnv(gym.Env):
@@ -27,29 +26,49 @@ class DisturbedPlatformGymEnv(gym.Env):
 
     Observations are a ``Dict`` with ``observation`` (6,) and ``prev_action`` (3,), the names the
     TorchRL env uses, so ``torchrl.envs.GymWrapper`` yields the same keys. ``info`` carries the true
-    ``disturbance`` and ``step_count``; the reset's ``info`` also the episode's ``disturbance_params``. ``reset(seed=s)`` draws the same episode
-    as ``DisturbedPlatformEnv(batch_size=1, seed=s)``'s first reset, and an unseeded instance follows
-    gymnasium's ``np_random`` (seeded from the OS: two instances, or ``make_vec`` copies, differ); ``options`` may fix
-    ``initial_state`` (6,) and ``disturbance_params`` (dict of [3, l] arrays).
+    ``disturbance`` and ``step_count``; the reset's ``info`` also the episode's ``disturbance_params``.
+    ``reset(seed=s)`` draws the same episode as ``DisturbedPlatformEnv(batch_size=1, seed=s)``'s first
+    reset, and an unseeded instance follows gymnasium's ``np_random`` (seeded from the OS: two
+    instances, or ``make_vec`` copies, differ); ``options`` may fix ``initial_state`` (6,) and
+    ``disturbance_params`` (dict of [3, l] arrays), within the config's ranges.
+
+    Actions are normalized by default (gymnasium's convention, so ``check_env`` passes without a
+    warning): ``a`` in [-1, 1] per axis applies the force ``action_bound * clip(a, -1, 1)``, and
+    ``prev_action`` is the clipped ``a``. ``normalize_action=False`` takes forces in newtons, as the
+    TorchRL env does (``prev_action`` then in newtons too; ``check_env`` warns about that space).
+    The observation space is finite: the largest position and velocity the config's bounded force,
+    disturbance and initial ranges can reach in ``max_steps`` steps.
+
+    ``gym.make`` wraps it in a ``TimeLimit`` of :data:`~torchrl_a2.envs.registration.EPISODE_STEPS`
+    steps; with a config of another ``max_steps``, pass ``max_episode_steps=config.max_steps`` too.
 
     Examples:
         >>> env = gym.make("torchrl_a2/DisturbedPlatform-v0")
         >>> obs, info = env.reset(seed=0)
-        >>> obs["observation"].shape, info["disturbance"].shape
-        ((6,), (3,))
+        >>> obs["observation"].shape, info["disturbance"].shape, env.spec.max_episode_steps
+        ((6,), (3,), 200)
+        >>> float(env.action_space.high[0])
+        1.0
     """
 
     metadata = {"render_modes": []}
 
-    def __init__(self, config: PlatformConfig | None = None):
+    def __init__(self, config: PlatformConfig | None = None, *, normalize_action: bool = True):
         self.config = config if config is not None else PlatformConfig()
+        if not isinstance(self.config, PlatformConfig):
+            raise ValueError(f"config must be a PlatformConfig, got {type(self.config).__name__}")
         bound = self.config.bound_tensor().numpy()
-        self.action_space = gym.spaces.Box(-bound, bound, dtype=np.float32)
+        self.normalize_action = bool(normalize_action)
+        # The agent's units: fractions of the saturation (normalized) or newtons.
+        agent = np.ones(3, dtype=np.float32) if self.normalize_action else bound
+        self._scale = bound if self.normalize_action else None
+        self.action_space = gym.spaces.Box(-agent, agent, dtype=np.float32)
+        limit = _state_limit(self.config)
         self.observation_space = gym.spaces.Dict(
-            observation=gym.spaces.Box(-np.inf, np.inf, (6,), np.float32),
-            prev_action=gym.spaces.Box(-bound, bound, dtype=np.float32),
+            observation=gym.spaces.Box(-limit, limit, dtype=np.float32),
+            prev_action=gym.spaces.Box(-agent, agent, dtype=np.float32),
         )
-        self._bound, self._neg_bound = bound, -bound
+        self._bound, self._neg_bound = agent, -agent
         self._inverse_mass = self.config.inverse_mass().numpy()
         gravity = np.asarray(self.config.gravity, dtype=np.float32)
         self._gravity = gravity if gravity.any() else None  # x - 0 is x: skip the op
@@ -83,18 +102,7 @@ class DisturbedPlatformGymEnv(gym.Env):
         self._position = p_lo + (p_hi - p_lo) * u[0]
         self._velocity = v_lo + (v_hi - v_lo) * u[1]
         self.disturbance_params = cfg.disturbance.sample(1, self._generator)
-        options = options or {}
-        if "initial_state" in options:
-            x0 = torch.as_tensor(np.asarray(options["initial_state"], dtype=np.float32)).reshape(1, 6)
-            self._position, self._velocity = x0[:, :3].clone(), x0[:, 3:].clone()
-        if "disturbance_params" in options:
-            given = options["disturbance_params"]
-            missing = {"amplitude", "period", "phase"} - set(given)
-            if missing:
-                raise ValueError(f"options['disturbance_params'] lacks keys {sorted(missing)}")
-            self.disturbance_params = TensorDict(
-                {k: torch.as_tensor(np.asarray(given[k], dtype=np.float32)).reshape(1, 3, -1)
-                 for k in ("amplitude", "period", "phase")}, batch_size=[1])
+        self._apply_options(options or {})
         self._position = self._position[0].numpy().copy()
         self._velocity = self._velocity[0].numpy().copy()
         self._params = {k: self.disturbance_params[k][0].numpy().copy() for k in ("amplitude", "period", "phase")}
@@ -108,6 +116,30 @@ class DisturbedPlatformGymEnv(gym.Env):
         info["disturbance_params"] = {k: v.copy() for k, v in self._params.items()}  # constant through the episode
         return self._obs(), info
 
+    def _apply_options(self, options: dict) -> None:
+        """``options['initial_state']`` / ``options['disturbance_params']`` in place of the drawn ones,
+        refused (naming the option) outside the config's ranges the observation space is bounded by."""
+        unknown = set(options) - {"initial_state", "disturbance_params"}
+        if unknown:
+            raise ValueError(f"unknown reset option(s) {sorted(unknown)}; known: ['disturbance_params', 'initial_state']")
+        if "initial_state" in options:
+            x0 = np.asarray(options["initial_state"], dtype=np.float32).reshape(6)
+            _check_initial_state(self.config, x0)
+            x0 = torch.as_tensor(x0).reshape(1, 6)
+            self._position, self._velocity = x0[:, :3].clone(), x0[:, 3:].clone()
+        if "disturbance_params" in options:
+            given = options["disturbance_params"]
+            missing = {"amplitude", "period", "phase"} - set(given)
+            if missing:
+                raise ValueError(f"options['disturbance_params'] lacks keys {sorted(missing)}")
+            params = {k: np.asarray(given[k], dtype=np.float32).reshape(3, -1) for k in ("amplitude", "period", "phase")}
+            most = _largest_disturbance(self.config)
+            if not (np.abs(params["amplitude"]).sum(-1) <= most * (1 + 1e-6)).all():
+                raise ValueError(f"options['disturbance_params'] amplitudes sum to more than the config allows "
+                                 f"per axis ({most:g} N: the amplitude range's top times the component count)")
+            self.disturbance_params = TensorDict(
+                {k: torch.as_tensor(v).reshape(1, 3, -1) for k, v in params.items()}, batch_size=[1])
+
     def step(self, action):
         if self._position is None:
             raise RuntimeError("call reset() before step()")
@@ -116,8 +148,12 @@ class DisturbedPlatformGymEnv(gym.Env):
             raise ValueError(f"action must have shape (3,), got {a.shape}")
         if not math.isfinite(a.sum()):  # a NaN or an inf anywhere makes the sum non-finite
             raise ValueError("action contains NaN or inf values; refusing to propagate them into the dynamics")
+        if self._step_index >= self.config.max_steps:
+            raise RuntimeError(f"the episode ended (truncated after max_steps={self.config.max_steps} steps); "
+                               "call reset()")
         u = np.maximum(np.minimum(a, self._bound), self._neg_bound)
-        force = u + self._forces[self._step_index]
+        applied = u if self._scale is None else u * self._scale  # the saturated force in newtons
+        force = applied + self._forces[self._step_index]
         self._position, self._velocity = platform_step(
             self._position, self._velocity, force, self.config.dt, self._inverse_mass, self._gravity
         )
@@ -130,7 +166,31 @@ class DisturbedPlatformGymEnv(gym.Env):
         return obs, reward, False, truncated, self._info(self._disturbance())
 
 
-def register_gymnasium() -> None:
-    """Registers ``torchrl_a2/DisturbedPlatform-v0`` (idempotent)."""
-    if GYM_ID not in gym.registry:
-        gym.register(id=GYM_ID, entry_point="torchrl_a2.envs.gym_env:DisturbedPlatformGymEnv")
+def _largest_disturbance(config: PlatformConfig) -> float:
+    """The largest disturbance force per axis the config's sampler can draw (N)."""
+    dist = config.disturbance
+    return max(abs(v) for v in dist.amplitude) * dist.max_components
+
+
+def _check_initial_state(config: PlatformConfig, x0: np.ndarray) -> None:
+    """Refuses an initial state outside the config's initial position and velocity ranges."""
+    for name, part, (lo, hi) in (("position", x0[:3], config.initial_position),
+                                 ("velocity", x0[3:], config.initial_velocity)):
+        if not (np.isfinite(part).all() and (part >= lo).all() and (part <= hi).all()):
+            raise ValueError(f"options['initial_state'] {name} {part.tolist()} is outside the config's "
+                             f"initial_{name} range [{lo}, {hi}] (widen it in the PlatformConfig)")
+
+
+def _state_limit(config: PlatformConfig) -> np.ndarray:
+    """Per-entry bound (6,) on ``[q, q']`` over an episode: the largest acceleration the saturated
+    control, the disturbance and gravity can cause, integrated from the widest initial state for
+    ``max_steps * dt`` seconds (with a margin for float32 rounding)."""
+    bound = config.bound_tensor().double().numpy()
+    force = bound + _largest_disturbance(config) + np.abs(np.asarray(config.gravity, dtype=np.float64))
+    accel = np.abs(config.inverse_mass().double().numpy()) @ force
+    horizon = config.max_steps * config.dt
+    v0 = max(abs(v) for v in config.initial_velocity)
+    q0 = max(abs(v) for v in config.initial_position)
+    velocity = v0 + accel * horizon
+    position = q0 + v0 * horizon + 0.5 * accel * horizon ** 2
+    return (np.concatenate([position, velocity]) * 1.01 + 1.0).astype(np.float32)

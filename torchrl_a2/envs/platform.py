@@ -13,6 +13,7 @@ from dataclasses import dataclass, field, asdict
 import torch
 
 from torchrl_a2.envs.disturbances import SinusoidalDisturbance, _check_range
+from torchrl_a2.envs.registration import EPISODE_STEPS
 
 __all__ = ["PlatformConfig", "platform_step", "state_norm"]
 
@@ -42,7 +43,7 @@ class PlatformConfig:
     """
 
     dt: float = 0.05
-    max_steps: int = 200
+    max_steps: int = EPISODE_STEPS  # the one source of the episode length (the gymnasium twin's time limit)
     action_bound: float | tuple[float, ...] = 2.0
     mass: float | tuple[tuple[float, ...], ...] = 1.0
     gravity: tuple[float, float, float] = (0.0, 0.0, 0.0)

@@ -236,14 +236,15 @@ def save_axis_machine(path, net: AxisMooreNet, **extra) -> None:
 
 def load_axis_machine(path, device=None) -> tuple[AxisMooreNet, dict]:
     """Loads :func:`save_axis_machine`'s file: ``(net, payload)``, refusing other kinds or shapes by name."""
-    from torchrl_a2.checkpoint import CheckpointError, load_checkpoint
+    from torchrl_a2.checkpoint import build_module, check_config_fields, load_checkpoint, probe_module
     from torchrl_a2.devices import resolve_device
 
+    device = resolve_device(device)
     payload = load_checkpoint(path, "axis_moore_net")
     cfg = payload["config"]
-    try:
-        net = AxisMooreNet(Quantizer.from_config(cfg["observation"]), AxisMooreNetConfig(**cfg["net"]))
-        net.load_state_dict(payload["state_dict"])
-    except (TypeError, KeyError, RuntimeError, ValueError) as err:
-        raise CheckpointError(f"{path}: the weights do not match the config stored with them: {err}") from err
-    return net.to(resolve_device(device)), payload
+    check_config_fields(path, "config.net", cfg["net"], AxisMooreNetConfig)  # a wrong value named, nothing built
+    probe_module(path, lambda: Quantizer.from_config(cfg["observation"]), "config.observation")
+    net = build_module(path, lambda: AxisMooreNet(Quantizer.from_config(cfg["observation"]),
+                                                  AxisMooreNetConfig(**cfg["net"])),
+                       payload["state_dict"], "config.net", {"oq.": "config.observation"})
+    return net.to(device), payload

@@ -202,7 +202,7 @@ def save_dobnet(path, net: DOBNet, platform: dict | None = None, **extra) -> Non
 def load_dobnet(path, expect_config: DOBNetConfig | None = None, device=None) -> tuple[DOBNet, dict]:
     """Loads a DOB-net checkpoint: ``(net, payload)`` with the net on ``device`` (``cpu``, ``auto``,
     ``cuda[:N]``; any checkpoint loads on any device); refuses other kinds and other configs by name."""
-    from torchrl_a2.checkpoint import CheckpointError, load_checkpoint
+    from torchrl_a2.checkpoint import CheckpointError, build_module, check_config_fields, load_checkpoint
     from torchrl_a2.devices import resolve_device
 
     device = resolve_device(device)
@@ -210,12 +210,10 @@ def load_dobnet(path, expect_config: DOBNetConfig | None = None, device=None) ->
     expect = None if expect_config is None else {"net": expect_config.to_dict()}
     payload = load_checkpoint(path, "dobnet", expect)
     cfg = dict(payload["config"]["net"])
-    try:
-        net = DOBNet(DOBNetConfig(**cfg), max_steps=payload["config"].get("max_steps", 200))
-    except TypeError as err:
-        raise CheckpointError(f"{path}: unknown DOB-net config fields: {err}") from err
-    try:
-        net.load_state_dict(payload["state_dict"])
-    except RuntimeError as err:
-        raise CheckpointError(f"{path}: weights do not match the architecture in its config: {err}") from err
+    check_config_fields(path, "config.net", cfg, DOBNetConfig)  # a wrong value named before anything is built
+    max_steps = payload["config"].get("max_steps", 200)
+    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+        raise CheckpointError(f"{path}: field 'config.max_steps' must be a positive int, got {max_steps!r}")
+    net = build_module(path, lambda: DOBNet(DOBNetConfig(**cfg), max_steps=max_steps), payload["state_dict"],
+                       "config.net")
     return net.to(device), payload

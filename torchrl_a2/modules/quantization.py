@@ -232,8 +232,8 @@ class QBN(Quantizer):
         encoder_cells, decoder_cells = tuple(int(c) for c in encoder_cells), tuple(int(c) for c in decoder_cells)
         if any(c < 1 for c in encoder_cells + decoder_cells):
             raise ValueError(f"layer widths must be positive, got {encoder_cells} / {decoder_cells}")
-        if output_bound is not None and not output_bound > 0:
-            raise ValueError(f"output_bound must be > 0 or None, got {output_bound!r}")
+        if output_bound is not None and not 0 < output_bound < float("inf"):
+            raise ValueError(f"output_bound must be a finite number > 0 or None, got {output_bound!r}")
         self.encoder_cells, self.decoder_cells = encoder_cells, decoder_cells
         self.output_bound = None if output_bound is None else float(output_bound)
         with torch.random.fork_rng(devices=[]):
@@ -409,7 +409,7 @@ class BalancedTernaryQuantizer(Quantizer):
         self.register_buffer("low", torch.full((k,), -1.0, dtype=torch.float64))
         self.register_buffer("high", torch.ones(k, dtype=torch.float64))
         # Digit t belongs to coordinate coord[t] with place value 3**place[t] (most significant first).
-        coord = torch.repeat_interleave(torch.arange(k), torch.tensor(digits))
+        coord = torch.repeat_interleave(torch.arange(k), torch.tensor(digits), output_size=sum(digits))  # meta-safe
         place = torch.cat([torch.arange(b - 1, -1, -1) for b in digits])
         self.register_buffer("_coord", coord, persistent=False)
         self.register_buffer("_place_value", torch.pow(3.0, place.double()), persistent=False)
@@ -737,14 +737,12 @@ def load_quantizer(path, device=None) -> tuple[Quantizer, dict]:
         >>> type(q).__name__, q.code_width, payload["train_mse"]
         ('QBN', 4, 0.1)
     """
-    from torchrl_a2.checkpoint import CheckpointError, load_checkpoint
+    from torchrl_a2.checkpoint import build_module, load_checkpoint
     from torchrl_a2.devices import resolve_device
 
     device = resolve_device(device)
     payload = load_checkpoint(path, "qbn")
-    try:
-        quantizer = Quantizer.from_config(payload["config"])
-        quantizer.load_state_dict(payload["state_dict"])
-    except (TypeError, KeyError, RuntimeError, ValueError) as err:
-        raise CheckpointError(f"{path}: the quantizer's weights do not match its config: {err}") from err
+    # Built on the meta device first, its weights' shapes checked against the file's: a size in the
+    # config is never allocated before it is checked (a wrong one: CheckpointError naming 'config').
+    quantizer = build_module(path, lambda: Quantizer.from_config(payload["config"]), payload["state_dict"], "config")
     return quantizer.to(device), payload

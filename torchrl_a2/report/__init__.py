@@ -6,6 +6,8 @@ from pathlib import Path
 
 
 from torchrl_a2.artifacts import atomic_write_text, load_torch
+from torchrl_a2.errors import MissingArtifact
+from torchrl_a2.report.inputs import HYBRID_SUMMARY, MACHINE_SUMMARY, METRICS, read_checked_json, reading
 from torchrl_a2.report.figures import comparison_figure, mode_phase_figure, synchronisation_figure, trajectory_figure
 
 __all__ = ["build_report", "PAPER"]
@@ -68,9 +70,26 @@ def _cycle_table(c: dict) -> list[str]:
     return rows
 
 
-def _machine_section(machine_dir: Path) -> list[str]:
-    s = json.loads((machine_dir / "summary.json").read_text())
+def _tree_warning(s: dict) -> list[str]:
+    """The report's warning paragraph for a machine whose states are not revisited (none otherwise).
+
+    A summary of schema 1 (no ``warnings``) gets the warning its sizes call for, as a new one would."""
+    if "warnings" in s:
+        warnings = s["warnings"]
+    else:
+        from torchrl_a2.extraction import tree_warning
+        z = s["sizes"]
+        steps = s["steps"] * s.get("axis_episodes", s["episodes"])
+        warnings = [w for w in [tree_warning(z["raw_states"], steps, z["reduced_states"])] if w]
+    return [line for w in warnings for line in (f"> **Warning.** {w}", "")]
+
+
+def _machine_section(machine_dir: Path, s: dict) -> list[str]:
+    """The report's machine sections, from ``summary.json`` (``s``, checked) and the files beside it."""
     z = s["sizes"]
+    key_states = machine_dir / "key_states.md"
+    if not key_states.is_file():
+        raise MissingArtifact(f"{key_states} is missing: the extract stage writes it with summary.json; rerun it")
     net = s.get("net", "fully quantized DOB-net")
     recorded = f"Recorded from {s['episodes']} episodes x {s['steps']} steps of the {net}."
     if s.get("per_axis"):
@@ -94,6 +113,7 @@ def _machine_section(machine_dir: Path) -> list[str]:
         f"{', proven minimal' if z.get('observation_proven_minimal') else ''}) | {PAPER['observation_groups']} |",
         f"| reduced machine verified on the data | {'yes' if z['verified'] else 'NO'} | - |",
         "",
+        *_tree_warning(s),
         f"Minimization took {z['minimize_seconds']:.1f} s.",
         "",
         "## Key Moore machine",
@@ -102,7 +122,7 @@ def _machine_section(machine_dir: Path) -> list[str]:
         f"{s['key']['episodes']} studied episodes; the initial state is always kept. "
         f"{len(s['key']['states'])} key states (paper: {PAPER['key_states']}).",
         "",
-        (machine_dir / "key_states.md").read_text().strip(),
+        key_states.read_text().strip(),
         "",
         "Threshold sweep (key states per threshold): "
         + ", ".join(f"{k}: {v}" for k, v in s["key"]["sweep"].items()),
@@ -144,8 +164,9 @@ def _machine_section(machine_dir: Path) -> list[str]:
     return lines
 
 
-def _hybrid_section(hybrid_dir: Path) -> list[str]:
-    s = json.loads((hybrid_dir / "summary.json").read_text())
+def _hybrid_section(s: dict, modes_drawn: bool) -> list[str]:
+    """The report's hybrid controller section, from ``hybrid/summary.json`` (``s``, checked), with
+    the modes figure where ``modes_drawn``."""
     fit, feats = s["fit"], s["features"]
     gains = ["| axis | mode | law | " + " | ".join(f"gain on {f}" for f in feats) + " | offset | R² | residual mean | "
              "residual std | steps |", "| --- | --- | --- |" + " ---: |" * (len(feats) + 5)]
@@ -203,7 +224,7 @@ def _hybrid_section(hybrid_dir: Path) -> list[str]:
         "(3 per axis; the axes switch independently).", "",
     ] + (["Modes against the disturbance's phase (first sinusoid of each axis):", "",
            "![modes against the disturbance phase](figures/hybrid_modes.png)", ""]
-          if (hybrid_dir / "modes.pt").exists() else [])
+          if modes_drawn else [])
 
 
 #: What the machine policy does where it falls back, per ``MachinePolicy(fallback=...)``.
@@ -217,22 +238,51 @@ _FALLBACK_TEXT = {
 
 
 def build_report(run_dir) -> Path:
-    """Writes ``figures/*.png`` and ``report.md`` of ``run_dir`` from its artifacts."""
+    """Writes ``figures/*.png`` and ``report.md`` of ``run_dir`` from its artifacts.
+
+    Every JSON artifact read is checked first (:mod:`torchrl_a2.report.inputs`): a missing field or
+    one of another kind is refused (:class:`~torchrl_a2.errors.ArtifactError`) naming the file and
+    the field; so is a summary of a newer schema than this release reads."""
     run_dir = Path(run_dir)
-    metrics = json.loads((run_dir / "evaluation" / "metrics.json").read_text())
-    episodes = load_torch(run_dir / "evaluation" / "episodes.pt")
-    labels = {k: v["label"] for k, v in metrics["policies"].items()}
+    metrics_path = run_dir / "evaluation" / "metrics.json"
+    metrics = read_checked_json(metrics_path, METRICS, "evaluation metrics", versioned=True)
     figs = run_dir / "figures"
-    comparison_figure(episodes["per_episode"], "reward", figs / "reward_comparison.png", labels)
-    comparison_figure(episodes["per_episode"], "regulation_error", figs / "regulation_error_comparison.png", labels)
-    trajectory_figure(episodes["examples"], figs / "trajectories.png")
+    with reading(run_dir / "evaluation" / "episodes.pt"):
+        _evaluation_figures(metrics, load_torch(run_dir / "evaluation" / "episodes.pt"), figs)
     machine_dir = run_dir / "machine"
     sync = machine_dir / "synchronisation.pt"
     (figs / "synchronisation.png").unlink(missing_ok=True)  # drawn again, or not at all, from this run's data
-    if sync.exists() and len(load_torch(sync)):  # no episodes drawn with extract.diagram_episodes 0
-        synchronisation_figure(load_torch(sync), figs / "synchronisation.png")
-    config = json.loads((run_dir / "config.json").read_text())
-    lines = [
+    if sync.exists():
+        with reading(sync):
+            drawn = load_torch(sync)
+            if len(drawn):  # no episodes drawn with extract.diagram_episodes 0
+                synchronisation_figure(drawn, figs / "synchronisation.png")
+    with reading(run_dir / "config.json"):
+        config = json.loads((run_dir / "config.json").read_text())
+    with reading(metrics_path):
+        lines = _evaluation_section(config if isinstance(config, dict) else {}, run_dir, metrics)
+    summary_path = machine_dir / "summary.json"
+    if summary_path.exists():
+        summary = read_checked_json(summary_path, MACHINE_SUMMARY, "machine summary", versioned=True)
+        with reading(summary_path):
+            lines += _machine_section(machine_dir, summary)
+    lines += _hybrid_lines(run_dir / "hybrid", figs)
+    path = run_dir / "report.md"
+    atomic_write_text(path, "\n".join(lines) + "\n")
+    return path
+
+
+def _evaluation_figures(metrics: dict, episodes, figs: Path) -> None:
+    """The comparison plots and example trajectories of ``evaluation/episodes.pt``."""
+    labels = {k: v["label"] for k, v in metrics["policies"].items()}
+    comparison_figure(episodes["per_episode"], "reward", figs / "reward_comparison.png", labels)
+    comparison_figure(episodes["per_episode"], "regulation_error", figs / "regulation_error_comparison.png", labels)
+    trajectory_figure(episodes["examples"], figs / "trajectories.png")
+
+
+def _evaluation_section(config: dict, run_dir: Path, metrics: dict) -> list[str]:
+    """The report's title and evaluation section."""
+    return [
         f"# A² run report: {config.get('name', run_dir.name)}", "",
         config.get("description", ""), "",
         f"Rebuild with `torchrl-a2 report {run_dir}`. All policies ran on the same {metrics['episodes']} "
@@ -246,14 +296,18 @@ def build_report(run_dir) -> Path:
         "Example trajectories (positions), continuous vs quantized, with spheres of radius R:", "",
         "![trajectories](figures/trajectories.png)", "",
     ]
-    if (machine_dir / "summary.json").exists():
-        lines += _machine_section(machine_dir)
-    hybrid_dir = run_dir / "hybrid"
-    if (hybrid_dir / "summary.json").exists():
-        if (hybrid_dir / "modes.pt").exists():
-            m = load_torch(hybrid_dir / "modes.pt")
+
+
+def _hybrid_lines(hybrid_dir: Path, figs: Path) -> list[str]:
+    """The hybrid section (and its modes figure) where the hybrid stage ran; none otherwise."""
+    summary_path = hybrid_dir / "summary.json"
+    if not summary_path.exists():
+        return []
+    summary = read_checked_json(summary_path, HYBRID_SUMMARY, "hybrid summary", versioned=True)
+    modes = hybrid_dir / "modes.pt"
+    if modes.exists():
+        with reading(modes):
+            m = load_torch(modes)
             mode_phase_figure(m["phase"], m["modes"], m["network_modes"], figs / "hybrid_modes.png")
-        lines += _hybrid_section(hybrid_dir)
-    path = run_dir / "report.md"
-    atomic_write_text(path, "\n".join(lines) + "\n")
-    return path
+    with reading(summary_path):
+        return _hybrid_section(summary, modes.exists())
