@@ -104,6 +104,13 @@ def test_key_machine_indices_are_in_range(machines):
     _refused({**d, "observed_transitions": trans}, r"observed_transitions\[0\]")
     _refused({**d, "threshold": 2}, r"'threshold': expected a number in \(0, 1\]")
     _refused({**d, "attention": [len(d["episodes"]) + 1] * len(d["attention"])}, r"'attention': entries must be <")
+    for bad in ([], [1], "6", 6.0):  # found by the fuzz test: a list here was compared with a numpy int
+        keys = [dict(k) for k in d["key_states"]]
+        keys[-1]["attention"] = bad
+        _refused({**d, "key_states": keys}, r"'key_states\[\d+\].attention': expected")
+        keys = [dict(k) for k in d["key_states"]]
+        keys[-1]["index"] = bad
+        _refused({**d, "key_states": keys}, r"'key_states\[\d+\].index': expected")
 
 
 def _records(tmp_path, n_episodes=12):

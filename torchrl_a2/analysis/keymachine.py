@@ -519,9 +519,10 @@ def _read_key_state(k, i: int, attention: np.ndarray) -> KeyState:
     state = read_field(k, "state", "a state")
     if not is_int(state) or not 0 <= state < len(attention):
         raise MachineFileError(f"field {key + '.state'!r}: expected a state in [0, {len(attention)}), got {state!r}"[:200])
-    if read_field(k, "index", "its position") != i or type(k["index"]) is not int:
+    if type(read_field(k, "index", "its position")) is not int or k["index"] != i:
         raise MachineFileError(f"field {key + '.index'!r}: expected {i}, got {k['index']!r}"[:200])
-    if read_field(k, "attention", "an integer") != attention[state] or type(k["attention"]) is not int:
+    # the type first: a list compared with a numpy int is an array, whose truth is ambiguous (fuzz-found)
+    if type(read_field(k, "attention", "an integer")) is not int or k["attention"] != attention[state]:
         raise MachineFileError(f"field {key + '.attention'!r}: expected {int(attention[state])} (attention[{state}]), "
                                f"got {k['attention']!r}"[:200])
     initial = read_field(k, "initial", "true or false")
