@@ -82,7 +82,7 @@ def test_replays_recorded_episodes_step_by_step(setup):
     synth, reduced = setup
     policy = make_policy(setup)
     assert policy.in_keys == ["observation", "is_init", "machine_state"]
-    assert policy.out_keys == ["action", ("next", "machine_state")]
+    assert policy.out_keys == ["action", ("next", "machine_state"), "machine_fallback"]
     assert policy.initial_group == 0 == int(reduced.episode_states(0)[0])
     obs = synth.data["observation_code"].float()
     state = None

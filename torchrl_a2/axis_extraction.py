@@ -30,7 +30,7 @@ import time
 import torch
 from tensordict import TensorDict
 
-from torchrl_a2.analysis import RecordsWriter, compact_records
+from torchrl_a2.analysis import RecordsWriter, compact_records, minimize
 from torchrl_a2.analysis.machine_policy import MachinePolicy, action_agreement, check_code_widths
 from torchrl_a2.analysis.reduced import ReducedMooreMachine
 from torchrl_a2.artifacts import atomic_write_json
@@ -160,6 +160,23 @@ def _distinct(x: torch.Tensor) -> int:
     return len(torch.unique(x.reshape(-1, x.shape[-1]), dim=0))
 
 
+def _complete_machine(net: AxisMooreNet, mmn, cfg, platform_cfg: PlatformConfig, timing: dict, step) -> dict:
+    """The machine completed by asking the net every (reachable state, recorded code) pair, minimized
+    exactly, and run alone on the held-out episodes beside the net (the same as the recorded one's)."""
+    from torchrl_a2.explain.complete import complete_machine, minimize_complete
+    from torchrl_a2.explain.source import AxisMachineSource
+
+    step("the machine completed by asking the net, and checked again")
+    t = time.perf_counter()
+    completed, info = complete_machine(mmn, AxisMachineSource(net))
+    reduced = minimize_complete(completed) if info["complete"] else minimize(completed)
+    timing["complete_machine_s"] = time.perf_counter() - t
+    stats = axis_machine_fidelity(net, reduced, cfg.policy_episodes, cfg.seed + 1, platform_cfg)
+    return {**info, "reduced_states": int(reduced.n_states), "state_lower_bound": int(reduced.lower_bound),
+            "proven_minimal": bool(reduced.proven_minimal), "observation_groups": int(reduced.n_observations),
+            "machine_policy": stats}
+
+
 def extract_axis_machine(checkpoint, out_dir, config: dict, platform: dict | None = None, progress: bool = True,
                          device=None) -> dict:
     """:func:`~torchrl_a2.extraction.extract_machine` for an :class:`~torchrl_a2.modules.AxisMooreNet`
@@ -184,7 +201,7 @@ def extract_axis_machine(checkpoint, out_dir, config: dict, platform: dict | Non
         raise ValueError(f"{checkpoint}: the net's actions span +-{net.config.bound} but the platform's action_bound "
                          f"is {bound.tolist()}; extract it on a platform of its own saturation")
     timing = {}
-    bar, step = extract_progress(progress, cfg.episodes)
+    bar, step = extract_progress(progress, cfg.episodes, 6 + cfg.complete_machine)
     t = time.perf_counter()
     data, rollout = record_axis_codes(net, cfg.episodes, cfg.seed, platform_cfg)  # on the CPU: a small net
     writer = RecordsWriter(out / "records", int(data.shape[0]))  # int8 codes, memory-mapped, as extract_machine's
@@ -201,6 +218,7 @@ def extract_axis_machine(checkpoint, out_dir, config: dict, platform: dict | Non
     policy_stats = axis_machine_fidelity(net, reduced, cfg.policy_episodes, cfg.seed + 1, platform_cfg)
     policy_stats["fallback"] = "recorded"
     timing["machine_policy_s"] = time.perf_counter() - t
+    complete = _complete_machine(net, mmn, cfg, platform_cfg, timing, step) if cfg.complete_machine else None
     codes = {key_: {"per_axis": _distinct(data[key_][..., :-1] if key_ == "hidden_code" else data[key_]),
                     "joint": _distinct(rollout[key_].flatten(-2))}
              for key_ in ("observation_code", "hidden_code", "action_code")}
@@ -214,6 +232,7 @@ def extract_axis_machine(checkpoint, out_dir, config: dict, platform: dict | Non
         "distinct_codes": {k: v["per_axis"] for k, v in codes.items()},
         "distinct_codes_joint": {k: v["joint"] for k, v in codes.items()},
         "machine_policy": policy_stats,
+        **({"complete_machine": complete} if complete is not None else {}),
         "timing": timing,
         "rendered": rendered,
         "device": "cpu",

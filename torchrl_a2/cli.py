@@ -29,7 +29,10 @@ def resolve_policy(name: str, env=None):
         from torchrl_a2.training.teacher import TeacherPolicy
         return TeacherPolicy(env)
     from torchrl_a2.pretrained import load_pretrained
-    from torchrl_a2.pretrained import PRETRAINED
+    from torchrl_a2.pretrained import PRETRAINED, RECURRENT_PRETRAINED
+    if name in RECURRENT_PRETRAINED:
+        raise ValueError(f"{name!r} is a policy of another task, not of the platform: explain it with "
+                         f"torchrl-a2 explain --policy {name} (docs/explain.md)")
     if name in PRETRAINED:
         return load_pretrained(name).policy
     path = Path(name)
@@ -226,6 +229,97 @@ def _print_warnings(summary_path: Path) -> None:
         print(f"warning: {warning}", file=sys.stderr)
 
 
+def _factory(spec: str, what: str):
+    """``module:factory`` called with no arguments (the user's own code, imported as Python imports it)."""
+    import importlib
+
+    module, _, name = spec.partition(":")
+    if not module or not name:
+        raise ValueError(f"--{what} {spec!r}: expected module:factory (e.g. mypkg.policies:make_policy)")
+    try:
+        factory = getattr(importlib.import_module(module), name)
+    except AttributeError as err:
+        raise ValueError(f"--{what} {spec!r}: module {module!r} has no {name!r}") from err
+    return factory()
+
+
+def _explain_inputs(args):
+    from torchrl_a2 import pretrained
+
+    RECURRENT_POLICIES = pretrained.RECURRENT_PRETRAINED
+    if args.policy in RECURRENT_POLICIES:
+        load_pretrained = pretrained.load_pretrained
+        policy = load_pretrained(args.policy)
+    elif ":" in args.policy:
+        policy = _factory(args.policy, "policy")
+    else:
+        raise ValueError(f"--policy {args.policy!r}: expected a shipped policy ({', '.join(RECURRENT_POLICIES)}) "
+                         "or module:factory")
+    if ":" in args.env:
+        env = _factory(args.env, "env")
+    else:
+        from torchrl.envs import GymEnv
+        env = GymEnv(args.env)
+    return policy, env
+
+
+def _explain_config(args):
+    """ExplainConfig from the flags and every ``--set`` (a field's type is the default value's)."""
+    from dataclasses import replace
+
+    from torchrl_a2.explain import ExplainConfig, ImitationConfig
+    from torchrl_a2.modules.moore_net import MooreMachineNetConfig
+    from torchrl_a2.presets.overrides import parse_override
+
+    d = ExplainConfig().to_dict()
+    d.update(route=args.route, episodes=args.episodes, seed=args.seed, max_steps=args.max_steps)
+    for text in getattr(args, "overrides", None) or []:
+        keys, value = parse_override(text)
+        node = d
+        for k in keys[:-1]:
+            node = node.get(k) if isinstance(node, dict) else None
+        if not isinstance(node, dict) or keys[-1] not in node:
+            raise ValueError(f"--set {text}: no field {'.'.join(keys)!r} in the explain config")
+        old = node[keys[-1]]
+        if isinstance(old, tuple) and isinstance(value, list):
+            value = tuple(value)
+        if old is not None and not isinstance(value, type(old)) and not (isinstance(old, float) and isinstance(value, int)):
+            raise ValueError(f"--set {text}: {'.'.join(keys)} expects {type(old).__name__}, got {value!r}")
+        node[keys[-1]] = value
+    return replace(ExplainConfig(**{k: v for k, v in d.items() if k not in ("net", "imitation")}),
+                   net=MooreMachineNetConfig(**d["net"]), imitation=ImitationConfig(**d["imitation"]))
+
+
+def _cmd_explain(args) -> int:
+    import json
+
+    from torchrl_a2.explain import explain
+
+    config = _explain_config(args)
+    if args.print_config:
+        print(json.dumps(config.to_dict(), indent=2))
+        return 0
+    out = Path(args.out)
+    record = out / "explanation.json"
+    if record.exists():
+        from torchrl_a2.artifacts import read_json
+
+        old = read_json(record, "explanation").get("summary", {}).get("config")
+        if old == json.loads(json.dumps(config.to_dict())):
+            print(f"[torchrl-a2] {out} holds this explanation already (same config): nothing to do")
+            return 0
+        diff = sorted(k for k in set(old or {}) | set(config.to_dict()) if (old or {}).get(k) != config.to_dict().get(k))
+        raise ValueError(f"{out} holds an explanation of another config (differs in {diff}); choose another --out")
+    policy, env = _explain_inputs(args)
+    ex = explain(policy, env, config, progress=not args.no_progress)
+    ex.save(out)
+    print(json.dumps({"sizes": ex.summary["sizes"], "fidelity": ex.fidelity}, indent=2))
+    for w in ex.summary.get("warnings", []):
+        print(f"warning: {w}", file=sys.stderr)
+    print(f"[torchrl-a2] explanation written to {out} (report: {out / 'report.md'})")
+    return 0
+
+
 def _cmd_sweep(args) -> int:
     from torchrl_a2.sweep import check_sweep_directory, load_sweep, require_ray, run_sweep
 
@@ -340,6 +434,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-cpus", type=int, help="CPUs of the local Ray cluster (default: all)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_sweep)
+
+    p = add("explain", "explain any recurrent TorchRL policy: a Moore machine network imitating it, its minimized "
+                       "and key machines, run alone on held-out episodes beside the policy")
+    p.add_argument("--policy", required=True, help="a shipped recurrent policy (see torchrl_a2.pretrained) or "
+                                                   "module:factory returning a TorchRL policy")
+    p.add_argument("--env", required=True, help="a gymnasium id (run as torchrl's GymEnv) or module:factory "
+                                                "returning a TorchRL env")
+    out_option(p)
+    p.add_argument("--route", default="machine_net", choices=["machine_net"], help="where the codes come from")
+    p.add_argument("--episodes", type=int, default=200, help="episodes recorded for the machine")
+    p.add_argument("--seed", type=int, default=0, help="seeds training, recording (+10000) and fidelity (+20000)")
+    p.add_argument("--max-steps", type=int, default=1000, help="the step cap of an episode")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    config_options(p)
+    p.set_defaults(func=_cmd_explain)
 
     p = add("report", "rebuild report.md of a run directory from its artifacts")
     p.add_argument("run_dir")

@@ -47,6 +47,10 @@ class ExtractConfig:
         minimize_max_clauses: the exact search's clause budget (:func:`~torchrl_a2.analysis.minimize`'s
             ``max_clauses``, about 0.2 KB of memory a clause): a larger encoding is skipped, and the
             greedy cover and the proven lower bound stand.
+        complete_machine: also complete the machine of a source with finite codes (the per-axis
+            machine network) by asking it every (reachable state, recorded code) pair, minimize that
+            exactly, and run it alone beside the net too (``summary.json``'s ``complete_machine``):
+            it falls back only on codes never recorded. Off by default: it adds about 35 s.
         diagram_episodes: per-episode diagrams drawn.
         policy_episodes: episodes the reduced machine runs closed-loop beside the network.
         sweep: thresholds of the key-state count sweep.
@@ -66,6 +70,7 @@ class ExtractConfig:
     minimize_time_limit: float = 20.0
     minimize_work_limit: int | None = WORK_LIMIT
     minimize_max_clauses: int = MAX_CLAUSES
+    complete_machine: bool = False
     diagram_episodes: int = 8
     policy_episodes: int = 100
     sweep: tuple = (0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 1.0)
@@ -88,6 +93,8 @@ class ExtractConfig:
         if not float(self.minimize_time_limit) > 0:
             raise ValueError(f"extract.minimize_time_limit must be > 0 seconds, got {self.minimize_time_limit!r}")
         check_work_limit("extract.minimize_work_limit", self.minimize_work_limit)
+        if not isinstance(self.complete_machine, bool):
+            raise ValueError(f"extract.complete_machine must be true or false, got {self.complete_machine!r}")
 
 
 def resolve_extract_config(config: dict | None) -> ExtractConfig:
@@ -173,9 +180,9 @@ def extract_machine(quantized_path, out_dir, config: dict, platform: dict | None
     return summary["sizes"]
 
 
-def extract_progress(progress: bool, episodes: int):
-    """The extract stage's progress bar over its six steps and ``step(name)``, which advances it."""
-    bar = tqdm(total=6, desc="extract", disable=not progress, bar_format="{desc}: {n}/{total} steps {postfix}")
+def extract_progress(progress: bool, episodes: int, steps: int = 6):
+    """The extract stage's progress bar over its ``steps`` steps and ``step(name)``, which advances it."""
+    bar = tqdm(total=steps, desc="extract", disable=not progress, bar_format="{desc}: {n}/{total} steps {postfix}")
 
     def step(name: str) -> None:
         bar.update()

@@ -31,14 +31,17 @@ from importlib import resources
 from pathlib import Path
 
 __all__ = ["pretrained_path", "load_pretrained", "pretrained_payload", "PRETRAINED", "QUANTIZED_PRETRAINED",
-           "EXPLAINABLE_PRETRAINED"]
+           "EXPLAINABLE_PRETRAINED", "RECURRENT_PRETRAINED"]
 
 PRETRAINED = {"dobnet": "dobnet.pt", "quantized": "quantized_dobnet.pt", "coarse": "coarse_dobnet.pt",
-              "axis_machine": "axis_machine.pt"}
+              "axis_machine": "axis_machine.pt", "parity_gru": "parity_gru.pt",
+              "masked_cartpole_gru": "masked_cartpole_gru.pt"}
 #: The shipped quantized DOB-nets.
 QUANTIZED_PRETRAINED = ("quantized", "coarse")
 #: The shipped nets a pipeline from the shipped nets can explain (``explain``).
 EXPLAINABLE_PRETRAINED = (*QUANTIZED_PRETRAINED, "axis_machine")
+#: The shipped standard TorchRL recurrent policies, trained by PPO (not by the package's recipes).
+RECURRENT_PRETRAINED = ("parity_gru", "masked_cartpole_gru")
 
 
 def pretrained_path(name: str) -> Path:
@@ -56,6 +59,9 @@ def _load(name: str, device=None):
     if name == "dobnet":
         from torchrl_a2.modules import load_dobnet
         return load_dobnet(path, device=device)
+    if name in RECURRENT_PRETRAINED:
+        from torchrl_a2.modules.recurrent_policies import _load as load_recurrent
+        return load_recurrent(path, device=device)
     if name == "axis_machine":
         from torchrl_a2.modules import load_axis_machine
         return load_axis_machine(path, device=device)
@@ -68,8 +74,10 @@ def load_pretrained(name: str = "dobnet", device=None):
 
     ``dobnet`` gives a :class:`~torchrl_a2.modules.DOBNet`; ``quantized`` and ``coarse`` a
     :class:`~torchrl_a2.quantized.QuantizedDOBNet`; ``axis_machine`` an
-    :class:`~torchrl_a2.modules.AxisMooreNet`. Its checkpoint payload (recipe, metrics) is
-    :func:`pretrained_payload`.
+    :class:`~torchrl_a2.modules.AxisMooreNet`; ``parity_gru`` and ``masked_cartpole_gru`` a TorchRL
+    ``ProbabilisticActor`` (with its env factory:
+    :func:`~torchrl_a2.modules.recurrent_policies.load_recurrent_policy`). Its checkpoint payload
+    (recipe, metrics) is :func:`pretrained_payload`.
     """
     return _load(name, device)[0]
 

@@ -25,8 +25,8 @@ class MachinePolicy(TensorDictModuleBase):
     """Runs a :class:`ReducedMooreMachine` closed-loop, one step per call.
 
     Reads ``observation`` ``[*B, Do_raw]``, ``is_init`` ``[*B, 1]`` and the current group
-    ``machine_state`` (long ``[*B]``); writes ``action`` ``[*B, 3]`` and
-    ``("next", "machine_state")``. Where ``is_init`` is set, or ``machine_state`` is absent,
+    ``machine_state`` (long ``[*B]``); writes ``action`` ``[*B, Da]``, ``("next", "machine_state")``
+    and ``machine_fallback`` (bool ``[*B]``: the step fell back, see below). Where ``is_init`` is set, or ``machine_state`` is absent,
     the machine starts in its initial group (the most common first group of the recorded
     episodes; for a machine recorded without an initial state that is the group of ``h_0``,
     an approximation).
@@ -107,7 +107,7 @@ class MachinePolicy(TensorDictModuleBase):
         self.observation_key, self.is_init_key = in_keys
         self.state_key = state_key
         self.in_keys = [self.observation_key, self.is_init_key, state_key]
-        self.out_keys = [action_key, ("next", state_key)]
+        self.out_keys = [action_key, ("next", state_key), "machine_fallback"]
         self.initial_group = _most_common_first_group(machine)
         self.register_buffer("group_action", torch.as_tensor(machine.group_action, dtype=torch.long),
                              persistent=False)
@@ -205,6 +205,7 @@ class MachinePolicy(TensorDictModuleBase):
             exact = np.zeros(len(keys), dtype=bool)
         self.observation_fallbacks += int((raw < 0).sum())
         self.transition_fallbacks += int(((raw >= 0) & ~exact).sum())
+        self._fell_back = ~exact
         chosen = np.where(exact, raw, -1)
         search = ~exact & (m.recorded_offsets[groups + 1] > m.recorded_offsets[groups])
         if search.any():
@@ -243,6 +244,8 @@ class MachinePolicy(TensorDictModuleBase):
             nearest = self._nearest_decoded if self.observation_decoder is not None else self._nearest_l1
             raw[unknown] = nearest(codes[unknown], groups[unknown])
         self.observation_fallbacks += len(unknown)
+        self._fell_back = raw < 0
+        self._fell_back[unknown] = True
         return self.machine.observation_group[raw]
 
     def _nearest_l1(self, codes: np.ndarray, groups: np.ndarray) -> np.ndarray:
@@ -317,6 +320,7 @@ class MachinePolicy(TensorDictModuleBase):
             missing = nxt < 0
             nxt = np.where(missing, flat_state, nxt)  # never recorded: stay in the current group
             self.transition_fallbacks += int(missing.sum())
+            self._fell_back = self._fell_back | missing
         nxt_t = torch.as_tensor(nxt, device=self.group_action.device)
         action_index = self.group_action[nxt_t]
         no_action = action_index < 0
@@ -329,6 +333,9 @@ class MachinePolicy(TensorDictModuleBase):
             action = self.action_decoder(action_code)
         tensordict.set(self.out_keys[0], torch.as_tensor(action).to(device))
         tensordict.set(self.out_keys[1], nxt_t.to(device).reshape(batch_shape))
+        # Per row: did this step fall back (a code or a transition never recorded)? Lets a caller
+        # count fallbacks on the steps it keeps (those before an episode's end, say).
+        tensordict.set("machine_fallback", torch.as_tensor(self._fell_back, device=device).reshape(batch_shape))
         return tensordict
 
 

@@ -1,0 +1,73 @@
+"""Explain policies the package did not train by its own recipes: the numbers of docs/reproduction.md,
+"Explaining other policies".
+
+For each shipped TorchRL policy (trained with TorchRL's PPO by benchmarks/train_recurrent_ppo.py):
+``explain`` with the ``machine_net`` route, the time of each step, the machine's sizes, how much of
+it was recorded and how much queried, and the machine run alone on held-out episodes beside the
+policy. Results go to a JSON file (merged by task).
+
+    python benchmarks/explain_policies.py --task parity masked_cartpole --json benchmarks/results/explain_policies.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+
+from torchrl_a2.artifacts import atomic_write_json
+from torchrl_a2.explain import ExplainConfig, ImitationConfig, explain
+from torchrl_a2.modules.moore_net import MooreMachineNetConfig
+from torchrl_a2.modules.recurrent_policies import load_recurrent_policy
+
+#: Per task: the shipped policy, its env's batch, and the explanation's settings.
+TASKS = {
+    "parity": ("parity_gru", 16, ExplainConfig(
+        seed=2, episodes=64, fidelity_episodes=96, key_episodes=20, max_steps=30, observation_digits=2,
+        net=MooreMachineNetConfig(4, (32,), (16,)),
+        imitation=ImitationConfig(rounds=8, episodes_per_round=32, updates_per_round=100, batch_episodes=32))),
+    "masked_cartpole": ("masked_cartpole_gru", 16, ExplainConfig(
+        episodes=208, fidelity_episodes=96, key_episodes=20, max_steps=500, observation_digits=10,
+        net=MooreMachineNetConfig(10, (64, 64), (32,)), restarts=1,
+        imitation=ImitationConfig(rounds=10, episodes_per_round=32, updates_per_round=50, batch_episodes=16,
+                                  anneal_rounds=4))),
+}
+
+
+def run(task: str, out_dir: Path | None) -> dict:
+    name, num_envs, config = TASKS[task]
+    policy, make_env = load_recurrent_policy(name)
+    env = make_env(num_envs=num_envs, seed=0)
+    t = time.perf_counter()
+    ex = explain(policy, env, config, progress=True)
+    wall = time.perf_counter() - t
+    if out_dir is not None:
+        ex.save(out_dir / task)
+    return {"policy": name, "wall_s": wall, "timing": ex.summary["timing"], "sizes": ex.summary["sizes"],
+            "completion": ex.summary["completion"], "fidelity": ex.fidelity,
+            "imitation_rounds": len(ex.summary["imitation"]), "config": ex.summary["config"]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--task", nargs="+", default=list(TASKS), choices=list(TASKS))
+    parser.add_argument("--json", type=Path, default=None, help="merge the results into this JSON file")
+    parser.add_argument("--out", type=Path, default=None, help="also save each explanation under OUT/<task>")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    results = json.loads(args.json.read_text()) if args.json is not None and args.json.exists() else {}
+    for task in args.task:
+        results[task] = run(task, args.out)
+        r = results[task]
+        f = r["fidelity"]
+        print(f"{task}: {r['sizes']['reduced_states']} states, agreement {f['agreement']:.4f} "
+              f"(95% {f['agreement_ci95'][0]:.4f}-{f['agreement_ci95'][1]:.4f}), fallback {f['fallback']:.4f}, "
+              f"return {f['machine_return']:.1f} vs {f['policy_return']:.1f}; {r['wall_s']:.0f} s {r['timing']}")
+        if args.json is not None:
+            atomic_write_json(args.json, results)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,142 @@
+"""What :func:`~torchrl_a2.explain.explain` needs to know of a user's env and policy, checked once.
+
+Reads the env's specs (any TorchRL ``EnvBase``: ``GymEnv``, ``TransformedEnv``, batched or not) for
+the vector observation and the action, and refuses what the explanation cannot handle, naming the
+key and what is supported. Runs a policy deterministically in an env, one episode per env row.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded, Categorical, OneHot
+from torchrl.envs import Compose, EnvBase, InitTracker, TransformedEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules.utils import get_primers_from_module
+
+from torchrl_a2.errors import A2Error
+from torchrl_a2.modules.moore_net import ActionLevels
+
+__all__ = ["ExplainInputError", "EnvInterface", "read_env", "policy_env", "rollout_episodes", "valid_steps"]
+
+
+class ExplainInputError(A2Error, ValueError):
+    """An env, policy or option :func:`~torchrl_a2.explain.explain` cannot explain (the message says why)."""
+
+
+@dataclass(frozen=True)
+class EnvInterface:
+    """The keys and the action choices of an env: its vector observation and its action."""
+
+    observation_key: str
+    observation_size: int
+    action_key: str
+    actions: ActionLevels
+    batch: int
+
+
+def _vector_observation(env: EnvBase, observation_key: str | None) -> tuple[str, int]:
+    spec = env.observation_spec
+    keys = [k for k in spec.keys(True, True) if not (isinstance(k, tuple) and k[0] == "next")]
+    if observation_key is None:
+        if "observation" not in keys:
+            raise ExplainInputError(f"the env has no 'observation' entry (it has {keys}); pass observation_key=")
+        observation_key = "observation"
+    if observation_key not in keys:
+        raise ExplainInputError(f"the env has no observation entry {observation_key!r} (it has {keys})")
+    leaf = spec[observation_key]
+    shape = leaf.shape[len(env.batch_size):]
+    if len(shape) != 1 or not leaf.dtype.is_floating_point:
+        raise ExplainInputError(
+            f"observation {observation_key!r} has shape {list(shape)} and dtype {leaf.dtype}: only a float vector "
+            "observation [*batch, D] is supported (flatten images or Dict observations into one vector first, "
+            "e.g. with torchrl's CatTensors or FlattenObservation)")
+    return observation_key, int(shape[0])
+
+
+def _action_levels(env: EnvBase, levels: int) -> tuple[str, ActionLevels]:
+    keys = list(env.action_keys)
+    if len(keys) != 1:
+        raise ExplainInputError(f"the env has {len(keys)} action entries {keys}; one action entry is supported")
+    key = keys[0]
+    spec = env.full_action_spec[key]
+    if isinstance(spec, OneHot):
+        return key, ActionLevels("one_hot", n=int(spec.shape[-1]))
+    if isinstance(spec, Categorical):
+        return key, ActionLevels("categorical", n=int(spec.n))
+    if isinstance(spec, Bounded) and spec.dtype.is_floating_point:
+        low, high = spec.space.low, spec.space.high
+        low, high = low.reshape(-1, low.shape[-1])[0], high.reshape(-1, high.shape[-1])[0]
+        if not bool(torch.isfinite(low).all() and torch.isfinite(high).all()):
+            raise ExplainInputError(f"action {key!r} is a Box with infinite bounds: bound it (e.g. ClipTransform)")
+        return key, ActionLevels.box(low, high, levels)
+    raise ExplainInputError(f"action {key!r} has a spec of type {type(spec).__name__}: supported are one-hot and "
+                            "categorical discrete actions and bounded float (Box) actions")
+
+
+def read_env(env: EnvBase, observation_key: str | None = None, action_levels: int = 9) -> EnvInterface:
+    """The observation and action of ``env``, refused by name where unsupported."""
+    if not isinstance(env, EnvBase):
+        raise ExplainInputError(f"env must be a TorchRL EnvBase (e.g. GymEnv('CartPole-v1')), got {type(env).__name__}")
+    obs_key, size = _vector_observation(env, observation_key)
+    action_key, actions = _action_levels(env, action_levels)
+    return EnvInterface(obs_key, size, action_key, actions, max(int(env.batch_size.numel()), 1))
+
+
+def policy_env(env: EnvBase, *modules) -> EnvBase:
+    """``env`` with ``InitTracker`` and the primers of ``modules`` (recurrent states) where it lacks them."""
+    transforms = [] if "is_init" in env.observation_spec.keys() else [InitTracker()]
+    for module in modules:
+        primers = get_primers_from_module(module, warn=False)
+        parts = [] if primers is None else list(primers) if isinstance(primers, Compose) else [primers]
+        for primer in parts:  # a module with several recurrent states has several primers
+            if not all(k in env.observation_spec.keys(True) for k in primer.primers.keys(True)):
+                transforms.append(primer)
+    # auto_unwrap=False: a user's TransformedEnv is wrapped as it is, not taken apart
+    return TransformedEnv(env, Compose(*transforms), auto_unwrap=False) if transforms else env
+
+
+def valid_steps(td: TensorDict) -> torch.Tensor:
+    """``[E, T]`` mask of each row's steps up to and including its first ``done``."""
+    done = td["next", "done"].reshape(td.shape).long()
+    return (done.cumsum(1) - done) == 0
+
+
+def rollout_episodes(env: EnvBase, module, episodes: int, seed: int | None, max_steps: int) -> TensorDict:
+    """``episodes`` episodes of ``module`` acting deterministically in ``env`` (``env`` already has
+    the module's primers), as one ``[E, T]`` TensorDict with ``valid`` (:func:`valid_steps`).
+    ``env.set_seed(seed)`` first. Refuses episodes that do not end within ``max_steps``."""
+    n = max(int(env.batch_size.numel()), 1)
+    if episodes % n:
+        raise ExplainInputError(f"episodes ({episodes}) must be a multiple of the env's batch size ({n})")
+    if seed is not None:
+        env.set_seed(seed)
+    chunks = []
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(episodes // n):
+            # Done rows are reset as they end (an env such as gymnasium's vector env refuses a step
+            # after done); the steps after a row's first end are masked out.
+            td = env.rollout(max_steps, module, break_when_any_done=False)
+            chunks.append(td.reshape(n, td.shape[-1]))
+    steps = max(c.shape[-1] for c in chunks)
+    chunks = [_pad(c, steps) for c in chunks]
+    td = torch.cat(chunks, 0)
+    td["valid"] = valid_steps(td) & td["_pad_valid"]
+    if not bool((td["next", "done"].reshape(td.shape) & td["_pad_valid"]).any()):
+        raise ExplainInputError(f"no episode ended within max_steps={max_steps}: an env whose episodes never end "
+                                "needs a step cap (e.g. torchrl's StepCounter(max_steps) transform) or a larger "
+                                "max_steps")
+    return td
+
+
+def _pad(td: TensorDict, steps: int) -> TensorDict:
+    """``td`` ``[N, t]`` padded to ``[N, steps]`` by repeating its last step, ``_pad_valid`` marking the real ones."""
+    n, t = td.shape
+    td = td.clone()
+    td["_pad_valid"] = torch.ones(n, t, dtype=torch.bool)
+    if t == steps:
+        return td
+    tail = td[:, -1:].expand(n, steps - t).clone()
+    tail["_pad_valid"] = torch.zeros(n, steps - t, dtype=torch.bool)
+    return torch.cat([td, tail], 1)

@@ -1,0 +1,145 @@
+"""An explanation: the machines extracted from a policy, and how well they reproduce it.
+
+:class:`Explanation` holds the minimized machine, the key machine, the key-state paths and cycles of
+the studied episodes, a summary (sizes, how much of the machine was recorded and how much queried,
+timings, warnings) and the held-out fidelity record (:func:`~torchrl_a2.explain.machine_fidelity`).
+:meth:`Explanation.machine_policy` runs the machine in any TorchRL rollout; :meth:`Explanation.save`
+writes the artifacts into a folder atomically (a new folder replaces the old in one rename), and
+:meth:`Explanation.load` reads them back without executing code from them.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+
+from torchrl_a2.analysis import KeyMooreMachine, ReducedMooreMachine, analyse_cycles
+from torchrl_a2.analysis.diagrams import kmmn_to_dot, render, write_dot
+from torchrl_a2.analysis.machine_policy import MachinePolicy
+from torchrl_a2.artifacts import SCHEMA_VERSION, atomic_write_json, atomic_write_text, read_json
+from torchrl_a2.checkpoint import load_checkpoint, save_checkpoint
+from torchrl_a2.errors import ArtifactError
+import torchrl_a2.modules  # noqa: F401  (registers the quantizer kinds Quantizer.from_config reads)
+from torchrl_a2.modules.moore_net import ActionLevels, MooreMachineNet, MooreMachineNetConfig
+from torchrl_a2.modules.quantization import Quantizer
+
+from .source import MachineNetSource
+
+__all__ = ["Explanation"]
+
+CHECKPOINT_KIND = "moore_machine_net"
+
+
+class Explanation:
+    """The result of :func:`~torchrl_a2.explain.explain` (see the module's docstring).
+
+    Attributes:
+        source: the code source the machine was read from (:class:`~torchrl_a2.explain.MachineNetSource`).
+        reduced: the minimized machine (:class:`~torchrl_a2.analysis.ReducedMooreMachine`).
+        key: the key machine of the studied episodes.
+        summary: sizes, recorded and queried shares, timings, warnings, the config.
+        fidelity: the machine run alone on held-out episodes beside the policy.
+    """
+
+    def __init__(self, source: MachineNetSource, reduced: ReducedMooreMachine, key: KeyMooreMachine,
+                 summary: dict, fidelity: dict):
+        self.source, self.reduced, self.key = source, reduced, key
+        self.summary, self.fidelity = summary, fidelity
+        self.cycles = analyse_cycles(key)
+
+    def machine_policy(self) -> MachinePolicy:
+        """The reduced machine as a TorchRL policy: it reads the env's observation, codes it with the
+        source's observation code, and writes the env action of its state's action code."""
+        s = self.source
+        return MachinePolicy(self.reduced, s.code_observation, s.action_of, observation_decoder=s.decode_observation,
+                             observation_width=s.net.observation_size, in_keys=(s.observation_key, "is_init"),
+                             action_key=s.action_key)
+
+    def key_state_paths(self) -> list[list[int]]:
+        """Each studied episode's key-state path (consecutive repeats kept)."""
+        return [list(map(int, p)) for p in self.key.state_sequences()]
+
+    # ------------------------------------------------------------------ files
+    def save(self, directory) -> Path:
+        """Writes the artifacts into ``directory`` (replacing a previous explanation there whole):
+        ``explanation.json``, ``source.pt`` (weights only), ``machine/reduced.json``, ``machine/kmmn.json``,
+        ``machine/kmmn.dot`` (and ``.svg`` with Graphviz) and ``report.md``."""
+        directory = Path(directory)
+        if directory.exists() and not directory.is_dir():
+            raise ArtifactError(f"{directory} is an existing file, not a directory")
+        if directory.is_symlink():
+            raise ArtifactError(f"{directory} is a symlink: refusing to write through it")
+        directory.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", dir=directory.parent))
+        try:
+            self._write(tmp)
+            if directory.exists():
+                if not (directory / "explanation.json").exists():
+                    raise ArtifactError(f"{directory} exists and holds no explanation (no explanation.json): "
+                                        "refusing to replace it; choose another directory")
+                old = Path(tempfile.mkdtemp(prefix=f".{directory.name}.old.", dir=directory.parent))
+                os.replace(directory, old / "x")
+                os.replace(tmp, directory)
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                os.replace(tmp, directory)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        return directory
+
+    def _write(self, out: Path) -> None:
+        (out / "machine").mkdir(parents=True)
+        net = self.source.net
+        save_checkpoint(out / "source.pt", CHECKPOINT_KIND,
+                        {"net": net.config.to_dict(), "observation": net.oq.to_config(),
+                         "actions": net.actions.to_config()}, {"state_dict": net.state_dict()})
+        self.reduced.to_json(out / "machine" / "reduced.json")
+        self.key.to_json(out / "machine" / "kmmn.json")
+        dot = kmmn_to_dot(self.key, title=f"key machine of {self.summary.get('policy', 'the policy')}")
+        write_dot(dot, out / "machine" / "kmmn.dot")
+        try:
+            render(dot, out / "machine" / "kmmn.svg")
+        except Exception:  # Graphviz missing: the DOT file is the diagram
+            pass
+        record = {"schema_version": SCHEMA_VERSION, "summary": self.summary, "fidelity": self.fidelity,
+                  "keys": {"observation": self.source.observation_key, "action": self.source.action_key},
+                  "cycles": {"converged": [None if c is None else list(c) for c in self.cycles.converged]}}
+        atomic_write_json(out / "explanation.json", record)
+        from .report import explanation_report  # the report reads what was written
+
+        atomic_write_text(out / "report.md", explanation_report(self))
+
+    @classmethod
+    def load(cls, directory) -> "Explanation":
+        """Reads :meth:`save`'s folder back (JSON and a weights-only checkpoint: no code runs)."""
+        directory = Path(directory)
+        record = read_json(directory / "explanation.json", "explanation")
+        if not isinstance(record, dict) or not isinstance(record.get("summary"), dict) \
+                or not isinstance(record.get("fidelity"), dict) or not isinstance(record.get("keys"), dict):
+            raise ArtifactError(f"{directory / 'explanation.json'}: expected an object with 'summary', 'fidelity' "
+                                "and 'keys' objects")
+        payload = load_checkpoint(directory / "source.pt", CHECKPOINT_KIND)
+        cfg = payload["config"]
+        try:
+            net = MooreMachineNet(Quantizer.from_config(cfg["observation"]), ActionLevels.from_config(cfg["actions"]),
+                                  MooreMachineNetConfig(**cfg["net"]))
+            net.load_state_dict(payload["state_dict"])
+        except (TypeError, KeyError, RuntimeError, ValueError) as err:
+            raise ArtifactError(f"{directory / 'source.pt'}: the weights do not match their config: {err}") from err
+        keys = record["keys"]
+        source = MachineNetSource(net, keys.get("observation", "observation"), keys.get("action", "action"))
+        reduced = ReducedMooreMachine.from_json(directory / "machine" / "reduced.json")
+        key = KeyMooreMachine.from_json(directory / "machine" / "kmmn.json")
+        return cls(source, reduced, key, record["summary"], record["fidelity"])
+
+    def __repr__(self) -> str:
+        f = self.fidelity
+        return (f"Explanation({self.reduced.n_states} states, {len(self.key.key_states)} key states; held-out "
+                f"agreement {f.get('agreement', float('nan')):.3f}, fallback {f.get('fallback', float('nan')):.3f}, "
+                f"return {f.get('machine_return', float('nan')):.4g} vs {f.get('policy_return', float('nan')):.4g})")
+
+    def to_json_text(self) -> str:
+        return json.dumps({"summary": self.summary, "fidelity": self.fidelity}, indent=2)

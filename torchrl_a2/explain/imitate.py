@@ -1,0 +1,222 @@
+"""Training a Moore machine network to imitate any TorchRL policy: DAgger on the policy's own rollouts.
+
+Each round rolls the env out with a mixture (the policy acts with probability ``beta ** round`` at
+each step, the machine network otherwise), labels every visited step with the policy's
+deterministic action, adds the episodes to the data of the last ``keep_rounds`` rounds, and trains
+the network on whole episodes, unrolled from its initial state, with the cross-entropy of its
+action choices (straight through its rounding). Round 0 is the policy alone. Over the first
+``anneal_rounds`` rounds the state's rounding is blended in and the episodes' horizon grows (a
+curriculum: a memory is learned on short prefixes first). The weights kept are
+those that agreed best with the policy on a round's fresh episodes (collected before that round's
+training), as straight-through training can undo a round's gains.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tqdm.auto import tqdm
+
+from torchrl.envs import Compose
+from torchrl.modules.utils import get_primers_from_module
+
+from torchrl_a2.modules.moore_net import MooreMachineNet
+
+from .envs import ExplainInputError, policy_env, rollout_episodes
+
+__all__ = ["ImitationConfig", "imitate_policy"]
+
+
+@dataclass(frozen=True)
+class ImitationConfig:
+    """DAgger's settings (see the module's docstring).
+
+    Args:
+        rounds: DAgger rounds (round 0: the policy alone).
+        episodes_per_round: episodes collected a round (a multiple of the env's batch size).
+        updates_per_round: optimizer steps a round, each on ``batch_episodes`` whole episodes.
+        batch_episodes: episodes a step.
+        lr, lr_min: Adam's learning rate, decayed (cosine) from ``lr`` to ``lr_min`` over the rounds.
+        beta: the policy acts with probability ``beta ** round``.
+        anneal_rounds: over the first rounds the state's rounding is blended in, from none (a plain
+            recurrent net, which learns a memory readily) to full at this round and after; only
+            fully rounded weights are kept.
+        memory_weight: while the rounding is blended in, the net's state must also let a linear head
+            read the policy's own recurrent state (its primers' keys, standardized), with this weight:
+            a dense signal of what to remember (0: actions only).
+        keep_rounds: rounds of data kept (DAgger's aggregate, bounded).
+        max_steps: the step cap of an episode.
+        seed: seeds the initial weights' draw, the mixture and the env (round ``r`` uses ``seed + r``).
+    """
+
+    rounds: int = 10
+    episodes_per_round: int = 64
+    updates_per_round: int = 100
+    batch_episodes: int = 32
+    lr: float = 3e-3
+    lr_min: float = 3e-4
+    beta: float = 0.5
+    anneal_rounds: int = 4
+    memory_weight: float = 0.0
+    keep_rounds: int = 5
+    max_steps: int = 1000
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("rounds", "episodes_per_round", "updates_per_round", "batch_episodes", "keep_rounds", "max_steps"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ExplainInputError(f"imitation.{name} must be a positive int, got {v!r}")
+        if not (0 < self.lr_min <= self.lr):
+            raise ExplainInputError(f"imitation.lr and lr_min must satisfy 0 < lr_min <= lr, got {self.lr} and {self.lr_min}")
+        if isinstance(self.anneal_rounds, bool) or not isinstance(self.anneal_rounds, int) \
+                or not 0 <= self.anneal_rounds < self.rounds:
+            raise ExplainInputError(f"imitation.anneal_rounds must be an int in [0, rounds), got {self.anneal_rounds!r}")
+        if not 0 <= self.beta <= 1:
+            raise ExplainInputError(f"imitation.beta must be in [0, 1], got {self.beta!r}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class _Mixture(TensorDictModuleBase):
+    """Runs the policy (its action kept as ``teacher_action``) and the machine network on every step,
+    then acts with the policy's action where a draw under ``p_teacher`` says so."""
+
+    def __init__(self, teacher, student, action_key, p_teacher: float, generator: torch.Generator):
+        super().__init__()
+        self.teacher, self.student, self.action_key = teacher, student, action_key
+        self.p_teacher, self.generator = p_teacher, generator
+        self.in_keys = list(dict.fromkeys([*teacher.in_keys, *student.in_keys]))
+        self.out_keys = list(dict.fromkeys([*teacher.out_keys, *student.out_keys, "teacher_action"]))
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        td = self.teacher(td)
+        teacher_action = td.get(self.action_key).clone()
+        td.set("teacher_action", teacher_action)
+        td = self.student(td)
+        if self.p_teacher > 0:
+            batch = teacher_action.shape[:len(td.batch_size)]
+            pick = torch.rand(batch, generator=self.generator) < self.p_teacher
+            pick = pick.reshape(*batch, *([1] * (teacher_action.dim() - len(batch))))
+            td.set(self.action_key, torch.where(pick, teacher_action, td.get(self.action_key)))
+        return td
+
+
+def _memory_keys(policy) -> list:
+    """The keys of the policy's recurrent state (its primers'), as written under ``"next"``."""
+    primers = get_primers_from_module(policy, warn=False)
+    parts = [] if primers is None else list(primers) if isinstance(primers, Compose) else [primers]
+    return [("next", *((k,) if isinstance(k, str) else k)) for p in parts for k in p.primers.keys(True, True)]
+
+
+def _round_data(td: TensorDict, net: MooreMachineNet, observation_key: str, memory_keys: list) -> TensorDict:
+    labels = net.actions.index_of(td["teacher_action"].to(torch.float32) if net.actions.kind != "categorical"
+                                  else td["teacher_action"])
+    out = TensorDict(observation=td[observation_key].to(torch.float32), label=labels.reshape(*td.shape, -1),
+                     valid=td["valid"], batch_size=td.shape)
+    if memory_keys:  # the policy's own memory after each step, flattened
+        out["memory"] = torch.cat([td[k].reshape(*td.shape, -1).to(torch.float32) for k in memory_keys], -1)
+    return out
+
+
+def _sequence_loss(net: MooreMachineNet, batch: TensorDict, horizon: int, memory_head=None,
+                   memory_scale=None) -> torch.Tensor:
+    """Cross-entropy of the net's choices against the labels, unrolled over the first ``horizon``
+    steps of each episode; plus, with ``memory_head``, the squared error of reading the policy's own
+    (standardized) memory off the net's state."""
+    state, losses = None, []
+    obs, label, valid = batch["observation"], batch["label"], batch["valid"][:, :horizon].float()
+    for t in range(min(horizon, obs.shape[1])):
+        _, state, _ = net.step(obs[:, t], state)
+        logits = net.logits(state)  # [B, entries, choices]
+        ce = torch.nn.functional.cross_entropy(logits.flatten(0, 1), label[:, t].flatten(), reduction="none")
+        loss = ce.reshape(obs.shape[0], -1).mean(-1)
+        if memory_head is not None:
+            target = (batch["memory"][:, t] - memory_scale[0]) / memory_scale[1]
+            loss = loss + ((memory_head(state) - target) ** 2).mean(-1)
+        losses.append(loss * valid[:, t])
+    return torch.stack(losses, 1).sum() / valid.sum().clamp_min(1.0)
+
+
+def _check_teacher(td: TensorDict, action_key) -> None:
+    action = td["teacher_action"]
+    if action.is_floating_point() and not bool(torch.isfinite(action[td["valid"]]).all()):
+        raise ExplainInputError(f"the policy wrote NaN or infinite values under {action_key!r}")
+
+
+def imitate_policy(net: MooreMachineNet, policy, env, observation_key: str, action_key: str,
+                   config: ImitationConfig | None = None, progress: bool = True) -> list[dict]:
+    """Trains ``net`` in place to imitate ``policy`` in ``env`` (see the module's docstring).
+
+    Returns a record per round (its loss, the share of steps where the net already picked the
+    policy's choice, the steps collected). Uses a generator of its own: the global RNG is left as it was.
+    """
+    config = config if config is not None else ImitationConfig()
+    student = net.policy(observation_key, action_key)
+    memory_keys = _memory_keys(policy) if config.memory_weight > 0 else []
+    memory_head, memory_scale = None, None
+    run_env = policy_env(env, policy, student)
+    generator = torch.Generator().manual_seed(config.seed)
+    with torch.random.fork_rng():
+        torch.manual_seed(config.seed)
+        width = sum(policy_env(env, policy).observation_spec[k[1:]].shape[len(env.batch_size):].numel()
+                    for k in memory_keys)
+        memory_head = torch.nn.Linear(net.state_units, width) if memory_keys else None
+    params = [*net.parameters(), *(memory_head.parameters() if memory_head is not None else [])]
+    optimizer = torch.optim.Adam(params, lr=config.lr)
+    total = config.rounds * config.updates_per_round
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=total, eta_min=config.lr_min)
+    kept, history = [], []
+    best = (-1.0, None)  # the weights that agreed best with the policy on a round's fresh episodes
+    bar = tqdm(range(config.rounds), desc="imitate (DAgger)", disable=not progress, unit="round")
+    for r in bar:
+        net.rounding = min(1.0, r / config.anneal_rounds) if config.anneal_rounds else 1.0
+        mixture = _Mixture(policy, student, action_key, config.beta ** r, generator)
+        td = rollout_episodes(run_env, mixture, config.episodes_per_round, config.seed + r, config.max_steps)
+        _check_teacher(td, action_key)
+        data = _round_data(td, net, observation_key, memory_keys)
+        if memory_head is not None and memory_scale is None:  # standardized on the policy's own rollouts
+            m = data["memory"][data["valid"]]
+            memory_scale = (m.mean(0), m.std(0).clamp_min(1e-3) / config.memory_weight ** 0.5)
+        agree = (data["label"] == td["action_choice"].reshape(data["label"].shape)).all(-1)[data["valid"]]
+        if net.rounding == 1.0 and r > 0 and float(agree.float().mean()) >= best[0]:
+            best = (float(agree.float().mean()), {k: v.clone() for k, v in net.state_dict().items()})
+        kept = (kept + [data])[-config.keep_rounds:]
+        pool = _stack(kept)
+        # A curriculum on the horizon while the rounding is blended in: a memory is learned on short
+        # prefixes first (parity over 20 steps was learned from scratch in 1 of 6 seeds without it).
+        longest = int(pool["valid"].sum(1).max())
+        horizon = longest if net.rounding == 1.0 else max(2, round(longest * (r + 1) / (config.anneal_rounds + 1)))
+        for _ in range(config.updates_per_round):
+            idx = torch.randint(pool.shape[0], (min(config.batch_episodes, pool.shape[0]),), generator=generator)
+            loss = _sequence_loss(net, pool[idx], horizon, memory_head if net.rounding < 1.0 else None, memory_scale)
+            optimizer.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, 1.0)
+            optimizer.step()
+            schedule.step()
+        history.append({"round": r, "loss": float(loss.detach()), "agreement_before": float(agree.float().mean()),
+                        "steps": int(data["valid"].sum())})
+        bar.set_postfix(loss=f"{float(loss.detach()):.3f}", agree=f"{history[-1]['agreement_before']:.3f}")
+    bar.close()
+    net.rounding = 1.0
+    if best[1] is not None:  # training can undo a round's gains (straight-through rounding): keep the best
+        net.load_state_dict(best[1])
+        history.append({"kept_weights_of_round": max(h["round"] for h in history if h["agreement_before"] == best[0]) - 1,
+                        "agreement": best[0]})
+    return history
+
+
+def _stack(datasets: list[TensorDict]) -> TensorDict:
+    steps = max(d.shape[1] for d in datasets)
+    padded = []
+    for d in datasets:
+        if d.shape[1] < steps:
+            tail = d[:, -1:].expand(d.shape[0], steps - d.shape[1]).clone()
+            tail["valid"] = torch.zeros_like(tail["valid"])
+            d = torch.cat([d, tail], 1)
+        padded.append(d)
+    return torch.cat(padded, 0)

@@ -1,0 +1,217 @@
+"""Standard TorchRL recurrent (GRU) policies for discrete actions, and the shipped ones trained by PPO.
+
+These are policies the package did *not* build for explanation: plain TorchRL modules, trained by
+``benchmarks/train_recurrent_ppo.py`` (TorchRL's ``Collector``, ``ClipPPOLoss`` and ``GAE``), on which
+``explain(policy, env)`` is demonstrated. The layout, defined once in :func:`make_gru_policy`::
+
+    ProbabilisticActor(                        # in_keys ["logits"], out_keys ["action"], OneHotCategorical
+      TensorDictSequential(
+        MLP  observation -> embed              # Linear + Tanh
+        GRUModule  [embed, recurrent_state, is_init] -> [features, ("next", recurrent_state)]
+        MLP  features -> logits))
+
+Under ``set_exploration_type(ExplorationType.DETERMINISTIC)`` the actor picks the most likely action.
+
+Shipped: ``"parity_gru"`` (:class:`~torchrl_a2.envs.memory.ModularCountEnv`, 2 symbols mod 2, GRU 16)
+and ``"masked_cartpole_gru"`` (CartPole-v1 with velocities hidden, GRU 32), see
+:data:`~torchrl_a2.pretrained.PRETRAINED` and their payloads' ``metrics``.
+
+Examples:
+    >>> import torch
+    >>> from torchrl.envs import ExplorationType, set_exploration_type
+    >>> policy, make_env = load_recurrent_policy("parity_gru")
+    >>> env = with_recurrent_transforms(make_env(num_envs=8, seed=123), policy)
+    >>> with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+    ...     td = env.rollout(20, policy, break_when_any_done=False)
+    >>> td["next", "reward"].mean().item() > 0.95
+    True
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import torch
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.envs import Compose, EnvBase, ExplorationType, InitTracker, TransformedEnv, set_exploration_type
+from torchrl.modules import MLP, GRUModule, OneHotCategorical, ProbabilisticActor
+
+__all__ = ["GRUPolicyConfig", "parity_env", "masked_cartpole", "make_gru_policy", "make_gru_critic", "make_task_env", "TASKS",
+           "with_recurrent_transforms", "save_recurrent_policy", "load_recurrent_policy",
+           "episode_returns", "KIND"]
+
+#: The checkpoint kind of a recurrent policy.
+KIND = "recurrent_policy"
+
+
+@dataclass(frozen=True)
+class GRUPolicyConfig:
+    """What :func:`make_gru_policy` needs to rebuild a policy (stored in its checkpoint)."""
+
+    observation_size: int
+    n_actions: int
+    hidden_size: int
+    embed_size: int = 32
+    head_cells: tuple = field(default_factory=tuple)
+    observation_key: str = "observation"
+    state_key: str = "recurrent_state"
+
+
+def _trunk(cfg: GRUPolicyConfig, prefix: str, out_size: int, out_key: str, backend: str) -> list:
+    """embed MLP -> GRUModule -> head MLP, the keys prefixed by ``prefix`` (the critic's own)."""
+    embed = TensorDictModule(MLP(in_features=cfg.observation_size, out_features=cfg.embed_size, num_cells=[],
+                                 activation_class=nn.Tanh, activate_last_layer=True),
+                             in_keys=[cfg.observation_key], out_keys=[f"{prefix}embed"])
+    state = f"{prefix}{cfg.state_key}"
+    gru = GRUModule(input_size=cfg.embed_size, hidden_size=cfg.hidden_size, recurrent_backend=backend,
+                    in_keys=[f"{prefix}embed", state, "is_init"], out_keys=[f"{prefix}features", ("next", state)])
+    head = TensorDictModule(MLP(in_features=cfg.hidden_size, out_features=out_size, num_cells=list(cfg.head_cells),
+                                activation_class=nn.Tanh), in_keys=[f"{prefix}features"], out_keys=[out_key])
+    return [embed, gru, head]
+
+
+def make_gru_policy(observation_size: int, n_actions: int, hidden_size: int, embed_size: int = 32,
+                    head_cells=(), observation_key: str = "observation", recurrent_backend: str = "pad",
+                    spec=None) -> ProbabilisticActor:
+    """A GRU policy over a vector observation with ``n_actions`` one-hot actions (the layout above).
+
+    ``spec`` (the env's action spec) is optional. ``recurrent_backend`` is that of ``GRUModule``
+    ("pad": fast when ``is_init`` only starts sequences; "scan" with resets mid-sequence).
+
+    Examples:
+        >>> policy = make_gru_policy(2, 2, hidden_size=16)
+        >>> policy.in_keys
+        ['observation', 'recurrent_state', 'is_init']
+        >>> [k for k in policy.out_keys if isinstance(k, str)]
+        ['embed', 'features', 'logits', 'action', 'action_log_prob']
+    """
+    cfg = GRUPolicyConfig(observation_size, n_actions, hidden_size, embed_size, tuple(head_cells), observation_key)
+    return _policy_from_config(cfg, recurrent_backend, spec)
+
+
+def _policy_from_config(cfg: GRUPolicyConfig, backend: str = "pad", spec=None) -> ProbabilisticActor:
+    body = TensorDictSequential(*_trunk(cfg, "", cfg.n_actions, "logits", backend))
+    actor = ProbabilisticActor(body, in_keys=["logits"], out_keys=["action"], spec=spec,
+                               distribution_class=OneHotCategorical, return_log_prob=True,
+                               default_interaction_type=ExplorationType.RANDOM)
+    actor.config = cfg  # read by save_recurrent_policy
+    return actor
+
+
+def make_gru_critic(observation_size: int, hidden_size: int, embed_size: int = 32, head_cells=(),
+                    observation_key: str = "observation", recurrent_backend: str = "pad") -> TensorDictSequential:
+    """A separate GRU value network writing ``state_value`` (its keys prefixed ``critic_``).
+
+    Examples:
+        >>> make_gru_critic(2, 16).out_keys[-1]
+        'state_value'
+    """
+    cfg = GRUPolicyConfig(observation_size, 1, hidden_size, embed_size, tuple(head_cells), observation_key)
+    return TensorDictSequential(*_trunk(cfg, "critic_", 1, "state_value", recurrent_backend))
+
+
+def with_recurrent_transforms(env: EnvBase, *modules) -> TransformedEnv:
+    """``env`` with ``InitTracker`` and the recurrent-state primers of ``modules`` appended.
+
+    A ``TransformedEnv`` is not nested: its transforms come first, then these (on its base env).
+    """
+    from torchrl.modules.utils import get_primers_from_module
+
+    transforms = [InitTracker()]
+    for module in modules:
+        primer = get_primers_from_module(module)
+        transforms += list(primer) if isinstance(primer, Compose) else [primer]
+    return TransformedEnv(env, Compose(*transforms), auto_unwrap=True)  # one flat TransformedEnv
+
+
+def _parity_env(num_envs: int = 1, seed: int | None = None, device="cpu", steps: int = 20):
+    from torchrl_a2.envs.memory import ModularCountEnv
+    return ModularCountEnv(num_envs, n_symbols=2, modulus=2, steps=steps, seed=seed, device=device)
+
+
+def _masked_cartpole_env(num_envs: int = 1, seed: int | None = None, device="cpu"):
+    from torchrl_a2.envs.masked import masked_cartpole_env
+    return masked_cartpole_env(num_envs, seed=seed, device=device)
+
+
+def parity_env(num_envs: int = 16, seed: int | None = 0, device="cpu"):
+    """The parity task's env, ``num_envs`` episodes side by side: a ``module:factory`` for
+    ``torchrl-a2 explain --env torchrl_a2.modules.recurrent_policies:parity_env``."""
+    return _parity_env(num_envs, seed=seed, device=device)
+
+
+def masked_cartpole(num_envs: int = 16, seed: int | None = 0, device="cpu"):
+    """Masked CartPole, ``num_envs`` episodes side by side: a ``module:factory`` for ``torchrl-a2 explain --env``."""
+    return _masked_cartpole_env(num_envs, seed=seed, device=device)
+
+
+#: Task name -> ``factory(num_envs, seed, device)`` of its plain env (no InitTracker, no primer).
+TASKS: dict[str, Callable[..., EnvBase]] = {"parity": _parity_env, "masked_cartpole": _masked_cartpole_env}
+
+
+def make_task_env(task: str, num_envs: int = 1, seed: int | None = None, device="cpu") -> EnvBase:
+    """The plain env of a task of :data:`TASKS`, batch size ``[num_envs]``, seeded by ``seed``."""
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; available: {sorted(TASKS)}")
+    return TASKS[task](num_envs=num_envs, seed=seed, device=device)
+
+
+def save_recurrent_policy(path, policy: ProbabilisticActor, task: str, **extra) -> None:
+    """Writes the policy's weights and config (weights only, loadable with ``weights_only=True``)."""
+    from torchrl_a2.checkpoint import save_checkpoint
+
+    config = {"net": {**asdict(policy.config), "head_cells": list(policy.config.head_cells)}, "task": task}
+    state = {k: v.detach().clone() for k, v in policy.state_dict().items()}
+    save_checkpoint(path, KIND, config, {"state_dict": state}, **extra)
+
+
+def _load(path, device=None) -> tuple[ProbabilisticActor, dict]:
+    from torchrl_a2.checkpoint import load_checkpoint
+
+    payload = load_checkpoint(path, KIND)
+    net = dict(payload["config"]["net"])
+    net["head_cells"] = tuple(net.get("head_cells", ()))
+    policy = _policy_from_config(GRUPolicyConfig(**net))
+    policy.load_state_dict(payload["state_dict"])
+    if device is not None:
+        from torchrl_a2.devices import resolve_device
+        policy = policy.to(resolve_device(device))
+    return policy.eval(), payload
+
+
+def load_recurrent_policy(name_or_path, device=None) -> tuple[ProbabilisticActor, Callable[..., EnvBase]]:
+    """``(policy, make_env)`` of a shipped name (``"parity_gru"``, ``"masked_cartpole_gru"``) or a file.
+
+    ``make_env(num_envs=1, seed=None, device="cpu")`` builds the task's plain env; the policy needs
+    ``InitTracker`` and its primer on it (:func:`with_recurrent_transforms`, or a collector with
+    ``auto_register_policy_transforms=True``).
+    """
+    from torchrl_a2.pretrained import PRETRAINED, pretrained_path
+
+    path = pretrained_path(name_or_path) if name_or_path in PRETRAINED else Path(name_or_path)
+    policy, payload = _load(path, device)
+    task = payload["config"]["task"]
+
+    def make_env(num_envs: int = 1, seed: int | None = None, device="cpu") -> EnvBase:
+        return make_task_env(task, num_envs=num_envs, seed=seed, device=device)
+
+    return policy, make_env
+
+
+@torch.no_grad()
+def episode_returns(policy, env: EnvBase, max_steps: int, deterministic: bool = True) -> torch.Tensor:
+    """The return of the first episode of each row of a batched ``env`` (one per row), policy driven.
+
+    ``env`` must carry the policy's transforms (:func:`with_recurrent_transforms`); ``max_steps`` must
+    reach the episodes' end (their time limit).
+    """
+    kind = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
+    with set_exploration_type(kind):
+        td = env.rollout(max_steps, policy, break_when_any_done=False)
+    done = td["next", "done"].squeeze(-1)
+    before = (done.long().cumsum(-1) - done.long()) == 0  # steps up to and including the first done
+    if not bool(done.any(-1).all()):
+        raise ValueError(f"an episode did not end within max_steps={max_steps}")
+    return (td["next", "reward"].squeeze(-1) * before).sum(-1)
