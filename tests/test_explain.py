@@ -212,3 +212,11 @@ def test_nothing_is_left_half_written_when_a_save_fails(parity, tmp_path, monkey
     assert sorted(p.name for p in out.rglob("*")) == before
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".ex.")]
     assert np.array_equal(Explanation.load(out).reduced.state_group, parity.reduced.state_group)
+
+
+def test_episode_counts_round_up_to_the_env_batch(parity):
+    ex = explain(CountTeacher(2), ModularCountEnv(16, seed=2), small_config(episodes=20, fidelity_episodes=20,
+                 key_episodes=10), machine_net=parity.source.net, progress=False)
+    assert ex.summary["recorded_episodes"] == 32 and ex.fidelity["episodes"] == 32
+    assert ex.summary["config"]["episodes"] == 20  # as asked; the counts used are beside it
+    assert ex.fidelity["agreement"] == 1.0

@@ -38,7 +38,8 @@ class ExplainConfig:
 
     Args:
         route: the code source (``"machine_net"``).
-        episodes: episodes recorded for the machine.
+        episodes: episodes recorded for the machine (every episode count is rounded up to a
+            multiple of the env's batch size: one episode a batch row).
         key_episodes, threshold: the key machine's studied episodes and attention threshold.
         fidelity_episodes: held-out episodes the machine runs alone on.
         seed: training rounds use ``seed + r``, the recording ``seed + 10_000``, fidelity ``seed + 20_000``.
@@ -94,14 +95,15 @@ def _check_policy(policy, iface: EnvInterface) -> bool:
     return get_primers_from_module(policy, warn=False) is not None
 
 
-def _check_batches(config: ExplainConfig, batch: int, training: bool) -> None:
-    """Refuses, before any work, episode counts the env's batch does not divide."""
-    counts = {"episodes": config.episodes, "fidelity_episodes": config.fidelity_episodes}
-    if training:
-        counts["imitation.episodes_per_round"] = config.imitation.episodes_per_round
-    for name, n in counts.items():
-        if n % batch:
-            raise ExplainInputError(f"{name} ({n}) must be a multiple of the env's batch size ({batch})")
+def _round_to_batch(config: ExplainConfig, batch: int) -> ExplainConfig:
+    """The config with its episode counts rounded up to multiples of the env's batch (each batch row
+    is one episode): ``episodes=200`` on a 16-env batch records 208."""
+    def up(n: int) -> int:
+        return -(-n // batch) * batch
+
+    imitation = replace(config.imitation, episodes_per_round=up(config.imitation.episodes_per_round))
+    return replace(config, episodes=up(config.episodes), fidelity_episodes=up(config.fidelity_episodes),
+                   imitation=imitation)
 
 
 def _fit_observation_code(policy, env, iface: EnvInterface, config: ExplainConfig) -> BalancedTernaryQuantizer:
@@ -122,6 +124,7 @@ def train_machine_net(policy, env, config: ExplainConfig | None = None, progress
     config = config if config is not None else ExplainConfig()
     iface = read_env(env, config.observation_key, config.action_levels)
     _check_policy(policy, iface)
+    config = _round_to_batch(config, iface.batch)
     oq = _fit_observation_code(policy, env, iface, config)
     best = None
     for k in range(config.restarts):
@@ -170,13 +173,13 @@ def explain(policy, env, config: ExplainConfig | None = None, *, machine_net: Mo
     config = config if config is not None else ExplainConfig()
     iface = read_env(env, config.observation_key, config.action_levels)
     recurrent = _check_policy(policy, iface)
-    _check_batches(config, iface.batch, machine_net is None)
+    requested, config = config, _round_to_batch(config, iface.batch)
     timing, history = {}, []
     bar = tqdm(total=4, desc="explain", disable=not progress, unit="step")
     t = time.perf_counter()
     if machine_net is None:
         bar.set_postfix_str("imitate")
-        machine_net, history = train_machine_net(policy, env, config, progress)
+        machine_net, history = train_machine_net(policy, env, requested, progress)
     timing["imitate_s"] = time.perf_counter() - t
     bar.update()
     source = MachineNetSource(machine_net, iface.observation_key, iface.action_key)
@@ -194,6 +197,7 @@ def explain(policy, env, config: ExplainConfig | None = None, *, machine_net: Mo
     bar.update()
     bar.close()
     summary = _summary(config, env, policy, mmn, reduced, key, completion, recurrent, history, timing)
+    summary["config"] = _jsonable(requested.to_dict())  # as asked (the counts used are in the summary)
     return Explanation(source, reduced, key, summary, fidelity)
 
 
@@ -208,6 +212,7 @@ def _summary(config, env, policy, mmn, reduced, key, completion, recurrent, hist
         "policy": type(policy).__name__, "env": type(env).__name__, "route": config.route,
         "route_note": "a Moore machine network trained by DAgger to imitate the policy; its codes are its own",
         "memoryless": not recurrent, "recorded_episodes": config.episodes, "threshold": config.threshold,
+        "fidelity_episodes": config.fidelity_episodes,
         "key_episodes": config.key_episodes, "cyclic_episodes": int(cycles.n_cyclic),
         "sizes": {"recorded_steps": steps, "raw_states": int(mmn.n_states), "raw_observations": int(mmn.n_observations),
                   "reduced_states": int(reduced.n_states), "state_lower_bound": int(reduced.lower_bound),
