@@ -107,8 +107,9 @@ def _round_to_batch(config: ExplainConfig, batch: int) -> ExplainConfig:
 
 
 def _fit_observation_code(policy, env, iface: EnvInterface, config: ExplainConfig) -> BalancedTernaryQuantizer:
-    episodes = max(iface.batch, config.imitation.episodes_per_round // iface.batch * iface.batch)
-    td = rollout_episodes(policy_env(env, policy), policy, episodes, config.seed, config.max_steps)
+    # the config's counts are multiples of the env's batch already (_round_to_batch)
+    td = rollout_episodes(policy_env(env, policy), policy, config.imitation.episodes_per_round, config.seed,
+                          config.max_steps)
     obs = td[iface.observation_key][td["valid"]].to(torch.float32)
     if not bool(torch.isfinite(obs).all()):
         raise ExplainInputError(f"the env's {iface.observation_key!r} holds NaN or infinite values")

@@ -9,7 +9,6 @@ writes the artifacts into a folder atomically (a new folder replaces the old in 
 """
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import tempfile
@@ -140,6 +139,3 @@ class Explanation:
         return (f"Explanation({self.reduced.n_states} states, {len(self.key.key_states)} key states; held-out "
                 f"agreement {f.get('agreement', float('nan')):.3f}, fallback {f.get('fallback', float('nan')):.3f}, "
                 f"return {f.get('machine_return', float('nan')):.4g} vs {f.get('policy_return', float('nan')):.4g})")
-
-    def to_json_text(self) -> str:
-        return json.dumps({"summary": self.summary, "fidelity": self.fidelity}, indent=2)

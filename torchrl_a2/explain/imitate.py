@@ -74,6 +74,8 @@ class ImitationConfig:
         if isinstance(self.anneal_rounds, bool) or not isinstance(self.anneal_rounds, int) \
                 or not 0 <= self.anneal_rounds < self.rounds:
             raise ExplainInputError(f"imitation.anneal_rounds must be an int in [0, rounds), got {self.anneal_rounds!r}")
+        if not self.memory_weight >= 0:
+            raise ExplainInputError(f"imitation.memory_weight must be >= 0, got {self.memory_weight!r}")
         if not 0 <= self.beta <= 1:
             raise ExplainInputError(f"imitation.beta must be in [0, 1], got {self.beta!r}")
 
