@@ -59,8 +59,8 @@ def test_reduced_machine_round_trip(machines):
     assert isinstance(back, ReducedMooreMachine) and back.n_states == reduced.n_states
     np.testing.assert_array_equal(back.transition, reduced.transition)  # the same table, the same numbers
     for g in range(reduced.n_states):
-        a, b = reduced.group_action_code(g), back.group_action_code(g)
-        assert (a is None and b is None) or np.array_equal(a, b)
+        a, b = int(reduced.group_action[g]), int(back.group_action[g])  # -1: the group never acted
+        assert (a < 0) == (b < 0) and (a < 0 or np.array_equal(reduced.action_codes[a], back.action_codes[b]))
     actions = codes_to_strs(reduced.action_codes)
     for e in range(raw.n_episodes):
         groups = reduced.observation_group[raw.episode_observations(e)]

@@ -54,3 +54,88 @@ def test_atomic_write_keeps_previous_on_failure(tmp_path, monkeypatch):
     monkeypatch.undo()
     assert load_checkpoint(path)["v"] == 1
     assert [p.name for p in tmp_path.iterdir()] == ["ck.pt"]
+
+
+# ---------------------------------------------------------------------- the registry of kinds (issue 28)
+def test_every_registered_loader_resolves():
+    import importlib
+
+    from torchrl_a2.checkpoint import LOADERS
+
+    for kind, entry in LOADERS.items():
+        module, _, name = entry.partition(":")
+        assert callable(getattr(importlib.import_module(module), name)), kind
+
+
+@pytest.mark.parametrize("name, cls", [("dobnet", "DOBNet"), ("quantized", "QuantizedDOBNet"),
+                                       ("coarse", "QuantizedDOBNet"), ("axis_machine", "AxisMooreNet"),
+                                       ("parity_gru", "ProbabilisticActor")])
+def test_load_returns_the_module_of_a_shipped_kind(name, cls):
+    from torchrl_a2.checkpoint import load, load_with_payload
+    from torchrl_a2.pretrained import load_pretrained, pretrained_path, pretrained_payload
+
+    module, payload = load_with_payload(pretrained_path(name))
+    assert type(module).__name__ == cls and type(load(pretrained_path(name))).__name__ == cls
+    assert payload["kind"] == pretrained_payload(name)["kind"]
+    for a, b in zip(module.state_dict().values(), load_pretrained(name).state_dict().values()):
+        assert torch.equal(a, b)
+
+
+def test_load_returns_the_module_of_each_written_kind(tmp_path):
+    from torchrl_a2.checkpoint import checkpoint_kind, load
+    from torchrl_a2.controllers.hybrid import HybridController
+    from torchrl_a2.hybrid import save_hybrid
+    from torchrl_a2.modules import BalancedTernaryQuantizer, action_quantizer, save_quantizer
+    from torchrl_a2.modules.moore_net import (ActionLevels, MooreMachineNet, MooreMachineNetConfig,
+                                              save_moore_machine_net)
+
+    save_quantizer(tmp_path / "qbn.pt", action_quantizer(3, 2, seed=0))
+    save_hybrid(tmp_path / "hybrid.pt",
+                HybridController(torch.zeros(3, 5), torch.zeros(3, 3, 4, 3), torch.zeros(3, 3, 3)))
+    oq = BalancedTernaryQuantizer.fit(torch.randn(50, 3), code_width=6, role="observation")
+    save_moore_machine_net(tmp_path / "net.pt", MooreMachineNet(oq, ActionLevels("one_hot", n=2),
+                                                               MooreMachineNetConfig(4, (8,), (8,))))
+    for file, kind, cls in (("qbn.pt", "qbn", "QBN"), ("hybrid.pt", "hybrid_controller", "HybridController"),
+                            ("net.pt", "moore_machine_net", "MooreMachineNet")):
+        assert checkpoint_kind(tmp_path / file) == kind
+        assert type(load(tmp_path / file)).__name__ == cls
+
+
+def test_load_refuses_an_unknown_kind_naming_the_file_and_the_kinds(tmp_path):
+    from torchrl_a2.checkpoint import load
+    from torchrl_a2.errors import A2Error
+
+    save_checkpoint(tmp_path / "state.pt", "distill_state", {}, {})
+    with pytest.raises(CheckpointError, match=r"state\.pt holds a 'distill_state' checkpoint, which no loader "
+                                              r"reads; known kinds: \[.*'dobnet'") as info:
+        load(tmp_path / "state.pt")
+    assert isinstance(info.value, A2Error)
+
+
+class _Runs:
+    """Unpickling it would create ``path``: a file that runs code when loaded unsafely."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return (open, (self.path, "w"))
+
+
+def test_load_runs_no_code_from_the_file(tmp_path):
+    from torchrl_a2.checkpoint import load
+
+    marker = tmp_path / "ran"
+    torch.save({"format": "torchrl_a2", "kind": "dobnet", "config": {}, "x": _Runs(marker)}, tmp_path / "evil.pt")
+    with pytest.raises(CheckpointError, match="evil.pt"):
+        load(tmp_path / "evil.pt")
+    assert not marker.exists()
+
+
+def test_cli_refuses_a_checkpoint_that_is_no_platform_policy(tmp_path):
+    from torchrl_a2.cli import resolve_policy
+    from torchrl_a2.modules import action_quantizer, save_quantizer
+
+    save_quantizer(tmp_path / "qbn.pt", action_quantizer(3, 2, seed=0))
+    with pytest.raises(CheckpointError, match="holds a 'qbn' checkpoint, not a policy"):
+        resolve_policy(str(tmp_path / "qbn.pt"))

@@ -37,8 +37,9 @@ from torchrl_a2.artifacts import atomic_write_json
 from torchrl_a2.devices import on_device
 from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.evaluation import evaluate, evaluation_episodes
-from torchrl_a2.extraction import (build_machine, extract_progress, key_machine_and_diagrams, machine_summary,
-                                  resolve_extract_config)
+from torchrl_a2.keys import ACTION_CODE, HIDDEN_CODE, OBSERVATION_CODE
+from torchrl_a2.extraction import (ExtractConfig, build_machine, extract_progress, key_machine_and_diagrams,
+                                  machine_summary)
 from torchrl_a2.modules import AxisMooreNet, load_axis_machine
 from torchrl_a2.training.backprop import closed_loop_norms
 
@@ -68,13 +69,13 @@ def record_axis_codes(net: AxisMooreNet, episodes: int, seed: int,
     with torch.no_grad():
         rollout = evaluate(net.policy, platform, episodes=episodes, seed=seed, return_trajectories=True).rollout
     e, t = rollout.shape
-    hidden = _per_axis(rollout["hidden_code"])
+    hidden = _per_axis(rollout[HIDDEN_CODE])
     obs = rollout["observation"]
     zero_action = net.action_code(torch.tensor(float(len(net.action_levels) // 2))).cpu()
     data = TensorDict(
-        observation_code=_per_axis(rollout["observation_code"]),
+        observation_code=_per_axis(rollout[OBSERVATION_CODE]),
         hidden_code=torch.cat([hidden, hidden.new_zeros(3 * e, t, 1)], -1),
-        action_code=_per_axis(rollout["action_code"]),
+        action_code=_per_axis(rollout[ACTION_CODE]),
         mask=torch.ones(3 * e, t, dtype=torch.bool),
         initial_hidden_code=torch.cat([hidden.new_zeros(3 * e, t, net.state_units), hidden.new_ones(3 * e, t, 1)], -1),
         initial_action_code=zero_action.expand(3 * e, t, -1).clone(),
@@ -190,7 +191,7 @@ def extract_axis_machine(checkpoint, out_dir, config: dict, platform: dict | Non
     Refuses a platform whose saturation is not the net's: the clipped previous action would then
     not be the state's own, and the recorded machine not a function of its codes.
     """
-    cfg = resolve_extract_config(config)
+    cfg = ExtractConfig.from_dict(config)
     out = Path(out_dir)
     (out / "episodes").mkdir(parents=True, exist_ok=True)
     platform_cfg = PlatformConfig.from_dict(platform or {})
@@ -219,9 +220,9 @@ def extract_axis_machine(checkpoint, out_dir, config: dict, platform: dict | Non
     policy_stats["fallback"] = "recorded"
     timing["machine_policy_s"] = time.perf_counter() - t
     complete = _complete_machine(net, mmn, cfg, platform_cfg, timing, step) if cfg.complete_machine else None
-    codes = {key_: {"per_axis": _distinct(data[key_][..., :-1] if key_ == "hidden_code" else data[key_]),
+    codes = {key_: {"per_axis": _distinct(data[key_][..., :-1] if key_ == HIDDEN_CODE else data[key_]),
                     "joint": _distinct(rollout[key_].flatten(-2))}
-             for key_ in ("observation_code", "hidden_code", "action_code")}
+             for key_ in (OBSERVATION_CODE, HIDDEN_CODE, ACTION_CODE)}
     summary = {
         "net": NET_LABEL, "per_axis": True,
         "episodes": cfg.episodes, "axis_episodes": int(data.shape[0]), "steps": int(data.shape[1]),

@@ -1,4 +1,9 @@
-"""Checkpoints: state dicts with their config, written atomically, refused when they do not match."""
+"""Checkpoints: state dicts with their config, written atomically, refused when they do not match.
+
+:func:`load` reads any kind of checkpoint the package writes and returns its module, through one
+registry (:data:`LOADERS`, kind -> ``"module:function"``) whose loaders are imported on first use,
+so this module imports no other layer of the package.
+"""
 from __future__ import annotations
 
 import dataclasses
@@ -12,7 +17,8 @@ from tensordict import TensorDictBase
 from torchrl_a2.artifacts import ArtifactError, atomic_write_json, atomic_write_text, load_torch, save_torch
 
 __all__ = ["save_checkpoint", "load_checkpoint", "atomic_write_text", "atomic_write_json", "CheckpointError",
-           "MissingCheckpoint", "check_config_fields", "probe_module", "build_module"]
+           "MissingCheckpoint", "check_config_fields", "probe_module", "build_module", "load", "load_with_payload",
+           "checkpoint_kind", "register_kind", "LOADERS"]
 
 FORMAT = "torchrl_a2"
 
@@ -282,3 +288,64 @@ def build_module(path, build, state_dict: dict, section: str, sections: dict | N
     except _BUILD_ERRORS as err:
         raise CheckpointError(f"{path}: the weights do not match field {section!r}: {err}") from err
     return module
+
+
+# ---------------------------------------------------------------------- the registry of kinds
+#: Each kind of checkpoint the package writes -> ``"module:function"``, the loader that reads it:
+#: ``function(path, device=None) -> (module, payload)``, imported on first use. The module that
+#: writes a kind owns its loader; :func:`register_kind` adds one.
+LOADERS: dict = {
+    "dobnet": "torchrl_a2.modules.dobnet:load_dobnet",
+    "quantized_dobnet": "torchrl_a2.quantized:load_quantized",
+    "axis_moore_net": "torchrl_a2.modules.axis_machine:load_axis_machine",
+    "qbn": "torchrl_a2.modules.quantization:load_quantizer",
+    "hybrid_controller": "torchrl_a2.hybrid:load_hybrid_checkpoint",
+    "recurrent_policy": "torchrl_a2.modules.recurrent_policies:load_recurrent_checkpoint",
+    "moore_machine_net": "torchrl_a2.modules.moore_net:load_moore_machine_net",
+}
+
+
+def register_kind(kind: str, loader) -> None:
+    """Registers ``loader`` (a callable or ``"module:function"``) for checkpoints of ``kind``:
+    ``loader(path, device=None)`` returns ``(module, payload)``."""
+    if not isinstance(kind, str) or not kind:
+        raise ValueError(f"a checkpoint kind must be a non-empty string, got {kind!r}")
+    LOADERS[kind] = loader
+
+
+def checkpoint_kind(path) -> str:
+    """The kind of the checkpoint at ``path`` (checked as :func:`load_checkpoint` checks it)."""
+    return load_checkpoint(path)["kind"]
+
+
+def _loader(path, kind: str):
+    entry = LOADERS.get(kind)
+    if entry is None:
+        raise CheckpointError(f"{path} holds a {kind!r} checkpoint, which no loader reads; known kinds: "
+                              f"{sorted(LOADERS)}")
+    if isinstance(entry, str):
+        import importlib
+
+        module, _, name = entry.partition(":")
+        entry = getattr(importlib.import_module(module), name)
+    return entry
+
+
+def load_with_payload(path, device=None) -> tuple:
+    """``(module, payload)`` of the checkpoint at ``path``, whichever kind it is, on ``device``.
+
+    Loading is weights-only (tensors and plain containers: nothing in the file runs). A kind no
+    loader reads is a :class:`CheckpointError` naming the file and the kinds known.
+
+    Examples:
+        >>> from torchrl_a2.pretrained import pretrained_path
+        >>> net, payload = load_with_payload(pretrained_path("dobnet"))
+        >>> type(net).__name__, payload["kind"]
+        ('DOBNet', 'dobnet')
+    """
+    return _loader(path, checkpoint_kind(path))(path, device=device)
+
+
+def load(path, device=None):
+    """The module the checkpoint at ``path`` holds, whichever kind it is (:func:`load_with_payload`)."""
+    return load_with_payload(path, device)[0]

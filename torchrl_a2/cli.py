@@ -13,6 +13,8 @@ from pathlib import Path
 __all__ = ["main", "build_parser", "resolve_policy", "format_table"]
 
 REFERENCES = ("zero", "pd", "dob-pd", "dob-pd-lead", "teacher")
+#: The checkpoint kinds ``--policy PATH`` runs on the platform (loaded by :func:`torchrl_a2.checkpoint.load`).
+PLATFORM_POLICY_KINDS = ("dobnet", "quantized_dobnet", "hybrid_controller", "axis_moore_net")
 
 
 def resolve_policy(name: str, env=None):
@@ -39,21 +41,12 @@ def resolve_policy(name: str, env=None):
     if not path.exists():
         raise ValueError(f"policy {name!r} is neither a known name ({', '.join(REFERENCES + tuple(PRETRAINED))}) "
                          f"nor an existing checkpoint file")
-    from torchrl_a2.checkpoint import CheckpointError, load_checkpoint
-    kind = load_checkpoint(path)["kind"]
-    if kind == "dobnet":
-        from torchrl_a2.modules import load_dobnet
-        return load_dobnet(path)[0].policy
-    if kind == "quantized_dobnet":
-        from torchrl_a2.quantized import load_quantized
-        return load_quantized(path)[0].policy
-    if kind == "hybrid_controller":
-        from torchrl_a2.hybrid import load_hybrid
-        return load_hybrid(path)
-    if kind == "axis_moore_net":
-        from torchrl_a2.modules import load_axis_machine
-        return load_axis_machine(path)[0].policy
-    raise CheckpointError(f"{path} holds a {kind!r} checkpoint, not a policy")
+    from torchrl_a2.checkpoint import CheckpointError, checkpoint_kind, load
+    kind = checkpoint_kind(path)
+    if kind not in PLATFORM_POLICY_KINDS:
+        raise CheckpointError(f"{path} holds a {kind!r} checkpoint, not a policy")
+    module = load(path)
+    return module if kind == "hybrid_controller" else module.policy  # a hybrid controller is its own policy
 
 
 def format_table(rows: dict[str, dict]) -> str:

@@ -25,10 +25,11 @@ from torchrl_a2.artifacts import SCHEMA_VERSION, atomic_write_json, atomic_write
 from torchrl_a2.devices import on_device, resolve_device
 from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.evaluation import evaluate, evaluation_episodes
+from torchrl_a2.keys import ACTION_CODE, HIDDEN_CODE, MASK, OBSERVATION_CODE
 from torchrl_a2.presets import check_int_options, config_from_section
 from torchrl_a2.quantized import QuantizedDOBNet, load_quantized
 
-__all__ = ["ExtractConfig", "resolve_extract_config", "record_quantized_codes", "extract_machine", "recorded_steps",
+__all__ = ["ExtractConfig", "record_quantized_codes", "extract_machine", "recorded_steps",
            "tree_warning"]
 
 @dataclass(frozen=True)
@@ -97,11 +98,6 @@ class ExtractConfig:
             raise ValueError(f"extract.complete_machine must be true or false, got {self.complete_machine!r}")
 
 
-def resolve_extract_config(config: dict | None) -> ExtractConfig:
-    """An ``extract`` section as a checked :class:`ExtractConfig` (``ValueError`` naming the option)."""
-    return ExtractConfig.from_dict(config)
-
-
 def record_quantized_codes(qnet: QuantizedDOBNet, episodes: int, seed: int,
                            platform: PlatformConfig | None = None, device=None, path=None,
                            progress: bool = False) -> TensorDict:
@@ -142,7 +138,7 @@ def extract_machine(quantized_path, out_dir, config: dict, platform: dict | None
     ``summary.json`` (last). Everything runs on ``device`` but the machine's construction, which
     is NumPy on the host.
     """
-    cfg = resolve_extract_config(config)
+    cfg = ExtractConfig.from_dict(config)
     out = Path(out_dir)
     (out / "episodes").mkdir(parents=True, exist_ok=True)
     platform_cfg = PlatformConfig.from_dict(platform or {})
@@ -163,7 +159,7 @@ def extract_machine(quantized_path, out_dir, config: dict, platform: dict | None
     policy_stats = _machine_as_policy(qnet, reduced, cfg, platform_cfg, device)
     timing["machine_policy_s"] = time.perf_counter() - t
     summary = {
-        "episodes": cfg.episodes, "steps": int(data["mask"].shape[1]),
+        "episodes": cfg.episodes, "steps": int(data[MASK].shape[1]),
         **machine_summary(mmn, reduced, report, key, cycles, cfg, timing["minimize_s"], json_written,
                           action_code_space=3 ** int(qnet.aq.code_width),
                           studied_actions=data["action"][torch.as_tensor(key.episodes, dtype=torch.long)],
@@ -321,8 +317,8 @@ def distinct_step_codes(mmn: MooreMachine, records) -> dict:
     steps = mmn.episode_state_index
     if mmn.has_initial:
         steps = np.delete(steps, mmn.episode_offsets[:-1])
-    return {"observation_code": int(mmn.n_observations), "hidden_code": len(unique_int(steps)),
-            "action_code": distinct_codes(records, "action_code")}
+    return {OBSERVATION_CODE: int(mmn.n_observations), HIDDEN_CODE: len(unique_int(steps)),
+            ACTION_CODE: distinct_codes(records, ACTION_CODE)}
 
 
 def distinct_codes(records, key: str) -> int:
@@ -331,7 +327,7 @@ def distinct_codes(records, key: str) -> int:
     from torchrl_a2.analysis._codes import as_code_array, pack_codes, unique_key_rows
 
     codes = as_code_array(records[key], key)
-    mask = records["mask"].reshape(codes.shape[:2]).numpy().reshape(-1)
+    mask = records[MASK].reshape(codes.shape[:2]).numpy().reshape(-1)
     codes = codes.reshape(-1, codes.shape[-1])
     keys = pack_codes(codes)
     return len(unique_key_rows(keys if mask.all() else keys[mask])[0])

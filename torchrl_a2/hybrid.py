@@ -38,7 +38,7 @@ from torchrl_a2.evaluation import evaluate, evaluation_episodes
 from torchrl_a2.presets import check_int_options, config_from_section
 
 __all__ = ["HybridConfig", "fit_affine_law", "fit_guards", "network_actions", "fit_hybrid", "run_hybrid",
-           "save_hybrid", "load_hybrid"]
+           "save_hybrid", "load_hybrid", "load_hybrid_checkpoint"]
 
 AXES = ("x", "y", "z")
 
@@ -344,6 +344,11 @@ def save_hybrid(path, controller: HybridController, fit: dict | None = None) -> 
 def load_hybrid(path, device=None) -> HybridController:
     """A :class:`HybridController` from :func:`save_hybrid`'s file, on ``device`` (other kinds refused
     by name)."""
+    return load_hybrid_checkpoint(path, device)[0]
+
+
+def load_hybrid_checkpoint(path, device=None) -> tuple[HybridController, dict]:
+    """``(controller, payload)`` of :func:`save_hybrid`'s file (the checkpoint registry's loader)."""
     device = resolve_device(device)
     payload = load_checkpoint(path, "hybrid_controller")
     for name in ("bound", "dt"):  # what the controller computes with: refused by name, not silently cast
@@ -366,4 +371,4 @@ def load_hybrid(path, device=None) -> HybridController:
     if tuple(controller.gravity.shape) != (3,):
         raise CheckpointError(f"{path}: field 'state.gravity' must hold 3 numbers, got shape "
                               f"{list(controller.gravity.shape)}")
-    return controller.to(device)
+    return controller.to(device), payload

@@ -23,7 +23,7 @@ from pathlib import Path
 from torchrl_a2.artifacts import (SCHEMA_VERSION, ArtifactError, DirectoryLock, MissingArtifact, atomic_write_json,
                                   check_schema, file_digest, read_json)
 from torchrl_a2.errors import RunDirectoryError, RunLocked
-from torchrl_a2.checkpoint import CheckpointError, load_checkpoint
+from torchrl_a2.checkpoint import CheckpointError, checkpoint_kind
 from torchrl_a2.devices import resolve_device
 
 __all__ = ["Run", "StageMismatch", "RunDirectoryError", "RunLocked", "check_run_directory", "check_output_directory",
@@ -130,7 +130,7 @@ def apply_run_seed(config: dict) -> dict:
 
 def validate_config(config: dict) -> None:
     """Checks every stage section of a run config (``ValueError`` naming the option); writes nothing."""
-    from torchrl_a2.extraction import resolve_extract_config
+    from torchrl_a2.extraction import ExtractConfig
     from torchrl_a2.training.quantize import resolve_quantize_config
     from torchrl_a2.training.recipes import resolve_training_plan
 
@@ -150,7 +150,7 @@ def validate_config(config: dict) -> None:
         raise ValueError("explain names a shipped net; a run that trains its own (a preset or a config "
                          "without source 'shipped') explains the net it quantized")
     resolve_quantize_config(config)
-    resolve_extract_config(config.get("extract", {}))
+    ExtractConfig.from_dict(config.get("extract", {}))
     from torchrl_a2.hybrid import HybridConfig
     HybridConfig.from_dict(config.get("hybrid", {}))
     ev = config.get("evaluate", {})
@@ -560,7 +560,7 @@ def stage_evaluate(run: Run, dobnet: Path, quantized: Path, progress=True, devic
 
 
 def _is_axis_machine(path: Path) -> bool:
-    return load_checkpoint(path)["kind"] == "axis_moore_net"
+    return checkpoint_kind(path) == "axis_moore_net"
 
 
 def stage_extract(run: Run, quantized: Path, progress=True, device=None) -> Path:
@@ -696,7 +696,7 @@ def run_stage(stage: str, config: dict, out, checkpoint=None, force: bool = Fals
         checkpoint = _shipped(checkpoint or default)
     checkpoint = Path(checkpoint)
     kinds = kind if isinstance(kind, tuple) else (kind,)
-    found = load_checkpoint(checkpoint)["kind"]
+    found = checkpoint_kind(checkpoint)
     if found not in kinds:
         raise CheckpointError(f"{checkpoint} holds a {found!r} checkpoint, expected "
                               + " or ".join(repr(k) for k in kinds))
@@ -705,8 +705,8 @@ def run_stage(stage: str, config: dict, out, checkpoint=None, force: bool = Fals
         from torchrl_a2.training.quantize import resolve_quantize_config
         resolve_quantize_config(apply_run_seed(config))
     elif stage == "extract":
-        from torchrl_a2.extraction import resolve_extract_config
-        resolve_extract_config(apply_run_seed(config).get("extract", {}))
+        from torchrl_a2.extraction import ExtractConfig
+        ExtractConfig.from_dict(apply_run_seed(config).get("extract", {}))
     else:
         validate_config({**config, "source": "shipped"})
     with Run(out, config, force=force) as run:

@@ -55,18 +55,9 @@ def pretrained_path(name: str) -> Path:
 
 
 def _load(name: str, device=None):
-    path = pretrained_path(name)
-    if name == "dobnet":
-        from torchrl_a2.modules import load_dobnet
-        return load_dobnet(path, device=device)
-    if name in RECURRENT_PRETRAINED:
-        from torchrl_a2.modules.recurrent_policies import _load as load_recurrent
-        return load_recurrent(path, device=device)
-    if name == "axis_machine":
-        from torchrl_a2.modules import load_axis_machine
-        return load_axis_machine(path, device=device)
-    from torchrl_a2.quantized import load_quantized
-    return load_quantized(path, device=device)
+    from torchrl_a2.checkpoint import load_with_payload
+
+    return load_with_payload(pretrained_path(name), device)
 
 
 def load_pretrained(name: str = "dobnet", device=None):

@@ -1,7 +1,7 @@
 """The quantized DOB-net: a DOB-net with its observation, action and hidden-state quantizers."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict
@@ -25,7 +25,6 @@ class QuantizedDOBNetConfig:
     observation: dict | None = None
     action: dict | None = None
     hidden: dict | None = None
-    extra: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return {"net": self.net, "observation": self.observation, "action": self.action, "hidden": self.hidden}

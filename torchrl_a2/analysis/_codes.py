@@ -346,8 +346,3 @@ def strs_to_codes(texts: list[str], width: int) -> np.ndarray:
     if not np.isin(raw, (ord("-"), ord("0"), ord("+"))).all():
         raise ValueError("code strings may only contain '-', '0' and '+'")
     return out
-
-
-def format_code(code: np.ndarray) -> str:
-    """``[1, 0, -1]`` -> ``"[1, 0, -1]"`` for tables and labels."""
-    return "[" + ", ".join(str(int(v)) for v in np.asarray(code).reshape(-1)) + "]"

@@ -8,12 +8,13 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_a2.errors import RecordsError
+from torchrl_a2.keys import (ACTION_CODE, CODE_KEYS, HIDDEN_CODE, INITIAL_ACTION_CODE, INITIAL_CODE_KEYS,
+                             INITIAL_HIDDEN_CODE, MASK)
 
 from ._codes import as_code_array, unique_inverse
 
 # A private module: the package imports its names explicitly; users call the analysis subpackage.
 
-CODE_KEYS = ("observation_code", "hidden_code", "action_code")
 EXTRA_KEYS = ("action", "disturbance", "observation")
 _EPISODE_KEYS = (("collector", "traj_ids"), "episode")
 
@@ -44,9 +45,6 @@ class Rollouts:
     @property
     def lengths(self) -> np.ndarray:
         return np.diff(self.offsets)
-
-    def episode_of_step(self) -> np.ndarray:
-        return np.repeat(np.arange(self.n_episodes), self.lengths)
 
     def is_first_step(self) -> np.ndarray:
         first = np.zeros(self.n_steps, dtype=bool)
@@ -87,7 +85,7 @@ def _episodes_from_flat(data: TensorDictBase) -> TensorDictBase:
     n_ep, n_t = len(unique), int(counts.max())
     flat_index = torch.as_tensor(order)
     out = {}
-    for key in CODE_KEYS + EXTRA_KEYS + ("initial_hidden_code", "initial_action_code"):
+    for key in CODE_KEYS + EXTRA_KEYS + INITIAL_CODE_KEYS:
         value = data.get(key, None)
         if value is None:
             continue
@@ -97,7 +95,7 @@ def _episodes_from_flat(data: TensorDictBase) -> TensorDictBase:
         out[key] = padded
     mask = torch.zeros(n_ep, n_t, dtype=torch.bool)
     mask[torch.as_tensor(episode[order]), torch.as_tensor(step)] = True
-    out["mask"] = mask
+    out[MASK] = mask
     from tensordict import TensorDict
 
     return TensorDict(out, batch_size=[n_ep, n_t])
@@ -135,7 +133,7 @@ def read_rollouts(data: TensorDictBase, require_actions: bool = True) -> Rollout
     """
     if not isinstance(data, TensorDictBase):
         raise TypeError(f"rollout data must be a TensorDict, got {type(data).__name__}")
-    probe = data.get("hidden_code", None)
+    probe = data.get(HIDDEN_CODE, None)
     episode_major = data.batch_dims == 1 and probe is not None and probe.ndim == 3
     if data.batch_dims == 1 and not episode_major:
         data = _episodes_from_flat(data)
@@ -155,7 +153,7 @@ def read_rollouts(data: TensorDictBase, require_actions: bool = True) -> Rollout
         raise RecordsError(
             f"rollout data is missing key(s) {missing}; it holds {sorted(map(str, data.keys()))}"
         )
-    mask = data.get("mask", None)
+    mask = data.get(MASK, None)
     if mask is None:
         mask = np.ones((n_ep, n_t), dtype=bool)
     else:
@@ -188,11 +186,11 @@ def read_rollouts(data: TensorDictBase, require_actions: bool = True) -> Rollout
         arr = arr.reshape(n_ep * n_t, -1)
         # Every step valid (the usual case): keep the view, so a memory-mapped record is not copied.
         codes[key] = arr if flat.all() else arr[flat]
-    if "action_code" not in codes:
-        codes["action_code"] = np.zeros((int(flat.sum()), 0), dtype=np.int8)
+    if ACTION_CODE not in codes:
+        codes[ACTION_CODE] = np.zeros((int(flat.sum()), 0), dtype=np.int8)
     offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
     out = Rollouts(offsets=offsets, **codes)
-    for key, width_of in (("initial_hidden_code", "hidden_code"), ("initial_action_code", "action_code")):
+    for key, width_of in ((INITIAL_HIDDEN_CODE, HIDDEN_CODE), (INITIAL_ACTION_CODE, ACTION_CODE)):
         value = data.get(key, None)
         if value is None:
             continue

@@ -1,10 +1,9 @@
 """Machine files: JSON text of any machine, read back by its ``type``; every write is atomic.
 
-Reading is validated: every field a loader uses is checked (present, of the right type, ints
-within int64, indices in range, lengths consistent with the arrays actually given) before anything
-is allocated from it. A malformed file raises :class:`~torchrl_a2.errors.MachineFileError`
-naming the file, the field and what was expected. The small ``read_*`` checkers below are
-shared by the ``from_dict`` of each machine.
+Reading is validated (:mod:`torchrl_a2.analysis._json`, the JSON helpers and field checkers each
+machine's ``from_dict`` shares): a malformed file raises
+:class:`~torchrl_a2.errors.MachineFileError` naming the file, the field and what was expected.
+This module sits above the three machines (it dispatches on their type), so none imports it.
 
 Examples:
     >>> import os, tempfile
@@ -21,68 +20,17 @@ Examples:
 """
 from __future__ import annotations
 
-import json
-import math
 from pathlib import Path
 
-import numpy as np
-
-from torchrl_a2.artifacts import atomic_write_text
-from torchrl_a2.errors import MachineFileError, MissingArtifact
+# The JSON helpers, importable from here as before.
+from ._json import (INT64_MAX, MAX_DENSE_CELLS, MachineFileError, _source, as_ints, check_type,  # noqa: F401
+                    dump_json, is_int, load_json, read_bool, read_codes, read_field, read_int, read_ints,
+                    read_machine, read_mean_action, read_offsets)
+from .keymachine import KeyMooreMachine
+from .moore import MooreMachine
+from .reduced import ReducedMooreMachine
 
 __all__ = ["save_machine", "load_machine", "dump_json", "load_json", "check_type", "MachineFileError"]
-
-INT64_MAX = 2 ** 63 - 1
-# A reduced machine's transitions are a dense [groups, observation groups] table (two int64 arrays):
-# a file asking for more cells than this is refused rather than allocated (2**27 cells: 2 GiB).
-MAX_DENSE_CELLS = 2 ** 27
-
-
-def dump_json(d: dict, path=None) -> str:
-    """Compact JSON text of ``d``; also written (atomically) to ``path`` when given."""
-    text = json.dumps(d, separators=(",", ":"))
-    if path is not None:
-        atomic_write_text(path, text)
-    return text
-
-
-def _source(text_or_path) -> str:
-    """How an error names the machine's source: its path, or ``machine JSON`` for text."""
-    return "machine JSON" if _is_text(text_or_path) else f"machine file {text_or_path}"
-
-
-def _is_text(text_or_path) -> bool:
-    return isinstance(text_or_path, str) and text_or_path.lstrip().startswith(("{", "["))
-
-
-def load_json(text_or_path) -> dict:
-    """A dict from JSON text or from the path of a file holding it (:class:`MachineFileError` when
-    the file is not JSON; :class:`~torchrl_a2.errors.MissingArtifact` when it does not exist)."""
-    if isinstance(text_or_path, (str, Path)) and not _is_text(text_or_path):
-        path = Path(text_or_path)
-        if not path.is_file():
-            raise MissingArtifact(f"machine file not found: {path}")
-        try:
-            text = path.read_text()
-        except (OSError, UnicodeDecodeError) as err:
-            raise MachineFileError(f"machine file {path} cannot be read as text: {err}") from err
-    elif isinstance(text_or_path, str):
-        text = text_or_path
-    else:
-        raise MachineFileError(f"expected machine JSON text or a path, got {type(text_or_path).__name__}")
-    try:
-        return json.loads(text)
-    except (ValueError, RecursionError) as err:  # JSONDecodeError is a ValueError; deep nesting recurses
-        raise MachineFileError(f"{_source(text_or_path)} is not valid JSON: {err}") from err
-
-
-def check_type(d: dict, name: str) -> None:
-    """Refuses JSON of another machine type, naming both, and a ``version`` other than 1."""
-    if not isinstance(d, dict) or d.get("type") != name:
-        found = d.get("type") if isinstance(d, dict) else type(d).__name__
-        raise MachineFileError(f"expected JSON of a {name}, found type {found!r}")
-    if d.get("version", 1) != 1:
-        raise MachineFileError(f"field 'version': expected 1, got {d['version']!r}")
 
 
 def save_machine(machine, path) -> Path:
@@ -91,21 +39,8 @@ def save_machine(machine, path) -> Path:
     return Path(path)
 
 
-def read_machine(cls, text_or_path):
-    """``cls.from_dict`` of the JSON at ``text_or_path``, its errors prefixed by the file's name."""
-    d = load_json(text_or_path)
-    try:
-        return cls.from_dict(d)
-    except MachineFileError as err:
-        raise MachineFileError(f"{_source(text_or_path)}: {err}") from err
-
-
 def load_machine(text_or_path):
     """The machine a :func:`save_machine` file (or JSON text) holds, of whichever ``type`` it names."""
-    from .keymachine import KeyMooreMachine
-    from .moore import MooreMachine
-    from .reduced import ReducedMooreMachine
-
     d = load_json(text_or_path)
     kinds = {cls.__name__: cls for cls in (MooreMachine, ReducedMooreMachine, KeyMooreMachine)}
     kind = d.get("type") if isinstance(d, dict) else None
@@ -116,130 +51,3 @@ def load_machine(text_or_path):
         return kinds[kind].from_dict(d)
     except MachineFileError as err:
         raise MachineFileError(f"{_source(text_or_path)}: {err}") from err
-
-
-# ---------------------------------------------------------------------- field checkers
-def _fail(key: str, expected: str, value=None, *, show: bool = True):
-    shown = repr(value) if show else type(value).__name__
-    if len(shown) > 80:
-        shown = shown[:77] + "..."
-    raise MachineFileError(f"field {key!r}: expected {expected}, got {shown}")
-
-
-def read_field(d: dict, key: str, expected: str):
-    """``d[key]``, or a :class:`MachineFileError` naming the missing field and what it should hold."""
-    if not isinstance(d, dict):
-        raise MachineFileError(f"expected an object holding {key!r}, got {type(d).__name__}")
-    if key not in d:
-        raise MachineFileError(f"missing field {key!r} (expected {expected})")
-    return d[key]
-
-
-def is_int(value) -> bool:
-    """A JSON integer (not a bool) within int64."""
-    return isinstance(value, int) and not isinstance(value, bool) and -INT64_MAX - 1 <= value <= INT64_MAX
-
-
-def read_bool(d: dict, key: str) -> bool:
-    value = read_field(d, key, "true or false")
-    if not isinstance(value, bool):
-        _fail(key, "true or false", value)
-    return value
-
-
-def read_int(d: dict, key: str, lo: int = 0, hi: int = INT64_MAX) -> int:
-    """An integer field in ``[lo, hi]``."""
-    value = read_field(d, key, f"an integer in [{lo}, {hi}]")
-    if not is_int(value) or not lo <= value <= hi:
-        _fail(key, f"an integer in [{lo}, {hi}]", value)
-    return value
-
-
-def as_ints(value, key: str, *, ndim: int = 1, width: int | None = None, lo: int | None = None,
-            hi: int | None = None) -> np.ndarray:
-    """``value`` (nested JSON lists) as an int64 array of ``ndim`` dimensions (rows of ``width``),
-    every entry an integer within int64 and in ``[lo, hi)``; refused with the field's name otherwise."""
-    what = "a list of integers" if ndim == 1 else f"a list of rows of {width} integers"
-    if not isinstance(value, list):
-        _fail(key, what, value, show=False)
-    if not value:
-        return np.zeros((0,) if ndim == 1 else (0, width), dtype=np.int64)
-    try:
-        arr = np.asarray(value)
-    except (ValueError, TypeError, OverflowError, RecursionError):
-        arr = None
-    if arr is None or arr.dtype.kind not in "iu" or arr.ndim != ndim or (width is not None and arr.shape[1] != width):
-        bad = next((v for v in value if not is_int(v)), None) if ndim == 1 else None
-        raise MachineFileError(f"field {key!r}: expected {what} within int64"
-                               + ("" if bad is None else f", found {repr(bad)[:60]}"))
-    if arr.dtype.kind == "u" and arr.max() > INT64_MAX:
-        raise MachineFileError(f"field {key!r}: expected integers within int64, found {int(arr.max())}")
-    arr = arr.astype(np.int64)
-    low, high = (None, None) if arr.size == 0 else (int(arr.min()), int(arr.max()))
-    if lo is not None and low is not None and low < lo:
-        raise MachineFileError(f"field {key!r}: entries must be >= {lo}, found {low}")
-    if hi is not None and high is not None and high >= hi:
-        raise MachineFileError(f"field {key!r}: entries must be < {hi} (the number of entries they index), "
-                               f"found {high}")
-    return arr
-
-
-def read_ints(d: dict, key: str, *, length: int | None = None, lo: int | None = None,
-              hi: int | None = None) -> np.ndarray:
-    """A 1-D integer list field, of ``length`` entries when given, entries in ``[lo, hi)``.
-
-    The length is checked on the JSON list before it is converted, so a list sized for another
-    machine is refused without building it.
-    """
-    value = read_field(d, key, "a list of integers")
-    if isinstance(value, list) and length is not None and len(value) != length:
-        raise MachineFileError(f"field {key!r}: expected {length} entries, found {len(value)}")
-    return as_ints(value, key, lo=lo, hi=hi)
-
-
-def read_offsets(d: dict, key: str, total: int) -> np.ndarray:
-    """Episode offsets: start at 0, strictly increasing (no empty episode), end at ``total``."""
-    offsets = read_ints(d, key, lo=0)
-    if len(offsets) == 0 or offsets[0] != 0 or offsets[-1] != total or (np.diff(offsets) <= 0).any():
-        raise MachineFileError(f"field {key!r}: expected increasing offsets from 0 to {total} (the length of "
-                               f"the episode sequences), got {_short(offsets.tolist())}")
-    return offsets
-
-
-def read_codes(d: dict, key: str) -> np.ndarray:
-    """A code table ``{"width": w, "codes": ["-0+", ...]}`` as int8 ``[n, w]``."""
-    spec = read_field(d, key, "an object with 'width' and 'codes'")
-    if not isinstance(spec, dict):
-        _fail(key, "an object with 'width' and 'codes'", spec, show=False)
-    width = read_int(spec, "width", 1)
-    codes = read_field(spec, "codes", "a list of code strings")
-    if not isinstance(codes, list) or not all(isinstance(c, str) and len(c) == width for c in codes):
-        raise MachineFileError(f"field {key!r}.codes: expected a list of strings of {width} characters")
-    from ._codes import strs_to_codes
-
-    try:
-        return strs_to_codes(codes, width)
-    except (ValueError, UnicodeEncodeError) as err:
-        raise MachineFileError(f"field {key!r}.codes: expected strings of '-', '0' and '+' ({err})") from err
-
-
-def read_mean_action(d: dict, key: str, n_rows: int) -> np.ndarray | None:
-    """Optional per-state mean actions: None, or ``n_rows`` rows of one width of finite numbers or
-    null (NaN: never recorded)."""
-    value = d.get(key)
-    if value is None:
-        return None
-    if not isinstance(value, list) or len(value) != n_rows or not all(isinstance(r, list) for r in value):
-        raise MachineFileError(f"field {key!r}: expected null or {n_rows} rows of numbers")
-    width = len(value[0]) if value else 0
-    rows = []
-    for row in value:
-        if len(row) != width or not all(v is None or (isinstance(v, (int, float)) and not isinstance(v, bool)
-                                                      and math.isfinite(v)) for v in row):
-            raise MachineFileError(f"field {key!r}: expected rows of {width} finite numbers or null")
-        rows.append([np.nan if v is None else float(v) for v in row])
-    return np.asarray(rows, dtype=np.float64).reshape(n_rows, width)
-
-
-def _short(items: list, n: int = 6) -> str:
-    return str(items) if len(items) <= n else str(items[:n])[:-1] + ", ...]"

@@ -20,7 +20,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 
-from .io import (MachineFileError, as_ints, check_type, dump_json, is_int, read_field, read_ints, read_machine)
+from ._json import (MachineFileError, as_ints, check_type, dump_json, is_int, read_field, read_ints, read_machine)
 from ._codes import str_to_code, unique_int
 from .machine import Edges, MachineGraph
 from .moore import MooreMachine

@@ -10,8 +10,8 @@ from tensordict import TensorDictBase
 
 from ._codes import codes_to_strs, strs_to_codes, unique_int, unique_inverse, unique_rows, unique_rows_of
 from ._data import Rollouts, read_rollouts
-from .io import (MachineFileError, as_ints, check_type, dump_json, read_bool, read_field, read_ints,
-                 read_codes, read_machine, read_mean_action, read_offsets)
+from ._json import (MachineFileError, as_ints, check_type, dump_json, read_bool, read_field, read_ints,
+                    read_codes, read_machine, read_mean_action, read_offsets)
 from .machine import Edges, MachineGraph
 
 __all__ = ["MooreMachine", "Conflict", "recorded_transitions"]

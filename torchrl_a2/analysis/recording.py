@@ -28,6 +28,8 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules.utils import get_primers_from_module
 
 from torchrl_a2.devices import module_device
+from torchrl_a2.keys import (ACTION_CODE, CODE_KEYS, HIDDEN_CODE, INITIAL_ACTION_CODE, INITIAL_CODE_KEYS, MASK,
+                             OBSERVATION_CODE)
 
 from ._data import EXTRA_KEYS
 
@@ -55,7 +57,7 @@ def _policy_env(env: EnvBase, policy) -> EnvBase:
 
 
 def record_codes(policy, env: EnvBase, episodes: int | None = None, seed: int | None = None, *,
-                 max_steps: int = 1000, action_code_key: str = "action_code") -> TensorDict:
+                 max_steps: int = 1000, action_code_key: str = ACTION_CODE) -> TensorDict:
     """Rollouts of a quantized policy as the analysis reads them: a TensorDict ``[E, T]``.
 
     Runs ``policy`` deterministically in ``env`` (one episode per env row, ``episodes / N`` rollouts
@@ -76,7 +78,7 @@ def record_codes(policy, env: EnvBase, episodes: int | None = None, seed: int | 
     episodes = n if episodes is None else episodes
     if not isinstance(episodes, int) or episodes < 1 or episodes % n:
         raise ValueError(f"episodes must be a positive multiple of the env batch size ({n}), got {episodes!r}")
-    hq = _quantizer_of(policy, "hidden_code")
+    hq = _quantizer_of(policy, HIDDEN_CODE)
     if hq is None:
         raise ValueError("record_codes needs a policy with a hidden-state quantizer writing 'hidden_code' "
                          "(torchrl_a2.graph.insert_quantizers(policy, hidden=...))")
@@ -92,28 +94,28 @@ def record_codes(policy, env: EnvBase, episodes: int | None = None, seed: int | 
     if any(td.shape[-1] != steps for td in chunks):  # an earlier end in one rollout: pad it, masked out
         chunks = [_pad(td, steps) for td in chunks]
     td = torch.cat(chunks, 0)
-    for key in ("observation_code", "hidden_code", action_code_key):
+    for key in (OBSERVATION_CODE, HIDDEN_CODE, action_code_key):
         if key not in td.keys():
             raise ValueError(f"the policy's rollout has no {key!r}: insert the quantizer writing it, or pass "
                              f"action_code_key= (e.g. 'action' for a one-hot discrete action)")
     E, T = td.shape
     done = td["next", "done"].reshape(E, T).long()
     mask = ((done.cumsum(1) - done) == 0) & td.get("_valid", torch.ones(E, T, dtype=torch.bool, device=done.device))
-    hidden = td["hidden_code"]
+    hidden = td[HIDDEN_CODE]
     with torch.no_grad():
         zero_state = torch.zeros(E, hq.in_features, device=module_device(hq) or hidden.device)
         initial = torch.cat([hq.encode(zero_state).to(hidden.device), hidden.new_ones(E, 1)], -1)
     out = TensorDict(
-        observation_code=td["observation_code"], hidden_code=torch.cat([hidden, hidden.new_zeros(E, T, 1)], -1),
+        observation_code=td[OBSERVATION_CODE], hidden_code=torch.cat([hidden, hidden.new_zeros(E, T, 1)], -1),
         action_code=td[action_code_key].to(hidden.dtype), mask=mask,
         # per-episode codes, repeated along time to live in the [E, T] TensorDict
         initial_hidden_code=initial.unsqueeze(1).expand(E, T, -1), batch_size=[E, T])
-    aq = _quantizer_of(policy, "action_code") if action_code_key == "action_code" else None
+    aq = _quantizer_of(policy, ACTION_CODE) if action_code_key == ACTION_CODE else None
     if aq is not None:
         with torch.no_grad():
             zero = aq.encode(torch.zeros(1, aq.in_features, device=module_device(aq) or hidden.device))
             zero = zero.to(hidden.device).expand(E, -1)
-        out["initial_action_code"] = zero.unsqueeze(1).expand(E, T, -1)
+        out[INITIAL_ACTION_CODE] = zero.unsqueeze(1).expand(E, T, -1)
     for key in EXTRA_KEYS:
         if key in td.keys():
             out[key] = td[key]
@@ -131,8 +133,6 @@ def _pad(td: TensorDictBase, steps: int) -> TensorDictBase:
 
 
 # --- records on disk: a memory-mapped TensorDict, streamed chunk by chunk ------------------------
-_CODES = ("observation_code", "hidden_code", "action_code")
-_PER_EPISODE = ("initial_hidden_code", "initial_action_code")
 
 
 def compact_records(data: TensorDictBase) -> TensorDict:
@@ -151,11 +151,11 @@ def compact_records(data: TensorDictBase) -> TensorDict:
         raise ValueError(f"records must have batch shape [episodes, steps], got {list(data.batch_size)}")
     E, T = data.batch_size
     out = TensorDict(batch_size=[E], device=torch.device("cpu"))
-    for key in _CODES:
+    for key in CODE_KEYS:
         if key in data.keys():
             out[key] = _int8_codes(data[key], key)
-    out["mask"] = (data["mask"] if "mask" in data.keys() else torch.ones(E, T, dtype=torch.bool)).cpu().reshape(E, T)
-    for key in _PER_EPISODE:
+    out[MASK] = (data[MASK] if MASK in data.keys() else torch.ones(E, T, dtype=torch.bool)).cpu().reshape(E, T)
+    for key in INITIAL_CODE_KEYS:
         if key in data.keys():
             out[key] = _int8_codes(data[key][:, 0], key)
     for key in EXTRA_KEYS:
@@ -226,7 +226,7 @@ class RecordsWriter:
 
 
 # What RecordsWriter writes (compact_records' layout): each key's dtype and the dimensions after [E].
-_RECORD_DTYPES = {**{k: "torch.int8" for k in _CODES + _PER_EPISODE}, "mask": "torch.bool",
+_RECORD_DTYPES = {**{k: "torch.int8" for k in CODE_KEYS + INITIAL_CODE_KEYS}, MASK: "torch.bool",
                   **{k: "torch.float32" for k in EXTRA_KEYS}}
 _TENSORDICT_TYPE = "<class 'tensordict._td.TensorDict'>"
 
@@ -305,11 +305,11 @@ def _read_records_meta(meta_path) -> dict:
         if entry["dtype"] != _RECORD_DTYPES[key]:
             raise RecordsError(f"{meta_path}: entry {key!r} has dtype {entry['dtype']!r}, the records writer "
                                f"writes {_RECORD_DTYPES[key]}")
-    missing = [k for k in ("observation_code", "hidden_code", "mask") if k not in entries]
+    missing = [k for k in (OBSERVATION_CODE, HIDDEN_CODE, MASK) if k not in entries]
     if missing:
         raise RecordsError(f"{meta_path} does not describe records: no entry {missing}")
     batch = meta.get("shape")
-    if not isinstance(batch, list) or len(batch) != 1 or batch != entries["mask"]["shape"][:1]:
+    if not isinstance(batch, list) or len(batch) != 1 or batch != entries[MASK]["shape"][:1]:
         raise RecordsError(f"{meta_path}: the batch shape {batch!r} is not [episodes] of the entries")
     return entries
 
@@ -319,16 +319,16 @@ def _check_record_shapes(meta_path, entries: dict) -> None:
     of their steps' width, extras ``[E, T, ...]``; at least one episode and one step."""
     from torchrl_a2.errors import RecordsError
 
-    E, T = (entries["mask"]["shape"] + [0, 0])[:2] if len(entries["mask"]["shape"]) == 2 else (-1, -1)
+    E, T = (entries[MASK]["shape"] + [0, 0])[:2] if len(entries[MASK]["shape"]) == 2 else (-1, -1)
     if E < 1 or T < 1:
         raise RecordsError(f"{meta_path}: entry 'mask' has shape {entries['mask']['shape']}, expected "
                            f"[episodes >= 1, steps >= 1]")
     for key, entry in entries.items():
         shape = entry["shape"]
-        if key in _CODES:
+        if key in CODE_KEYS:
             ok = len(shape) == 3 and shape[:2] == [E, T] and shape[2] > 0
             expected = f"[{E}, {T}, width > 0]"
-        elif key in _PER_EPISODE:
+        elif key in INITIAL_CODE_KEYS:
             steps = entries.get(key[len("initial_"):])
             width = steps["shape"][2] if steps is not None else None
             ok = width is not None and shape == [E, width]

@@ -11,8 +11,8 @@ from tensordict import TensorDictBase
 from ._codes import CodeIndex, codes_to_strs, strs_to_codes, unique_int
 from ._data import read_rollouts
 from .machine import Edges, MachineGraph
-from .io import (MAX_DENSE_CELLS, MachineFileError, as_ints, check_type, dump_json, read_bool, read_field, read_int,
-                 read_ints, read_codes, read_machine, read_mean_action, read_offsets)
+from ._json import (MAX_DENSE_CELLS, MachineFileError, as_ints, check_type, dump_json, read_bool, read_field,
+                    read_int, read_ints, read_codes, read_machine, read_mean_action, read_offsets)
 from .moore import MooreMachine, recorded_transitions
 
 __all__ = ["ReducedMooreMachine", "VerificationReport"]
@@ -221,10 +221,6 @@ class ReducedMooreMachine(MachineGraph):
         """``{code string: group}`` for every recorded raw observation code."""
         return dict(zip(codes_to_strs(self.observation_codes), self.observation_group.tolist()))
 
-    def group_action_code(self, group: int) -> np.ndarray | None:
-        a = int(self.group_action[group])
-        return None if a < 0 else self.action_codes[a]
-
     def group_members(self, group: int) -> np.ndarray:
         """Raw state indices (rows of ``hidden_codes``) in ``group``."""
         return np.flatnonzero(self.state_group == group)
@@ -263,18 +259,6 @@ class ReducedMooreMachine(MachineGraph):
 
     def state_hidden_code(self, state: int) -> np.ndarray:
         return self.representative_hidden_code(state)
-
-    def group_sequences(self, data: TensorDictBase) -> list[np.ndarray]:
-        """Group sequences of the episodes of other recorded ``data`` (-1 for unknown codes)."""
-        rollouts = read_rollouts(data, require_actions=False)
-        groups = self.state_group_of(rollouts.hidden_code)
-        out = []
-        for e in range(rollouts.n_episodes):
-            seq = groups[rollouts.offsets[e]:rollouts.offsets[e + 1]]
-            if rollouts.initial_hidden_code is not None:
-                seq = np.concatenate([self.state_group_of(rollouts.initial_hidden_code[e:e + 1]), seq])
-            out.append(seq)
-        return out
 
     # ------------------------------------------------------------------ verification
     def verify(self, data: TensorDictBase | MooreMachine | None = None) -> VerificationReport:

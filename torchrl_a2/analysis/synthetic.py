@@ -16,6 +16,8 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from torchrl_a2.keys import ACTION_CODE, HIDDEN_CODE, INITIAL_HIDDEN_CODE, OBSERVATION_CODE
+
 from ._codes import unique_rows
 
 __all__ = ["SyntheticMachine", "synthetic_machine_data"]
@@ -194,14 +196,14 @@ def synthetic_machine_data(
         return out
 
     fields = {
-        "observation_code": torch.from_numpy(observation_pool[obs_ids]),
-        "hidden_code": torch.from_numpy(hidden_pool[hidden_ids]),
-        "action_code": action_code,
+        OBSERVATION_CODE: torch.from_numpy(observation_pool[obs_ids]),
+        HIDDEN_CODE: torch.from_numpy(hidden_pool[hidden_ids]),
+        ACTION_CODE: action_code,
         "action": decode_action(action_code),
     }
     if initial_state:
         # [E, T] TensorDicts hold per-episode codes expanded over the steps (step 0 is read).
-        fields["initial_hidden_code"] = torch.zeros(n_episodes, 1, hidden_width, dtype=torch.int8).expand(
+        fields[INITIAL_HIDDEN_CODE] = torch.zeros(n_episodes, 1, hidden_width, dtype=torch.int8).expand(
             n_episodes, n_steps, hidden_width)
     data = TensorDict(fields, batch_size=[n_episodes, n_steps])
     return SyntheticMachine(data, n_states, transition, state_action, action_codes, hidden_pool,

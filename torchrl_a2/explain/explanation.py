@@ -19,17 +19,13 @@ from torchrl_a2.analysis import KeyMooreMachine, ReducedMooreMachine, analyse_cy
 from torchrl_a2.analysis.diagrams import kmmn_to_dot, render, write_dot
 from torchrl_a2.analysis.machine_policy import MachinePolicy
 from torchrl_a2.artifacts import SCHEMA_VERSION, atomic_write_json, atomic_write_text, read_json
-from torchrl_a2.checkpoint import load_checkpoint, save_checkpoint
 from torchrl_a2.errors import ArtifactError
 import torchrl_a2.modules  # noqa: F401  (registers the quantizer kinds Quantizer.from_config reads)
-from torchrl_a2.modules.moore_net import ActionLevels, MooreMachineNet, MooreMachineNetConfig
-from torchrl_a2.modules.quantization import Quantizer
+from torchrl_a2.modules.moore_net import load_moore_machine_net, save_moore_machine_net
 
 from .source import MachineNetSource
 
 __all__ = ["Explanation"]
-
-CHECKPOINT_KIND = "moore_machine_net"
 
 
 class Explanation:
@@ -91,10 +87,7 @@ class Explanation:
 
     def _write(self, out: Path) -> None:
         (out / "machine").mkdir(parents=True)
-        net = self.source.net
-        save_checkpoint(out / "source.pt", CHECKPOINT_KIND,
-                        {"net": net.config.to_dict(), "observation": net.oq.to_config(),
-                         "actions": net.actions.to_config()}, {"state_dict": net.state_dict()})
+        save_moore_machine_net(out / "source.pt", self.source.net)
         self.reduced.to_json(out / "machine" / "reduced.json")
         self.key.to_json(out / "machine" / "kmmn.json")
         dot = kmmn_to_dot(self.key, title=f"key machine of {self.summary.get('policy', 'the policy')}")
@@ -120,14 +113,7 @@ class Explanation:
                 or not isinstance(record.get("fidelity"), dict) or not isinstance(record.get("keys"), dict):
             raise ArtifactError(f"{directory / 'explanation.json'}: expected an object with 'summary', 'fidelity' "
                                 "and 'keys' objects")
-        payload = load_checkpoint(directory / "source.pt", CHECKPOINT_KIND)
-        cfg = payload["config"]
-        try:
-            net = MooreMachineNet(Quantizer.from_config(cfg["observation"]), ActionLevels.from_config(cfg["actions"]),
-                                  MooreMachineNetConfig(**cfg["net"]))
-            net.load_state_dict(payload["state_dict"])
-        except (TypeError, KeyError, RuntimeError, ValueError) as err:
-            raise ArtifactError(f"{directory / 'source.pt'}: the weights do not match their config: {err}") from err
+        net, _ = load_moore_machine_net(directory / "source.pt")
         keys = record["keys"]
         source = MachineNetSource(net, keys.get("observation", "observation"), keys.get("action", "action"))
         reduced = ReducedMooreMachine.from_json(directory / "machine" / "reduced.json")

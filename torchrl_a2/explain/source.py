@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from torchrl_a2.keys import ACTION_CODE, HIDDEN_CODE, OBSERVATION_CODE
 from torchrl_a2.modules.moore_net import MooreMachineNet
 from torchrl_a2.modules.quantization import ternary_round
 
@@ -75,12 +76,12 @@ class MachineNetSource(CodeSource):
         module = self.module()
         td = rollout_episodes(policy_env(env, module), module, episodes, seed, max_steps)
         e, t = td.shape
-        hidden = td["hidden_code"].to(torch.float32)
+        hidden = td[HIDDEN_CODE].to(torch.float32)
         k = self.net.state_units
         initial = torch.cat([torch.zeros(e, t, k), torch.ones(e, t, 1)], -1)
-        codes = TensorDict(observation_code=td["observation_code"].to(torch.float32),
+        codes = TensorDict(observation_code=td[OBSERVATION_CODE].to(torch.float32),
                            hidden_code=torch.cat([hidden, torch.zeros(e, t, 1)], -1),
-                           action_code=td["action_code"].to(torch.float32), mask=td["valid"],
+                           action_code=td[ACTION_CODE].to(torch.float32), mask=td["valid"],
                            initial_hidden_code=initial, batch_size=[e, t])
         return codes, td
 

@@ -29,6 +29,7 @@ from torch import nn
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import TensorDictPrimer
 
+from torchrl_a2.keys import ACTION_CODE, HIDDEN_CODE, OBSERVATION_CODE
 from torchrl_a2.modules.quantization import Quantizer, _mlp, ternary_round
 
 __all__ = ["AxisMooreNetConfig", "AxisMooreNet", "AxisMooreNetPolicy", "save_axis_machine", "load_axis_machine"]
@@ -164,8 +165,8 @@ class AxisMooreNet(nn.Module):
         index = torch.round((continuous + self.config.bound) / (2 * self.config.bound) * steps)
         snapped = index / steps * 2 * self.config.bound - self.config.bound
         action = continuous + (snapped - continuous).detach()
-        codes = {"observation_code": obs_code.reshape(b, 3, -1), "hidden_code": new_state.detach().reshape(b, 3, -1),
-                 "action_code": self.action_code(index.detach()).reshape(b, 3, -1)}
+        codes = {OBSERVATION_CODE: obs_code.reshape(b, 3, -1), HIDDEN_CODE: new_state.detach().reshape(b, 3, -1),
+                 ACTION_CODE: self.action_code(index.detach()).reshape(b, 3, -1)}
         return action.reshape(b, 3), new_state.reshape(b, 3, -1), codes
 
     @property
@@ -199,7 +200,7 @@ class AxisMooreNetPolicy(TensorDictModuleBase):
         super().__init__()
         self.net = net
         self.in_keys = ["observation", "prev_action", "is_init", self.state_key]
-        self.out_keys = ["action", "observation_code", "hidden_code", "action_code", ("next", *self.state_key)]
+        self.out_keys = ["action", OBSERVATION_CODE, HIDDEN_CODE, ACTION_CODE, ("next", *self.state_key)]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs, prev = tensordict.get("observation"), tensordict.get("prev_action")

@@ -27,9 +27,11 @@ from torch import nn
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import TensorDictPrimer
 
+from torchrl_a2.keys import ACTION_CODE, HIDDEN_CODE, OBSERVATION_CODE
 from torchrl_a2.modules.quantization import Quantizer, _mlp, ternary_round
 
-__all__ = ["ActionLevels", "MooreMachineNetConfig", "MooreMachineNet", "MooreMachineNetPolicy"]
+__all__ = ["ActionLevels", "MooreMachineNetConfig", "MooreMachineNet", "MooreMachineNetPolicy", "KIND",
+           "save_moore_machine_net", "load_moore_machine_net"]
 
 
 def _balanced_ternary(index: torch.Tensor, digits: int) -> torch.Tensor:
@@ -247,7 +249,7 @@ class MooreMachineNetPolicy(TensorDictModuleBase):
         super().__init__()
         self.net, self.observation_key, self.action_key = net, observation_key, action_key
         self.in_keys = [observation_key, "is_init", self.state_key]
-        self.out_keys = [action_key, "observation_code", "hidden_code", "action_code", "action_choice",
+        self.out_keys = [action_key, OBSERVATION_CODE, HIDDEN_CODE, ACTION_CODE, "action_choice",
                          ("next", *self.state_key)]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -263,9 +265,9 @@ class MooreMachineNetPolicy(TensorDictModuleBase):
         index, new_state, code = self.net.step(flat, state)
         action = self.net.actions.value(index)
         tensordict.set(self.action_key, action.reshape(*batch, *action.shape[1:]))
-        tensordict.set("observation_code", code.reshape(*batch, -1))
-        tensordict.set("hidden_code", new_state.detach().reshape(*batch, -1))
-        tensordict.set("action_code", self.net.actions.code(index).reshape(*batch, -1))
+        tensordict.set(OBSERVATION_CODE, code.reshape(*batch, -1))
+        tensordict.set(HIDDEN_CODE, new_state.detach().reshape(*batch, -1))
+        tensordict.set(ACTION_CODE, self.net.actions.code(index).reshape(*batch, -1))
         tensordict.set("action_choice", index.reshape(*batch, -1))
         tensordict.set(("next", *self.state_key), new_state.reshape(*batch, -1))
         return tensordict
@@ -273,3 +275,34 @@ class MooreMachineNetPolicy(TensorDictModuleBase):
     def make_tensordict_primer(self) -> TensorDictPrimer:
         return TensorDictPrimer(Composite({self.state_key: Unbounded(shape=(self.net.state_units,))}),
                                 reset_key="_reset", expand_specs=True)
+
+
+#: The checkpoint kind of a :class:`MooreMachineNet` (an explanation's ``source.pt``).
+KIND = "moore_machine_net"
+
+
+def save_moore_machine_net(path, net: MooreMachineNet, **extra) -> None:
+    """Writes ``net`` (its config, its quantizer's and action levels', its weights) atomically."""
+    from torchrl_a2.checkpoint import save_checkpoint
+
+    save_checkpoint(path, KIND, {"net": net.config.to_dict(), "observation": net.oq.to_config(),
+                                 "actions": net.actions.to_config()}, {"state_dict": net.state_dict()}, **extra)
+
+
+def load_moore_machine_net(path, device=None) -> tuple[MooreMachineNet, dict]:
+    """``(net, payload)`` of :func:`save_moore_machine_net`'s file (weights only: no code runs)."""
+    from torchrl_a2.checkpoint import load_checkpoint
+    from torchrl_a2.errors import ArtifactError
+
+    payload = load_checkpoint(path, KIND)
+    cfg = payload["config"]
+    try:
+        net = MooreMachineNet(Quantizer.from_config(cfg["observation"]), ActionLevels.from_config(cfg["actions"]),
+                              MooreMachineNetConfig(**cfg["net"]))
+        net.load_state_dict(payload["state_dict"])
+    except (TypeError, KeyError, RuntimeError, ValueError) as err:
+        raise ArtifactError(f"{path}: the weights do not match their config: {err}") from err
+    if device is not None:
+        from torchrl_a2.devices import resolve_device
+        net = net.to(resolve_device(device))
+    return net, payload

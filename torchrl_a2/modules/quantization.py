@@ -31,6 +31,8 @@ from tensordict.utils import NestedKey, expand_as_right
 from torch import nn
 from torchrl.modules import GRUModule, LSTMModule
 
+from torchrl_a2.keys import ACTION_CODE, HIDDEN_CODE, OBSERVATION_CODE
+
 __all__ = [
     "tanh_star",
     "TanhStar",
@@ -50,7 +52,7 @@ __all__ = [
 ]
 
 #: Code key written for each quantizer role (one vocabulary across the package, docs/guide.md).
-DEFAULT_CODE_KEYS = {"observation": "observation_code", "action": "action_code", "hidden": "hidden_code"}
+DEFAULT_CODE_KEYS = {"observation": OBSERVATION_CODE, "action": ACTION_CODE, "hidden": HIDDEN_CODE}
 
 
 # --- building blocks ---------------------------------------------------------------------------
@@ -598,7 +600,7 @@ class QuantizedRNNModule(TensorDictModuleBase):
         (torch.Size([3, 6]), True)
     """
 
-    def __init__(self, rnn: GRUModule | LSTMModule, hq: Quantizer, code_key: NestedKey = "hidden_code"):
+    def __init__(self, rnn: GRUModule | LSTMModule, hq: Quantizer, code_key: NestedKey = HIDDEN_CODE):
         super().__init__()
         if not isinstance(rnn, (GRUModule, LSTMModule)):
             raise ValueError(f"QuantizedRNNModule wraps a torchrl GRUModule or LSTMModule, got {type(rnn).__name__}")

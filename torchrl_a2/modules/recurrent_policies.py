@@ -40,7 +40,7 @@ from torchrl.modules import MLP, GRUModule, OneHotCategorical, ProbabilisticActo
 
 __all__ = ["GRUPolicyConfig", "parity_env", "masked_cartpole", "make_gru_policy", "make_gru_critic", "make_task_env", "TASKS",
            "with_recurrent_transforms", "save_recurrent_policy", "load_recurrent_policy",
-           "episode_returns", "KIND"]
+           "load_recurrent_checkpoint", "episode_returns", "KIND"]
 
 #: The checkpoint kind of a recurrent policy.
 KIND = "recurrent_policy"
@@ -167,7 +167,8 @@ def save_recurrent_policy(path, policy: ProbabilisticActor, task: str, **extra) 
     save_checkpoint(path, KIND, config, {"state_dict": state}, **extra)
 
 
-def _load(path, device=None) -> tuple[ProbabilisticActor, dict]:
+def load_recurrent_checkpoint(path, device=None) -> tuple[ProbabilisticActor, dict]:
+    """``(policy, payload)`` of :func:`save_recurrent_policy`'s file (the checkpoint registry's loader)."""
     from torchrl_a2.checkpoint import load_checkpoint
 
     payload = load_checkpoint(path, KIND)
@@ -191,7 +192,7 @@ def load_recurrent_policy(name_or_path, device=None) -> tuple[ProbabilisticActor
     from torchrl_a2.pretrained import PRETRAINED, pretrained_path
 
     path = pretrained_path(name_or_path) if name_or_path in PRETRAINED else Path(name_or_path)
-    policy, payload = _load(path, device)
+    policy, payload = load_recurrent_checkpoint(path, device)
     task = payload["config"]["task"]
 
     def make_env(num_envs: int = 1, seed: int | None = None, device="cpu") -> EnvBase:

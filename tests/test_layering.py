@@ -1,0 +1,210 @@
+"""The package's layering and size limits, read from the source (no module is imported).
+
+* no import cycle among the modules of :mod:`torchrl_a2.analysis` (imports inside functions
+  included), apart from the lazy upward imports listed in :data:`LAZY_UPWARD`;
+* :mod:`torchrl_a2.checkpoint` and :mod:`torchrl_a2.keys` are leaves: at import time the first
+  imports only the leaf modules :mod:`torchrl_a2.artifacts` and :mod:`torchrl_a2.errors`, the
+  second nothing of the package (a loader is imported when a checkpoint of its kind is loaded);
+* no function over :data:`MAX_FUNCTION_LINES` lines (argument parsers excepted) and no
+  ``__init__`` over :data:`MAX_INIT_PARAMETERS` parameters, but for today's, listed with their
+  size: a listed one may shrink, never grow, and a new one fails (issue 28).
+"""
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+PACKAGE = Path(__file__).resolve().parents[1] / "torchrl_a2"
+MAX_FUNCTION_LINES = 60
+MAX_INIT_PARAMETERS = 8
+
+#: Lazy (function-level) imports that point up the analysis, each a convenience method of a
+#: machine that calls the module above it: ``m.to_aalpy()`` and ``cls.from_aalpy(a)``.
+LAZY_UPWARD = {
+    ("torchrl_a2.analysis.moore", "torchrl_a2.analysis.exchange"),
+    ("torchrl_a2.analysis.reduced", "torchrl_a2.analysis.exchange"),
+    ("torchrl_a2.analysis.keymachine", "torchrl_a2.analysis.exchange"),
+}
+
+#: Functions over the limit today (``path::qualified name`` -> lines, decorators excluded).
+LONG_FUNCTIONS = {
+    "torchrl_a2/training/a2c.py::train_actor_critic": 105,
+    "torchrl_a2/analysis/synthetic.py::synthetic_machine_data": 101,
+    "torchrl_a2/training/coarse.py::train_coarse_codes": 96,
+    "torchrl_a2/training/quantize.py::quantize_dobnet": 96,
+    "torchrl_a2/analysis/_data.py::read_rollouts": 95,
+    "torchrl_a2/analysis/moore.py::MooreMachine.from_rollouts": 93,
+    "torchrl_a2/training/distill.py::distill": 90,
+    "torchrl_a2/training/imitate.py::imitate": 89,
+    "torchrl_a2/training/qbn.py::train_quantizer": 87,
+    "torchrl_a2/training/axis_imitation.py::imitate_axis_machine": 86,
+    "torchrl_a2/training/backprop.py::backprop_finetune": 77,
+    "torchrl_a2/analysis/minimize/__init__.py::minimize": 75,
+    "torchrl_a2/training/qbn.py::refine_codebook": 71,
+    "torchrl_a2/evaluation.py::evaluate": 68,
+    "torchrl_a2/training/qbn.py::collect_rollout_data": 67,
+    "torchrl_a2/graph.py::insert_quantizers": 66,
+    "torchrl_a2/analysis/recording.py::record_codes": 64,
+    "torchrl_a2/axis_extraction.py::extract_axis_machine": 64,
+    "torchrl_a2/analysis/minimize/observations.py::_colour_observations": 61,
+    "torchrl_a2/analysis/reduced.py::ReducedMooreMachine.verify": 61,
+    "torchrl_a2/explain/imitate.py::imitate_policy": 61,
+    "torchrl_a2/report/__init__.py::_hybrid_section": 61,
+    "torchrl_a2/report/__init__.py::_machine_section": 78,
+}
+
+#: ``__init__`` methods over the limit today (-> parameters, ``self`` excluded).
+WIDE_INITS = {
+    "torchrl_a2/analysis/reduced.py::ReducedMooreMachine.__init__": 19,
+    "torchrl_a2/analysis/moore.py::MooreMachine.__init__": 15,
+    "torchrl_a2/analysis/keymachine.py::KeyMooreMachine.__init__": 10,
+    "torchrl_a2/analysis/machine_policy.py::MachinePolicy.__init__": 9,
+}
+
+
+def _module_name(path: Path) -> str:
+    parts = path.relative_to(PACKAGE.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _resolve(importer: str, is_package: bool, node: ast.ImportFrom) -> str:
+    if not node.level:
+        return node.module or ""
+    base = importer.split(".")
+    base = base if is_package else base[:-1]
+    base = base[:len(base) - (node.level - 1)]
+    return ".".join(base + ([node.module] if node.module else []))
+
+
+def _imports(path: Path, top_level_only: bool = False) -> set[str]:
+    """The modules of the package ``path`` imports (``from x import y``: ``x.y`` where that is a module)."""
+    tree = ast.parse(path.read_text())
+    name, is_package = _module_name(path), path.name == "__init__.py"
+    out = set()
+
+    def visit(node):
+        for child in ast.iter_child_nodes(node):
+            if top_level_only and isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                continue
+            if isinstance(child, ast.Import):
+                out.update(a.name for a in child.names)
+            elif isinstance(child, ast.ImportFrom):
+                module = _resolve(name, is_package, child)
+                out.add(module)
+                out.update(f"{module}.{a.name}" for a in child.names)
+            visit(child)
+    visit(tree)
+    return {m for m in out if m == "torchrl_a2" or m.startswith("torchrl_a2.")}
+
+
+def _modules(under: Path) -> dict[str, Path]:
+    return {_module_name(p): p for p in sorted(under.rglob("*.py"))}
+
+
+def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One cycle of ``graph`` (a list of nodes, the first repeated last), or None."""
+    state, stack = {}, []
+
+    def dfs(node):
+        state[node] = "open"
+        stack.append(node)
+        for nxt in sorted(graph.get(node, ())):
+            if state.get(nxt) == "open":
+                return stack[stack.index(nxt):] + [nxt]
+            if nxt not in state:
+                found = dfs(nxt)
+                if found:
+                    return found
+        state[node] = "done"
+        stack.pop()
+        return None
+
+    for node in sorted(graph):
+        if node not in state:
+            found = dfs(node)
+            if found:
+                return found
+    return None
+
+
+def test_no_import_cycle_in_analysis():
+    modules = _modules(PACKAGE / "analysis")
+    graph = {name: {m for m in _imports(path) if m in modules and m != name and (name, m) not in LAZY_UPWARD}
+             for name, path in modules.items()}
+    cycle = _cycle(graph)
+    assert cycle is None, "import cycle in torchrl_a2.analysis: " + " -> ".join(cycle)
+
+
+def test_lazy_upward_imports_are_still_there():
+    """An entry of LAZY_UPWARD whose import is gone is removed from the list."""
+    modules = _modules(PACKAGE / "analysis")
+    stale = [edge for edge in sorted(LAZY_UPWARD) if edge[1] not in _imports(modules[edge[0]])]
+    assert not stale, f"remove these from LAZY_UPWARD, they no longer import: {stale}"
+
+
+@pytest.mark.parametrize("module, allowed", [
+    ("checkpoint", {"torchrl_a2.artifacts", "torchrl_a2.errors"}),
+    ("artifacts", {"torchrl_a2.errors"}),
+    ("errors", set()),
+    ("keys", set()),
+])
+def test_leaf_modules_import_no_layer_above(module, allowed):
+    found = _imports(PACKAGE / f"{module}.py", top_level_only=True)
+    found = {m for m in found if not any(m.startswith(a + ".") for a in allowed)}  # from x import name
+    assert found <= allowed, f"torchrl_a2.{module} imports {sorted(found - allowed)} at import time"
+
+
+def _functions(path: Path):
+    """``(qualified name, node)`` of every function and method in ``path``, nested ones included."""
+    def walk(node, prefix):
+        for child in ast.iter_child_nodes(node):
+            if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                yield prefix + child.name, child
+                yield from walk(child, f"{prefix}{child.name}.")
+            elif isinstance(child, ast.ClassDef):
+                yield from walk(child, f"{prefix}{child.name}.")
+            else:
+                yield from walk(child, prefix)
+    yield from walk(ast.parse(path.read_text()), "")
+
+
+def _is_parser(name: str) -> bool:
+    return name.rsplit(".", 1)[-1] in ("build_parser",) or name.endswith("_parser")
+
+
+def _measure(select):
+    out = {}
+    for path in sorted(PACKAGE.rglob("*.py")):
+        rel = path.relative_to(PACKAGE.parent).as_posix()
+        for name, node in _functions(path):
+            size = select(name, node)
+            if size is not None:
+                out[f"{rel}::{name}"] = size
+    return out
+
+
+def _check_ratchet(found: dict, allowed: dict, limit: int, what: str, table: str) -> None:
+    over = {k: v for k, v in found.items() if v > limit}
+    new = {k: v for k, v in over.items() if k not in allowed}
+    grown = {k: (allowed[k], v) for k, v in over.items() if k in allowed and v > allowed[k]}
+    stale = sorted(k for k in allowed if found.get(k, 0) <= limit)
+    assert not new, f"{what} over {limit}: {new}; split them (or name the part that grew)"
+    assert not grown, f"{what} grew past their listed size (listed, now): {grown}"
+    assert not stale, f"now within {limit} or gone: remove {stale} from {table}"
+
+
+def test_no_function_over_the_line_limit():
+    found = _measure(lambda name, node: None if _is_parser(name) else node.end_lineno - node.lineno + 1)
+    _check_ratchet(found, LONG_FUNCTIONS, MAX_FUNCTION_LINES, "functions with lines", "LONG_FUNCTIONS")
+
+
+def _parameters(node: ast.FunctionDef) -> int:
+    a = node.args
+    return len(a.posonlyargs) + len(a.args) + len(a.kwonlyargs) + bool(a.vararg) + bool(a.kwarg) - 1  # self
+
+
+def test_no_constructor_over_the_parameter_limit():
+    found = _measure(lambda name, node: _parameters(node) if name.endswith(".__init__") else None)
+    _check_ratchet(found, WIDE_INITS, MAX_INIT_PARAMETERS, "__init__ methods with parameters", "WIDE_INITS")
