@@ -266,3 +266,72 @@ def test_missing_aalpy_names_the_extra(machines, monkeypatch):
     monkeypatch.setattr(builtins, "__import__", no_aalpy)
     with pytest.raises(ImportError, match=r"pip install 'torchrl-a2\[aalpy\]'"):
         to_aalpy(machines[1])
+
+
+# --- drawn without Graphviz (matplotlib + networkx; issue 29) -------------------------------------------
+def _texts(fig) -> list[str]:
+    return [t.get_text() for ax in fig.axes for t in ax.texts] + [t.get_text() for t in fig.texts]
+
+
+def test_draw_dot_keeps_the_labels_of_nodes_and_edges_and_writes_a_caption(kmmn, tmp_path):
+    from torchrl_a2.analysis.diagram_plot import DEFAULT_CAPTION, draw_dot, has_highlight
+
+    dot = kmmn_to_dot(kmmn, title="KMMN of run 1")
+    fig = draw_dot(dot, tmp_path / "kmmn.png")
+    texts = _texts(fig)
+    for key in kmmn.key_states:  # every node with its action
+        node = next(t for t in texts if t.startswith(f"K{key.index}"))
+        assert "a = [" + ", ".join(f"{v:.2f}" for v in key.action) + "]" in node
+    observed = {str(t.count) for t in kmmn.transitions if t.source != t.target}
+    assert observed <= set(texts)  # every edge label drawn
+    assert fig.axes[0].get_title() == "KMMN of run 1" and DEFAULT_CAPTION in texts
+    legend = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    assert "never observed (structural)" in legend and "converged cycle" not in legend  # nothing red here
+    assert not has_highlight(dot)
+    assert (tmp_path / "kmmn.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (tmp_path / "kmmn.png").stat().st_size > 10_000
+    svg = tmp_path / "kmmn.svg"
+    draw_dot(dot, svg, caption="the key machine")
+    assert "<svg" in svg.read_text() and svg.stat().st_size > 10_000
+
+
+def test_draw_dot_of_an_episode_shows_its_cycle_in_red(kmmn, tmp_path):
+    from matplotlib.colors import to_hex
+
+    from torchrl_a2.analysis.diagram_plot import draw_dot, has_highlight
+
+    dot = episode_to_dot(kmmn, 0)
+    assert has_highlight(dot) and not has_highlight(episode_to_dot(kmmn, 1))
+    fig = draw_dot(dot)
+    legend = fig.axes[0].get_legend()
+    assert "converged cycle" in [t.get_text() for t in legend.get_texts()]
+    red = [t.get_text() for t in fig.axes[0].texts if to_hex(t.get_color()) == to_hex("red")]
+    assert {t.split("\n")[0] for t in red} >= {"K1", "K2", "K3"}  # the cycle's nodes and edge labels in red
+    assert "cycle [1, 2, 3]" in fig.axes[0].get_title()
+
+
+def test_draw_dot_writes_self_loops_into_their_node(tmp_path):
+    from torchrl_a2.analysis.diagram_plot import draw_dot, read_dot
+
+    path = tmp_path / "loop.dot"
+    path.write_text('digraph g {\nlabel="two states";\na [label="A\\na = [1.00]"];\nb [label="B"];\n'
+                    'a -> a [label=7];\na -> b [label=2, color=red];\n}\n')
+    fig = draw_dot(read_dot(path))
+    texts = _texts(fig)
+    assert "A\na = [1.00]\nloop: 7" in texts and "2" in texts and fig.axes[0].get_title() == "two states"
+    (tmp_path / "empty.dot").write_text("not a graph")
+    with pytest.raises(ValueError, match="holds no DOT graph"):
+        read_dot(tmp_path / "empty.dot")
+
+
+def test_render_or_draw_falls_back_to_matplotlib_without_graphviz(kmmn, tmp_path, monkeypatch):
+    from torchrl_a2.analysis.diagram_plot import render_or_draw
+
+    if HAS_DOT:
+        assert render_or_draw(kmmn_to_dot(kmmn), tmp_path / "with" / "kmmn.svg") == tmp_path / "with" / "kmmn.svg"
+        assert "<svg" in (tmp_path / "with" / "kmmn.svg").read_text()
+    monkeypatch.setenv("PATH", str(tmp_path / "empty"))  # no Graphviz 'dot'
+    out = render_or_draw(kmmn_to_dot(kmmn), tmp_path / "without" / "kmmn.svg")
+    assert out == tmp_path / "without" / "kmmn.png"
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
+    assert sorted(p.name for p in out.parent.iterdir()) == ["kmmn.png"]

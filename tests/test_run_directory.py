@@ -10,6 +10,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -216,7 +217,16 @@ def test_the_previous_release_run_resumes_and_its_report_is_the_same(tmp_path, m
     assert "Rebuild with `torchrl-a2 report " in new_report and "Warning" not in new_report
     strip = lambda text: [re.sub(r"report \S+`", "report <run>`", ln) for ln in text.splitlines()  # noqa: E731
                           if "took" not in ln]
-    assert strip(new_report) == strip(old_report)
+    # Issue 29 reworded captions and table heads (units, what is drawn, every axis); every other line
+    # stands, in order, and so does every number.
+    reworded = ("Rebuild with", "## Continuous vs quantized DOB-net and the references", "| policy |", "Per-episode ",
+                "Example trajectories", "| cyclic episodes, by definition |", "| per axis:", "Steps at a saturation",
+                "| cyclic pattern", "Disturbance and the additive inverse", "| mean R |")
+    kept = [ln for ln in strip(old_report) if not ln.startswith(reworded) and ln != "| --- | ---: |"]
+    lines = iter(strip(new_report))
+    assert all(ln in lines for ln in kept)  # a subsequence of the new report
+    numbers = lambda text: Counter(re.findall(r"-?\d+(?:\.\d+)?%?", "\n".join(strip(text))))  # noqa: E731
+    assert not numbers(old_report) - numbers(new_report)
     assert json.loads((root / "stages" / "report.json").read_text())["schema_version"] == 2
 
 

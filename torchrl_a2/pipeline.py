@@ -606,8 +606,9 @@ def stage_report(run: Run) -> Path:
     for stage, parts in (("evaluate", ("evaluation", "metrics.json")), ("evaluate", ("evaluation", "episodes.pt")),
                          ("extract", ("machine", "summary.json"))):
         run.verified(stage, *parts)
-    if run.path("machine", "synchronisation.pt").exists():
-        run.verified("extract", "machine", "synchronisation.pt")
+    for name in ("synchronisation.pt", "reduced.json"):  # reduced.json: the y and z axes of a per-axis machine
+        if run.path("machine", name).exists():
+            run.verified("extract", "machine", name)
     for name in ("summary.json", "modes.pt"):
         if run.path("hybrid", name).exists():
             run.verified("hybrid", "hybrid", name)

@@ -6,27 +6,20 @@ from pathlib import Path
 
 
 from torchrl_a2.artifacts import atomic_write_text, load_torch
-from torchrl_a2.errors import MissingArtifact
+from torchrl_a2.report.axes import axis_studies
 from torchrl_a2.report.inputs import HYBRID_SUMMARY, MACHINE_SUMMARY, METRICS, read_checked_json, reading
 from torchrl_a2.report.figures import comparison_figure, mode_phase_figure, synchronisation_figure, trajectory_figure
+from torchrl_a2.report.machine import PAPER, draw_diagrams, machine_section
 
 __all__ = ["build_report", "PAPER"]
-
-#: The paper's numbers (Lu & Liu, A²), shown beside ours.
-PAPER = {
-    "reward_change": "-12%", "R_change": "+8%", "oq_aq_reward_change": "about -10%",
-    "raw_states": 16931, "raw_observations": 15619, "actions_used": "80 of 81",
-    "reduced_states": 114, "observation_groups": 2047, "key_states": 6, "cyclic_fraction": "about 70% (14 of 20)",
-    "cyclic_patterns": 3,
-}
-
 
 def _pct(new: float, old: float) -> str:
     return f"{100.0 * (new - old) / abs(old):+.1f}%"
 
 
 def _policy_table(metrics: dict) -> str:
-    rows = ["| policy | mean R | median R | mean reward | median reward |", "| --- | ---: | ---: | ---: | ---: |"]
+    rows = ["| policy | mean R [m] | median R [m] | mean reward | median reward |",
+            "| --- | ---: | ---: | ---: | ---: |"]
     for name, s in metrics["policies"].items():
         r, w = s["regulation_error"], s["reward"]
         rows.append(f"| {s['label']} | {r['mean']:.3f} | {r['median']:.3f} | {w['mean']:.1f} | {w['median']:.1f} |")
@@ -40,6 +33,7 @@ def _quantization_section(metrics: dict) -> list[str]:
     c, q, qa = p["dobnet"], p["quantized"], p["quantized_oq_aq"]
     cr, cR = c["reward"]["mean"], c["regulation_error"]["mean"]
     return [
+        "### Continuous vs quantized DOB-net", "",
         "| comparison (same episodes) | reward change | R change | paper |",
         "| --- | ---: | ---: | --- |",
         f"| OQ + AQ (HQ removed) vs continuous | {_pct(qa['reward']['mean'], cr)} | "
@@ -51,122 +45,8 @@ def _quantization_section(metrics: dict) -> list[str]:
     ]
 
 
-def _cycle_table(c: dict) -> list[str]:
-    n = c["episodes"]
-    rows = ["| cyclic episodes, by definition | episodes | paper |", "| --- | ---: | ---: |",
-            f"| strict: the key sequence ends on two full repetitions of one cycle | {c['cyclic_episodes']} of {n} | - |"]
-    if "paper_cyclic_episodes" in c:
-        rows.append(f"| paper: the key sequence ends on a closed walk it goes around at least twice | "
-                    f"{c['paper_cyclic_episodes']} of {n} | {PAPER['cyclic_fraction']} |")
-    axis = c.get("axis")
-    if axis:
-        per = ", ".join(f"{'xyz'[k] if k < 3 else k} {v}" for k, v in enumerate(axis["cyclic_per_axis"]))
-        rows.append(f"| per axis: every axis switches between its saturations at least {axis['min_switches']} times | "
-                    f"{axis['n_cyclic']} of {axis['episodes']} (per axis: {per}) | - |")
-        sat = ", ".join(f"{v:.0%}" for v in axis["saturated_fraction_per_axis"])
-        mean = ", ".join(f"{v:.1f}" for v in axis["mean_switches_per_axis"])
-        rows += ["", f"Steps at a saturation per axis: {sat}; mean switches between saturations per episode and "
-                     f"axis: {mean}."]
-    return rows
-
-
-def _tree_warning(s: dict) -> list[str]:
-    """The report's warning paragraph for a machine whose states are not revisited (none otherwise).
-
-    A summary of schema 1 (no ``warnings``) gets the warning its sizes call for, as a new one would."""
-    if "warnings" in s:
-        warnings = s["warnings"]
-    else:
-        from torchrl_a2.extraction import tree_warning
-        z = s["sizes"]
-        steps = s["steps"] * s.get("axis_episodes", s["episodes"])
-        warnings = [w for w in [tree_warning(z["raw_states"], steps, z["reduced_states"])] if w]
-    return [line for w in warnings for line in (f"> **Warning.** {w}", "")]
-
-
-def _machine_section(machine_dir: Path, s: dict) -> list[str]:
-    """The report's machine sections, from ``summary.json`` (``s``, checked) and the files beside it."""
-    z = s["sizes"]
-    key_states = machine_dir / "key_states.md"
-    if not key_states.is_file():
-        raise MissingArtifact(f"{key_states} is missing: the extract stage writes it with summary.json; rerun it")
-    net = s.get("net", "fully quantized DOB-net")
-    recorded = f"Recorded from {s['episodes']} episodes x {s['steps']} steps of the {net}."
-    if s.get("per_axis"):
-        joint = s["distinct_codes_joint"]
-        recorded += (f" One machine runs every axis, so each episode's x, y and z axes are three runs of it: "
-                     f"{s['axis_episodes']} axis-episodes, codes counted per axis (jointly, the three axes' tuple "
-                     f"at each step: {joint['hidden_code']} hidden, {joint['observation_code']} observation and "
-                     f"{joint['action_code']} action codes). The key machine studies the x axes.")
-    lines = [
-        "## Moore machine network",
-        "",
-        recorded,
-        "",
-        "| quantity | ours | paper |", "| --- | ---: | ---: |",
-        f"| distinct hidden codes (raw MMN states) | {z['raw_states']} | {PAPER['raw_states']} |",
-        f"| distinct observation codes | {z['raw_observations']} | {PAPER['raw_observations']} |",
-        f"| distinct action codes used | {z['actions_used']} of {z['action_code_space']} | {PAPER['actions_used']} |",
-        f"| minimized states | {z['reduced_states']} (lower bound {z['state_lower_bound']}"
-        f"{', proven minimal' if z['proven_minimal'] else ''}) | {PAPER['reduced_states']} |",
-        f"| observation groups | {z['observation_groups']} (lower bound {z['observation_lower_bound']}"
-        f"{', proven minimal' if z.get('observation_proven_minimal') else ''}) | {PAPER['observation_groups']} |",
-        f"| reduced machine verified on the data | {'yes' if z['verified'] else 'NO'} | - |",
-        "",
-        *_tree_warning(s),
-        f"Minimization took {z['minimize_seconds']:.1f} s.",
-        "",
-        "## Key Moore machine",
-        "",
-        f"Key states: attention (episodes visiting the state) >= {s['key']['threshold']:.0%} of "
-        f"{s['key']['episodes']} studied episodes; the initial state is always kept. "
-        f"{len(s['key']['states'])} key states (paper: {PAPER['key_states']}).",
-        "",
-        key_states.read_text().strip(),
-        "",
-        "Threshold sweep (key states per threshold): "
-        + ", ".join(f"{k}: {v}" for k, v in s["key"]["sweep"].items()),
-        "",
-        "![KMMN](machine/kmmn.svg)" if (machine_dir / "kmmn.svg").exists() else "(KMMN diagram: machine/kmmn.dot; "
-        "install Graphviz to render it)",
-        "",
-        "## Cyclic switchings",
-        "",
-        *_cycle_table(s["cycles"]),
-        "",
-        f"Distinct strict cyclic patterns: {len(s['cycles']['patterns'])} (paper: {PAPER['cyclic_patterns']}).",
-        "",
-        "| cyclic pattern (key states) | episodes |", "| --- | ---: |",
-    ]
-    lines += [f"| {' -> '.join(map(str, p['cycle']))} | {p['episodes']} |" for p in s["cycles"]["patterns"]]
-    lines += ["", "Per-episode key-state transitions (converged cycle in red):", ""]
-    for f in sorted((machine_dir / "episodes").glob("*.svg")):
-        lines.append(f"![{f.stem}](machine/episodes/{f.name})")
-    if (machine_dir.parent / "figures" / "synchronisation.png").exists():
-        lines += ["", "Disturbance and the additive inverse of the control, key-state firings marked:", "",
-                  "![synchronisation](figures/synchronisation.png)", ""]
-    mp = s.get("machine_policy")
-    if mp:
-        lines += [
-            "## The machine as a policy", "",
-            "The reduced machine run closed-loop (encode the observation, follow the transition recorded for its "
-            "code from the current state, decode the new state's action). It never asks the network: "
-            + _FALLBACK_TEXT[mp.get("fallback", "group")]
-            + " Measured on episodes the machine was not extracted from (seeds disjoint from the recorded ones), "
-            "beside the network on the same episodes.", "",
-            "| | machine | network |", "| --- | ---: | ---: |",
-            f"| mean R | {mp['R']:.3f} | {mp['network_R']:.3f} |",
-            f"| mean reward | {mp['reward']:.1f} | {mp['network_reward']:.1f} |",
-            f"| step-level action agreement | {mp['action_agreement']:.1%} | - |",
-            f"| steps needing a fallback | {mp['fallback_fraction']:.1%} | - |",
-            f"| episodes | {mp['episodes']} | {mp['episodes']} |", "",
-        ]
-    return lines
-
-
-def _hybrid_section(s: dict, modes_drawn: bool) -> list[str]:
-    """The report's hybrid controller section, from ``hybrid/summary.json`` (``s``, checked), with
-    the modes figure where ``modes_drawn``."""
+def _hybrid_law_table(s: dict) -> list[str]:
+    """The hybrid controller's feedback law per axis and mode, with its fit on the network's closed loop."""
     fit, feats = s["fit"], s["features"]
     gains = ["| axis | mode | law | " + " | ".join(f"gain on {f}" for f in feats) + " | offset | R² | residual mean | "
              "residual std | steps |", "| --- | --- | --- |" + " ---: |" * (len(feats) + 5)]
@@ -183,9 +63,18 @@ def _hybrid_section(s: dict, modes_drawn: bool) -> list[str]:
         res = (f"{row['residual_mean']:+.3f} | {row['residual_std']:.3f}" if "residual_std" in row else "- | -")
         gains.append(f"| {row['axis']} | {row['mode']} | {form} | " + " | ".join(cells) + f" | {r2} | {res} | "
                      f"{row['steps']} |")
+    return gains
+
+
+def _hybrid_section(s: dict, modes_drawn: bool) -> list[str]:
+    """The report's hybrid controller section, from ``hybrid/summary.json`` (``s``, checked), with
+    the modes figure where ``modes_drawn``."""
+    fit, feats = s["fit"], s["features"]
+    gains = _hybrid_law_table(s)
     guards = ["| axis | switching from | steps | guard picks the network's next mode |", "| --- | --- | ---: | ---: |"]
     guards += [f"| {g['axis']} | {g['from']} | {g['steps']} | {g['accuracy']:.1%} |" for g in fit["guards"]]
-    compared = ["| policy | mean R | median R | mean reward | median reward |", "| --- | ---: | ---: | ---: | ---: |"]
+    compared = ["| policy | mean R [m] | median R [m] | mean reward | median reward |",
+                "| --- | ---: | ---: | ---: | ---: |"]
     r, w = s["regulation_error"], s["reward"]
     compared.append(f"| **hybrid controller** ({s['parameters']['hybrid']} parameters) | {r['mean']:.3f} | "
                     f"{r['median']:.3f} | {w['mean']:.1f} | {w['median']:.1f} |")
@@ -222,19 +111,11 @@ def _hybrid_section(s: dict, modes_drawn: bool) -> list[str]:
         f"per-axis mode on {s['mode_agreement']:.1%} of the steps (per axis: {agree}), the network fed the "
         f"controller's observations and previous actions. {s['modes']['count']} modes in all "
         "(3 per axis; the axes switch independently).", "",
-    ] + (["Modes against the disturbance's phase (first sinusoid of each axis):", "",
+    ] + (["Modes against the disturbance's phase: per axis, the fraction of steps (0 to 1) in each mode against "
+           "the phase in rad of the axis's first disturbance sinusoid; solid: the hybrid controller, dashed: the "
+           "network's modes on the same steps.", "",
            "![modes against the disturbance phase](figures/hybrid_modes.png)", ""]
           if modes_drawn else [])
-
-
-#: What the machine policy does where it falls back, per ``MachinePolicy(fallback=...)``.
-_FALLBACK_TEXT = {
-    "recorded": "where the observation code was never recorded from the current state, it follows the transition "
-                "recorded from that state whose code's OQ-decoded observation is nearest (a fallback).",
-    "group": "an observation code never recorded is replaced by the nearest recorded code (OQ-decoded) whose "
-             "observation group has a transition from the current state, and a transition never recorded keeps "
-             "the state (fallbacks).",
-}
 
 
 def build_report(run_dir) -> Path:
@@ -242,34 +123,62 @@ def build_report(run_dir) -> Path:
 
     Every JSON artifact read is checked first (:mod:`torchrl_a2.report.inputs`): a missing field or
     one of another kind is refused (:class:`~torchrl_a2.errors.ArtifactError`) naming the file and
-    the field; so is a summary of a newer schema than this release reads."""
+    the field; so is a summary of a newer schema than this release reads. Diagrams the extract stage
+    could not render (no Graphviz) are drawn into ``figures/`` (:func:`~torchrl_a2.report.machine.draw_diagrams`).
+
+    Usage: ``build_report("runs/demo")`` -> ``Path("runs/demo") / "report.md"``."""
     run_dir = Path(run_dir)
     metrics_path = run_dir / "evaluation" / "metrics.json"
     metrics = read_checked_json(metrics_path, METRICS, "evaluation metrics", versioned=True)
     figs = run_dir / "figures"
     with reading(run_dir / "evaluation" / "episodes.pt"):
         _evaluation_figures(metrics, load_torch(run_dir / "evaluation" / "episodes.pt"), figs)
-    machine_dir = run_dir / "machine"
-    sync = machine_dir / "synchronisation.pt"
-    (figs / "synchronisation.png").unlink(missing_ok=True)  # drawn again, or not at all, from this run's data
-    if sync.exists():
-        with reading(sync):
-            drawn = load_torch(sync)
-            if len(drawn):  # no episodes drawn with extract.diagram_episodes 0
-                synchronisation_figure(drawn, figs / "synchronisation.png")
     with reading(run_dir / "config.json"):
         config = json.loads((run_dir / "config.json").read_text())
+        config = config if isinstance(config, dict) else {}
+        platform = _platform(config)
     with reading(metrics_path):
-        lines = _evaluation_section(config if isinstance(config, dict) else {}, run_dir, metrics)
+        lines = _evaluation_section(config, run_dir, metrics)
+    machine_dir = run_dir / "machine"
     summary_path = machine_dir / "summary.json"
+    (figs / "synchronisation.png").unlink(missing_ok=True)  # drawn again, or not at all, from this run's data
     if summary_path.exists():
         summary = read_checked_json(summary_path, MACHINE_SUMMARY, "machine summary", versioned=True)
         with reading(summary_path):
-            lines += _machine_section(machine_dir, summary)
+            studies = axis_studies(machine_dir, summary)
+            drawn = _synchronisation(machine_dir / "synchronisation.pt", studies, figs, platform)
+            lines += machine_section(machine_dir, summary, draw_diagrams(run_dir), studies,
+                                     platform if drawn else None)
     lines += _hybrid_lines(run_dir / "hybrid", figs)
     path = run_dir / "report.md"
     atomic_write_text(path, "\n".join(lines) + "\n")
     return path
+
+
+def _platform(config: dict) -> tuple[float, float]:
+    """The run's step length dt [s] and (smallest) action bound [N]."""
+    from torchrl_a2.envs.platform import PlatformConfig
+
+    cfg = PlatformConfig.from_dict(config.get("platform") or {})
+    return float(cfg.dt), float(cfg.bound_tensor().min())
+
+
+def _synchronisation(sync: Path, studies: dict | None, figs: Path, platform: tuple[float, float]) -> bool:
+    """Draws ``figures/synchronisation.png`` from ``machine/synchronisation.pt`` where it holds
+    episodes, the y and z axes' key-state firings from ``studies`` where there are some; whether drawn."""
+    if not sync.exists():
+        return False
+    with reading(sync):
+        drawn = load_torch(sync)
+        if not len(drawn):  # no episodes drawn with extract.diagram_episodes 0
+            return False
+        if studies:
+            for ep in drawn:
+                e = int(ep["episode"])
+                ep["key_steps_axis"] = [ep["key_steps"]] + [
+                    studies[a]["key_steps"][e] if e < len(studies[a]["key_steps"]) else [] for a in ("y", "z")]
+        synchronisation_figure(drawn, figs / "synchronisation.png", dt=platform[0], bound=platform[1])
+    return True
 
 
 def _evaluation_figures(metrics: dict, episodes, figs: Path) -> None:
@@ -277,7 +186,7 @@ def _evaluation_figures(metrics: dict, episodes, figs: Path) -> None:
     labels = {k: v["label"] for k, v in metrics["policies"].items()}
     comparison_figure(episodes["per_episode"], "reward", figs / "reward_comparison.png", labels)
     comparison_figure(episodes["per_episode"], "regulation_error", figs / "regulation_error_comparison.png", labels)
-    trajectory_figure(episodes["examples"], figs / "trajectories.png")
+    trajectory_figure(episodes["examples"], figs / "trajectories.png", labels=labels)
 
 
 def _evaluation_section(config: dict, run_dir: Path, metrics: dict) -> list[str]:
@@ -286,14 +195,19 @@ def _evaluation_section(config: dict, run_dir: Path, metrics: dict) -> list[str]
         f"# A² run report: {config.get('name', run_dir.name)}", "",
         config.get("description", ""), "",
         f"Rebuild with `torchrl-a2 report {run_dir}`. All policies ran on the same {metrics['episodes']} "
-        f"episodes (seed {metrics['seed']}); R is the regulation error max ||x(t)|| over 150 <= t <= 200.", "",
-        "## Continuous vs quantized DOB-net and the references", "",
+        f"episodes (seed {metrics['seed']}); R is the regulation error max ||x(t)|| over steps 150 <= t <= 200, "
+        "in m (the platform's position is in m).", "",
+        "## Every policy on the same episodes", "",
+        "Closed loop of each evaluated policy: " + ", ".join(p["label"] for p in metrics["policies"].values())
+        + ".", "",
         _policy_table(metrics), "",
         *_quantization_section(metrics), "",
-        "Per-episode reward and regulation error of the first 100 episodes (the paper's comparison plots):", "",
+        "Per-episode reward and regulation error R [m] of the first 100 episodes, continuous and quantized "
+        "DOB-net, the references' means dashed (the paper's comparison plots):", "",
         "![reward](figures/reward_comparison.png)", "",
         "![regulation error](figures/regulation_error_comparison.png)", "",
-        "Example trajectories (positions), continuous vs quantized, with spheres of radius R:", "",
+        "Example trajectories: positions x, y, z [m] of four episodes, continuous vs quantized DOB-net, each with "
+        "its sphere of radius R (its regulation error):", "",
         "![trajectories](figures/trajectories.png)", "",
     ]
 

@@ -17,12 +17,13 @@ from pathlib import Path
 
 import numpy as np
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 
 from torchrl_a2.artifacts import atomic_write
 
 
 __all__ = ["comparison_figure", "trajectory_figure", "synchronisation_figure", "learning_curve_figure",
-           "mode_phase_figure"]
+           "mode_phase_figure", "METRIC_LABELS"]
 
 
 def _new_axes(ax, figsize):
@@ -40,6 +41,11 @@ def _save(fig, path) -> Figure:
     return fig
 
 
+#: The axis labels, with units, of the metrics :func:`comparison_figure` plots.
+METRIC_LABELS = {"reward": "episode reward (sum of the step rewards; no unit)",
+                 "regulation_error": "regulation error R [m]"}
+
+
 def comparison_figure(per_episode: dict, metric: str, path: Path | None = None, labels: dict | None = None,
                       show: int = 100, *, ax=None) -> Figure:
     """The paper's comparison plot: ``metric`` per episode, continuous vs quantized, references as lines."""
@@ -53,48 +59,71 @@ def comparison_figure(per_episode: dict, metric: str, path: Path | None = None, 
         if name in per_episode:
             ax.axhline(per_episode[name][metric].mean().item(), color=color, ls="--", lw=1,
                        label=f"{labels.get(name, name)} (mean)")
-    ax.set_xlabel("episode")
-    ax.set_ylabel({"reward": "episode reward", "regulation_error": "regulation error R"}[metric])
+    ax.set_xlabel("episode (index)")
+    ax.set_ylabel(METRIC_LABELS[metric])
     ax.legend(fontsize=7, ncol=2)
     ax.grid(alpha=0.3)
     return _save(fig, path)
 
 
+def _sphere_handles(drawn: list[tuple[str, str]]) -> list:
+    """Legend handles of the trajectories ``drawn`` (label, colour) and their regulation-error spheres."""
+    handles = [Line2D([], [], color=c, lw=1.0, label=f"{label}: position") for label, c in drawn]
+    return handles + [Line2D([], [], color=c, lw=0.4, alpha=0.6, marker="o", mfc="none", ls="none",
+                             label=f"{label}: sphere of radius R") for label, c in drawn]
+
+
 def trajectory_figure(examples: dict, path: Path | None = None, episodes: int = 4, start: int | None = None, *,
-                      fig=None) -> Figure:
-    """Example 3-D position trajectories, continuous vs quantized, with their regulation-error spheres.
+                      fig=None, labels: dict | None = None) -> Figure:
+    """Example 3-D position trajectories [m], continuous vs quantized, with their regulation-error spheres.
 
     ``start``: the first step of R's window (default: the evaluation's, step 150 of 200, scaled to the
-    episode length)."""
-    fig = Figure(figsize=(4 * episodes, 4)) if fig is None else fig
+    episode length); ``labels``: the policies' names in the legend (default their keys)."""
+    labels = labels or {}
+    fig = Figure(figsize=(4.5 * episodes, 4.8), layout="constrained") if fig is None else fig
+    drawn = []
     u, v = np.mgrid[0:2 * np.pi:24j, 0:np.pi:12j]
     for k in range(episodes):
         ax = fig.add_subplot(1, episodes, k + 1, projection="3d")
+        drawn = []  # the last panel's policies name the legend's entries
         for name, color in (("dobnet", "C0"), ("quantized", "C3")):
             if name not in examples:
                 continue
             states = examples[name]["states"][k].numpy()
             q = states[:, :3]
-            ax.plot(q[:, 0], q[:, 1], q[:, 2], color=color, lw=0.8, label=name)
+            ax.plot(q[:, 0], q[:, 1], q[:, 2], color=color, lw=0.8)
             lo = 150 * (len(states) - 1) // 200 if start is None else start
             r = np.linalg.norm(states[lo:], axis=-1).max()
             ax.plot_wireframe(r * np.cos(u) * np.sin(v), r * np.sin(u) * np.sin(v), r * np.cos(v), color=color,
                               lw=0.2, alpha=0.3)
+            drawn.append((labels.get(name, name), color))
         ax.set_title(f"episode {k}", fontsize=8)
+        for name, axis in zip("xyz", (ax.xaxis, ax.yaxis, ax.zaxis)):
+            axis.set_label_text(f"{name} [m]", fontsize=7)
         ax.tick_params(labelsize=6)
-        if k == 0:
-            ax.legend(fontsize=7)
+        ax.set_box_aspect(None, zoom=0.82)  # room for the z label
+    if drawn:
+        fig.legend(handles=_sphere_handles(drawn), loc="outside upper center", ncol=2 * len(drawn), fontsize=7)
     return _save(fig, path)
 
 
-def synchronisation_figure(episodes: list[dict], path: Path | None = None, dt: float = 0.05, *, fig=None) -> Figure:
-    """Disturbance and the additive inverse of the control over time, key-state firings marked.
+def _key_steps(ep: dict, axis: int) -> np.ndarray:
+    # Per-axis firings where the episode has them (a per-axis machine), else the one machine's for all axes.
+    per_axis = ep.get("key_steps_axis")
+    return np.asarray(per_axis[axis] if per_axis is not None else ep["key_steps"], dtype=int)
 
-    ``episodes[i]`` holds ``disturbance`` [T, 3], ``action`` [T, 3], ``key_steps`` (step indices at
-    which a key state fires) and ``key_labels``.
+
+def synchronisation_figure(episodes: list[dict], path: Path | None = None, dt: float = 0.05, *, fig=None,
+                           bound: float = 2.0) -> Figure:
+    """Disturbance force and the negated control [N] over time [s], key-state firings marked; one row
+    per episode, one column per axis.
+
+    ``episodes[i]`` holds ``disturbance`` [T, 3], ``action`` [T, 3] and ``key_steps`` (step indices at
+    which a key state fires), or ``key_steps_axis`` (three such lists, one per axis, for a machine
+    that runs on each axis alone); ``bound`` is the action bound [N] drawn dotted.
     """
     n = len(episodes)
-    fig = Figure(figsize=(12, 1.6 * n + 0.5)) if fig is None else fig
+    fig = Figure(figsize=(12, 1.9 * n + 1.0), layout="constrained") if fig is None else fig
     axes = fig.subplots(n, 3, sharex=True, squeeze=False)
     for i, ep in enumerate(episodes):
         d, a = np.asarray(ep["disturbance"]), np.asarray(ep["action"])
@@ -102,33 +131,31 @@ def synchronisation_figure(episodes: list[dict], path: Path | None = None, dt: f
         for axis in range(3):
             ax = axes[i, axis]
             ax.plot(t, d[:, axis], color="C0", lw=0.8, label="disturbance d")
-            ax.plot(t, -a[:, axis], color="C3", lw=0.8, label="-u")
-            ks = np.asarray(ep["key_steps"], dtype=int)
-            if len(ks):
-                ax.scatter(t[ks], -a[ks, axis], s=6, color="k", zorder=3, label="key state")
-            ax.axhline(2.0, color="grey", lw=0.5, ls=":")
-            ax.axhline(-2.0, color="grey", lw=0.5, ls=":")
+            ax.plot(t, -a[:, axis], color="C3", lw=0.8, label="negated control -u")
+            ks = _key_steps(ep, axis)
+            ks = ks[(ks >= 0) & (ks < len(t))]
+            ax.scatter(t[ks], -a[ks, axis], s=6, color="k", zorder=3, label="key state fires")
+            ax.axhline(bound, color="grey", lw=0.5, ls=":", label=f"action bound +-{bound:g} N")
+            ax.axhline(-bound, color="grey", lw=0.5, ls=":")
             if i == 0:
                 ax.set_title("xyz"[axis] + " axis", fontsize=9)
-            if axis == 0:
-                ax.set_ylabel(f"ep {ep.get('episode', i)}", fontsize=8)
+            ax.set_ylabel((f"episode {ep.get('episode', i)}\n" if axis == 0 else "") + "force [N]", fontsize=7)
+            ax.set_xlabel("time t [s]", fontsize=7)
             ax.tick_params(labelsize=6)
-    axes[0, 0].legend(fontsize=6, loc="upper right")
-    for ax in axes[-1]:
-        ax.set_xlabel("t [s]")
+    fig.legend(*axes[0, 0].get_legend_handles_labels(), loc="outside upper center", ncol=4, fontsize=7)
     return _save(fig, path)
 
 
 def mode_phase_figure(phase, modes, network_modes=None, path: Path | None = None, bins: int = 24, *,
                       fig=None) -> Figure:
-    """Per axis, the fraction of steps in each mode against the disturbance's phase.
+    """Per axis, the fraction of steps in each mode against the disturbance's phase [rad].
 
     ``phase`` [E, T, 3] in [0, 2 pi), ``modes`` [E, T, 3] (0 saturated low, 1 linear, 2 saturated
     high) of the hybrid controller; ``network_modes`` the network's on the same steps (dashed).
     """
     phase, modes = np.asarray(phase).reshape(-1, 3), np.asarray(modes).reshape(-1, 3)
     other = None if network_modes is None else np.asarray(network_modes).reshape(-1, 3)
-    fig = Figure(figsize=(12, 3)) if fig is None else fig
+    fig = Figure(figsize=(12, 3.4), layout="constrained") if fig is None else fig
     axes = fig.subplots(1, 3, sharey=True, squeeze=False)[0]
     edges = np.linspace(0, 2 * np.pi, bins + 1)
     centers = (edges[:-1] + edges[1:]) / 2
@@ -144,9 +171,10 @@ def mode_phase_figure(phase, modes, network_modes=None, path: Path | None = None
                 ax.plot(centers, frac, color=color, ls="--", lw=0.8, label=f"network: {names[m]}")
         ax.set_title("xyz"[axis] + " axis", fontsize=9)
         ax.set_xlabel("disturbance phase [rad]")
+        ax.set_ylabel("fraction of steps in the mode (0 to 1)")
         ax.set_xlim(0, 2 * np.pi)
-    axes[0].set_ylabel("fraction of steps")
-    axes[-1].legend(fontsize=6, loc="center right")
+    fig.legend(*axes[0].get_legend_handles_labels(), loc="outside upper center", ncol=6 if other is not None else 3,
+               fontsize=7)
     return _save(fig, path)
 
 

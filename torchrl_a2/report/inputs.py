@@ -36,7 +36,7 @@ MACHINE_SUMMARY = {
               "observation_lower_bound": int, "observation_proven_minimal?": bool, "verified": bool,
               "minimize_seconds": float, "recorded_steps?": int, "tree_of_recording?": bool},
     "key": {"threshold": float, "episodes": int, "states": list, "sweep": {"*": int}},
-    "cycles": {"episodes": int, "cyclic_episodes": int, "paper_cyclic_episodes?": int,
+    "cycles": {"episodes": int, "cyclic_episodes": int, "paper_cyclic_episodes?": int, "min_repeats?": int,
                "patterns": [{"cycle": list, "episodes": int}],
                "axis?": {"min_switches": int, "n_cyclic": int, "episodes": int, "cyclic_per_axis": [int],
                          "mean_switches_per_axis": [float], "saturated_fraction_per_axis": [float]}},
