@@ -89,7 +89,7 @@ def test_hybrid_command_and_pipeline_stage_write_summary_and_report(tmp_path):
     from torchrl_a2.cli import main
     from torchrl_a2.pipeline import default_config, run_pipeline
 
-    config = default_config()
+    config = default_config("axis_machine")  # the guards fitted to the DOB-net (the default's is the machine's)
     config["evaluate"] = {"episodes": 16, "seed": 0, "references": ["dob-pd", "dob-pd-lead"]}
     config["extract"] = {"episodes": 6, "key_episodes": 4, "diagram_episodes": 1, "policy_episodes": 4,
                          "minimize_time_limit": 2.0}

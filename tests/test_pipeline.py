@@ -149,9 +149,9 @@ def test_pipeline_explains_the_shipped_quantized_net_it_names(tmp_path, monkeypa
     with pytest.raises(Asked):
         run_pipeline(tmp_path / "run", config, progress=False)
     assert asked == ["dobnet", "coarse"] and not (tmp_path / "run").exists()
-    assert pipeline.default_config()["explain"] == "axis_machine"  # the machine that can be checked
+    assert pipeline.default_config()["explain"] == "hybrid_machine"  # its machine drives the hybrid controller
     assert "explain" not in pipeline.default_config("quantized")
-    with pytest.raises(ValueError, match=r"explain must be one of \['quantized', 'coarse', 'axis_machine'\].*'fine'"):
+    with pytest.raises(ValueError, match=r"explain must be one of \['quantized', 'coarse', 'axis_machine', 'hybrid_machine'\].*'fine'"):
         run_pipeline(tmp_path / "bad", {**config, "explain": "fine"}, progress=False)
     assert main(["pipeline", "--out", str(tmp_path / "cli"), "--preset", "quick", "--explain", "coarse"]) == 2
     assert "explain names a shipped net" in capsys.readouterr().err

@@ -2,7 +2,6 @@
 import json
 
 import pytest
-import torch
 
 from torchrl_a2.sweep import expand_sweep, run_configuration
 
@@ -28,7 +27,6 @@ def test_a_wrong_sweep_is_refused_naming_the_option():
 def test_sweep_on_local_ray_equals_the_runs_one_after_another(tmp_path):
     ray = pytest.importorskip("ray")
     from torchrl_a2.cli import main
-    from torchrl_a2.hybrid import load_hybrid
 
     path = tmp_path / "sweep.json"
     path.write_text(json.dumps(SWEEP))
@@ -44,10 +42,12 @@ def test_sweep_on_local_ray_equals_the_runs_one_after_another(tmp_path):
         row = run_configuration(config, str(alone))
         swept = tmp_path / "sweep" / "runs" / f"{i:03d}"
         assert summary["runs"][i]["values"] == values and summary["runs"][i]["R"] == row["R"]
-        for name in ("evaluation/metrics.json", "machine/mmn.json", "machine/kmmn.json"):
+        for name in ("evaluation/metrics.json", "machine/kmmn.json", "hybrid/summary.json"):
             assert (swept / name).read_bytes() == (alone / name).read_bytes(), name
-        assert torch.equal(load_hybrid(swept / "hybrid" / "controller.pt").law,
-                           load_hybrid(alone / "hybrid" / "controller.pt").law)
-    first, second = (json.loads((tmp_path / "sweep" / "runs" / f"{i:03d}" / "machine" / "mmn.json").read_text())
+        machines = [json.loads((d / "machine" / "reduced.json").read_text()) for d in (swept, alone)]
+        for m in machines:
+            m["stats"].pop("seconds_total")  # how long minimizing took: the one field that may differ
+        assert machines[0] == machines[1]
+    first, second = (json.loads((tmp_path / "sweep" / "runs" / f"{i:03d}" / "machine" / "reduced.json").read_text())
                      for i in range(2))
     assert first != second  # the grid's extraction seeds recorded different episodes

@@ -302,6 +302,7 @@ LOADERS: dict = {
     "hybrid_controller": "torchrl_a2.hybrid:load_hybrid_checkpoint",
     "recurrent_policy": "torchrl_a2.modules.recurrent_policies:load_recurrent_checkpoint",
     "moore_machine_net": "torchrl_a2.modules.moore_net:load_moore_machine_net",
+    "hybrid_moore_net": "torchrl_a2.modules.hybrid_machine:load_hybrid_machine",
 }
 
 

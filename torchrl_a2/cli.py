@@ -14,7 +14,7 @@ __all__ = ["main", "build_parser", "resolve_policy", "format_table"]
 
 REFERENCES = ("zero", "pd", "dob-pd", "dob-pd-lead", "teacher")
 #: The checkpoint kinds ``--policy PATH`` runs on the platform (loaded by :func:`torchrl_a2.checkpoint.load`).
-PLATFORM_POLICY_KINDS = ("dobnet", "quantized_dobnet", "hybrid_controller", "axis_moore_net")
+PLATFORM_POLICY_KINDS = ("dobnet", "quantized_dobnet", "hybrid_controller", "axis_moore_net", "hybrid_moore_net")
 
 
 def resolve_policy(name: str, env=None):

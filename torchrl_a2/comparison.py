@@ -22,7 +22,10 @@ POLICY_LABELS = {
     "dobnet": "DOB-net (continuous)", "quantized_oq_aq": "quantized DOB-net with HQ removed (OQ + AQ)",
     "quantized": "quantized DOB-net (OQ + AQ + HQ)",
     "axis_machine": "per-axis Moore machine network",
+    "hybrid_machine": "per-axis hybrid Moore machine network",
 }
+#: The key and label of each kind of explained net an evaluation runs beside the DOB-nets.
+EXPLAINED_KINDS = {"axis_moore_net": "axis_machine", "hybrid_moore_net": "hybrid_machine"}
 
 
 #: The references an evaluation may run beside the nets, and those it runs by default. The teacher
@@ -43,8 +46,8 @@ def resolve_references(section: dict) -> tuple[str, ...]:
 def compare_policies(out_dir, dobnet_path, quantized_path, config: dict, platform: dict, progress: bool = True,
                  example_episodes: int = 8, device=None, axis_machine_path=None) -> dict:
     """Evaluates the references, the DOB-net and the quantized DOB-net on the same episodes, on
-    ``device`` (``cpu``, ``auto``, ``cuda[:N]``), and the per-axis Moore machine network of
-    ``axis_machine_path`` where one is given.
+    ``device`` (``cpu``, ``auto``, ``cuda[:N]``), and the per-axis (hybrid) Moore machine network of
+    ``axis_machine_path`` where one is given (named by its checkpoint kind, :data:`EXPLAINED_KINDS`).
 
     Writes ``metrics.json`` (summaries), ``episodes.pt`` (per-episode reward and R of each policy,
     and ``example_episodes`` full trajectories of the continuous and quantized nets).
@@ -60,8 +63,9 @@ def compare_policies(out_dir, dobnet_path, quantized_path, config: dict, platfor
     policies = {**references, "dobnet": net.policy, "quantized_oq_aq": qnet.with_hidden(None).policy,
                 "quantized": qnet.policy}
     if axis_machine_path is not None:
-        from torchrl_a2.modules import load_axis_machine
-        policies["axis_machine"] = load_axis_machine(axis_machine_path, device=device)[0].policy
+        from torchrl_a2.checkpoint import checkpoint_kind, load
+
+        policies[EXPLAINED_KINDS[checkpoint_kind(axis_machine_path)]] = load(axis_machine_path, device=device).policy
     summaries, per_episode, examples = {}, {}, {}
     for name, policy in tqdm(policies.items(), desc="evaluate", disable=not progress):
         res = evaluate(policy, platform_cfg, episodes=episodes, seed=seed,

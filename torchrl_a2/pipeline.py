@@ -63,20 +63,26 @@ def load_config(preset: str | None, config_file: str | None = None) -> dict:
     return load_preset(preset)
 
 
-#: The shipped net the default pipeline explains: the per-axis Moore machine network, whose machine
-#: can be checked against it (``quantized``, the near-lossless quantized DOB-net, on request).
-DEFAULT_EXPLAIN = "axis_machine"
+#: The shipped net the default pipeline explains: the per-axis hybrid Moore machine network, whose
+#: machine drives the hybrid controller and is checked against it (``axis_machine``, ``quantized``
+#: or ``coarse`` on request).
+DEFAULT_EXPLAIN = "hybrid_machine"
 
 
 def default_config(explain: str = DEFAULT_EXPLAIN) -> dict:
     """The embedded default of ``torchrl-a2 pipeline``: the paper preset's counts, shipped nets, and
-    the shipped net it explains (``axis_machine``, the default: the per-axis Moore machine network;
-    ``quantized``, the near-lossless quantized DOB-net; or ``coarse``)."""
+    the shipped net it explains (``hybrid_machine``, the default: the per-axis hybrid Moore machine
+    network; ``axis_machine``, the per-axis Moore machine network; ``quantized``, the near-lossless
+    quantized DOB-net; or ``coarse``)."""
     from torchrl_a2.presets import load_preset
 
     config = load_preset("paper")
     config["name"] = "shipped" if explain == DEFAULT_EXPLAIN else f"shipped {explain}"
     config["description"] = {
+        "hybrid_machine": "Evaluation, extraction and report of the shipped per-axis hybrid Moore machine network (a "
+                          "ternary-state machine shared by the three axes that chooses each axis's mode, saturated "
+                          "low, linear or saturated high, with an affine law in the linear mode), its machine run "
+                          "as a hybrid controller, beside the shipped DOB-net and quantized DOB-net.",
         "axis_machine": "Evaluation, extraction and report of the shipped per-axis Moore machine network (a "
                         "ternary-state machine shared by the three axes, trained to imitate the shipped DOB-net), "
                         "beside the shipped DOB-net and quantized DOB-net.",
@@ -560,28 +566,46 @@ def stage_evaluate(run: Run, dobnet: Path, quantized: Path, progress=True, devic
 
 
 def _is_axis_machine(path: Path) -> bool:
-    return checkpoint_kind(path) == "axis_moore_net"
+    return checkpoint_kind(path) in ("axis_moore_net", "hybrid_moore_net")
+
+
+def _extractor(path: Path):
+    """The extract stage's function for the checkpoint's kind (one per kind of source)."""
+    kind = checkpoint_kind(path)
+    if kind == "hybrid_moore_net":
+        from torchrl_a2.explain.hybrid import write_hybrid_extraction
+
+        def extract(checkpoint, folder, cfg, platform, progress, device):
+            from torchrl_a2.extraction import ExtractConfig
+            return write_hybrid_extraction(checkpoint, folder, ExtractConfig.from_dict(cfg), platform, progress)
+        return extract
+    if kind == "axis_moore_net":
+        from torchrl_a2.axis_extraction import extract_axis_machine
+        return lambda checkpoint, folder, cfg, platform, progress, device: extract_axis_machine(
+            checkpoint, folder, cfg, platform, progress=progress, device=device)
+    from torchrl_a2.extraction import extract_machine
+    return lambda checkpoint, folder, cfg, platform, progress, device: extract_machine(
+        checkpoint, folder, cfg, platform, progress=progress, device=device)
 
 
 def stage_extract(run: Run, quantized: Path, progress=True, device=None) -> Path:
-    """The machine of ``quantized``: a quantized DOB-net or a per-axis Moore machine network."""
-    from torchrl_a2.extraction import extract_machine
-
+    """The machine of ``quantized``: a quantized DOB-net or a per-axis (hybrid) Moore machine network."""
     cfg = apply_run_seed(run.config).get("extract", {})
     inputs = {"extract": cfg, "platform": run.config.get("platform"), "quantized": _file_digest(quantized)}
-    if _is_axis_machine(quantized):
-        from torchrl_a2.axis_extraction import extract_axis_machine as extract_machine  # noqa: F811
-
+    extract = _extractor(quantized)
     axis = _is_axis_machine(quantized)  # a small net, extracted on the CPU
 
     def work(folder):
-        summary = extract_machine(quantized, folder, cfg, run.config.get("platform", {}), progress=progress,
-                                  device=device)
+        summary = extract(quantized, folder, cfg, run.config.get("platform", {}), progress, device)
         return {"summary": summary, "device": "cpu" if axis else str(device or "cpu")}
     return _stage(run, "extract", inputs, ["machine/summary.json", "machine/kmmn.json"], work)
 
 
-def stage_hybrid(run: Run, dobnet: Path, progress=True, device=None) -> Path:
+def stage_hybrid(run: Run, dobnet: Path, progress=True, device=None, machine_net: Path | None = None) -> Path:
+    """The hybrid controller: driven by the extract stage's machine where ``machine_net`` is a hybrid
+    Moore machine network, else read off the DOB-net with fitted guards."""
+    if machine_net is not None and checkpoint_kind(machine_net) == "hybrid_moore_net":
+        return _stage_machine_hybrid(run, machine_net)
     from torchrl_a2.hybrid import run_hybrid
 
     cfg = apply_run_seed(run.config).get("hybrid", {})
@@ -597,6 +621,22 @@ def stage_hybrid(run: Run, dobnet: Path, progress=True, device=None) -> Path:
         return {"regulation_error": summary["regulation_error"], "reward": summary["reward"],
                 "device": str(device or "cpu")}
     return _stage(run, "hybrid", inputs, ["hybrid/summary.json", "hybrid/controller.pt"], work)
+
+
+def _stage_machine_hybrid(run: Run, machine_net: Path) -> Path:
+    from torchrl_a2.explain.hybrid import run_machine_hybrid
+
+    evaluation = run.verified("evaluate", "evaluation", "metrics.json")
+    machine = run.verified("extract", "machine", "reduced.json")
+    inputs = {"platform": run.config.get("platform"), "evaluate": run.config.get("evaluate", {}),
+              "machine_net": _file_digest(machine_net), "evaluation": _file_digest(evaluation),
+              "machine": _file_digest(machine)}
+
+    def work(folder):
+        summary = run_machine_hybrid(machine_net, machine.parent, folder, run.config.get("evaluate", {}),
+                                     run.config.get("platform", {}), read_json(evaluation, "evaluation metrics"))
+        return {"regulation_error": summary["regulation_error"], "reward": summary["reward"], "device": "cpu"}
+    return _stage(run, "hybrid", inputs, ["hybrid/summary.json"], work)
 
 
 def stage_report(run: Run) -> Path:
@@ -648,7 +688,7 @@ def _run_stages(run: Run, config: dict, logger, progress, device) -> Path:
     if config.get("source") == "shipped":
         dobnet, explained = _shipped("dobnet"), _shipped(config.get("explain", "quantized"))
         quantized = explained
-        if config.get("explain") == "axis_machine":  # evaluated beside the near-lossless quantized net
+        if config.get("explain") in ("axis_machine", "hybrid_machine"):  # beside the near-lossless quantized net
             axis_machine, quantized = explained, _shipped("quantized")
     else:
         dobnet = stage_train(run, logger, progress, device)
@@ -657,7 +697,7 @@ def _run_stages(run: Run, config: dict, logger, progress, device) -> Path:
     stage_extract(run, explained, progress, device)
     from torchrl_a2.hybrid import HybridConfig
     if HybridConfig.from_dict(config.get("hybrid")).enabled:
-        stage_hybrid(run, dobnet, progress, device)
+        stage_hybrid(run, dobnet, progress, device, machine_net=axis_machine)
     elif run.record("hybrid") is not None:  # left by a config that ran it (replaced under --force)
         shutil.rmtree(run.path("hybrid"), ignore_errors=True)
         run._record_path("hybrid").unlink()
@@ -689,7 +729,8 @@ def run_stage(stage: str, config: dict, out, checkpoint=None, force: bool = Fals
     """
     if stage not in ("quantize", "extract", "hybrid"):
         raise ValueError(f"unknown stage {stage!r}; run_stage runs 'quantize', 'extract' or 'hybrid'")
-    kind, default = {"quantize": ("dobnet", "dobnet"), "extract": (("quantized_dobnet", "axis_moore_net"), "quantized"),
+    kind, default = {"quantize": ("dobnet", "dobnet"),
+                     "extract": (("quantized_dobnet", "axis_moore_net", "hybrid_moore_net"), "quantized"),
                      "hybrid": ("dobnet", "dobnet")}[stage]
     from torchrl_a2.pretrained import PRETRAINED
 

@@ -13,10 +13,17 @@
 * ``"axis_machine"``: a Moore machine network shared by the three axes
   (:class:`~torchrl_a2.modules.AxisMooreNet`: an 8-digit observation code, 8 ternary state units,
   27 action levels), trained to imitate the DOB-net, then finetuned with the task loss added
-  (:func:`~torchrl_a2.training.imitate_axis_machine`, ``task_weight``); the net the default pipeline
-  explains. It beats DOB+PD (R 1.110 against 1.409), and its machine, extracted from 4,000
+  (:func:`~torchrl_a2.training.imitate_axis_machine`, ``task_weight``); the net the default pipeline explained before
+  ``hybrid_machine``. It beats DOB+PD (R 1.110 against 1.409), and its machine, extracted from 4,000
   episodes, picks its action on 99.3% of the steps of held-out episodes
   (docs/reproduction.md, "A Moore machine network per axis").
+* ``"hybrid_machine"``: a hybrid Moore machine network shared by the three axes
+  (:class:`~torchrl_a2.modules.HybridMooreNet`: a 9-digit code of each axis's position, velocity and
+  disturbance-observer estimate, 8 ternary state units, 3 modes, an affine law in the linear mode),
+  trained to imitate the DOB-net, then with the task loss added; the net the default pipeline
+  explains. Its extracted machine, run alone as a hybrid controller's switching, regulates at R 0.855
+  (DOB+PD with lead 1.024) and agrees with the net on 99.98% of held-out steps
+  (docs/reproduction.md, "A hybrid controller whose switching is the extracted machine").
 
 Examples:
     >>> net = load_pretrained("dobnet")
@@ -34,12 +41,12 @@ __all__ = ["pretrained_path", "load_pretrained", "pretrained_payload", "PRETRAIN
            "EXPLAINABLE_PRETRAINED", "RECURRENT_PRETRAINED"]
 
 PRETRAINED = {"dobnet": "dobnet.pt", "quantized": "quantized_dobnet.pt", "coarse": "coarse_dobnet.pt",
-              "axis_machine": "axis_machine.pt", "parity_gru": "parity_gru.pt",
+              "axis_machine": "axis_machine.pt", "hybrid_machine": "hybrid_machine.pt", "parity_gru": "parity_gru.pt",
               "masked_cartpole_gru": "masked_cartpole_gru.pt"}
 #: The shipped quantized DOB-nets.
 QUANTIZED_PRETRAINED = ("quantized", "coarse")
 #: The shipped nets a pipeline from the shipped nets can explain (``explain``).
-EXPLAINABLE_PRETRAINED = (*QUANTIZED_PRETRAINED, "axis_machine")
+EXPLAINABLE_PRETRAINED = (*QUANTIZED_PRETRAINED, "axis_machine", "hybrid_machine")
 #: The shipped standard TorchRL recurrent policies, trained by PPO (not by the package's recipes).
 RECURRENT_PRETRAINED = ("parity_gru", "masked_cartpole_gru")
 
@@ -65,7 +72,7 @@ def load_pretrained(name: str = "dobnet", device=None):
 
     ``dobnet`` gives a :class:`~torchrl_a2.modules.DOBNet`; ``quantized`` and ``coarse`` a
     :class:`~torchrl_a2.quantized.QuantizedDOBNet`; ``axis_machine`` an
-    :class:`~torchrl_a2.modules.AxisMooreNet`; ``parity_gru`` and ``masked_cartpole_gru`` a TorchRL
+    :class:`~torchrl_a2.modules.AxisMooreNet`; ``hybrid_machine`` a :class:`~torchrl_a2.modules.HybridMooreNet`; ``parity_gru`` and ``masked_cartpole_gru`` a TorchRL
     ``ProbabilisticActor`` (with its env factory:
     :func:`~torchrl_a2.modules.recurrent_policies.load_recurrent_policy`). Its checkpoint payload
     (recipe, metrics) is :func:`pretrained_payload`.

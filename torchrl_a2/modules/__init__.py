@@ -34,3 +34,13 @@ from torchrl_a2.modules.axis_machine import (
 )
 
 __all__ += ["AxisMooreNet", "AxisMooreNetConfig", "AxisMooreNetPolicy", "save_axis_machine", "load_axis_machine"]
+from torchrl_a2.modules.hybrid_machine import (
+    HybridMooreNet,
+    HybridMooreNetConfig,
+    HybridMooreNetPolicy,
+    load_hybrid_machine,
+    save_hybrid_machine,
+)
+
+__all__ += ["HybridMooreNet", "HybridMooreNetConfig", "HybridMooreNetPolicy", "save_hybrid_machine",
+            "load_hybrid_machine"]

@@ -9,6 +9,7 @@ from torchrl_a2.artifacts import atomic_write_text, load_torch
 from torchrl_a2.report.axes import axis_studies
 from torchrl_a2.report.inputs import HYBRID_SUMMARY, MACHINE_SUMMARY, METRICS, read_checked_json, reading
 from torchrl_a2.report.figures import comparison_figure, mode_phase_figure, synchronisation_figure, trajectory_figure
+from torchrl_a2.report.hybrid_machine import MACHINE_HYBRID_SUMMARY, hybrid_machine_lines, machine_hybrid_lines
 from torchrl_a2.report.machine import PAPER, draw_diagrams, machine_section
 
 __all__ = ["build_report", "PAPER"]
@@ -147,6 +148,9 @@ def build_report(run_dir) -> Path:
         with reading(summary_path):
             studies = axis_studies(machine_dir, summary)
             drawn = _synchronisation(machine_dir / "synchronisation.pt", studies, figs, platform)
+            glance = hybrid_machine_lines(machine_dir, summary, figs)
+            at = lines.index("## Every policy on the same episodes") if glance else 0
+            lines[at:at] = glance  # the readable diagram first
             lines += machine_section(machine_dir, summary, draw_diagrams(run_dir), studies,
                                      platform if drawn else None)
     lines += _hybrid_lines(run_dir / "hybrid", figs)
@@ -217,6 +221,12 @@ def _hybrid_lines(hybrid_dir: Path, figs: Path) -> list[str]:
     summary_path = hybrid_dir / "summary.json"
     if not summary_path.exists():
         return []
+    with reading(summary_path):
+        kind = json.loads(summary_path.read_text()).get("kind")
+    if kind == "machine_hybrid":
+        with reading(summary_path):
+            return machine_hybrid_lines(read_checked_json(summary_path, MACHINE_HYBRID_SUMMARY, "hybrid summary",
+                                                          versioned=True))
     summary = read_checked_json(summary_path, HYBRID_SUMMARY, "hybrid summary", versioned=True)
     modes = hybrid_dir / "modes.pt"
     if modes.exists():

@@ -40,6 +40,10 @@ MACHINE_SUMMARY = {
                "patterns": [{"cycle": list, "episodes": int}],
                "axis?": {"min_switches": int, "n_cyclic": int, "episodes": int, "cyclic_per_axis": [int],
                          "mean_switches_per_axis": [float], "saturated_fraction_per_axis": [float]}},
+    "hybrid_machine?": {"fidelity": dict, "completion": dict, "key_states_per_axis": [int],
+                        "paper_cyclic_per_axis": [int], "strict_cyclic_per_axis": [int],
+                        "mode_diagram": {"figure": str, "nodes": int, "coverage": float, "caption": str,
+                                         "held_out": {"one_step": float, "free_running": float, "persistence": float}}},
     "machine_policy?": {"episodes": int, "R": float, "reward": float, "network_R": float, "network_reward": float,
                         "action_agreement": float, "fallback_fraction": float, "fallback?": str},
 }

@@ -21,6 +21,7 @@ import time
 import torch
 from tqdm.auto import tqdm
 
+from torchrl_a2.controllers.hybrid import axis_modes
 from torchrl_a2.devices import on_device, resolve_device
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import evaluation_episodes, regulation_window
@@ -29,7 +30,7 @@ from torchrl_a2.training.backprop import BackpropConfig, closed_loop_norms, regu
 from torchrl_a2.training.common import (ResumableState, cosine_lr, evaluation_metrics, isolated_rng, log_record,
                                         make_logger, require_lr_range, require_positive)
 
-__all__ = ["AxisImitationConfig", "imitate_axis_machine", "fit_axis_observation_quantizer"]
+__all__ = ["AxisImitationConfig", "imitate_axis_machine", "fit_axis_observation_quantizer", "fit_hybrid_machine_inputs"]
 
 TASK = BackpropConfig()  # the task loss's temperature and max weight
 
@@ -46,6 +47,9 @@ class AxisImitationConfig:
             ``eval_seed``, through the TorchRL env); the best evaluated machine is the one returned.
         checkpoint_every: iterations between resumable saves.
         seed: seeds the iterations' episodes (``seed * 1_000_003 + iteration``).
+        mode_weight: for a net with modes (:class:`~torchrl_a2.modules.HybridMooreNet`), the weight
+            of the cross-entropy of its mode against the teacher's regime
+            (:func:`~torchrl_a2.controllers.hybrid.axis_modes` of the label) beside the action error.
         task_weight: weight of the task loss beside the imitation loss, 0 for none; above 0 the
             gradient runs through the dynamics too. The task loss is
             :func:`~torchrl_a2.training.backprop.regulation_loss` over R's window
@@ -64,12 +68,14 @@ class AxisImitationConfig:
     checkpoint_every: int = 100
     seed: int = 0
     task_weight: float = 0.0
+    mode_weight: float = 0.0
 
     def __post_init__(self):
         require_positive(self, "iterations", "episodes", "eval_every", "eval_episodes", "checkpoint_every")
-        w = self.task_weight
-        if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) or w < 0:
-            raise ValueError(f"task_weight must be a finite number >= 0, got {w!r}")
+        for name in ("task_weight", "mode_weight"):
+            w = getattr(self, name)
+            if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) or w < 0:
+                raise ValueError(f"{name} must be a finite number >= 0, got {w!r}")
         require_lr_range(self)
 
 
@@ -99,6 +105,79 @@ def fit_axis_observation_quantizer(teacher: DOBNet, code_width: int = 8, episode
     x = torch.stack(seen, 1)
     axis = torch.stack([x[..., :3], x[..., 3:]], -1).reshape(-1, 2).cpu()
     return BalancedTernaryQuantizer.fit(axis, code_width, role="observation")
+
+
+def _teacher_closed_loop(teacher: DOBNet, episodes: int, seed: int, platform: PlatformConfig):
+    """``(observation [E, T, 6], applied action [E, T, 3])`` of ``teacher``'s closed loop."""
+    env = evaluation_episodes(episodes, seed=seed, config=platform, device=next(teacher.parameters()).device)
+    seen, applied = [], []
+    bound = platform.bound_tensor(env.device)
+
+    def step(observation, prev_action, state):
+        seen.append(observation)
+        features, state = teacher.observe_sequence(observation.unsqueeze(1), prev_action.unsqueeze(1), state)
+        action = teacher.act(features[:, 0])
+        applied.append(torch.maximum(torch.minimum(action, bound), -bound))
+        return action, state
+
+    with torch.no_grad():
+        closed_loop_norms(step, env.reset()["observation"], env.disturbance_params, platform)
+    return torch.stack(seen, 1).cpu(), torch.stack(applied, 1).cpu()
+
+
+def fit_hybrid_machine_inputs(teacher: DOBNet, code_width: int = 9, episodes: int = 200, seed: int = 2,
+                              platform: PlatformConfig | None = None):
+    """What a :class:`~torchrl_a2.modules.HybridMooreNet` starts from, read off ``teacher``'s closed
+    loop (``episodes`` episodes of ``seed``, the axes pooled): ``(OQ, scale, law)``, the balanced-ternary
+    code of the scaled ``[q, v, d_hat]`` (scale: their standard deviations), and the least-squares law
+    of the steps where the teacher is linear (:func:`~torchrl_a2.controllers.hybrid.axis_modes`).
+
+    Examples:
+        >>> from torchrl_a2.modules import DOBNetConfig
+        >>> net = DOBNet(DOBNetConfig(hidden_size=8, head_cells=(8,)))
+        >>> oq, scale, law = fit_hybrid_machine_inputs(net, code_width=6, episodes=4)
+        >>> oq.in_features, scale.shape, law.shape
+        (3, torch.Size([3]), torch.Size([5]))
+    """
+    from torchrl_a2.controllers.classical import mass_matrix
+    from torchrl_a2.controllers.hybrid import LINEAR, axis_modes, hybrid_features
+
+    platform = platform if platform is not None else PlatformConfig()
+    obs, applied = _teacher_closed_loop(teacher, episodes, seed, platform)
+    prev = torch.cat([torch.zeros_like(applied[:, :1]), applied[:, :-1]], 1)
+    z = hybrid_features(obs, prev, mass_matrix(platform.mass), torch.as_tensor(platform.gravity, dtype=torch.float32),
+                        platform.dt)[:, 2:]  # the first two steps have no full observer history
+    z = z.reshape(-1, 4)
+    scale = z[:, :3].std(0).clamp_min(1e-6)
+    oq = BalancedTernaryQuantizer.fit(z[:, :3] / scale, code_width, role="observation")
+    linear = axis_modes(applied[:, 2:], float(platform.bound_tensor().min())).reshape(-1) == LINEAR
+    if int(linear.sum()) < 10:
+        raise ValueError(f"the teacher is linear on {int(linear.sum())} steps, too few to fit the law")
+    x = torch.cat([z[linear], torch.ones(int(linear.sum()), 1)], 1).double()
+    law = torch.linalg.lstsq(x, applied[:, 2:].reshape(-1)[linear].double()[:, None]).solution[:, 0].float()
+    return oq, scale.float(), law
+
+
+def _labelled_step(net, teacher: DOBNet, config: AxisImitationConfig, bound: torch.Tensor, losses: list):
+    """The closed-loop step of :func:`imitate_axis_machine`: ``net`` acts, ``teacher`` labels the
+    step (after the same observations and applied actions), the step's loss goes into ``losses``."""
+    def step(observation, prev_action, carried):
+        machine_state, teacher_state = (None, None) if carried is None else carried
+        if not config.task_weight:  # imitation alone: not through the dynamics
+            observation, prev_action = observation.detach(), prev_action.detach()
+        with torch.no_grad():  # the label: the teacher's action after the same observations and actions
+            features, teacher_state = teacher.observe_sequence(observation.detach().unsqueeze(1),
+                                                               prev_action.detach().unsqueeze(1), teacher_state)
+            target = torch.maximum(torch.minimum(teacher.act(features[:, 0]), bound), -bound)
+        action, machine_state, codes = net.step(observation, prev_action, machine_state)
+        loss = (action - target).pow(2).mean()
+        if config.mode_weight:  # the mode's cross-entropy against the teacher's regime
+            regime = axis_modes(target, float(bound.min()))
+            loss = loss + config.mode_weight * torch.nn.functional.cross_entropy(
+                codes["mode_logits"].reshape(-1, 3), regime.reshape(-1))
+        losses.append(loss)
+        return action, (machine_state, teacher_state)
+    return step
 
 
 @isolated_rng
@@ -143,17 +222,7 @@ def imitate_axis_machine(net: AxisMooreNet, teacher: DOBNet, run_dir, config: Ax
     losses: list[torch.Tensor] = []
     bound = platform.bound_tensor(device)
 
-    def step(observation, prev_action, carried):
-        machine_state, teacher_state = (None, None) if carried is None else carried
-        if not config.task_weight:  # imitation alone: not through the dynamics
-            observation, prev_action = observation.detach(), prev_action.detach()
-        with torch.no_grad():  # the label: the teacher's action after the same observations and actions
-            features, teacher_state = teacher.observe_sequence(observation.detach().unsqueeze(1),
-                                                               prev_action.detach().unsqueeze(1), teacher_state)
-            target = torch.maximum(torch.minimum(teacher.act(features[:, 0]), bound), -bound)
-        action, machine_state, _ = net.step(observation, prev_action, machine_state)
-        losses.append((action - target).pow(2).mean())
-        return action, (machine_state, teacher_state)
+    step = _labelled_step(net, teacher, config, bound, losses)
 
     bar = tqdm(range(start, config.iterations), desc=name, disable=not progress, initial=start,
                total=config.iterations)
