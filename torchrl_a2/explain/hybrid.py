@@ -234,7 +234,8 @@ class HybridExtractConfig:
         key_episodes, threshold: the key machine's studied episodes (per axis) and attention threshold.
         fidelity_episodes: held-out episodes (of ``seed + 1``) the controller runs on, beside the net
             and the DOB-net.
-        max_states: the completion stops growing the machine here.
+        max_states: the completion stops growing the machine here (the recorded machine is then
+            minimized alone).
     """
 
     episodes: int = 400
@@ -274,7 +275,7 @@ def extract_hybrid_machine(net: HybridMooreNet, dobnet, config: HybridExtractCon
 
     from tqdm.auto import tqdm
 
-    from torchrl_a2.analysis import MooreMachine, analyse_cycles
+    from torchrl_a2.analysis import MooreMachine, analyse_cycles, minimize
     from torchrl_a2.axis_extraction import record_axis_codes
 
     from .complete import complete_machine, minimize_complete
@@ -288,9 +289,9 @@ def extract_hybrid_machine(net: HybridMooreNet, dobnet, config: HybridExtractCon
     bar.update()
     t = time.perf_counter()
     completed, completion = complete_machine(mmn, HybridMachineSource(net), cfg.max_states)
-    if not completion["complete"]:
-        raise RuntimeError(f"the machine grew past max_states={cfg.max_states} while being completed")
-    reduced = minimize_complete(completed)
+    # Past max_states the recorded machine alone is minimized (the queries would not end): it then
+    # falls back on every (state, code) pair the recording missed, as the summary's fallback says.
+    reduced = minimize_complete(completed) if completion["complete"] else minimize(mmn)
     timing["complete_minimize_s"] = time.perf_counter() - t
     bar.update()
     keys = axis_key_machines(reduced, cfg.episodes, cfg.key_episodes, cfg.threshold)
