@@ -30,6 +30,7 @@ def _run(tmp_path, *flags) -> str:
     return out
 
 
+@pytest.mark.slow  # 8 s: the not-slow subset stays under 90 s
 def test_example_other_policy_runs_and_verifies(tmp_path):
     _run(tmp_path, *TINY)
 

@@ -45,6 +45,7 @@ def test_train_dobnet_example(tmp_path):
     assert r == pytest.approx(_mean_r(out, "DOB-net"), abs=1e-3) and 0 < r < 1e4
 
 
+@pytest.mark.slow  # 6 s: the not-slow subset stays under 90 s
 def test_evaluate_references_example(tmp_path):
     out = run("evaluate_references.py", "--out", str(tmp_path / "e"), tmp_path=tmp_path)
     assert "DOB + PD: mean R 1.409" in out  # the reference number on seed 0, 1000 episodes
@@ -66,6 +67,7 @@ def test_quantize_example(tmp_path):
     _check_quantized(tmp_path / "q" / "quantized_dobnet.pt", False, out)
 
 
+@pytest.mark.slow  # 17 s
 def test_quantize_example_trained_quantizers_tiny(tmp_path):
     out = run("quantize_dobnet.py", "--out", str(tmp_path / "p"), "--episodes", "4", "--steps", "5",
               "--rounds", "1", "--eval-episodes", "8", "--imitation-episodes", "8", "--updates", "2", "--trained-oq-hq",

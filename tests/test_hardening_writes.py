@@ -182,6 +182,7 @@ def _previous_release(tmp_path, monkeypatch) -> Path:
     return tmp_path / "old" / "run"
 
 
+@pytest.mark.slow  # 9 s: the not-slow subset stays under 90 s
 def test_a_newer_schema_of_metrics_or_hybrid_summary_is_refused_and_the_old_one_read(tmp_path, monkeypatch, capsys):
     root = _previous_release(tmp_path, monkeypatch)
     metrics_path = root / "evaluation" / "metrics.json"
