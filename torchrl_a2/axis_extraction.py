@@ -37,13 +37,13 @@ from torchrl_a2.artifacts import atomic_write_json
 from torchrl_a2.devices import on_device
 from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.evaluation import evaluate, evaluation_episodes
-from torchrl_a2.keys import ACTION_CODE, HIDDEN_CODE, OBSERVATION_CODE
+from torchrl_a2.keys import ACTION_CODE, CODE_KEYS, HIDDEN_CODE, OBSERVATION_CODE
 from torchrl_a2.extraction import (ExtractConfig, build_machine, extract_progress, key_machine_and_diagrams,
                                   machine_summary)
 from torchrl_a2.modules import AxisMooreNet, load_axis_machine
 from torchrl_a2.training.backprop import closed_loop_norms
 
-__all__ = ["record_axis_codes", "axis_machine_policy", "axis_machine_fidelity", "extract_axis_machine"]
+__all__ = ["record_axis_codes", "axis_machine_policy", "axis_machine_fidelity", "extract_axis_machine", "code_counts"]
 
 #: How the report names the net a machine was recorded from.
 NET_LABEL = "per-axis Moore machine network (AxisMooreNet)"
@@ -161,6 +161,13 @@ def _distinct(x: torch.Tensor) -> int:
     return len(torch.unique(x.reshape(-1, x.shape[-1]), dim=0))
 
 
+def code_counts(data: TensorDict, rollout: TensorDict) -> dict:
+    """Distinct codes of each kind, per axis (``data``: the axis-episodes of :func:`record_axis_codes`,
+    without the initial-state unit) and jointly (``rollout``: the three axes' tuple at each step)."""
+    return {key_: {"per_axis": _distinct(data[key_][..., :-1] if key_ == HIDDEN_CODE else data[key_]),
+                   "joint": _distinct(rollout[key_].flatten(-2))} for key_ in CODE_KEYS}
+
+
 def _complete_machine(net: AxisMooreNet, mmn, cfg, platform_cfg: PlatformConfig, timing: dict, step) -> dict:
     """The machine completed by asking the net every (reachable state, recorded code) pair, minimized
     exactly, and run alone on the held-out episodes beside the net (the same as the recorded one's)."""
@@ -220,9 +227,7 @@ def extract_axis_machine(checkpoint, out_dir, config: dict, platform: dict | Non
     policy_stats["fallback"] = "recorded"
     timing["machine_policy_s"] = time.perf_counter() - t
     complete = _complete_machine(net, mmn, cfg, platform_cfg, timing, step) if cfg.complete_machine else None
-    codes = {key_: {"per_axis": _distinct(data[key_][..., :-1] if key_ == HIDDEN_CODE else data[key_]),
-                    "joint": _distinct(rollout[key_].flatten(-2))}
-             for key_ in (OBSERVATION_CODE, HIDDEN_CODE, ACTION_CODE)}
+    codes = code_counts(data, rollout)
     summary = {
         "net": NET_LABEL, "per_axis": True,
         "episodes": cfg.episodes, "axis_episodes": int(data.shape[0]), "steps": int(data.shape[1]),

@@ -565,7 +565,7 @@ def stage_evaluate(run: Run, dobnet: Path, quantized: Path, progress=True, devic
     return _stage(run, "evaluate", inputs, ["evaluation/metrics.json", "evaluation/episodes.pt"], work)
 
 
-def _is_axis_machine(path: Path) -> bool:
+def _is_per_axis_net(path: Path) -> bool:
     return checkpoint_kind(path) in ("axis_moore_net", "hybrid_moore_net")
 
 
@@ -593,7 +593,7 @@ def stage_extract(run: Run, quantized: Path, progress=True, device=None) -> Path
     cfg = apply_run_seed(run.config).get("extract", {})
     inputs = {"extract": cfg, "platform": run.config.get("platform"), "quantized": _file_digest(quantized)}
     extract = _extractor(quantized)
-    axis = _is_axis_machine(quantized)  # a small net, extracted on the CPU
+    axis = _is_per_axis_net(quantized)  # a small net, extracted on the CPU
 
     def work(folder):
         summary = extract(quantized, folder, cfg, run.config.get("platform", {}), progress, device)

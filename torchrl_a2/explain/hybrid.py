@@ -347,16 +347,6 @@ def _laws(net: HybridMooreNet) -> dict:
     return {0: f"u = -{b:g} N", 1: law, 2: f"u = +{b:g} N"}
 
 
-def _as_mode_cycle(walk, mode_of: dict) -> tuple | None:
-    """A closed walk of key states as its cycle of modes: repeats collapsed (around the end too),
-    rotated to start at its smallest rotation; None where a state emits nothing or one mode only."""
-    modes = [mode_of.get(s) for s in walk]
-    if any(m is None for m in modes) or len(set(modes)) < 2:
-        return None
-    cycle = [m for i, m in enumerate(modes) if m != modes[i - 1]]
-    return min(tuple(cycle[i:] + cycle[:i]) for i in range(len(cycle)))
-
-
 def _tail_cycle(modes: np.ndarray, max_period: int = 6) -> tuple | None:
     """The cycle one axis-episode's modes ``[T]`` end on: the shortest period ``p`` whose last two
     repetitions match in the second half's switchings (repeats collapsed), smallest rotation first."""
@@ -364,7 +354,8 @@ def _tail_cycle(modes: np.ndarray, max_period: int = 6) -> tuple | None:
     seq = [int(m) for i, m in enumerate(tail) if i == 0 or m != tail[i - 1]]
     for p in range(2, max_period + 1):
         if len(seq) >= 2 * p and seq[-2 * p:-p] == seq[-p:]:
-            return _as_mode_cycle(seq[-p:], {m: m for m in range(3)})
+            cycle = seq[-p:]  # switchings: no mode follows itself, around the end either
+            return min(tuple(cycle[i:] + cycle[:i]) for i in range(p))
     return None
 
 
@@ -413,10 +404,6 @@ def mode_diagram(net: HybridMooreNet, ext: dict, dt: float):
 NET_LABEL = "per-axis hybrid Moore machine network (HybridMooreNet)"
 
 
-def _distinct(x: torch.Tensor) -> int:
-    return len(torch.unique(x.reshape(-1, x.shape[-1]), dim=0))
-
-
 def _fidelity_row(fid: dict) -> dict:
     """The ``machine_policy`` entry the report reads, from :func:`hybrid_fidelity`'s record."""
     return {"episodes": fid["episodes"], "R": fid["R"], "reward": fid["reward"], "network_R": fid["net_R"],
@@ -448,6 +435,7 @@ def write_hybrid_extraction(checkpoint, out_dir, cfg, platform=None, progress: b
     held-out fidelity. Writes ``summary.json`` (the report's format, ``hybrid_machine`` added),
     ``reduced.json``, ``kmmn*.json``, ``modes.*`` and what the key-machine stage writes."""
     from torchrl_a2.artifacts import atomic_write_json
+    from torchrl_a2.axis_extraction import code_counts
     from torchrl_a2.envs import PlatformConfig
     from torchrl_a2.extraction import extract_progress, key_machine_and_diagrams, machine_summary
     from torchrl_a2.modules import load_hybrid_machine
@@ -471,8 +459,7 @@ def write_hybrid_extraction(checkpoint, out_dir, cfg, platform=None, progress: b
         k.to_json(out / f"kmmn_{name}.json")
     diagram, cycle, check = mode_diagram(net, ext, platform_cfg.dt)
     figure = _draw_modes(diagram, cycle, out, "Modes of the per-axis hybrid machine")
-    codes = {k: {"per_axis": _distinct(data[k][..., :-1] if k == "hidden_code" else data[k]),
-                 "joint": _distinct(rollout[k].flatten(-2))} for k in ("observation_code", "hidden_code", "action_code")}
+    codes = code_counts(data, rollout)
     summary = {
         "net": NET_LABEL, "per_axis": True, "episodes": cfg.episodes, "axis_episodes": int(data.shape[0]),
         "steps": int(data.shape[1]),

@@ -7,7 +7,8 @@ from pathlib import Path
 
 from torchrl_a2.artifacts import atomic_write_text, load_torch
 from torchrl_a2.report.axes import axis_studies
-from torchrl_a2.report.inputs import HYBRID_SUMMARY, MACHINE_SUMMARY, METRICS, read_checked_json, reading
+from torchrl_a2.report.inputs import (HYBRID_SUMMARY, MACHINE_SUMMARY, METRICS, check_fields, read_checked_json,
+                                      reading)
 from torchrl_a2.report.figures import comparison_figure, mode_phase_figure, synchronisation_figure, trajectory_figure
 from torchrl_a2.report.hybrid_machine import MACHINE_HYBRID_SUMMARY, hybrid_machine_lines, machine_hybrid_lines
 from torchrl_a2.report.machine import PAPER, draw_diagrams, machine_section
@@ -221,13 +222,12 @@ def _hybrid_lines(hybrid_dir: Path, figs: Path) -> list[str]:
     summary_path = hybrid_dir / "summary.json"
     if not summary_path.exists():
         return []
-    with reading(summary_path):
-        kind = json.loads(summary_path.read_text()).get("kind")
-    if kind == "machine_hybrid":
+    summary = read_checked_json(summary_path, {}, "hybrid summary", versioned=True)  # read once, checked by kind
+    if summary.get("kind") == "machine_hybrid":
+        check_fields(summary, MACHINE_HYBRID_SUMMARY, summary_path)
         with reading(summary_path):
-            return machine_hybrid_lines(read_checked_json(summary_path, MACHINE_HYBRID_SUMMARY, "hybrid summary",
-                                                          versioned=True))
-    summary = read_checked_json(summary_path, HYBRID_SUMMARY, "hybrid summary", versioned=True)
+            return machine_hybrid_lines(summary)
+    check_fields(summary, HYBRID_SUMMARY, summary_path)
     modes = hybrid_dir / "modes.pt"
     if modes.exists():
         with reading(modes):
