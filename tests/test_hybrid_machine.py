@@ -73,6 +73,18 @@ def test_completed_machine_drives_the_controller_as_the_net_does(net):
     assert torch.equal(replayed, ours.rollout["mode"])
 
 
+def test_the_controller_refuses_bad_observations_by_name(net):
+    from tensordict import TensorDict
+
+    data, _ = record_axis_codes(net, episodes=2, seed=0, platform=PLATFORM)
+    ctrl = MachineHybridController(minimize_complete(complete_machine(MooreMachine.from_rollouts(data),
+                                                                      HybridMachineSource(net))[0]), net)
+    with pytest.raises(ValueError, match=r"'observation' \[\.\.\., 6\] and 'prev_action' \[\.\.\., 3\], got \[2, 5\]"):
+        ctrl(TensorDict(observation=torch.zeros(2, 5), prev_action=torch.zeros(2, 3), batch_size=[2]))
+    with pytest.raises(ValueError, match=r"'observation' of shape \[2, 6\] holds NaN"):
+        ctrl(TensorDict(observation=torch.full((2, 6), float("nan")), prev_action=torch.zeros(2, 3), batch_size=[2]))
+
+
 def test_extract_reports_fidelity_on_held_out_episodes(net):
     teacher = DOBNet(DOBNetConfig(hidden_size=8, head_cells=(8,)))
     out = extract_hybrid_machine(net, teacher, HybridExtractConfig(episodes=8, key_episodes=4, fidelity_episodes=6),

@@ -118,8 +118,18 @@ class MachineHybridController(TensorDictModuleBase):
         self.in_keys = ["observation", "prev_action", "step_count", *self.state_keys]
         self.out_keys = ["action", "mode", "machine_fallback", *(("next", *k) for k in self.state_keys)]
 
+    def _check(self, obs: torch.Tensor, prev: torch.Tensor) -> None:
+        if obs.shape[-1:] != (6,) or prev.shape[-1:] != (3,) or obs.shape[:-1] != prev.shape[:-1]:
+            raise ValueError(f"MachineHybridController reads 'observation' [..., 6] and 'prev_action' [..., 3], got "
+                             f"{list(obs.shape)} and {list(prev.shape)}")
+        for key, value in (("observation", obs), ("prev_action", prev)):
+            if not bool(torch.isfinite(value).all()):
+                raise ValueError(f"MachineHybridController: {key!r} of shape {list(value.shape)} holds NaN or "
+                                 "infinite values")
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs, prev = tensordict.get("observation"), tensordict.get("prev_action")
+        self._check(obs, prev)
         batch = obs.shape[:-1]
         flat_obs, flat_prev = obs.reshape(-1, 6).float(), prev.reshape(-1, 3).float()
         b = flat_obs.shape[0]
