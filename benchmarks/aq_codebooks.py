@@ -17,15 +17,15 @@ import time
 import torch
 from tensordict.nn import TensorDictModuleBase
 
-from torchrl_a2.checkpoint import atomic_write_json
+from torchrl_a2.core.checkpoint import atomic_write_json
 from torchrl_a2.evaluation import evaluate
 from torchrl_a2.modules import load_dobnet
 from torchrl_a2.presets import load_preset
-from torchrl_a2.pretrained import pretrained_path
-from torchrl_a2.quantized import QuantizedDOBNet
+from torchrl_a2.core.pretrained import pretrained_path
+from torchrl_a2.modules.quantized import QuantizedDOBNet
 from torchrl_a2.training.qbn import collect_rollout_data, ternary_codes
 from torchrl_a2.training.quantize import QuantizeConfig, make_action_quantizer, train_qbn
-from torchrl_a2.training.teacher import TeacherPolicy
+from torchrl_a2.controllers.teacher import TeacherPolicy
 
 
 class NearestAction(TensorDictModuleBase):

@@ -27,13 +27,13 @@ from pathlib import Path
 
 import torch
 
-from torchrl_a2.artifacts import atomic_write_json
-from torchrl_a2.axis_extraction import extract_axis_machine
+from torchrl_a2.core.artifacts import atomic_write_json
+from torchrl_a2.explain.axis_extraction import extract_axis_machine
 from torchrl_a2.controllers import make_reference
 from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.evaluation import evaluate
 from torchrl_a2.modules import load_axis_machine
-from torchrl_a2.pretrained import load_pretrained, pretrained_path
+from torchrl_a2.core.pretrained import load_pretrained, pretrained_path
 
 torch.set_num_threads(1)
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -18,7 +18,7 @@ import torch
 
 from torchrl_a2.envs import DisturbedPlatformEnv
 from torchrl_a2.evaluation import evaluate
-from torchrl_a2.pretrained import load_pretrained
+from torchrl_a2.core.pretrained import load_pretrained
 from torchrl_a2.training.distill import DistillConfig, distill
 
 

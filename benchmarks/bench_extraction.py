@@ -51,8 +51,8 @@ CHILD = textwrap.dedent("""
             peak["anon"] = max(peak["anon"], status()["RssAnon"])
             time.sleep(0.1)
     threading.Thread(target=sample, daemon=True).start()
-    from torchrl_a2.pretrained import pretrained_path
-    from torchrl_a2.extraction import extract_machine
+    from torchrl_a2.core.pretrained import pretrained_path
+    from torchrl_a2.explain.extraction import extract_machine
     episodes, out = int(sys.argv[1]), sys.argv[2]
     t = time.perf_counter()
     import torchrl_a2
@@ -99,7 +99,7 @@ PHASES = textwrap.dedent("""
             time.sleep(0.05)
     threading.Thread(target=sample, daemon=True).start()
     from torchrl_a2.analysis import MooreMachine, load_records, minimize
-    from torchrl_a2.extraction import distinct_step_codes
+    from torchrl_a2.explain.extraction import distinct_step_codes
 
     def phase(name, fn):
         peak[0] = anon()

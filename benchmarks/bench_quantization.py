@@ -15,12 +15,12 @@ from pathlib import Path
 
 import torch
 
-from torchrl_a2.checkpoint import atomic_write_json
+from torchrl_a2.core.checkpoint import atomic_write_json
 from torchrl_a2.evaluation import evaluate
 from torchrl_a2.modules import load_dobnet
 from torchrl_a2.presets import load_preset
-from torchrl_a2.pretrained import pretrained_path
-from torchrl_a2.quantized import QuantizedDOBNet, load_quantized
+from torchrl_a2.core.pretrained import pretrained_path
+from torchrl_a2.modules.quantized import QuantizedDOBNet, load_quantized
 from torchrl_a2.training import ImitationConfig, imitate
 from torchrl_a2.training.qbn import collect_rollout_data
 from torchrl_a2.modules import load_quantizer

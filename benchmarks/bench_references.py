@@ -3,7 +3,7 @@
 """
 import argparse
 
-from torchrl_a2.cli import main as cli_main
+from torchrl_a2.pipeline.cli import main as cli_main
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser()

@@ -12,7 +12,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from torchrl_a2.sweep import expand_sweep, run_configuration, run_sweep
+from torchrl_a2.pipeline.sweep import expand_sweep, run_configuration, run_sweep
 
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 parser.add_argument("--num-cpus", type=int, default=2)

@@ -26,13 +26,13 @@ from pathlib import Path
 
 import torch
 
-from torchrl_a2.artifacts import atomic_write_text
+from torchrl_a2.core.artifacts import atomic_write_text
 from torchrl_a2.controllers import make_reference
 from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.evaluation import evaluate
-from torchrl_a2.extraction import extract_machine
-from torchrl_a2.pretrained import pretrained_path
-from torchrl_a2.quantized import load_quantized
+from torchrl_a2.explain.extraction import extract_machine
+from torchrl_a2.core.pretrained import pretrained_path
+from torchrl_a2.modules.quantized import load_quantized
 
 torch.set_num_threads(1)
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])

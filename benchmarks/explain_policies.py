@@ -17,7 +17,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_a2.artifacts import atomic_write_json
+from torchrl_a2.core.artifacts import atomic_write_json
 from torchrl_a2.explain import ExplainConfig, ImitationConfig, explain
 from torchrl_a2.modules.moore_net import MooreMachineNetConfig
 from torchrl_a2.modules.recurrent_policies import load_recurrent_policy

@@ -18,11 +18,11 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from torchrl_a2.checkpoint import atomic_write_json
+from torchrl_a2.core.checkpoint import atomic_write_json
 from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.evaluation import evaluation_episodes
 from torchrl_a2.modules import BalancedTernaryQuantizer
-from torchrl_a2.quantized import load_quantized
+from torchrl_a2.modules.quantized import load_quantized
 from torchrl_a2.training.backprop import closed_loop_norms
 from torchrl_a2.modules import load_quantizer
 from torchrl_a2.training.quantize import closed_loop_hidden

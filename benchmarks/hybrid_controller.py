@@ -24,8 +24,8 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl_a2.controllers import make_reference
 from torchrl_a2.controllers.hybrid import HIGH, LINEAR, LOW, axis_modes
 from torchrl_a2.evaluation import evaluate
-from torchrl_a2.hybrid import HybridConfig, fit_hybrid
-from torchrl_a2.pretrained import load_pretrained
+from torchrl_a2.explain.fitted_hybrid import HybridConfig, fit_hybrid
+from torchrl_a2.core.pretrained import load_pretrained
 
 torch.set_num_threads(1)
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])

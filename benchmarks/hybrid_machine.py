@@ -20,7 +20,7 @@ from torchrl_a2.controllers import make_reference
 from torchrl_a2.evaluation import evaluate
 from torchrl_a2.explain.hybrid import HybridExtractConfig, extract_hybrid_machine, hybrid_fidelity
 from torchrl_a2.modules import load_hybrid_machine
-from torchrl_a2.pretrained import load_pretrained
+from torchrl_a2.core.pretrained import load_pretrained
 
 torch.set_num_threads(1)
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])

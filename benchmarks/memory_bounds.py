@@ -37,7 +37,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_a2.artifacts import atomic_write_json, read_json
+from torchrl_a2.core.artifacts import atomic_write_json, read_json
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import evaluation_episodes
 from torchrl_a2.modules.quantization import ternary_round

@@ -9,11 +9,11 @@ import argparse
 
 import torch
 
-from torchrl_a2.checkpoint import atomic_write_json
+from torchrl_a2.core.checkpoint import atomic_write_json
 from torchrl_a2.evaluation import evaluate
 from torchrl_a2.modules import load_dobnet, observation_quantizer
-from torchrl_a2.pretrained import pretrained_path
-from torchrl_a2.quantized import QuantizedDOBNet
+from torchrl_a2.core.pretrained import pretrained_path
+from torchrl_a2.modules.quantized import QuantizedDOBNet
 from torchrl_a2.training.qbn import collect_rollout_data, train_quantizer
 
 parser = argparse.ArgumentParser()

@@ -22,7 +22,7 @@ from pathlib import Path
 import torch
 
 from torchrl_a2.modules import AxisMooreNet, AxisMooreNetConfig, load_axis_machine, save_axis_machine
-from torchrl_a2.pretrained import load_pretrained
+from torchrl_a2.core.pretrained import load_pretrained
 from torchrl_a2.training import AxisImitationConfig, fit_axis_observation_quantizer, imitate_axis_machine
 
 torch.set_num_threads(1)

@@ -15,8 +15,8 @@ from pathlib import Path
 import torch
 
 from torchrl_a2.modules import load_dobnet
-from torchrl_a2.pretrained import load_pretrained
-from torchrl_a2.quantized import save_quantized
+from torchrl_a2.core.pretrained import load_pretrained
+from torchrl_a2.modules.quantized import save_quantized
 from torchrl_a2.training.coarse import CoarseCodeConfig, train_coarse_codes
 
 torch.set_num_threads(1)

@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 
 from torchrl_a2.modules import HybridMooreNet, HybridMooreNetConfig, load_hybrid_machine, save_hybrid_machine
-from torchrl_a2.pretrained import load_pretrained
+from torchrl_a2.core.pretrained import load_pretrained
 from torchrl_a2.training import AxisImitationConfig, fit_hybrid_machine_inputs, imitate_axis_machine
 
 torch.set_num_threads(1)

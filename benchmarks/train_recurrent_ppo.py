@@ -169,7 +169,7 @@ def vars_of(args) -> dict:
 
 def test(args, run: dict) -> dict:
     """Reloads the best checkpoint, scores it on held-out test seeds, stores the metrics in it."""
-    from torchrl_a2.checkpoint import load_checkpoint
+    from torchrl_a2.core.checkpoint import load_checkpoint
     from torchrl_a2.modules.recurrent_policies import load_recurrent_policy
 
     actor, make_env = load_recurrent_policy(args.out / "policy.pt")

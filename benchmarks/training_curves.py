@@ -10,7 +10,7 @@ import argparse
 import json
 from pathlib import Path
 
-from torchrl_a2.artifacts import load_torch
+from torchrl_a2.core.artifacts import load_torch
 from torchrl_a2.report.figures import learning_curve_figure
 
 STAGE_FILES = ("distill", "backprop", "a2c", "ppo")

@@ -36,7 +36,7 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from torchrl_a2.analysis import MooreMachine, minimize, record_codes
-from torchrl_a2.graph import insert_quantizers
+from torchrl_a2.modules.graph import insert_quantizers
 from torchrl_a2.modules import hidden_quantizer, observation_quantizer
 from torchrl_a2.training.qbn import train_quantizer
 
@@ -204,7 +204,7 @@ out = Path(args.out)
 try:
     from torchrl_a2.analysis.diagrams import kmmn_to_dot, render, write_dot
     from torchrl_a2.analysis.keymachine import KeyMooreMachine
-    from torchrl_a2.analysis.machine_policy import MachinePolicy
+    from torchrl_a2.explain.machine_policy import MachinePolicy
     from torchrl_a2.analysis.switching import analyse_cycles
 except ImportError as err:  # optional parts of the analysis not in this version of the package
     print(f"note: key machine / cycles / diagrams / machine policy not available ({err}): "

@@ -13,8 +13,8 @@ from torchrl_a2.analysis.diagrams import kmmn_to_dot, render, write_dot
 from torchrl_a2.analysis.keymachine import KeyMooreMachine
 from torchrl_a2.analysis.switching import analyse_cycles
 from torchrl_a2.envs import DisturbedPlatformEnv
-from torchrl_a2.extraction import recorded_steps, tree_warning
-from torchrl_a2.pretrained import load_pretrained
+from torchrl_a2.explain.extraction import recorded_steps, tree_warning
+from torchrl_a2.core.pretrained import load_pretrained
 
 parser = argparse.ArgumentParser()
 parser.add_argument("--episodes", type=int, default=400, help="recorded episodes (paper: 400)")

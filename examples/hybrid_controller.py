@@ -15,8 +15,8 @@ import torch
 from torchrl_a2.controllers import AXIS_MODES, make_reference
 from torchrl_a2.envs import DisturbedPlatformEnv
 from torchrl_a2.evaluation import evaluate, make_policy_env
-from torchrl_a2.hybrid import HybridConfig, fit_hybrid, load_hybrid, save_hybrid
-from torchrl_a2.pretrained import load_pretrained
+from torchrl_a2.explain.fitted_hybrid import HybridConfig, fit_hybrid, load_hybrid, save_hybrid
+from torchrl_a2.core.pretrained import load_pretrained
 
 torch.set_num_threads(1)
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])

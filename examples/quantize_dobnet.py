@@ -12,8 +12,8 @@ import torch
 
 from torchrl_a2.evaluation import evaluate
 from torchrl_a2.modules import action_quantizer, hidden_quantizer, observation_quantizer
-from torchrl_a2.pretrained import load_pretrained
-from torchrl_a2.quantized import QuantizedDOBNet, save_quantized
+from torchrl_a2.core.pretrained import load_pretrained
+from torchrl_a2.modules.quantized import QuantizedDOBNet, save_quantized
 from torchrl_a2.training import ImitationConfig, imitate
 from torchrl_a2.training.qbn import collect_rollout_data, fit_balanced_ternary, refine_codebook, train_quantizer
 

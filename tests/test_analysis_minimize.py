@@ -324,7 +324,7 @@ def test_observation_entries_without_integer_keys_are_the_same(monkeypatch):
 
 @pytest.mark.parametrize("bad", [0, -5, 2.5, True, "4000000"])
 def test_a_clause_budget_that_is_not_a_positive_integer_is_refused(bad):
-    from torchrl_a2.extraction import ExtractConfig
+    from torchrl_a2.explain.extraction import ExtractConfig
 
     synth = synthetic_machine_data(n_states=4, n_actions=3, n_episodes=4, n_steps=10, seed=0)
     with pytest.raises(ValueError, match="max_clauses must be a positive integer"):

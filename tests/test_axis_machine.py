@@ -6,12 +6,12 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_a2.analysis import MooreMachine, minimize
-from torchrl_a2.checkpoint import CheckpointError
+from torchrl_a2.core.checkpoint import CheckpointError
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import evaluate, evaluation_episodes, regulation_window
 from torchrl_a2.modules import (AxisMooreNet, AxisMooreNetConfig, BalancedTernaryQuantizer, DOBNet, DOBNetConfig,
                                 load_axis_machine, save_axis_machine, save_dobnet)
-from torchrl_a2.pretrained import load_pretrained
+from torchrl_a2.core.pretrained import load_pretrained
 from torchrl_a2.training import (AxisImitationConfig, closed_loop_norms, fit_axis_observation_quantizer,
                                  imitate_axis_machine)
 from torchrl_a2.training.backprop import regulation_loss
@@ -197,7 +197,7 @@ def test_task_weight_adds_the_regulation_loss_of_the_same_rollout(tmp_path):
 
 
 def test_axis_machine_policy_refuses_other_nets_and_bad_observations():
-    from torchrl_a2.axis_extraction import axis_machine_policy, record_axis_codes
+    from torchrl_a2.explain.axis_extraction import axis_machine_policy, record_axis_codes
 
     net = _net()
     records, _ = record_axis_codes(net, episodes=4, seed=0, platform=PLATFORM)
@@ -216,7 +216,7 @@ def test_axis_machine_policy_refuses_other_nets_and_bad_observations():
 
 
 def test_extraction_refuses_a_platform_of_another_saturation(tmp_path):
-    from torchrl_a2.axis_extraction import extract_axis_machine
+    from torchrl_a2.explain.axis_extraction import extract_axis_machine
 
     save_axis_machine(tmp_path / "axis.pt", _net())
     with pytest.raises(ValueError, match=r"action_bound is \[1.5, 1.5, 1.5\]"):

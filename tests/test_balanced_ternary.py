@@ -5,7 +5,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import make_policy_env
-from torchrl_a2.graph import insert_quantizers
+from torchrl_a2.modules.graph import insert_quantizers
 from torchrl_a2.modules import QBN, BalancedTernaryQuantizer, DOBNet, DOBNetConfig, Quantizer
 from torchrl_a2.training.qbn import fit_balanced_ternary, refine_codebook, train_quantizer
 

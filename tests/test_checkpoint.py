@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from torchrl_a2.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from torchrl_a2.core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from torchrl_a2.modules import DOBNet, DOBNetConfig, load_dobnet, save_dobnet
 
 
@@ -60,7 +60,7 @@ def test_atomic_write_keeps_previous_on_failure(tmp_path, monkeypatch):
 def test_every_registered_loader_resolves():
     import importlib
 
-    from torchrl_a2.checkpoint import LOADERS
+    from torchrl_a2.core.checkpoint import LOADERS
 
     for kind, entry in LOADERS.items():
         module, _, name = entry.partition(":")
@@ -71,8 +71,8 @@ def test_every_registered_loader_resolves():
                                        ("coarse", "QuantizedDOBNet"), ("axis_machine", "AxisMooreNet"),
                                        ("parity_gru", "ProbabilisticActor")])
 def test_load_returns_the_module_of_a_shipped_kind(name, cls):
-    from torchrl_a2.checkpoint import load, load_with_payload
-    from torchrl_a2.pretrained import load_pretrained, pretrained_path, pretrained_payload
+    from torchrl_a2.core.checkpoint import load, load_with_payload
+    from torchrl_a2.core.pretrained import load_pretrained, pretrained_path, pretrained_payload
 
     module, payload = load_with_payload(pretrained_path(name))
     assert type(module).__name__ == cls and type(load(pretrained_path(name))).__name__ == cls
@@ -82,9 +82,9 @@ def test_load_returns_the_module_of_a_shipped_kind(name, cls):
 
 
 def test_load_returns_the_module_of_each_written_kind(tmp_path):
-    from torchrl_a2.checkpoint import checkpoint_kind, load
+    from torchrl_a2.core.checkpoint import checkpoint_kind, load
     from torchrl_a2.controllers.hybrid import HybridController
-    from torchrl_a2.hybrid import save_hybrid
+    from torchrl_a2.explain.fitted_hybrid import save_hybrid
     from torchrl_a2.modules import BalancedTernaryQuantizer, action_quantizer, save_quantizer
     from torchrl_a2.modules.moore_net import (ActionLevels, MooreMachineNet, MooreMachineNetConfig,
                                               save_moore_machine_net)
@@ -102,7 +102,7 @@ def test_load_returns_the_module_of_each_written_kind(tmp_path):
 
 
 def test_load_refuses_an_unknown_kind_naming_the_file_and_the_kinds(tmp_path):
-    from torchrl_a2.checkpoint import load
+    from torchrl_a2.core.checkpoint import load
     from torchrl_a2.errors import A2Error
 
     save_checkpoint(tmp_path / "state.pt", "distill_state", {}, {})
@@ -123,7 +123,7 @@ class _Runs:
 
 
 def test_load_runs_no_code_from_the_file(tmp_path):
-    from torchrl_a2.checkpoint import load
+    from torchrl_a2.core.checkpoint import load
 
     marker = tmp_path / "ran"
     torch.save({"format": "torchrl_a2", "kind": "dobnet", "config": {}, "x": _Runs(marker)}, tmp_path / "evil.pt")
@@ -133,7 +133,7 @@ def test_load_runs_no_code_from_the_file(tmp_path):
 
 
 def test_cli_refuses_a_checkpoint_that_is_no_platform_policy(tmp_path):
-    from torchrl_a2.cli import resolve_policy
+    from torchrl_a2.pipeline.cli import resolve_policy
     from torchrl_a2.modules import action_quantizer, save_quantizer
 
     save_quantizer(tmp_path / "qbn.pt", action_quantizer(3, 2, seed=0))

@@ -3,7 +3,7 @@ import json
 
 import pytest
 
-from torchrl_a2.cli import main
+from torchrl_a2.pipeline.cli import main
 from torchrl_a2.presets import load_preset
 from torchrl_a2.presets.overrides import apply_overrides
 

@@ -4,11 +4,11 @@ import pytest
 import torch
 from torchrl.collectors import Collector
 
-from torchrl_a2.cli import main
+from torchrl_a2.pipeline.cli import main
 from torchrl_a2.controllers import DisturbanceObserverPD, SaturatedPD, ZeroController, make_reference
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import evaluate, make_policy_env, regulation_error
-from torchrl_a2.training.teacher import TeacherPolicy
+from torchrl_a2.controllers.teacher import TeacherPolicy
 
 
 def test_dob_estimate_is_last_step_disturbance():

@@ -8,13 +8,13 @@ import pytest
 import torch
 
 from torchrl_a2.analysis import MooreMachine, RecordsWriter, compact_records, load_records, minimize
-from torchrl_a2.artifacts import ArtifactError
-from torchrl_a2.devices import module_device, on_device, resolve_device
+from torchrl_a2.core.artifacts import ArtifactError
+from torchrl_a2.core.devices import module_device, on_device, resolve_device
 from torchrl_a2.evaluation import evaluate
-from torchrl_a2.extraction import distinct_codes, distinct_step_codes, record_quantized_codes
+from torchrl_a2.explain.extraction import distinct_codes, distinct_step_codes, record_quantized_codes
 from torchrl_a2.modules import DOBNet, DOBNetConfig, action_quantizer, hidden_quantizer
 from torchrl_a2.modules.quantization import BalancedTernaryQuantizer
-from torchrl_a2.quantized import QuantizedDOBNet
+from torchrl_a2.modules.quantized import QuantizedDOBNet
 
 needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 
@@ -122,7 +122,7 @@ def test_machine_policy_and_extraction_take_a_device(tmp_path):
 
 
 def test_checkpoints_written_on_the_cpu_are_unchanged():
-    from torchrl_a2.checkpoint import _on_cpu
+    from torchrl_a2.core.checkpoint import _on_cpu
     state = torch.nn.Linear(2, 2).state_dict()
     assert _on_cpu(state) is state  # nothing rebuilt: the file is byte for byte what it was
     payload = {"a": [torch.zeros(1), {"b": torch.ones(2)}], "c": 3}
@@ -130,7 +130,7 @@ def test_checkpoints_written_on_the_cpu_are_unchanged():
 
 
 def test_cli_device_option_exits_2_on_a_bad_value(capsys):
-    from torchrl_a2.cli import main
+    from torchrl_a2.pipeline.cli import main
     assert main(["evaluate", "--policy", "pd", "--episodes", "2", "--device", "tpu"]) == 2
     assert "device must be" in capsys.readouterr().err
     assert main(["evaluate", "--policy", "pd", "--episodes", "2", "--device", "cpu", "--json", "-"]) == 0
@@ -159,7 +159,7 @@ def test_extraction_and_machine_policy_on_cuda(tmp_path):
 
 @needs_cuda
 def test_a_checkpoint_written_on_cuda_loads_on_the_cpu(tmp_path):
-    from torchrl_a2.quantized import load_quantized, save_quantized
+    from torchrl_a2.modules.quantized import load_quantized, save_quantized
     qnet = _tiny_qnet().to("cuda")
     save_quantized(tmp_path / "q.pt", qnet)
     payload = torch.load(tmp_path / "q.pt", map_location="meta", weights_only=True)

@@ -4,12 +4,12 @@ import pytest
 import torch
 from tensordict import TensorDictBase
 
-from torchrl_a2.artifacts import load_torch
+from torchrl_a2.core.artifacts import load_torch
 from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.modules import (DOBNet, DOBNetConfig, action_quantizer, hidden_quantizer, observation_quantizer,
                                 save_dobnet)
 from torchrl_a2.presets import load_preset
-from torchrl_a2.quantized import QuantizedDOBNet
+from torchrl_a2.modules.quantized import QuantizedDOBNet
 from torchrl_a2.training import (ActorCriticConfig, BackpropConfig, CoarseCodeConfig, DistillConfig, ImitationConfig,
                                  backprop_finetune, distill, imitate, train_actor_critic, train_coarse_codes)
 from torchrl_a2.training.qbn import collect_rollout_data, fit_balanced_ternary, train_quantizer

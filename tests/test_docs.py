@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from torchrl_a2.cli import main as cli_main
+from torchrl_a2.pipeline.cli import main as cli_main
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 BLOCK = re.compile(r"```(python|bash)\n(.*?)```", re.S)
@@ -40,7 +40,7 @@ def test_docs_page_runs(page, tmp_path, monkeypatch):
 
 
 def test_heavy_commands_parse():
-    from torchrl_a2.cli import build_parser
+    from torchrl_a2.pipeline.cli import build_parser
     parser = build_parser()
     for page in PAGES:
         for lang, code in _blocks(page):

@@ -11,7 +11,7 @@ import pytest
 
 from torchrl_a2.evaluation import evaluate
 from torchrl_a2.modules import BalancedTernaryQuantizer, load_dobnet
-from torchrl_a2.quantized import load_quantized
+from torchrl_a2.modules.quantized import load_quantized
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -98,6 +98,6 @@ def test_hybrid_controller_example(tmp_path):
     out = run("hybrid_controller.py", "--out", str(tmp_path / "h"), tmp_path=tmp_path)
     # Read off the net, it regulates better than DOB+PD, worse than the net (1000 fixed-seed episodes).
     assert _mean_r(out, "DOB-net") < _mean_r(out, "hybrid controller") < _mean_r(out, "DOB + PD")
-    from torchrl_a2.hybrid import load_hybrid
+    from torchrl_a2.explain.fitted_hybrid import load_hybrid
     ctrl = load_hybrid(tmp_path / "h" / "controller.pt")
     assert evaluate(ctrl, episodes=200, seed=0).summary()["regulation_error"]["mean"] < _mean_r(out, "DOB + PD")

@@ -122,7 +122,7 @@ def test_random_bytes_as_machine_files(tmp_path_factory, raw, head):
 def _tiny_checkpoints(root):
     from torchrl_a2.modules import (BalancedTernaryQuantizer, DOBNet, DOBNetConfig, action_quantizer, hidden_quantizer,
                                     save_dobnet, save_quantizer)
-    from torchrl_a2.quantized import QuantizedDOBNet, save_quantized
+    from torchrl_a2.modules.quantized import QuantizedDOBNet, save_quantized
 
     torch.manual_seed(0)
     net = DOBNet(DOBNetConfig(hidden_size=8, head_cells=(8,), critic_cells=(8,), aux_horizons=(0,)))
@@ -131,19 +131,19 @@ def _tiny_checkpoints(root):
     q = QuantizedDOBNet(net, BalancedTernaryQuantizer.fit(torch.randn(64, 6), 8, "observation"),
                         action_quantizer(3, 2, seed=0), hidden_quantizer(8, 6, (16,), (16,), seed=0))
     save_quantized(root / "quantized_dobnet.pt", q)
-    from torchrl_a2.pretrained import pretrained_path
+    from torchrl_a2.core.pretrained import pretrained_path
     shutil.copy(pretrained_path("axis_machine"), root / "axis_moore_net.pt")
     from torchrl_a2.controllers.hybrid import HybridController
-    from torchrl_a2.hybrid import save_hybrid
+    from torchrl_a2.explain.fitted_hybrid import save_hybrid
     save_hybrid(root / "hybrid_controller.pt", HybridController(torch.randn(3, 5), torch.randn(3, 3, 4, 3),
                                                                 torch.randn(3, 3, 3)))
 
 
 def _loaders():
-    from torchrl_a2.checkpoint import load_checkpoint
-    from torchrl_a2.hybrid import load_hybrid
+    from torchrl_a2.core.checkpoint import load_checkpoint
+    from torchrl_a2.explain.fitted_hybrid import load_hybrid
     from torchrl_a2.modules import load_axis_machine, load_dobnet, load_quantizer
-    from torchrl_a2.quantized import load_quantized
+    from torchrl_a2.modules.quantized import load_quantized
 
     return {"dobnet": load_dobnet, "qbn": load_quantizer, "quantized_dobnet": load_quantized,
             "axis_moore_net": load_axis_machine, "hybrid_controller": load_hybrid, "any": load_checkpoint}
@@ -151,7 +151,7 @@ def _loaders():
 
 @pytest.fixture(scope="module")
 def checkpoints(tmp_path_factory):
-    from torchrl_a2.artifacts import load_torch
+    from torchrl_a2.core.artifacts import load_torch
 
     root = tmp_path_factory.mktemp("ckpt")
     _tiny_checkpoints(root)
@@ -194,7 +194,7 @@ def wrong_payload(draw, payloads):
 
 
 def _check_wrong_payload(checkpoints, case, tmp_path_factory):
-    from torchrl_a2.artifacts import save_torch
+    from torchrl_a2.core.artifacts import save_torch
 
     _, payloads = checkpoints
     kind, payload = case
@@ -253,7 +253,7 @@ def _tensor(v):
 
 
 def _check_config_value(case, tmp_path_factory):
-    from torchrl_a2.artifacts import save_torch
+    from torchrl_a2.core.artifacts import save_torch
 
     kind, payload = case
     path = save_torch(tmp_path_factory.mktemp("v") / f"{kind}.pt", payload)
@@ -365,7 +365,7 @@ def mutated_sweep(draw):
 
 
 def _check_sweep(tmp_path_factory, sweep):
-    from torchrl_a2.sweep import load_sweep
+    from torchrl_a2.pipeline.sweep import load_sweep
 
     path = tmp_path_factory.mktemp("s") / "sweep.json"
     path.write_text(json.dumps(sweep))

@@ -18,7 +18,7 @@ from torchrl.objectives.value import GAE
 
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import make_policy_env
-from torchrl_a2.graph import find_quantizers, insert_quantizers, policy_keys, strip_quantizers
+from torchrl_a2.modules.graph import find_quantizers, insert_quantizers, policy_keys, strip_quantizers
 from torchrl_a2.modules import (
     DOBNet,
     DOBNetConfig,

@@ -9,7 +9,7 @@ import torch
 
 from torchrl_a2.analysis import (KeyMooreMachine, MooreMachine, ReducedMooreMachine, RecordsWriter, compact_records,
                                  load_machine, load_records, minimize, synthetic_machine_data)
-from torchrl_a2.checkpoint import CheckpointError, load_checkpoint
+from torchrl_a2.core.checkpoint import CheckpointError, load_checkpoint
 from torchrl_a2.errors import A2Error, ArtifactError, MachineFileError, RecordsError, SweepConfigError
 
 
@@ -171,7 +171,7 @@ def _sweep_file(tmp_path, sweep):
 
 
 def test_sweep_files_are_checked_before_they_are_expanded(tmp_path):
-    from torchrl_a2.sweep import MAX_SWEEP_CONFIGURATIONS, load_sweep
+    from torchrl_a2.pipeline.sweep import MAX_SWEEP_CONFIGURATIONS, load_sweep
 
     cases = [({"grid": {"../../x": [1]}}, r"grid option '../../x' is not a dotted option name"),
              ({"grid": {"bogus": [1, 2]}}, r"grid option 'bogus': unknown run config option 'bogus'"),
@@ -193,9 +193,9 @@ def test_sweep_files_are_checked_before_they_are_expanded(tmp_path):
 
 
 def test_a_checkpoint_with_one_infinite_weight_is_refused_naming_the_parameter(tmp_path):
-    from torchrl_a2.artifacts import load_torch, save_torch
+    from torchrl_a2.core.artifacts import load_torch, save_torch
     from torchrl_a2.modules import load_dobnet
-    from torchrl_a2.pretrained import pretrained_path
+    from torchrl_a2.core.pretrained import pretrained_path
 
     payload = load_torch(pretrained_path("dobnet"))
     name = next(k for k, v in payload["state_dict"].items() if v.is_floating_point())
@@ -208,7 +208,7 @@ def test_a_checkpoint_with_one_infinite_weight_is_refused_naming_the_parameter(t
 
 
 def test_a_checkpoint_of_the_wrong_structure_is_refused(tmp_path):
-    from torchrl_a2.artifacts import save_torch
+    from torchrl_a2.core.artifacts import save_torch
     from torchrl_a2.modules import load_dobnet
 
     cases = [({"format": "torchrl_a2", "kind": "dobnet", "config": [1], "state_dict": {}}, "'config' must be a dict"),
@@ -229,7 +229,7 @@ def test_a_checkpoint_of_the_wrong_structure_is_refused(tmp_path):
 # --- values inside a checkpoint's config: checked, never allocated before they are ---------------
 def _saved_with(tmp_path, name, kind, payload, section, key, value):
     """A copy of ``payload`` with ``payload[section...][key] = value``, saved as ``name``."""
-    from torchrl_a2.artifacts import save_torch
+    from torchrl_a2.core.artifacts import save_torch
     payload = {**payload, section[0]: json.loads(json.dumps(payload[section[0]], default=list))
                if section[0] == "config" else dict(payload[section[0]])}
     node = payload
@@ -241,13 +241,13 @@ def _saved_with(tmp_path, name, kind, payload, section, key, value):
 
 @pytest.fixture(scope="module")
 def module_checkpoints(tmp_path_factory):
-    from torchrl_a2.artifacts import load_torch
+    from torchrl_a2.core.artifacts import load_torch
     from torchrl_a2.controllers.hybrid import HybridController
-    from torchrl_a2.hybrid import save_hybrid
+    from torchrl_a2.explain.fitted_hybrid import save_hybrid
     from torchrl_a2.modules import DOBNet, DOBNetConfig, action_quantizer, hidden_quantizer, save_dobnet, save_quantizer
     from torchrl_a2.modules import BalancedTernaryQuantizer
-    from torchrl_a2.pretrained import pretrained_path
-    from torchrl_a2.quantized import QuantizedDOBNet, save_quantized
+    from torchrl_a2.core.pretrained import pretrained_path
+    from torchrl_a2.modules.quantized import QuantizedDOBNet, save_quantized
 
     root = tmp_path_factory.mktemp("modules")
     net = DOBNet(DOBNetConfig(hidden_size=8, head_cells=(8,), critic_cells=(8,), aux_horizons=(0,)))
@@ -264,9 +264,9 @@ def module_checkpoints(tmp_path_factory):
 
 
 def _loader(kind):
-    from torchrl_a2.hybrid import load_hybrid
+    from torchrl_a2.explain.fitted_hybrid import load_hybrid
     from torchrl_a2.modules import load_axis_machine, load_dobnet, load_quantizer
-    from torchrl_a2.quantized import load_quantized
+    from torchrl_a2.modules.quantized import load_quantized
     return {"dobnet": load_dobnet, "qbn": load_quantizer, "quantized_dobnet": load_quantized,
             "axis_moore_net": load_axis_machine, "hybrid_controller": load_hybrid}[kind]
 
@@ -316,7 +316,7 @@ def test_a_bad_value_inside_a_checkpoints_config_is_refused_naming_file_and_fiel
 
 
 def test_a_valid_checkpoint_still_loads_after_the_checks(module_checkpoints, tmp_path):
-    from torchrl_a2.artifacts import save_torch
+    from torchrl_a2.core.artifacts import save_torch
     for kind, payload in module_checkpoints.items():
         loaded = _loader(kind)(save_torch(tmp_path / f"{kind}.pt", payload))
         module = loaded[0] if isinstance(loaded, tuple) else loaded

@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 
-import torchrl_a2.pipeline as pipeline
-from torchrl_a2.artifacts import SCHEMA_VERSION, file_digest
-from torchrl_a2.cli import main
+import torchrl_a2.pipeline.stages as pipeline
+from torchrl_a2.core.artifacts import SCHEMA_VERSION, file_digest
+from torchrl_a2.pipeline.cli import main
 from torchrl_a2.errors import RunDirectoryError
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -98,7 +98,7 @@ def test_train_out_that_is_a_file_a_foreign_directory_or_has_a_link_out_is_refus
 
 
 def test_train_out_of_a_previous_training_passes_the_check():
-    from torchrl_a2.cli import _train_entry
+    from torchrl_a2.pipeline.cli import _train_entry
     for name in ("dobnet.pt", "logs", "distill_state.pt", "ppo_state.pt"):
         assert _train_entry(name), name
     assert not _train_entry("config.json")
@@ -142,7 +142,7 @@ def _sweep_file(tmp_path, sweep=_SWEEP) -> Path:
 
 
 def test_sweep_out_that_is_a_file_a_run_or_another_sweep_is_refused(tmp_path, capsys):
-    from torchrl_a2.sweep import check_sweep_directory
+    from torchrl_a2.pipeline.sweep import check_sweep_directory
     config = _sweep_file(tmp_path)
     afile = tmp_path / "notes.txt"
     afile.write_text("mine")
@@ -212,7 +212,7 @@ def test_a_newer_schema_of_metrics_or_hybrid_summary_is_refused_and_the_old_one_
 
 def test_the_evaluation_writes_its_schema(tmp_path):
     from test_pipeline import _tiny_checkpoints
-    from torchrl_a2.comparison import compare_policies
+    from torchrl_a2.evaluation.comparison import compare_policies
     dpath, qpath = _tiny_checkpoints(tmp_path)
     compare_policies(tmp_path / "evaluation", dpath, qpath, {"episodes": 2, "seed": 0, "references": ["pd"]},
                      {"max_steps": 10}, progress=False)

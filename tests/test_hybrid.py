@@ -8,8 +8,8 @@ from torchrl_a2.controllers import make_reference
 from torchrl_a2.controllers.hybrid import LINEAR, HybridController, axis_modes, hybrid_features
 from torchrl_a2.envs import DisturbedPlatformEnv
 from torchrl_a2.evaluation import evaluate, make_policy_env
-from torchrl_a2.hybrid import HybridConfig, fit_guards, fit_hybrid, load_hybrid, save_hybrid
-from torchrl_a2.pretrained import load_pretrained
+from torchrl_a2.explain.fitted_hybrid import HybridConfig, fit_guards, fit_hybrid, load_hybrid, save_hybrid
+from torchrl_a2.core.pretrained import load_pretrained
 
 TINY_HYBRID = {"episodes": 32, "rounds": 1, "validation_episodes": 16, "min_steps": 20, "figure_episodes": 4}
 
@@ -78,15 +78,15 @@ def test_bad_input_is_refused_naming_the_key_and_shape(fitted, tmp_path):
     save_hybrid(tmp_path / "hybrid.pt", ctrl, fit)
     loaded = load_hybrid(tmp_path / "hybrid.pt")
     assert torch.equal(loaded.law, ctrl.law) and loaded.parameter_count() == ctrl.parameter_count() == 150
-    from torchrl_a2.checkpoint import CheckpointError
-    from torchrl_a2.pretrained import pretrained_path
+    from torchrl_a2.core.checkpoint import CheckpointError
+    from torchrl_a2.core.pretrained import pretrained_path
     with pytest.raises(CheckpointError, match="expected 'hybrid_controller'"):
         load_hybrid(pretrained_path("dobnet"))
 
 
 @pytest.mark.slow
 def test_hybrid_command_and_pipeline_stage_write_summary_and_report(tmp_path):
-    from torchrl_a2.cli import main
+    from torchrl_a2.pipeline.cli import main
     from torchrl_a2.pipeline import default_config, run_pipeline
 
     config = default_config("axis_machine")  # the guards fitted to the DOB-net (the default's is the machine's)
@@ -102,7 +102,7 @@ def test_hybrid_command_and_pipeline_stage_write_summary_and_report(tmp_path):
     assert summary["episodes"] == 16 and set(summary["regulation_error"]) >= {"mean", "median", "q10", "q90"}
     assert set(summary["compared"]) >= {"dobnet", "quantized", "dob-pd", "dob-pd-lead"}
     assert summary["parameters"]["hybrid"] == 150 < summary["parameters"]["network"]
-    from torchrl_a2.artifacts import SCHEMA_VERSION
+    from torchrl_a2.core.artifacts import SCHEMA_VERSION
     assert summary["schema_version"] == SCHEMA_VERSION  # and the evaluation's, which it compares with
     assert json.loads((out / "evaluation" / "metrics.json").read_text())["schema_version"] == SCHEMA_VERSION
     assert (out / "stages" / "evaluate.json").exists()  # the comparison's evaluation ran first

@@ -7,7 +7,7 @@ import torch
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import make_policy_env
 from torchrl_a2.modules import DOBNet, DOBNetConfig, action_quantizer, hidden_quantizer, observation_quantizer
-from torchrl_a2.quantized import QuantizedDOBNet
+from torchrl_a2.modules.quantized import QuantizedDOBNet
 from torchrl_a2.training.imitate import ImitationConfig, imitate
 
 imitate_module = importlib.import_module("torchrl_a2.training.imitate")

@@ -1,9 +1,11 @@
 """The package's layering and size limits, read from the source (no module is imported).
 
-* no import cycle among the modules of :mod:`torchrl_a2.analysis` (imports inside functions
-  included), apart from the lazy upward imports listed in :data:`LAZY_UPWARD`;
-* :mod:`torchrl_a2.checkpoint` and :mod:`torchrl_a2.keys` are leaves: at import time the first
-  imports only the leaf modules :mod:`torchrl_a2.artifacts` and :mod:`torchrl_a2.errors`, the
+* every import points down :data:`LAYERS` (the pieces users compose below the machinery that runs
+  stages), no import-time cycle anywhere, and no cycle among the modules of
+  :mod:`torchrl_a2.analysis` even counting imports inside functions, apart from the lazy upward
+  imports listed in :data:`LAZY_UPWARD`;
+* :mod:`torchrl_a2.core.checkpoint` and :mod:`torchrl_a2.keys` are leaves: at import time the first
+  imports only the leaf modules :mod:`torchrl_a2.core.artifacts` and :mod:`torchrl_a2.errors`, the
   second nothing of the package (a loader is imported when a checkpoint of its kind is loaded);
 * no function over :data:`MAX_FUNCTION_LINES` lines (argument parsers excepted) and no
   ``__init__`` over :data:`MAX_INIT_PARAMETERS` parameters, but for today's, listed with their
@@ -43,11 +45,11 @@ LONG_FUNCTIONS = {
     "torchrl_a2/training/backprop.py::backprop_finetune": 77,
     "torchrl_a2/analysis/minimize/__init__.py::minimize": 75,
     "torchrl_a2/training/qbn.py::refine_codebook": 71,
-    "torchrl_a2/evaluation.py::evaluate": 68,
+    "torchrl_a2/evaluation/episodes.py::evaluate": 68,
     "torchrl_a2/training/qbn.py::collect_rollout_data": 67,
-    "torchrl_a2/graph.py::insert_quantizers": 66,
+    "torchrl_a2/modules/graph.py::insert_quantizers": 66,
     "torchrl_a2/analysis/recording.py::record_codes": 64,
-    "torchrl_a2/axis_extraction.py::extract_axis_machine": 64,
+    "torchrl_a2/explain/axis_extraction.py::extract_axis_machine": 64,
     "torchrl_a2/analysis/minimize/observations.py::_colour_observations": 61,
     "torchrl_a2/analysis/reduced.py::ReducedMooreMachine.verify": 61,
     "torchrl_a2/explain/imitate.py::imitate_policy": 61,
@@ -58,7 +60,7 @@ WIDE_INITS = {
     "torchrl_a2/analysis/reduced.py::ReducedMooreMachine.__init__": 19,
     "torchrl_a2/analysis/moore.py::MooreMachine.__init__": 15,
     "torchrl_a2/analysis/keymachine.py::KeyMooreMachine.__init__": 10,
-    "torchrl_a2/analysis/machine_policy.py::MachinePolicy.__init__": 9,
+    "torchrl_a2/explain/machine_policy.py::MachinePolicy.__init__": 9,
 }
 
 
@@ -135,6 +137,53 @@ def test_no_import_cycle_in_analysis():
     assert cycle is None, "import cycle in torchrl_a2.analysis: " + " -> ".join(cycle)
 
 
+#: The layers, lowest first: a module may import (at import time or inside a function) its own
+#: package and the packages of lower layers only. The pieces users compose sit below the machinery
+#: that runs stages (docs/architecture.md draws it).
+LAYERS = (
+    ("torchrl_a2.errors", "torchrl_a2.keys"),
+    ("torchrl_a2.core",),
+    ("torchrl_a2.presets", "torchrl_a2.envs"),
+    ("torchrl_a2.controllers", "torchrl_a2.modules", "torchrl_a2.analysis"),  # composed pieces
+    ("torchrl_a2.evaluation",),
+    ("torchrl_a2.training",),
+    ("torchrl_a2.explain",),
+    ("torchrl_a2.report",),
+    ("torchrl_a2.pipeline",),
+)
+
+
+def _package_of(module: str) -> str:
+    return ".".join(module.split(".")[:2])
+
+
+def test_every_import_points_down_the_layers():
+    rank = {package: i for i, layer in enumerate(LAYERS) for package in layer}
+    found = {p.name for p in PACKAGE.iterdir() if p.is_dir() and (p / "__init__.py").exists()}
+    found |= {f"torchrl_a2.{p.stem}" for p in PACKAGE.glob("*.py") if p.stem != "__init__"}
+    found = {f"torchrl_a2.{p}" if not p.startswith("torchrl_a2.") else p for p in found}
+    assert found <= set(rank), f"packages missing from LAYERS: {sorted(found - set(rank))}"
+    upward = []
+    for name, path in _modules(PACKAGE).items():
+        if name == "torchrl_a2":
+            continue
+        own = _package_of(name)
+        for target in _imports(path):
+            other = _package_of(target)
+            if other != own and other in rank and rank[other] >= rank[own]:
+                upward.append(f"{name} imports {target}")
+    assert not upward, "imports that do not point down the layers:\n" + "\n".join(sorted(upward))
+
+
+def test_no_import_cycle_among_modules():
+    """No cycle of import-time imports anywhere in the package."""
+    modules = _modules(PACKAGE)
+    graph = {name: {m for m in _imports(path, top_level_only=True) if m in modules and m != name}
+             for name, path in modules.items()}
+    cycle = _cycle(graph)
+    assert cycle is None, "import cycle: " + " -> ".join(cycle)
+
+
 def test_lazy_upward_imports_are_still_there():
     """An entry of LAZY_UPWARD whose import is gone is removed from the list."""
     modules = _modules(PACKAGE / "analysis")
@@ -143,8 +192,10 @@ def test_lazy_upward_imports_are_still_there():
 
 
 @pytest.mark.parametrize("module, allowed", [
-    ("checkpoint", {"torchrl_a2.artifacts", "torchrl_a2.errors"}),
-    ("artifacts", {"torchrl_a2.errors"}),
+    ("core/checkpoint", {"torchrl_a2.core.artifacts", "torchrl_a2.errors"}),
+    ("core/artifacts", {"torchrl_a2.errors"}),
+    ("core/devices", set()),
+    ("core/pretrained", set()),
     ("errors", set()),
     ("keys", set()),
 ])

@@ -7,7 +7,7 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import Compose, EnvBase, InitTracker, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from torchrl_a2.analysis.machine_policy import MachinePolicy, action_agreement
+from torchrl_a2.explain.machine_policy import MachinePolicy, action_agreement
 from torchrl_a2.analysis.minimize import minimize
 from torchrl_a2.analysis.moore import MooreMachine
 from torchrl_a2.analysis.synthetic import synthetic_machine_data
@@ -273,7 +273,7 @@ def test_decoded_value_fallback_picks_nearest_decoded_code(setup):
 def test_from_quantized_refuses_other_code_widths(setup):
     from torchrl_a2.modules import action_quantizer, observation_quantizer
     from torchrl_a2.modules import DOBNet, DOBNetConfig
-    from torchrl_a2.quantized import QuantizedDOBNet
+    from torchrl_a2.modules.quantized import QuantizedDOBNet
 
     synth, reduced = setup
     width = reduced.observation_index.width
@@ -380,7 +380,7 @@ import numpy as np, torch
 torch.set_flush_denormal(True)  # as a user's script may do; SciPy's k-d tree build crashed under it
 from tensordict import TensorDict
 from torchrl_a2.analysis import MooreMachine, minimize, synthetic_machine_data
-from torchrl_a2.analysis.machine_policy import MachinePolicy
+from torchrl_a2.explain.machine_policy import MachinePolicy
 synth = synthetic_machine_data(n_states=6, n_actions=4, n_symbols=8, n_episodes=60, n_steps=40,
                                hidden_codes_per_state=5, observation_codes_per_symbol=20, observation_width=16, seed=0)
 reduced = minimize(MooreMachine.from_rollouts(synth.data))
@@ -409,7 +409,7 @@ def test_nearest_code_fallback_survives_flush_to_zero():
 
 
 def test_nearest_rows_is_the_exhaustive_argmin():
-    from torchrl_a2.analysis.machine_policy import nearest_rows
+    from torchrl_a2.explain.machine_policy import nearest_rows
 
     rng = np.random.default_rng(1)
     points, query = rng.normal(size=(300, 5)), rng.normal(size=(50, 5))

@@ -201,7 +201,7 @@ def test_dobnet_modes_on_held_out_episodes():
     import torch
     from torchrl_a2.controllers.hybrid import AXIS_MODES, axis_modes, hybrid_features
     from torchrl_a2.evaluation import evaluate
-    from torchrl_a2.pretrained import load_pretrained
+    from torchrl_a2.core.pretrained import load_pretrained
 
     td = evaluate(load_pretrained("dobnet").policy, episodes=100, seed=5, return_trajectories=True).rollout
     action = td["action"].clamp(-2, 2)

@@ -4,8 +4,8 @@ import pytest
 
 from torchrl_a2.modules import DOBNet, DOBNetConfig, action_quantizer, hidden_quantizer, observation_quantizer, save_dobnet
 from torchrl_a2.pipeline import Run, StageMismatch, run_pipeline, run_stage
-from torchrl_a2.quantized import QuantizedDOBNet, load_quantized, save_quantized
-from torchrl_a2.extraction import extract_machine, record_quantized_codes
+from torchrl_a2.modules.quantized import QuantizedDOBNet, load_quantized, save_quantized
+from torchrl_a2.explain.extraction import extract_machine, record_quantized_codes
 
 TINY_NET = {"hidden_size": 8, "head_cells": [8], "critic_cells": [8], "aux_horizons": [0]}
 
@@ -47,7 +47,7 @@ def test_extract_machine_artifacts(tmp_path):
 @pytest.mark.slow
 def test_pipeline_on_given_checkpoints_skips_and_refuses(tmp_path, monkeypatch):
     dpath, qpath = _tiny_checkpoints(tmp_path)
-    import torchrl_a2.pipeline as pipeline
+    import torchrl_a2.pipeline.stages as pipeline
     monkeypatch.setattr(pipeline, "_shipped", lambda name: dpath if name == "dobnet" else qpath)
     config = pipeline.default_config("quantized")
     config["evaluate"] = {"episodes": 4, "seed": 0}
@@ -68,7 +68,7 @@ def test_pipeline_on_given_checkpoints_skips_and_refuses(tmp_path, monkeypatch):
     with pytest.raises(StageMismatch, match="--force"):
         run_pipeline(out, other, progress=False)
     (out / "report.md").unlink()
-    from torchrl_a2.cli import main
+    from torchrl_a2.pipeline.cli import main
     assert main(["report", str(out)]) == 0 and (out / "report.md").exists()
 
 
@@ -105,10 +105,10 @@ def test_shipped_coarse_net_has_codes_that_repeat_and_a_machine_that_can_be_chec
     machine, falling back through the transitions recorded from its state, agrees with the net far
     more often than through the observation groups (measured on 20 held-out episodes)."""
     from torchrl_a2.analysis.io import load_machine
-    from torchrl_a2.analysis.machine_policy import MachinePolicy
+    from torchrl_a2.explain.machine_policy import MachinePolicy
     from torchrl_a2.envs import PlatformConfig
-    from torchrl_a2.extraction import ExtractConfig, _machine_as_policy
-    from torchrl_a2.pretrained import load_pretrained
+    from torchrl_a2.explain.extraction import ExtractConfig, _machine_as_policy
+    from torchrl_a2.core.pretrained import load_pretrained
 
     cfg = {"episodes": 60, "key_episodes": 10, "diagram_episodes": 0, "policy_episodes": 20}
     summary_path = run_stage("extract", {"extract": cfg}, tmp_path / "run", "coarse", progress=False)
@@ -129,8 +129,8 @@ def test_shipped_coarse_net_has_codes_that_repeat_and_a_machine_that_can_be_chec
 
 
 def test_pipeline_explains_the_shipped_quantized_net_it_names(tmp_path, monkeypatch, capsys):
-    import torchrl_a2.pipeline as pipeline
-    from torchrl_a2.cli import main
+    import torchrl_a2.pipeline.stages as pipeline
+    from torchrl_a2.pipeline.cli import main
 
     asked = []
 
@@ -162,7 +162,7 @@ def test_pipeline_explains_the_shipped_quantized_net_it_names(tmp_path, monkeypa
 def test_pipeline_explains_the_shipped_axis_machine(tmp_path):
     """``explain: axis_machine``: the per-axis Moore machine network is evaluated beside the DOB-net
     and the near-lossless quantized net, and its machine is read off its axis-episodes."""
-    import torchrl_a2.pipeline as pipeline
+    import torchrl_a2.pipeline.stages as pipeline
 
     config = pipeline.default_config("axis_machine")
     config["evaluate"] = {"episodes": 16, "seed": 0, "references": ["dob-pd"]}

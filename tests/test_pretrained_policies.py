@@ -12,7 +12,7 @@ from torchrl.envs.utils import check_env_specs
 from torchrl_a2.envs.masked import CARTPOLE_VISIBLE, SelectObservationEntries, masked_cartpole_env
 from torchrl_a2.envs.memory import ModularCountEnv, minimal_moore_states
 from torchrl_a2.modules.recurrent_policies import episode_returns, load_recurrent_policy, with_recurrent_transforms
-from torchrl_a2.pretrained import RECURRENT_PRETRAINED, load_pretrained, pretrained_path, pretrained_payload
+from torchrl_a2.core.pretrained import RECURRENT_PRETRAINED, load_pretrained, pretrained_path, pretrained_payload
 
 HELD_OUT_SEED = 20_000
 # Measured on the shipped masked-CartPole policy: mean return of 20 episodes of seed 20_000 (500 is the cap).

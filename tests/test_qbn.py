@@ -6,7 +6,7 @@ import torch
 from torchrl.data import ReplayBuffer
 
 from torchrl_a2.envs import PlatformConfig
-from torchrl_a2.graph import insert_quantizers
+from torchrl_a2.modules.graph import insert_quantizers
 from torchrl_a2.modules import DOBNet, DOBNetConfig, action_quantizer, hidden_quantizer, observation_quantizer
 from torchrl_a2.training.qbn import (collect_rollout_data, load_rollout_data, recursive_loss, refine_codebook,
                                     train_quantizer)

@@ -4,9 +4,9 @@ import json
 import pytest
 import torch
 
-from torchrl_a2.checkpoint import load_checkpoint
+from torchrl_a2.core.checkpoint import load_checkpoint
 from torchrl_a2.modules import BalancedTernaryQuantizer, DOBNet, DOBNetConfig, save_dobnet
-from torchrl_a2.quantized import load_quantized
+from torchrl_a2.modules.quantized import load_quantized
 from torchrl_a2.training.quantize import quantize_dobnet
 
 TINY_IMITATION = {"method": "imitate", "rounds": 1, "episodes_per_round": 4, "updates_per_round": 2, "batch_size": 2,
@@ -100,7 +100,7 @@ def test_finetune_stages_run_in_order_and_backprop_keeps_the_quantizers(tmp_path
 
     from torchrl_a2.envs import PlatformConfig
     from torchrl_a2.modules import action_quantizer, hidden_quantizer, observation_quantizer
-    from torchrl_a2.quantized import QuantizedDOBNet
+    from torchrl_a2.modules.quantized import QuantizedDOBNet
     from torchrl_a2.training.quantize import _finetune, _finetune_plan
 
     net = DOBNet(DOBNetConfig(hidden_size=8, head_cells=(8,), critic_cells=(8,)), max_steps=20)

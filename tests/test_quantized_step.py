@@ -9,7 +9,7 @@ from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import make_policy_env
 from torchrl_a2.modules import DOBNet, DOBNetConfig, action_quantizer, hidden_quantizer
 from torchrl_a2.modules.quantization import BalancedTernaryQuantizer
-from torchrl_a2.quantized import QuantizedDOBNet
+from torchrl_a2.modules.quantized import QuantizedDOBNet
 from torchrl_a2.training.quantize import closed_loop_hidden
 
 PLATFORM = PlatformConfig(max_steps=20)

@@ -20,12 +20,12 @@ import pytest
 import torch
 
 import torchrl_a2
-from torchrl_a2.artifacts import ArtifactError, atomic_write_json, atomic_write_text, load_torch, save_torch
-from torchrl_a2.checkpoint import CheckpointError, save_checkpoint
+from torchrl_a2.core.artifacts import ArtifactError, atomic_write_json, atomic_write_text, load_torch, save_torch
+from torchrl_a2.core.checkpoint import CheckpointError, save_checkpoint
 from torchrl_a2.envs import DisturbedPlatformEnv
 from torchrl_a2.modules import DOBNet, DOBNetConfig, QBN, action_quantizer, hidden_quantizer, save_dobnet
 from torchrl_a2.modules.quantization import BalancedTernaryQuantizer
-from torchrl_a2.quantized import QuantizedDOBNet, load_quantized, save_quantized
+from torchrl_a2.modules.quantized import QuantizedDOBNet, load_quantized, save_quantized
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = Path(torchrl_a2.__file__).parent
@@ -119,7 +119,7 @@ def test_crafted_checkpoint_is_refused_and_runs_nothing(tmp_path, capsys):
         load_torch(path)
     assert not marker.exists()
     # The CLI's door: `torchrl-a2 evaluate --policy some.pt`.
-    from torchrl_a2.cli import main
+    from torchrl_a2.pipeline.cli import main
     assert main(["evaluate", "--policy", str(path), "--episodes", "2"]) == 1  # the file cannot be used
     assert "evil.pt" in capsys.readouterr().err
     assert not marker.exists()
@@ -130,7 +130,7 @@ def test_crafted_checkpoint_is_refused_and_runs_nothing(tmp_path, capsys):
 
 def test_shipped_checkpoints_and_payloads_round_trip_safely(tmp_path):
     from tensordict import TensorDict
-    from torchrl_a2.pretrained import load_pretrained
+    from torchrl_a2.core.pretrained import load_pretrained
     assert type(load_pretrained("dobnet")).__name__ == "DOBNet"
     assert type(load_pretrained("quantized")).__name__ == "QuantizedDOBNet"
     td = TensorDict(a=torch.arange(6.).view(2, 3), nested=TensorDict(b=torch.ones(2, 1), batch_size=[2]), batch_size=[2])
@@ -197,7 +197,7 @@ def test_written_files_follow_the_umask(tmp_path, mask):
 
 # --- refuse early, write nothing ------------------------------------------------------------------
 def test_quantizer_widths_are_checked_at_insertion():
-    from torchrl_a2.graph import insert_quantizers
+    from torchrl_a2.modules.graph import insert_quantizers
     net = DOBNet(DOBNetConfig(hidden_size=8, head_cells=(8,)))
     with pytest.raises(ValueError, match="in_features=5.*'observation' with width 6"):
         insert_quantizers(net.policy, observation=QBN(5, 8, role="observation"))
@@ -235,7 +235,7 @@ def test_resumed_quantize_refuses_a_quantizer_of_another_kind_or_width(tmp_path)
 
 
 def test_refused_stage_leaves_the_run_directory_untouched(tmp_path, capsys):
-    from torchrl_a2.cli import main
+    from torchrl_a2.pipeline.cli import main
     out = tmp_path / "run"
     dobnet = tmp_path / "dobnet.pt"
     save_dobnet(dobnet, DOBNet(DOBNetConfig(hidden_size=8, head_cells=(8,))))
@@ -271,7 +271,7 @@ def _tiny_run_config():
 
 def _artifact_digests(root: Path) -> dict:
     """Digests of a run's artifacts, leaving out what holds wall times (logs, records, timing fields)."""
-    from torchrl_a2.artifacts import file_digest
+    from torchrl_a2.core.artifacts import file_digest
     out = {}
     for path in sorted(root.rglob("*")):
         rel = str(path.relative_to(root))
@@ -350,7 +350,7 @@ _PIPELINE_SCRIPT = textwrap.dedent("""
     from pathlib import Path
     import torch
     torch.set_num_threads(1)
-    import torchrl_a2.pipeline as pipeline
+    import torchrl_a2.pipeline.stages as pipeline
     dobnet, quantized, out, config = sys.argv[1:5]
     pipeline._shipped = lambda name: Path(dobnet if name == "dobnet" else quantized)
     pipeline.run_pipeline(out, json.loads(config), progress=False)
@@ -374,7 +374,7 @@ def test_pipeline_killed_during_extraction_resumes_to_the_same_report(tmp_path, 
     script = tmp_path / "run.py"
     script.write_text(_PIPELINE_SCRIPT)
     args = [sys.executable, str(script), str(dpath), str(qpath)]
-    import torchrl_a2.pipeline as pipeline
+    import torchrl_a2.pipeline.stages as pipeline
     monkeypatch.setattr(pipeline, "_shipped", lambda name: dpath if name == "dobnet" else qpath)
     pipeline.run_pipeline(tmp_path / "whole", config, progress=False)
     killed = tmp_path / "killed"
@@ -395,7 +395,7 @@ def test_pipeline_killed_during_extraction_resumes_to_the_same_report(tmp_path, 
 
 @pytest.mark.slow
 def test_corrupted_artifact_is_detected_and_the_stage_redone_or_refused(tmp_path, monkeypatch, capsys):
-    import torchrl_a2.pipeline as pipeline
+    import torchrl_a2.pipeline.stages as pipeline
     dpath, qpath = _tiny_checkpoints(tmp_path)
     monkeypatch.setattr(pipeline, "_shipped", lambda name: dpath if name == "dobnet" else qpath)
     config = _shipped_config(TINY_EXTRACT)
@@ -416,13 +416,13 @@ def test_corrupted_artifact_is_detected_and_the_stage_redone_or_refused(tmp_path
     episodes.write_bytes(episodes.read_bytes()[:100])
     with pytest.raises(ValueError, match="episodes.pt does not match the checksum"):
         pipeline.stage_report(pipeline.Run(out, json.loads((out / "config.json").read_text())))
-    from torchrl_a2.cli import main
+    from torchrl_a2.pipeline.cli import main
     assert main(["report", str(out)]) == 1
     assert "episodes.pt does not match" in capsys.readouterr().err
 
 
 def test_a_write_that_fails_midway_leaves_the_previous_file(tmp_path, monkeypatch):
-    from torchrl_a2 import artifacts
+    from torchrl_a2.core import artifacts
     path = tmp_path / "metrics.json"
     atomic_write_json(path, {"old": True})
     save_checkpoint(tmp_path / "net.pt", "demo", {"v": 1}, {"state_dict": {"w": torch.ones(3)}})
@@ -467,7 +467,7 @@ def test_figures_choose_no_backend_and_draw_into_given_axes(tmp_path):
 
 
 def test_exit_codes_are_the_same_for_the_same_kind_of_error_in_every_command(tmp_path, capsys):
-    from torchrl_a2.cli import main
+    from torchrl_a2.pipeline.cli import main
 
     missing = str(tmp_path / "missing.pt")
     out = str(tmp_path / "run")

@@ -18,8 +18,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-import torchrl_a2.pipeline as pipeline
-from torchrl_a2.artifacts import file_digest
+import torchrl_a2.pipeline.stages as pipeline
+from torchrl_a2.core.artifacts import file_digest
 from torchrl_a2.errors import A2Error, ArtifactError, RunDirectoryError, RunLocked, SchemaError
 from torchrl_a2.pipeline import Run, StageMismatch
 
@@ -49,7 +49,7 @@ def test_out_that_is_a_file_a_foreign_directory_or_a_list_config_is_refused(tmp_
     (listed / "config.json").write_text("[1, 2]")
     with pytest.raises(RunDirectoryError, match="config.json holds a JSON list, not a run config"):
         Run(listed, {"name": "x"})
-    from torchrl_a2.cli import main
+    from torchrl_a2.pipeline.cli import main
     assert main(["extract", "--out", str(listed), "--no-progress"]) == 2
     assert "holds a JSON list, not a run config" in capsys.readouterr().err
     assert (listed / "config.json").read_text() == "[1, 2]" and sorted(os.listdir(listed)) == ["config.json"]
@@ -108,7 +108,7 @@ def test_a_second_process_is_refused_at_once_and_the_lock_dies_with_its_holder(t
                                             r"its lock"):
             Run(root, config)
         assert time.perf_counter() - t < 1.0  # refused at once, not after waiting
-        from torchrl_a2.cli import main
+        from torchrl_a2.pipeline.cli import main
         assert main(["extract", "--out", str(root), "--no-progress"]) == 2
         assert f"in use by another run: process {holder.pid}" in capsys.readouterr().err
         assert not list((root / "stages").glob("*.json"))  # the refused run wrote nothing
@@ -125,7 +125,7 @@ _PIPELINE = textwrap.dedent("""
     from pathlib import Path
     import torch
     torch.set_num_threads(1)
-    import torchrl_a2.pipeline as pipeline
+    import torchrl_a2.pipeline.stages as pipeline
     dobnet, quantized, out, config = sys.argv[1:5]
     pipeline._shipped = lambda name: Path(dobnet if name == "dobnet" else quantized)
     pipeline.run_pipeline(out, json.loads(config), progress=False)
@@ -242,7 +242,7 @@ def test_a_newer_schema_is_refused_with_what_to_do(tmp_path, monkeypatch, capsys
     record_path.write_text(json.dumps(record))
     summary_path = root / "machine" / "summary.json"
     _rewrite(root, summary_path, {**json.loads(summary_path.read_text()), "schema_version": 7})
-    from torchrl_a2.cli import main
+    from torchrl_a2.pipeline.cli import main
     assert main(["report", str(root)]) == 1
     assert "summary.json: a machine summary of schema_version 7, newer than" in capsys.readouterr().err
 
@@ -259,7 +259,7 @@ def _rewrite(root: Path, path: Path, obj) -> None:
 
 # --- the report validates what it reads ------------------------------------------------------------
 def test_the_report_refuses_a_malformed_summary_or_metrics_naming_file_and_field(tmp_path, monkeypatch, capsys):
-    from torchrl_a2.cli import main
+    from torchrl_a2.pipeline.cli import main
     root, _ = _previous_release(tmp_path, monkeypatch)
     summary_path = root / "machine" / "summary.json"
     summary = json.loads(summary_path.read_text())
@@ -296,7 +296,7 @@ def _distinct_codes(n: int, width: int = 12) -> torch.Tensor:
 
 def test_a_tree_of_the_recording_is_reported_as_such(tmp_path, monkeypatch):
     from torchrl_a2.analysis import MooreMachine
-    from torchrl_a2.extraction import is_tree_of_recording, recorded_steps, tree_warning
+    from torchrl_a2.explain.extraction import is_tree_of_recording, recorded_steps, tree_warning
     e, t = 4, 50  # every step a new hidden code, as the near-lossless net's 80,000 steps
     hidden = _distinct_codes(e * t + 1)
     data = TensorDict({"hidden_code": hidden[1:].reshape(e, t, -1),
@@ -325,7 +325,7 @@ def test_a_tree_of_the_recording_is_reported_as_such(tmp_path, monkeypatch):
 def test_the_extraction_summary_carries_its_schema_and_warnings(tmp_path):
     sys.path.insert(0, str(Path(__file__).parent))
     from test_pipeline import _tiny_checkpoints
-    from torchrl_a2.extraction import extract_machine
+    from torchrl_a2.explain.extraction import extract_machine
     _, qpath = _tiny_checkpoints(tmp_path)
     sizes = extract_machine(qpath, tmp_path / "machine", {"episodes": 3, "key_episodes": 2, "diagram_episodes": 0,
                                                           "policy_episodes": 2}, {"max_steps": 20}, progress=False)

@@ -3,7 +3,7 @@ import json
 
 import pytest
 
-from torchrl_a2.sweep import expand_sweep, run_configuration
+from torchrl_a2.pipeline.sweep import expand_sweep, run_configuration
 
 TINY = {"evaluate": {"episodes": 8, "seed": 0, "references": ["dob-pd"]},
         # The minimizer's time limit must not bind (about 1 s here), or the byte-equality below would
@@ -26,7 +26,7 @@ def test_a_wrong_sweep_is_refused_naming_the_option():
 @pytest.mark.slow
 def test_sweep_on_local_ray_equals_the_runs_one_after_another(tmp_path):
     ray = pytest.importorskip("ray")
-    from torchrl_a2.cli import main
+    from torchrl_a2.pipeline.cli import main
 
     path = tmp_path / "sweep.json"
     path.write_text(json.dumps(SWEEP))

@@ -8,7 +8,7 @@ was expected. Each class also derives from the builtin a caller would expect (``
 This module imports nothing, so every layer may use it. The errors of the checkpoint and run
 layers are defined beside the code that raises them and re-exported here on first use (so that
 ``from torchrl_a2.errors import CheckpointError`` works without this module importing torch):
-:class:`CheckpointError` and :class:`MissingCheckpoint` (``torchrl_a2.checkpoint``),
+:class:`CheckpointError` and :class:`MissingCheckpoint` (``torchrl_a2.core.checkpoint``),
 :class:`StageMismatch` and :class:`MissingStageOutput` (``torchrl_a2.pipeline``).
 
 Examples:
@@ -68,7 +68,7 @@ __all__ += ["RunDirectoryError", "RunLocked", "SchemaError"]
 
 
 #: Errors defined beside the code that raises them, importable from here (loaded on first use).
-_ELSEWHERE = {"CheckpointError": "torchrl_a2.checkpoint", "MissingCheckpoint": "torchrl_a2.checkpoint",
+_ELSEWHERE = {"CheckpointError": "torchrl_a2.core.checkpoint", "MissingCheckpoint": "torchrl_a2.core.checkpoint",
               "StageMismatch": "torchrl_a2.pipeline", "MissingStageOutput": "torchrl_a2.pipeline"}
 
 

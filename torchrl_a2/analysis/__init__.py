@@ -12,7 +12,8 @@ From rollouts of a quantized recurrent policy (a TensorDict ``[E, T]`` of
 - :mod:`~torchrl_a2.analysis.switching` — converged and recurring cycles of key states;
 - :mod:`~torchrl_a2.analysis.diagrams` — DOT / SVG / PNG, networkx;
 - :func:`record_codes` — the codes of any quantized TorchRL policy in an env, as the above read them;
-- :class:`MachinePolicy` — the reduced machine run as a TorchRL policy;
+- :class:`MachinePolicy` — the reduced machine run as a TorchRL policy (it lives with the
+  explanation machinery, :mod:`torchrl_a2.explain.machine_policy`; the name here is a lazy alias);
 - :func:`save_machine` / :func:`load_machine` — every machine's JSON file (:mod:`~torchrl_a2.analysis.io`);
 - :func:`synthetic_machine_data` — planted machines for tests and benchmarks.
 
@@ -35,7 +36,6 @@ from .switching import canonical_cycle, converged_cycle, periodic_tail, simple_c
 from .diagrams import episode_to_dot, kmmn_to_dot, machine_to_dot, render, to_networkx, write_dot
 from .exchange import from_aalpy, to_aalpy
 from .io import load_machine, save_machine
-from .machine_policy import MachinePolicy, action_agreement
 from .recording import RecordsWriter, compact_records, load_records, record_codes
 
 # What users call; the building blocks (the minimization's bounds, the cycle primitives, the default
@@ -47,3 +47,19 @@ __all__ = [
     "save_machine", "load_machine",
     "record_codes", "compact_records", "RecordsWriter", "load_records", "MachinePolicy", "action_agreement", "SyntheticMachine", "synthetic_machine_data",
 ]
+
+
+#: Names that moved up to the explanation machinery (they run in envs): kept here as lazy aliases, so
+#: that importing the analysis never imports the layer above it.
+_MOVED = {"MachinePolicy": "torchrl_a2.explain.machine_policy", "action_agreement": "torchrl_a2.explain.machine_policy"}
+
+
+def __getattr__(name: str):
+    module = _MOVED.get(name)
+    if module is None:
+        raise AttributeError(f"module 'torchrl_a2.analysis' has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value

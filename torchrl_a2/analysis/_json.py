@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from torchrl_a2.artifacts import atomic_write_text
+from torchrl_a2.core.artifacts import atomic_write_text
 from torchrl_a2.errors import MachineFileError, MissingArtifact
 
 __all__ = ["dump_json", "load_json", "check_type", "read_machine", "MachineFileError", "INT64_MAX", "MAX_DENSE_CELLS"]

@@ -33,7 +33,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import FancyArrowPatch
 
-from torchrl_a2.artifacts import atomic_write
+from torchrl_a2.core.artifacts import atomic_write
 
 from .diagrams import HIGHLIGHT, render
 

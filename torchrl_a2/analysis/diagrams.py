@@ -27,7 +27,7 @@ import networkx as nx
 import numpy as np
 import pydot
 
-from torchrl_a2.artifacts import atomic_write_bytes
+from torchrl_a2.core.artifacts import atomic_write_bytes
 
 from .keymachine import KeyMooreMachine, KeyState
 from .machine import MachineGraph

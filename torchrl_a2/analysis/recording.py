@@ -5,7 +5,7 @@ Examples:
     >>> from tensordict.nn import TensorDictModule, TensorDictSequential
     >>> from torchrl.envs import GymEnv
     >>> from torchrl.modules import GRUModule
-    >>> from torchrl_a2.graph import insert_quantizers
+    >>> from torchrl_a2.modules.graph import insert_quantizers
     >>> from torchrl_a2.modules import hidden_quantizer, observation_quantizer
     >>> gru = GRUModule(4, 8, in_keys=["observation", "recurrent_state", "is_init"],
     ...                 out_keys=["features", ("next", "recurrent_state")])
@@ -27,7 +27,7 @@ from torchrl.envs import Compose, EnvBase, InitTracker, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules.utils import get_primers_from_module
 
-from torchrl_a2.devices import module_device
+from torchrl_a2.core.devices import module_device
 from torchrl_a2.keys import (ACTION_CODE, CODE_KEYS, HIDDEN_CODE, INITIAL_ACTION_CODE, INITIAL_CODE_KEYS, MASK,
                              OBSERVATION_CODE)
 
@@ -81,7 +81,7 @@ def record_codes(policy, env: EnvBase, episodes: int | None = None, seed: int | 
     hq = _quantizer_of(policy, HIDDEN_CODE)
     if hq is None:
         raise ValueError("record_codes needs a policy with a hidden-state quantizer writing 'hidden_code' "
-                         "(torchrl_a2.graph.insert_quantizers(policy, hidden=...))")
+                         "(torchrl_a2.modules.graph.insert_quantizers(policy, hidden=...))")
     if seed is not None:
         env.set_seed(seed)
     run_env = _policy_env(env, policy)

@@ -1,10 +1,12 @@
-"""Classical reference controllers."""
+"""Controllers users compose: the classical references, the hybrid controller, and the privileged
+receding-horizon teacher (it reads the true disturbance) the DOB-net is distilled from."""
 from torchrl_a2.controllers.classical import (TUNED_LEAD_DOB_PD, DisturbanceObserverPD, SaturatedPD, ZeroController,
                                               lead_dob_pd, observer_estimate)
 from torchrl_a2.controllers.hybrid import AXIS_MODES, HybridController
+from torchrl_a2.controllers.teacher import RecedingHorizonTeacher, TeacherPolicy
 
 __all__ = ["ZeroController", "SaturatedPD", "DisturbanceObserverPD", "TUNED_LEAD_DOB_PD", "lead_dob_pd", "make_reference",
-           "observer_estimate", "HybridController", "AXIS_MODES"]
+           "observer_estimate", "HybridController", "AXIS_MODES", "RecedingHorizonTeacher", "TeacherPolicy"]
 
 
 def make_reference(name: str, **kwargs):

@@ -1,7 +1,7 @@
 """A hybrid controller: per-axis modes that switch on guards, and an affine feedback law in each mode.
 
 The discrete part ``xi(t) = sigma(xi(t - 1), y(t))`` and the continuous part ``eta_xi`` that the
-paper leaves to future work, in the form read off a DOB-net by :func:`torchrl_a2.hybrid.fit_hybrid`.
+paper leaves to future work, in the form read off a DOB-net by :func:`torchrl_a2.explain.fitted_hybrid.fit_hybrid`.
 """
 from __future__ import annotations
 
@@ -176,7 +176,7 @@ class HybridController(TensorDictModuleBase):
                                 expand_specs=True)
 
     def to_dict(self) -> dict:
-        """Its tensors and constants, for :func:`torchrl_a2.hybrid.save_hybrid`."""
+        """Its tensors and constants, for :func:`torchrl_a2.explain.fitted_hybrid.save_hybrid`."""
         return {"law": self.law, "guard_weight": self.guard_weight, "guard_bias": self.guard_bias,
                 "bound": self.bound, "dt": self.dt, "mass": self.mass, "gravity": self.gravity}
 

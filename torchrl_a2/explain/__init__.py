@@ -204,7 +204,7 @@ def explain(policy, env, config: ExplainConfig | None = None, *, machine_net: Mo
 
 def _summary(config, env, policy, mmn, reduced, key, completion, recurrent, history, timing) -> dict:
     from torchrl_a2.analysis import analyse_cycles
-    from torchrl_a2.extraction import recorded_steps, tree_warning
+    from torchrl_a2.explain.extraction import recorded_steps, tree_warning
 
     steps = recorded_steps(mmn)
     warning = tree_warning(int(mmn.n_states), steps, int(reduced.n_states))

@@ -17,8 +17,8 @@ from pathlib import Path
 
 from torchrl_a2.analysis import KeyMooreMachine, ReducedMooreMachine, analyse_cycles
 from torchrl_a2.analysis.diagrams import kmmn_to_dot, render, write_dot
-from torchrl_a2.analysis.machine_policy import MachinePolicy
-from torchrl_a2.artifacts import SCHEMA_VERSION, atomic_write_json, atomic_write_text, read_json
+from torchrl_a2.explain.machine_policy import MachinePolicy
+from torchrl_a2.core.artifacts import SCHEMA_VERSION, atomic_write_json, atomic_write_text, read_json
 from torchrl_a2.errors import ArtifactError
 import torchrl_a2.modules  # noqa: F401  (registers the quantizer kinds Quantizer.from_config reads)
 from torchrl_a2.modules.moore_net import load_moore_machine_net, save_moore_machine_net

@@ -28,7 +28,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import TensorDictPrimer
 
-from torchrl_a2.analysis.machine_policy import MachinePolicy
+from torchrl_a2.explain.machine_policy import MachinePolicy
 from torchrl_a2.analysis.reduced import ReducedMooreMachine
 from torchrl_a2.controllers.hybrid import AXIS_MODES, axis_modes
 from torchrl_a2.modules.hybrid_machine import HybridMooreNet
@@ -94,7 +94,7 @@ class MachineHybridController(TensorDictModuleBase):
     Examples:
         >>> from torchrl_a2.analysis import MooreMachine, minimize
         >>> from torchrl_a2.modules import BalancedTernaryQuantizer, HybridMooreNet, HybridMooreNetConfig
-        >>> from torchrl_a2.axis_extraction import record_axis_codes
+        >>> from torchrl_a2.explain.axis_extraction import record_axis_codes
         >>> from torchrl_a2.envs import PlatformConfig
         >>> from torchrl_a2.evaluation import evaluate
         >>> oq = BalancedTernaryQuantizer.fit(torch.randn(500, 3), code_width=4, role="observation")
@@ -286,7 +286,7 @@ def extract_hybrid_machine(net: HybridMooreNet, dobnet, config: HybridExtractCon
     from tqdm.auto import tqdm
 
     from torchrl_a2.analysis import MooreMachine, analyse_cycles, minimize
-    from torchrl_a2.axis_extraction import record_axis_codes
+    from torchrl_a2.explain.axis_extraction import record_axis_codes
 
     from .complete import complete_machine, minimize_complete
 
@@ -439,17 +439,17 @@ def _draw_modes(diagram, cycle, out, title: str) -> str:
 
 def write_hybrid_extraction(checkpoint, out_dir, cfg, platform=None, progress: bool = True) -> dict:
     """The extract stage for a :class:`~torchrl_a2.modules.HybridMooreNet` checkpoint: the machine of its
-    axis-episodes (``cfg``: an :class:`~torchrl_a2.extraction.ExtractConfig`), completed and minimized
+    axis-episodes (``cfg``: an :class:`~torchrl_a2.explain.extraction.ExtractConfig`), completed and minimized
     exactly, verified on every recorded step, its key machine (x axes) with diagrams, the key machines
     and cycles of all three axes, the readable mode diagram, and the machine-driven controller's
     held-out fidelity. Writes ``summary.json`` (the report's format, ``hybrid_machine`` added),
     ``reduced.json``, ``kmmn*.json``, ``modes.*`` and what the key-machine stage writes."""
-    from torchrl_a2.artifacts import atomic_write_json
-    from torchrl_a2.axis_extraction import code_counts
+    from torchrl_a2.core.artifacts import atomic_write_json
+    from torchrl_a2.explain.axis_extraction import code_counts
     from torchrl_a2.envs import PlatformConfig
-    from torchrl_a2.extraction import extract_progress, key_machine_and_diagrams, machine_summary
+    from torchrl_a2.explain.extraction import extract_progress, key_machine_and_diagrams, machine_summary
     from torchrl_a2.modules import load_hybrid_machine
-    from torchrl_a2.pretrained import load_pretrained
+    from torchrl_a2.core.pretrained import load_pretrained
 
     out = Path(out_dir)
     (out / "episodes").mkdir(parents=True, exist_ok=True)
@@ -500,7 +500,7 @@ def run_machine_hybrid(checkpoint, machine_dir, out_dir, evaluate_section: dict,
     episodes (``evaluate_section``'s count and seed), beside the evaluated policies (``metrics``, the
     evaluation's ``metrics.json``). Writes ``summary.json`` (``kind`` ``"machine_hybrid"``)."""
     from torchrl_a2.analysis import load_machine
-    from torchrl_a2.artifacts import SCHEMA_VERSION, atomic_write_json
+    from torchrl_a2.core.artifacts import SCHEMA_VERSION, atomic_write_json
     from torchrl_a2.envs import PlatformConfig
     from torchrl_a2.evaluation import evaluate
     from torchrl_a2.modules import load_hybrid_machine

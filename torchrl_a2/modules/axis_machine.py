@@ -229,7 +229,7 @@ class AxisMooreNetPolicy(TensorDictModuleBase):
 
 def save_axis_machine(path, net: AxisMooreNet, **extra) -> None:
     """Saves ``net`` (weights, its config and its quantizer's) atomically; ``extra`` is stored alongside."""
-    from torchrl_a2.checkpoint import save_checkpoint
+    from torchrl_a2.core.checkpoint import save_checkpoint
 
     save_checkpoint(path, "axis_moore_net", {"net": net.config.to_dict(), "observation": net.oq.to_config()},
                     {"state_dict": net.state_dict()}, **extra)
@@ -237,8 +237,8 @@ def save_axis_machine(path, net: AxisMooreNet, **extra) -> None:
 
 def load_axis_machine(path, device=None) -> tuple[AxisMooreNet, dict]:
     """Loads :func:`save_axis_machine`'s file: ``(net, payload)``, refusing other kinds or shapes by name."""
-    from torchrl_a2.checkpoint import build_module, check_config_fields, load_checkpoint, probe_module
-    from torchrl_a2.devices import resolve_device
+    from torchrl_a2.core.checkpoint import build_module, check_config_fields, load_checkpoint, probe_module
+    from torchrl_a2.core.devices import resolve_device
 
     device = resolve_device(device)
     payload = load_checkpoint(path, "axis_moore_net")

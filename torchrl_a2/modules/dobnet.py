@@ -193,7 +193,7 @@ class _CriticModule(nn.Module):
 
 def save_dobnet(path, net: DOBNet, platform: dict | None = None, **extra) -> None:
     """Saves ``net`` with its config (atomically); ``extra`` (recipe, metrics) is stored alongside."""
-    from torchrl_a2.checkpoint import save_checkpoint
+    from torchrl_a2.core.checkpoint import save_checkpoint
 
     save_checkpoint(path, "dobnet", {"net": net.config.to_dict(), "max_steps": net.max_steps},
                     {"state_dict": net.state_dict(), "platform": platform or {}}, **extra)
@@ -202,8 +202,8 @@ def save_dobnet(path, net: DOBNet, platform: dict | None = None, **extra) -> Non
 def load_dobnet(path, expect_config: DOBNetConfig | None = None, device=None) -> tuple[DOBNet, dict]:
     """Loads a DOB-net checkpoint: ``(net, payload)`` with the net on ``device`` (``cpu``, ``auto``,
     ``cuda[:N]``; any checkpoint loads on any device); refuses other kinds and other configs by name."""
-    from torchrl_a2.checkpoint import CheckpointError, build_module, check_config_fields, load_checkpoint
-    from torchrl_a2.devices import resolve_device
+    from torchrl_a2.core.checkpoint import CheckpointError, build_module, check_config_fields, load_checkpoint
+    from torchrl_a2.core.devices import resolve_device
 
     device = resolve_device(device)
 

@@ -253,7 +253,7 @@ class HybridMooreNetPolicy(TensorDictModuleBase):
 
 def save_hybrid_machine(path, net: HybridMooreNet, **extra) -> None:
     """Saves ``net`` (weights, config, quantizer and scale) atomically; ``extra`` is stored alongside."""
-    from torchrl_a2.checkpoint import save_checkpoint
+    from torchrl_a2.core.checkpoint import save_checkpoint
 
     save_checkpoint(path, "hybrid_moore_net", {"net": net.config.to_dict(), "observation": net.oq.to_config()},
                     {"state_dict": net.state_dict()}, **extra)
@@ -261,8 +261,8 @@ def save_hybrid_machine(path, net: HybridMooreNet, **extra) -> None:
 
 def load_hybrid_machine(path, device=None) -> tuple[HybridMooreNet, dict]:
     """Loads :func:`save_hybrid_machine`'s file: ``(net, payload)``, refusing other kinds or shapes by name."""
-    from torchrl_a2.checkpoint import build_module, check_config_fields, load_checkpoint, probe_module
-    from torchrl_a2.devices import resolve_device
+    from torchrl_a2.core.checkpoint import build_module, check_config_fields, load_checkpoint, probe_module
+    from torchrl_a2.core.devices import resolve_device
 
     payload = load_checkpoint(path, "hybrid_moore_net")
     cfg = payload["config"]

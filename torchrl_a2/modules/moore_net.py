@@ -283,7 +283,7 @@ KIND = "moore_machine_net"
 
 def save_moore_machine_net(path, net: MooreMachineNet, **extra) -> None:
     """Writes ``net`` (its config, its quantizer's and action levels', its weights) atomically."""
-    from torchrl_a2.checkpoint import save_checkpoint
+    from torchrl_a2.core.checkpoint import save_checkpoint
 
     save_checkpoint(path, KIND, {"net": net.config.to_dict(), "observation": net.oq.to_config(),
                                  "actions": net.actions.to_config()}, {"state_dict": net.state_dict()}, **extra)
@@ -291,7 +291,7 @@ def save_moore_machine_net(path, net: MooreMachineNet, **extra) -> None:
 
 def load_moore_machine_net(path, device=None) -> tuple[MooreMachineNet, dict]:
     """``(net, payload)`` of :func:`save_moore_machine_net`'s file (weights only: no code runs)."""
-    from torchrl_a2.checkpoint import load_checkpoint
+    from torchrl_a2.core.checkpoint import load_checkpoint
     from torchrl_a2.errors import ArtifactError
 
     payload = load_checkpoint(path, KIND)
@@ -303,6 +303,6 @@ def load_moore_machine_net(path, device=None) -> tuple[MooreMachineNet, dict]:
     except (TypeError, KeyError, RuntimeError, ValueError) as err:
         raise ArtifactError(f"{path}: the weights do not match their config: {err}") from err
     if device is not None:
-        from torchrl_a2.devices import resolve_device
+        from torchrl_a2.core.devices import resolve_device
         net = net.to(resolve_device(device))
     return net, payload

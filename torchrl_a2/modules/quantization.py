@@ -520,7 +520,7 @@ class QuantizerModule(TensorDictModule):
     """Reads ``in_key``, writes the QBN reconstruction under ``out_key`` and the code under ``code_key``.
 
     With ``out_key=None`` the reconstruction replaces ``in_key`` in place, so modules downstream
-    need no change. :func:`torchrl_a2.graph.insert_quantizers` does that for keys the policy itself
+    need no change. :func:`torchrl_a2.modules.graph.insert_quantizers` does that for keys the policy itself
     writes (``action_mean``) and uses ``out_key="<key>_quantized"`` for keys the environment
     provides (``observation``): overwriting an env input would store the reconstruction in the
     rollout and a loss recomputing the policy on it would quantize twice.
@@ -722,7 +722,7 @@ class QuantizedRNNModule(TensorDictModuleBase):
 def save_quantizer(path, quantizer: Quantizer, **extra) -> None:
     """Writes ``quantizer`` (config and weights, any kind) as a checkpoint, atomically; ``extra``
     (e.g. ``train_mse``) is stored alongside."""
-    from torchrl_a2.checkpoint import save_checkpoint
+    from torchrl_a2.core.checkpoint import save_checkpoint
 
     save_checkpoint(path, "qbn", quantizer.to_config(), {"state_dict": quantizer.state_dict()}, **extra)
 
@@ -739,8 +739,8 @@ def load_quantizer(path, device=None) -> tuple[Quantizer, dict]:
         >>> type(q).__name__, q.code_width, payload["train_mse"]
         ('QBN', 4, 0.1)
     """
-    from torchrl_a2.checkpoint import build_module, load_checkpoint
-    from torchrl_a2.devices import resolve_device
+    from torchrl_a2.core.checkpoint import build_module, load_checkpoint
+    from torchrl_a2.core.devices import resolve_device
 
     device = resolve_device(device)
     payload = load_checkpoint(path, "qbn")

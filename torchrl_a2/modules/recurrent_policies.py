@@ -14,7 +14,7 @@ Under ``set_exploration_type(ExplorationType.DETERMINISTIC)`` the actor picks th
 
 Shipped: ``"parity_gru"`` (:class:`~torchrl_a2.envs.memory.ModularCountEnv`, 2 symbols mod 2, GRU 16)
 and ``"masked_cartpole_gru"`` (CartPole-v1 with velocities hidden, GRU 32), see
-:data:`~torchrl_a2.pretrained.PRETRAINED` and their payloads' ``metrics``.
+:data:`~torchrl_a2.core.pretrained.PRETRAINED` and their payloads' ``metrics``.
 
 Examples:
     >>> import torch
@@ -160,7 +160,7 @@ def make_task_env(task: str, num_envs: int = 1, seed: int | None = None, device=
 
 def save_recurrent_policy(path, policy: ProbabilisticActor, task: str, **extra) -> None:
     """Writes the policy's weights and config (weights only, loadable with ``weights_only=True``)."""
-    from torchrl_a2.checkpoint import save_checkpoint
+    from torchrl_a2.core.checkpoint import save_checkpoint
 
     config = {"net": {**asdict(policy.config), "head_cells": list(policy.config.head_cells)}, "task": task}
     state = {k: v.detach().clone() for k, v in policy.state_dict().items()}
@@ -169,7 +169,7 @@ def save_recurrent_policy(path, policy: ProbabilisticActor, task: str, **extra) 
 
 def load_recurrent_checkpoint(path, device=None) -> tuple[ProbabilisticActor, dict]:
     """``(policy, payload)`` of :func:`save_recurrent_policy`'s file (the checkpoint registry's loader)."""
-    from torchrl_a2.checkpoint import load_checkpoint
+    from torchrl_a2.core.checkpoint import load_checkpoint
 
     payload = load_checkpoint(path, KIND)
     net = dict(payload["config"]["net"])
@@ -177,7 +177,7 @@ def load_recurrent_checkpoint(path, device=None) -> tuple[ProbabilisticActor, di
     policy = _policy_from_config(GRUPolicyConfig(**net))
     policy.load_state_dict(payload["state_dict"])
     if device is not None:
-        from torchrl_a2.devices import resolve_device
+        from torchrl_a2.core.devices import resolve_device
         policy = policy.to(resolve_device(device))
     return policy.eval(), payload
 
@@ -189,7 +189,7 @@ def load_recurrent_policy(name_or_path, device=None) -> tuple[ProbabilisticActor
     ``InitTracker`` and its primer on it (:func:`with_recurrent_transforms`, or a collector with
     ``auto_register_policy_transforms=True``).
     """
-    from torchrl_a2.pretrained import PRETRAINED, pretrained_path
+    from torchrl_a2.core.pretrained import PRETRAINED, pretrained_path
 
     path = pretrained_path(name_or_path) if name_or_path in PRETRAINED else Path(name_or_path)
     policy, payload = load_recurrent_checkpoint(path, device)

@@ -50,7 +50,7 @@ def config_from_section(cls, section: dict | None, name: str):
     tuples the tuple-typed fields hold.
 
     Examples:
-        >>> from torchrl_a2.extraction import ExtractConfig
+        >>> from torchrl_a2.explain.extraction import ExtractConfig
         >>> config_from_section(ExtractConfig, {"sweep": [0.5, 1.0]}, "extract").sweep
         (0.5, 1.0)
     """

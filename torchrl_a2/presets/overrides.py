@@ -41,8 +41,8 @@ SECTION_CLASSES = {
     "train.a2c": "torchrl_a2.training.a2c:ActorCriticConfig",
     "train.ppo": "torchrl_a2.training.a2c:ActorCriticConfig",
     "quantize": "torchrl_a2.training.quantize:QuantizeConfig",
-    "extract": "torchrl_a2.extraction:ExtractConfig",
-    "hybrid": "torchrl_a2.hybrid:HybridConfig",
+    "extract": "torchrl_a2.explain.extraction:ExtractConfig",
+    "hybrid": "torchrl_a2.explain.fitted_hybrid:HybridConfig",
 }
 #: Sections without a dataclass: option -> type.
 SECTION_FIELDS = {

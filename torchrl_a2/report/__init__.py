@@ -5,7 +5,7 @@ import json
 from pathlib import Path
 
 
-from torchrl_a2.artifacts import atomic_write_text, load_torch
+from torchrl_a2.core.artifacts import atomic_write_text, load_torch
 from torchrl_a2.report.axes import axis_studies
 from torchrl_a2.report.inputs import (HYBRID_SUMMARY, MACHINE_SUMMARY, METRICS, check_fields, read_checked_json,
                                       reading)

@@ -19,7 +19,7 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
-from torchrl_a2.artifacts import atomic_write
+from torchrl_a2.core.artifacts import atomic_write
 
 
 __all__ = ["comparison_figure", "trajectory_figure", "synchronisation_figure", "learning_curve_figure",

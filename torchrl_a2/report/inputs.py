@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from torchrl_a2.artifacts import check_schema
+from torchrl_a2.core.artifacts import check_schema
 from torchrl_a2.errors import A2Error, ArtifactError, MissingArtifact
 
 __all__ = ["check_fields", "read_checked_json", "MACHINE_SUMMARY", "METRICS", "HYBRID_SUMMARY", "reading"]
@@ -114,7 +114,7 @@ def _expected(kind) -> str:
 
 def read_checked_json(path: Path, spec: dict, what: str, versioned: bool = False) -> dict:
     """The JSON object in ``path`` (``what``, for messages), checked against ``spec`` (and, where
-    ``versioned``, its ``schema_version``: :func:`~torchrl_a2.artifacts.check_schema`)."""
+    ``versioned``, its ``schema_version``: :func:`~torchrl_a2.core.artifacts.check_schema`)."""
     path = Path(path)
     if not path.is_file():
         raise MissingArtifact(f"{what} not found: {path}")

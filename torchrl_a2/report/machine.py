@@ -86,7 +86,7 @@ def _tree_warning(s: dict) -> list[str]:
     if "warnings" in s:
         warnings = s["warnings"]
     else:
-        from torchrl_a2.extraction import tree_warning
+        from torchrl_a2.explain.extraction import tree_warning
         z = s["sizes"]
         steps = s["steps"] * s.get("axis_episodes", s["episodes"])
         warnings = [w for w in [tree_warning(z["raw_states"], steps, z["reduced_states"])] if w]

@@ -8,7 +8,7 @@ from torchrl_a2.training.backprop import BackpropConfig, backprop_finetune, clos
 from torchrl_a2.training.coarse import CoarseCodeConfig, train_coarse_codes
 from torchrl_a2.training.distill import DAggerPolicy, DistillConfig, distill
 from torchrl_a2.training.imitate import ImitationConfig, imitate
-from torchrl_a2.training.teacher import RecedingHorizonTeacher, TeacherPolicy
+from torchrl_a2.controllers.teacher import RecedingHorizonTeacher, TeacherPolicy
 
 __all__ = [
     "ActorCriticConfig", "train_actor_critic",

@@ -22,7 +22,7 @@ import torch
 from tqdm.auto import tqdm
 
 from torchrl_a2.controllers.hybrid import axis_modes
-from torchrl_a2.devices import on_device, resolve_device
+from torchrl_a2.core.devices import on_device, resolve_device
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import evaluation_episodes, regulation_window
 from torchrl_a2.modules import AxisMooreNet, BalancedTernaryQuantizer, DOBNet

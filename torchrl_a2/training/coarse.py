@@ -12,7 +12,7 @@ loop (docs/reproduction.md). This recipe makes the net learn to work through a s
    Gradients pass the quantizers straight through (identity), so the net learns from the task;
    the quantizers learn from their reconstruction loss on the states the net now visits.
 
-At ``alpha = 1`` the training step is exactly :class:`~torchrl_a2.quantized.QuantizedDOBNet`'s
+At ``alpha = 1`` the training step is exactly :class:`~torchrl_a2.modules.quantized.QuantizedDOBNet`'s
 step, which is what is evaluated and saved. The code budget (``observation_code``,
 ``hidden_code``) is the recipe's dial: fewer units, fewer distinct codes, a smaller machine, and a
 higher regulation error.
@@ -26,11 +26,11 @@ import time
 import torch
 from tqdm.auto import tqdm
 
-from torchrl_a2.devices import resolve_device
+from torchrl_a2.core.devices import resolve_device
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.modules import DOBNet, hidden_quantizer, observation_quantizer
 from torchrl_a2.modules.quantization import Quantizer
-from torchrl_a2.quantized import QuantizedDOBNet
+from torchrl_a2.modules.quantized import QuantizedDOBNet
 from torchrl_a2.presets import check_int_options
 from torchrl_a2.training.backprop import closed_loop_norms, regulation_loss
 from torchrl_a2.training.common import (ResumableState, cosine_lr, evaluation_metrics, isolated_rng, log_record,

@@ -10,8 +10,8 @@ from pathlib import Path
 import torch
 from torchrl.record.loggers import CSVLogger, Logger
 
-from torchrl_a2.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from torchrl_a2.devices import resolve_device
+from torchrl_a2.core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from torchrl_a2.core.devices import resolve_device
 from torchrl_a2.evaluation import evaluate
 
 __all__ = ["isolated_rng", "make_logger", "check_logger", "log_record", "evaluation_metrics", "cosine_lr",

@@ -19,14 +19,14 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
 from tqdm.auto import tqdm
 
-from torchrl_a2.devices import resolve_device
+from torchrl_a2.core.devices import resolve_device
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import make_policy_env
 from torchrl_a2.modules import DOBNet
 from torchrl_a2.training.common import (ResumableState, cosine_lr, evaluation_metrics, isolated_rng, log_record,
                                         make_logger,
                                         require_positive)
-from torchrl_a2.training.teacher import RecedingHorizonTeacher
+from torchrl_a2.controllers.teacher import RecedingHorizonTeacher
 
 __all__ = ["DistillConfig", "DAggerPolicy", "distill"]
 

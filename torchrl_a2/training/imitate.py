@@ -25,7 +25,7 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
 from tqdm.auto import tqdm
 
-from torchrl_a2.devices import on_device, resolve_device
+from torchrl_a2.core.devices import on_device, resolve_device
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import make_policy_env
 from torchrl_a2.modules import DOBNet
@@ -88,7 +88,7 @@ def imitate(student, teacher: DOBNet, run_dir, config: ImitationConfig | None = 
             resume: bool = True, name: str = "imitate", device=None) -> dict:
     """Finetunes the quantized ``student`` in place to imitate ``teacher``; returns the last evaluation.
 
-    ``student`` is a :class:`~torchrl_a2.quantized.QuantizedDOBNet` (any of OQ/AQ/HQ inserted)
+    ``student`` is a :class:`~torchrl_a2.modules.quantized.QuantizedDOBNet` (any of OQ/AQ/HQ inserted)
     and ``teacher`` the continuous :class:`~torchrl_a2.modules.DOBNet` it was made from (left
     unchanged). Writes ``run_dir/<name>_state.pt`` (resumable, atomic) and logs under ``run_dir/logs``.
 
@@ -100,7 +100,7 @@ def imitate(student, teacher: DOBNet, run_dir, config: ImitationConfig | None = 
     Examples:
         >>> import copy, tempfile
         >>> from torchrl_a2.modules import DOBNetConfig, action_quantizer, observation_quantizer
-        >>> from torchrl_a2.quantized import QuantizedDOBNet
+        >>> from torchrl_a2.modules.quantized import QuantizedDOBNet
         >>> net = DOBNet(DOBNetConfig(hidden_size=8, head_cells=(8,)))
         >>> student = QuantizedDOBNet(copy.deepcopy(net), observation_quantizer(seed=0), action_quantizer(seed=0))
         >>> cfg = ImitationConfig(rounds=1, episodes_per_round=4, updates_per_round=1, batch_size=2, eval_episodes=2)

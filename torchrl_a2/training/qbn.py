@@ -22,7 +22,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.record.loggers import Logger
 from tqdm.auto import tqdm
 
-from torchrl_a2.devices import on_device, resolve_device
+from torchrl_a2.core.devices import on_device, resolve_device
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import make_policy_env
 from torchrl_a2.modules.quantization import QBN, BalancedTernaryQuantizer, QuantizedRNNModule

@@ -11,15 +11,15 @@ from pathlib import Path
 
 import torch
 
-from torchrl_a2.artifacts import atomic_write_json
-from torchrl_a2.devices import resolve_device
+from torchrl_a2.core.artifacts import atomic_write_json
+from torchrl_a2.core.devices import resolve_device
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import evaluate
 from torchrl_a2.modules import load_dobnet
 from torchrl_a2.modules.quantization import (QBN, BalancedTernaryQuantizer, Quantizer, action_quantizer,
                                              hidden_quantizer, load_quantizer, observation_quantizer, save_quantizer)
 from torchrl_a2.presets import check_int_options, config_from_section
-from torchrl_a2.quantized import QuantizedDOBNet, load_quantized, save_quantized
+from torchrl_a2.modules.quantized import QuantizedDOBNet, load_quantized, save_quantized
 from torchrl_a2.training.a2c import ActorCriticConfig, train_actor_critic
 from torchrl_a2.training.backprop import BackpropConfig, backprop_finetune, closed_loop_norms
 from torchrl_a2.training.common import make_logger

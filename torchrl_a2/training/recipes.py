@@ -5,7 +5,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_a2.devices import resolve_device
+from torchrl_a2.core.devices import resolve_device
 from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.evaluation import evaluate
 from torchrl_a2.modules import DOBNet, DOBNetConfig, save_dobnet

@@ -348,7 +348,7 @@ def _insert_hidden(root, hq, hidden_key, code_key):
     if not rnns:
         what = "GRUModule or LSTMModule" + (f" with hidden key {hidden_key!r}" if hidden_key is not None else "")
         raise ValueError(f"cannot insert the hidden quantizer: the policy has no {what} (its keys are "
-                         f"{policy_keys(root)}); see torchrl_a2.graph for the accepted shapes")
+                         f"{policy_keys(root)}); see torchrl_a2.modules.graph for the accepted shapes")
     if len(rnns) > 1:
         raise ValueError(f"the policy has {len(rnns)} RNN modules (hidden keys "
                          f"{[leaf.in_keys[1] for leaf in rnns]}): pass hidden_key= to pick one")

@@ -28,9 +28,9 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
-from torchrl_a2.artifacts import SCHEMA_VERSION, atomic_write_json, save_torch
-from torchrl_a2.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from torchrl_a2.devices import module_device, resolve_device
+from torchrl_a2.core.artifacts import SCHEMA_VERSION, atomic_write_json, save_torch
+from torchrl_a2.core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from torchrl_a2.core.devices import module_device, resolve_device
 from torchrl_a2.controllers.classical import mass_matrix
 from torchrl_a2.controllers.hybrid import AXIS_MODES, FEATURES, LINEAR, HybridController, axis_modes, hybrid_features
 from torchrl_a2.envs import PlatformConfig

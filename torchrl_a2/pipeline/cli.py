@@ -13,7 +13,7 @@ from pathlib import Path
 __all__ = ["main", "build_parser", "resolve_policy", "format_table"]
 
 REFERENCES = ("zero", "pd", "dob-pd", "dob-pd-lead", "teacher")
-#: The checkpoint kinds ``--policy PATH`` runs on the platform (loaded by :func:`torchrl_a2.checkpoint.load`).
+#: The checkpoint kinds ``--policy PATH`` runs on the platform (loaded by :func:`torchrl_a2.core.checkpoint.load`).
 PLATFORM_POLICY_KINDS = ("dobnet", "quantized_dobnet", "hybrid_controller", "axis_moore_net", "hybrid_moore_net")
 
 
@@ -28,10 +28,10 @@ def resolve_policy(name: str, env=None):
     if name in ("zero", "pd", "dob-pd", "dob-pd-lead"):
         return make_reference(name)
     if name == "teacher":
-        from torchrl_a2.training.teacher import TeacherPolicy
+        from torchrl_a2.controllers.teacher import TeacherPolicy
         return TeacherPolicy(env)
-    from torchrl_a2.pretrained import load_pretrained
-    from torchrl_a2.pretrained import PRETRAINED, RECURRENT_PRETRAINED
+    from torchrl_a2.core.pretrained import load_pretrained
+    from torchrl_a2.core.pretrained import PRETRAINED, RECURRENT_PRETRAINED
     if name in RECURRENT_PRETRAINED:
         raise ValueError(f"{name!r} is a policy of another task, not of the platform: explain it with "
                          f"torchrl-a2 explain --policy {name} (docs/explain.md)")
@@ -41,7 +41,7 @@ def resolve_policy(name: str, env=None):
     if not path.exists():
         raise ValueError(f"policy {name!r} is neither a known name ({', '.join(REFERENCES + tuple(PRETRAINED))}) "
                          f"nor an existing checkpoint file")
-    from torchrl_a2.checkpoint import CheckpointError, checkpoint_kind, load
+    from torchrl_a2.core.checkpoint import CheckpointError, checkpoint_kind, load
     kind = checkpoint_kind(path)
     if kind not in PLATFORM_POLICY_KINDS:
         raise CheckpointError(f"{path} holds a {kind!r} checkpoint, not a policy")
@@ -79,7 +79,7 @@ def _cmd_evaluate(args) -> int:
         return 0
     print(format_table(rows), end="")
     if args.json:
-        from torchrl_a2.checkpoint import atomic_write_json
+        from torchrl_a2.core.checkpoint import atomic_write_json
         atomic_write_json(args.json, rows)
         print(f"wrote {args.json}")
     return 0
@@ -87,7 +87,7 @@ def _cmd_evaluate(args) -> int:
 
 def _device(args):
     """``--device`` resolved (a bad value or a missing GPU: exit 2 before any work)."""
-    from torchrl_a2.devices import resolve_device
+    from torchrl_a2.core.devices import resolve_device
     return resolve_device(args.device)
 
 
@@ -127,7 +127,7 @@ def _cmd_train(args) -> int:
     if args.print_config:
         return _print_config(preset)
     validate_config({**preset, "source": "cli"})  # a bad option is refused before anything is written
-    from torchrl_a2.artifacts import DirectoryLock
+    from torchrl_a2.core.artifacts import DirectoryLock
     from torchrl_a2.pipeline import check_output_directory
 
     # --out: new, empty, or a training directory (which resumes); a file, a directory of something
@@ -157,7 +157,7 @@ def _train_entry(name: str) -> bool:
 def _stage_config(args, stage: str) -> dict:
     """The config a stage command runs: the preset or file (``pipeline`` without either: its embedded
     default), then ``--explain``, ``--seed`` and ``--set``."""
-    from torchrl_a2 import pipeline
+    from torchrl_a2.pipeline import stages as pipeline
 
     if stage == "pipeline":
         config = (_load_config(args) if (args.config or args.preset)
@@ -174,7 +174,7 @@ def _cmd_stage(stage: str):
         import json
 
         import torch
-        from torchrl_a2 import pipeline
+        from torchrl_a2.pipeline import stages as pipeline
 
         torch.set_num_threads(1)
         if stage == "report":
@@ -237,7 +237,7 @@ def _factory(spec: str, what: str):
 
 
 def _explain_inputs(args):
-    from torchrl_a2 import pretrained
+    from torchrl_a2.core import pretrained
 
     RECURRENT_POLICIES = pretrained.RECURRENT_PRETRAINED
     if args.policy in RECURRENT_POLICIES:
@@ -295,7 +295,7 @@ def _cmd_explain(args) -> int:
     out = Path(args.out)
     record = out / "explanation.json"
     if record.exists():
-        from torchrl_a2.artifacts import read_json
+        from torchrl_a2.core.artifacts import read_json
 
         old = read_json(record, "explanation").get("summary", {}).get("config")
         if old == json.loads(json.dumps(config.to_dict())):
@@ -314,7 +314,7 @@ def _cmd_explain(args) -> int:
 
 
 def _cmd_sweep(args) -> int:
-    from torchrl_a2.sweep import check_sweep_directory, load_sweep, require_ray, run_sweep
+    from torchrl_a2.pipeline.sweep import check_sweep_directory, load_sweep, require_ray, run_sweep
 
     sweep = load_sweep(args.config)  # a wrong grid is refused before Ray starts
     check_sweep_directory(args.out, sweep)  # and so is a wrong --out
@@ -342,7 +342,7 @@ LOGGERS = ["csv", "tensorboard", "wandb", "mlflow", "none"]
 def build_parser() -> argparse.ArgumentParser:
     from torchrl_a2 import __version__
     from torchrl_a2.presets import available_presets
-    from torchrl_a2.pretrained import EXPLAINABLE_PRETRAINED
+    from torchrl_a2.core.pretrained import EXPLAINABLE_PRETRAINED
 
     fmt = _HelpFormatter
     parser = argparse.ArgumentParser(prog="torchrl-a2", description=__doc__.splitlines()[0], formatter_class=fmt)
@@ -430,7 +430,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("explain", "explain any recurrent TorchRL policy: a Moore machine network imitating it, its minimized "
                        "and key machines, run alone on held-out episodes beside the policy")
-    p.add_argument("--policy", required=True, help="a shipped recurrent policy (see torchrl_a2.pretrained) or "
+    p.add_argument("--policy", required=True, help="a shipped recurrent policy (see torchrl_a2.core.pretrained) or "
                                                    "module:factory returning a TorchRL policy")
     p.add_argument("--env", required=True, help="a gymnasium id (run as torchrl's GymEnv) or module:factory "
                                                 "returning a TorchRL env")
@@ -467,7 +467,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from torchrl_a2.artifacts import ArtifactError
+    from torchrl_a2.core.artifacts import ArtifactError
     from torchrl_a2.pipeline import MissingStageOutput
 
     parser = build_parser()

@@ -5,14 +5,14 @@ from pathlib import Path
 
 from tqdm.auto import tqdm
 
-from torchrl_a2.artifacts import SCHEMA_VERSION, atomic_write_json, save_torch
+from torchrl_a2.core.artifacts import SCHEMA_VERSION, atomic_write_json, save_torch
 from torchrl_a2.controllers import make_reference
-from torchrl_a2.devices import resolve_device
+from torchrl_a2.core.devices import resolve_device
 from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.evaluation import evaluate, state_trajectory
 from torchrl_a2.modules import load_dobnet
-from torchrl_a2.quantized import load_quantized
-from torchrl_a2.training.teacher import TeacherPolicy
+from torchrl_a2.modules.quantized import load_quantized
+from torchrl_a2.controllers.teacher import TeacherPolicy
 
 __all__ = ["compare_policies", "POLICY_LABELS", "REFERENCE_POLICIES", "DEFAULT_REFERENCES", "resolve_references"]
 
@@ -63,7 +63,7 @@ def compare_policies(out_dir, dobnet_path, quantized_path, config: dict, platfor
     policies = {**references, "dobnet": net.policy, "quantized_oq_aq": qnet.with_hidden(None).policy,
                 "quantized": qnet.policy}
     if axis_machine_path is not None:
-        from torchrl_a2.checkpoint import checkpoint_kind, load
+        from torchrl_a2.core.checkpoint import checkpoint_kind, load
 
         policies[EXPLAINED_KINDS[checkpoint_kind(axis_machine_path)]] = load(axis_machine_path, device=device).policy
     summaries, per_episode, examples = {}, {}, {}

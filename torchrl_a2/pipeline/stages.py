@@ -7,7 +7,7 @@ an interrupted stage has no record and runs again (training stages resume from t
 
 A run directory is new, empty or a run of the same config (:class:`Run` refuses anything else, by
 name); one process at a time works in it (a ``flock`` on ``stages/.lock``, the second refused at
-once). Stage records carry a ``schema_version`` (:data:`~torchrl_a2.artifacts.SCHEMA_VERSION`):
+once). Stage records carry a ``schema_version`` (:data:`~torchrl_a2.core.artifacts.SCHEMA_VERSION`):
 records without one, of the releases before it, are read as they are; a newer one is refused.
 """
 from __future__ import annotations
@@ -20,11 +20,11 @@ import time
 from pathlib import Path
 
 
-from torchrl_a2.artifacts import (SCHEMA_VERSION, ArtifactError, DirectoryLock, MissingArtifact, atomic_write_json,
+from torchrl_a2.core.artifacts import (SCHEMA_VERSION, ArtifactError, DirectoryLock, MissingArtifact, atomic_write_json,
                                   check_schema, file_digest, read_json)
 from torchrl_a2.errors import RunDirectoryError, RunLocked
-from torchrl_a2.checkpoint import CheckpointError, checkpoint_kind
-from torchrl_a2.devices import resolve_device
+from torchrl_a2.core.checkpoint import CheckpointError, checkpoint_kind
+from torchrl_a2.core.devices import resolve_device
 
 __all__ = ["Run", "StageMismatch", "RunDirectoryError", "RunLocked", "check_run_directory", "check_output_directory",
            "check_output_file", "config_difference",
@@ -115,7 +115,7 @@ def apply_run_seed(config: dict) -> dict:
     from torchrl_a2.training.backprop import BackpropConfig
     from torchrl_a2.training.distill import DistillConfig
     from torchrl_a2.training.quantize import QuantizeConfig
-    from torchrl_a2.extraction import ExtractConfig
+    from torchrl_a2.explain.extraction import ExtractConfig
 
     defaults = {"distill": DistillConfig.seed, "backprop": BackpropConfig.seed, "a2c": ActorCriticConfig.seed,
                 "ppo": ActorCriticConfig.seed}
@@ -128,7 +128,7 @@ def apply_run_seed(config: dict) -> dict:
         quantize[key] = quantize.get(key, getattr(QuantizeConfig, key)) + seed
     extract = out.setdefault("extract", {})
     extract["seed"] = extract.get("seed", ExtractConfig.seed) + seed
-    from torchrl_a2.hybrid import HybridConfig
+    from torchrl_a2.explain.fitted_hybrid import HybridConfig
     hybrid = out.setdefault("hybrid", {})
     hybrid["seed"] = hybrid.get("seed", HybridConfig.seed) + seed
     return out
@@ -136,7 +136,7 @@ def apply_run_seed(config: dict) -> dict:
 
 def validate_config(config: dict) -> None:
     """Checks every stage section of a run config (``ValueError`` naming the option); writes nothing."""
-    from torchrl_a2.extraction import ExtractConfig
+    from torchrl_a2.explain.extraction import ExtractConfig
     from torchrl_a2.training.quantize import resolve_quantize_config
     from torchrl_a2.training.recipes import resolve_training_plan
 
@@ -147,7 +147,7 @@ def validate_config(config: dict) -> None:
     PlatformConfig.from_dict(config.get("platform", {}))
     if config.get("source") != "shipped":
         resolve_training_plan(config)
-    from torchrl_a2.pretrained import EXPLAINABLE_PRETRAINED
+    from torchrl_a2.core.pretrained import EXPLAINABLE_PRETRAINED
     explained = config.get("explain", "quantized")
     if explained not in EXPLAINABLE_PRETRAINED:
         raise ValueError(f"explain must be one of {list(EXPLAINABLE_PRETRAINED)} (a shipped net), "
@@ -157,7 +157,7 @@ def validate_config(config: dict) -> None:
                          "without source 'shipped') explains the net it quantized")
     resolve_quantize_config(config)
     ExtractConfig.from_dict(config.get("extract", {}))
-    from torchrl_a2.hybrid import HybridConfig
+    from torchrl_a2.explain.fitted_hybrid import HybridConfig
     HybridConfig.from_dict(config.get("hybrid", {}))
     ev = config.get("evaluate", {})
     for name in ("episodes", "seed"):
@@ -165,7 +165,7 @@ def validate_config(config: dict) -> None:
         if not isinstance(value, int) or isinstance(value, bool) or value < (1 if name == "episodes" else 0):
             raise ValueError(f"evaluate.{name} must be a {'positive' if name == 'episodes' else 'non-negative'} "
                              f"int, got {value!r}")
-    from torchrl_a2.comparison import resolve_references
+    from torchrl_a2.evaluation.comparison import resolve_references
     resolve_references(ev)
 
 
@@ -347,7 +347,7 @@ class Run:
     The directory must be new, empty, or a run of the same config (another config is refused
     unless ``force``; an existing file, a directory of something else, or a symlink out of the
     run is refused: :func:`check_run_directory`). One process at a time works in it: a ``Run``
-    holds the directory's lock (:class:`~torchrl_a2.artifacts.DirectoryLock`, a non-blocking
+    holds the directory's lock (:class:`~torchrl_a2.core.artifacts.DirectoryLock`, a non-blocking
     ``flock``) from its start, or from its first write for a new directory, until :meth:`close`
     (a ``with`` block) or its process ends; a second process's ``Run`` is refused at once
     (:class:`~torchrl_a2.errors.RunLocked`, naming the holder).
@@ -550,7 +550,7 @@ def stage_quantize(run: Run, checkpoint: Path, logger="csv", progress=True, devi
 
 def stage_evaluate(run: Run, dobnet: Path, quantized: Path, progress=True, device=None,
                    axis_machine: Path | None = None) -> Path:
-    from torchrl_a2.comparison import compare_policies
+    from torchrl_a2.evaluation.comparison import compare_policies
 
     cfg = run.config.get("evaluate", {})
     inputs = {"evaluate": cfg, "platform": run.config.get("platform"), "dobnet": _file_digest(dobnet),
@@ -576,14 +576,14 @@ def _extractor(path: Path):
         from torchrl_a2.explain.hybrid import write_hybrid_extraction
 
         def extract(checkpoint, folder, cfg, platform, progress, device):
-            from torchrl_a2.extraction import ExtractConfig
+            from torchrl_a2.explain.extraction import ExtractConfig
             return write_hybrid_extraction(checkpoint, folder, ExtractConfig.from_dict(cfg), platform, progress)
         return extract
     if kind == "axis_moore_net":
-        from torchrl_a2.axis_extraction import extract_axis_machine
+        from torchrl_a2.explain.axis_extraction import extract_axis_machine
         return lambda checkpoint, folder, cfg, platform, progress, device: extract_axis_machine(
             checkpoint, folder, cfg, platform, progress=progress, device=device)
-    from torchrl_a2.extraction import extract_machine
+    from torchrl_a2.explain.extraction import extract_machine
     return lambda checkpoint, folder, cfg, platform, progress, device: extract_machine(
         checkpoint, folder, cfg, platform, progress=progress, device=device)
 
@@ -606,7 +606,7 @@ def stage_hybrid(run: Run, dobnet: Path, progress=True, device=None, machine_net
     Moore machine network, else read off the DOB-net with fitted guards."""
     if machine_net is not None and checkpoint_kind(machine_net) == "hybrid_moore_net":
         return _stage_machine_hybrid(run, machine_net)
-    from torchrl_a2.hybrid import run_hybrid
+    from torchrl_a2.explain.fitted_hybrid import run_hybrid
 
     cfg = apply_run_seed(run.config).get("hybrid", {})
     # The summary copies the evaluation's rows for its comparison: a new evaluation redoes the stage.
@@ -659,7 +659,7 @@ def stage_report(run: Run) -> Path:
 
 
 def _shipped(name: str) -> Path:
-    from torchrl_a2.pretrained import pretrained_path
+    from torchrl_a2.core.pretrained import pretrained_path
     return pretrained_path(name)
 
 
@@ -695,7 +695,7 @@ def _run_stages(run: Run, config: dict, logger, progress, device) -> Path:
         quantized = explained = stage_quantize(run, dobnet, logger, progress, device)
     stage_evaluate(run, dobnet, quantized, progress, device, axis_machine=axis_machine)
     stage_extract(run, explained, progress, device)
-    from torchrl_a2.hybrid import HybridConfig
+    from torchrl_a2.explain.fitted_hybrid import HybridConfig
     if HybridConfig.from_dict(config.get("hybrid")).enabled:
         stage_hybrid(run, dobnet, progress, device, machine_net=axis_machine)
     elif run.record("hybrid") is not None:  # left by a config that ran it (replaced under --force)
@@ -732,7 +732,7 @@ def run_stage(stage: str, config: dict, out, checkpoint=None, force: bool = Fals
     kind, default = {"quantize": ("dobnet", "dobnet"),
                      "extract": (("quantized_dobnet", "axis_moore_net", "hybrid_moore_net"), "quantized"),
                      "hybrid": ("dobnet", "dobnet")}[stage]
-    from torchrl_a2.pretrained import PRETRAINED
+    from torchrl_a2.core.pretrained import PRETRAINED
 
     if not checkpoint or (checkpoint in PRETRAINED and not Path(checkpoint).exists()):  # a file of that name wins
         checkpoint = _shipped(checkpoint or default)
@@ -747,7 +747,7 @@ def run_stage(stage: str, config: dict, out, checkpoint=None, force: bool = Fals
         from torchrl_a2.training.quantize import resolve_quantize_config
         resolve_quantize_config(apply_run_seed(config))
     elif stage == "extract":
-        from torchrl_a2.extraction import ExtractConfig
+        from torchrl_a2.explain.extraction import ExtractConfig
         ExtractConfig.from_dict(apply_run_seed(config).get("extract", {}))
     else:
         validate_config({**config, "source": "shipped"})

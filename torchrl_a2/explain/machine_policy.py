@@ -16,7 +16,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from .reduced import ReducedMooreMachine
+from torchrl_a2.analysis.reduced import ReducedMooreMachine
 
 __all__ = ["MachinePolicy", "action_agreement", "check_code_widths"]
 
@@ -137,7 +137,7 @@ class MachinePolicy(TensorDictModuleBase):
         check_code_widths(machine, qnet.oq.code_width, qnet.aq.code_width, writer="the net's {role} quantizer",
                           why="the machine was recorded with other quantizers")
 
-        from torchrl_a2.devices import module_device, on_device, resolve_device
+        from torchrl_a2.core.devices import module_device, on_device, resolve_device
 
         device = module_device(qnet.oq) if device is None else resolve_device(device)
         oq, aq = on_device(qnet.oq, device), on_device(qnet.aq, device)

@@ -62,7 +62,7 @@ def pretrained_path(name: str) -> Path:
 
 
 def _load(name: str, device=None):
-    from torchrl_a2.checkpoint import load_with_payload
+    from torchrl_a2.core.checkpoint import load_with_payload
 
     return load_with_payload(pretrained_path(name), device)
 
@@ -71,7 +71,7 @@ def load_pretrained(name: str = "dobnet", device=None):
     """Loads a shipped model on ``device`` (``cpu``, ``auto``, ``cuda[:N]``) and returns the module.
 
     ``dobnet`` gives a :class:`~torchrl_a2.modules.DOBNet`; ``quantized`` and ``coarse`` a
-    :class:`~torchrl_a2.quantized.QuantizedDOBNet`; ``axis_machine`` an
+    :class:`~torchrl_a2.modules.quantized.QuantizedDOBNet`; ``axis_machine`` an
     :class:`~torchrl_a2.modules.AxisMooreNet`; ``hybrid_machine`` a :class:`~torchrl_a2.modules.HybridMooreNet`; ``parity_gru`` and ``masked_cartpole_gru`` a TorchRL
     ``ProbabilisticActor`` (with its env factory:
     :func:`~torchrl_a2.modules.recurrent_policies.load_recurrent_policy`). Its checkpoint payload

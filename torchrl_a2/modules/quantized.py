@@ -8,9 +8,9 @@ from tensordict import TensorDict
 from torch import nn
 from torchrl.modules import set_recurrent_mode
 
-from torchrl_a2.checkpoint import build_module, check_config_fields, load_checkpoint, probe_module, save_checkpoint
-from torchrl_a2.devices import module_device, resolve_device
-from torchrl_a2.graph import insert_quantizers
+from torchrl_a2.core.checkpoint import build_module, check_config_fields, load_checkpoint, probe_module, save_checkpoint
+from torchrl_a2.core.devices import module_device, resolve_device
+from torchrl_a2.modules.graph import insert_quantizers
 from torchrl_a2.modules import DOBNet, DOBNetConfig
 from torchrl_a2.modules.quantization import Quantizer
 
@@ -34,7 +34,7 @@ class QuantizedDOBNet(nn.Module):
     """A DOB-net with OQ (on ``observation``), AQ (on ``action_mean``) and HQ (inside the GRU).
 
     ``policy``/``actor`` are the DOB-net's with the quantizers inserted by
-    :func:`~torchrl_a2.graph.insert_quantizers` (parameters shared); ``step`` and
+    :func:`~torchrl_a2.modules.graph.insert_quantizers` (parameters shared); ``step`` and
     ``observe_sequence`` run that same policy on tensors (straight-through gradients), for the
     recipes that finetune by imitation or through the dynamics.
 

@@ -31,14 +31,14 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_a2.analysis import RecordsWriter, compact_records, minimize
-from torchrl_a2.analysis.machine_policy import MachinePolicy, action_agreement, check_code_widths
+from torchrl_a2.explain.machine_policy import MachinePolicy, action_agreement, check_code_widths
 from torchrl_a2.analysis.reduced import ReducedMooreMachine
-from torchrl_a2.artifacts import atomic_write_json
-from torchrl_a2.devices import on_device
+from torchrl_a2.core.artifacts import atomic_write_json
+from torchrl_a2.core.devices import on_device
 from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.evaluation import evaluate, evaluation_episodes
 from torchrl_a2.keys import ACTION_CODE, CODE_KEYS, HIDDEN_CODE, OBSERVATION_CODE
-from torchrl_a2.extraction import (ExtractConfig, build_machine, extract_progress, key_machine_and_diagrams,
+from torchrl_a2.explain.extraction import (ExtractConfig, build_machine, extract_progress, key_machine_and_diagrams,
                                   machine_summary)
 from torchrl_a2.modules import AxisMooreNet, load_axis_machine
 from torchrl_a2.training.backprop import closed_loop_norms
@@ -187,7 +187,7 @@ def _complete_machine(net: AxisMooreNet, mmn, cfg, platform_cfg: PlatformConfig,
 
 def extract_axis_machine(checkpoint, out_dir, config: dict, platform: dict | None = None, progress: bool = True,
                          device=None) -> dict:
-    """:func:`~torchrl_a2.extraction.extract_machine` for an :class:`~torchrl_a2.modules.AxisMooreNet`
+    """:func:`~torchrl_a2.explain.extraction.extract_machine` for an :class:`~torchrl_a2.modules.AxisMooreNet`
     checkpoint: the machine of its axis-episodes (``extract.episodes`` episodes, three axis-episodes
     each), minimized, keyed on the x axes of ``extract.key_episodes`` episodes, their cycles, diagrams,
     and the reduced machine run on every axis of ``extract.policy_episodes`` held-out episodes.

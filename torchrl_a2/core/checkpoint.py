@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDictBase
 
-from torchrl_a2.artifacts import ArtifactError, atomic_write_json, atomic_write_text, load_torch, save_torch
+from torchrl_a2.core.artifacts import ArtifactError, atomic_write_json, atomic_write_text, load_torch, save_torch
 
 __all__ = ["save_checkpoint", "load_checkpoint", "atomic_write_text", "atomic_write_json", "CheckpointError",
            "MissingCheckpoint", "check_config_fields", "probe_module", "build_module", "load", "load_with_payload",
@@ -113,7 +113,7 @@ def load_checkpoint(path, kind: str | None = None, expect_config: dict | None = 
         >>> load_checkpoint(p)  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
-        torchrl_a2.checkpoint.CheckpointError: .../net.pt: weight 'state_dict.w' holds 1 non-finite value(s) (inf or NaN) of 2; refused
+        torchrl_a2.core.checkpoint.CheckpointError: .../net.pt: weight 'state_dict.w' holds 1 non-finite value(s) (inf or NaN) of 2; refused
     """
     path = Path(path)
     try:
@@ -261,7 +261,7 @@ def build_module(path, build, state_dict: dict, section: str, sections: dict | N
         >>> build_module("net.pt", lambda: torch.nn.Linear(2, 10 ** 12), sd, "config.net")  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
-        torchrl_a2.checkpoint.CheckpointError: net.pt: the weights do not match field 'config.net': weight 'state_dict.weight' has shape [3, 2] in the file, but the config makes it [1000000000000, 2]
+        torchrl_a2.core.checkpoint.CheckpointError: net.pt: the weights do not match field 'config.net': weight 'state_dict.weight' has shape [3, 2] in the file, but the config makes it [1000000000000, 2]
     """
     probe = probe_module(path, build, section)
     field = lambda name: next((f for prefix, f in (sections or {}).items() if name.startswith(prefix)),  # noqa: E731
@@ -296,10 +296,10 @@ def build_module(path, build, state_dict: dict, section: str, sections: dict | N
 #: writes a kind owns its loader; :func:`register_kind` adds one.
 LOADERS: dict = {
     "dobnet": "torchrl_a2.modules.dobnet:load_dobnet",
-    "quantized_dobnet": "torchrl_a2.quantized:load_quantized",
+    "quantized_dobnet": "torchrl_a2.modules.quantized:load_quantized",
     "axis_moore_net": "torchrl_a2.modules.axis_machine:load_axis_machine",
     "qbn": "torchrl_a2.modules.quantization:load_quantizer",
-    "hybrid_controller": "torchrl_a2.hybrid:load_hybrid_checkpoint",
+    "hybrid_controller": "torchrl_a2.explain.fitted_hybrid:load_hybrid_checkpoint",
     "recurrent_policy": "torchrl_a2.modules.recurrent_policies:load_recurrent_checkpoint",
     "moore_machine_net": "torchrl_a2.modules.moore_net:load_moore_machine_net",
     "hybrid_moore_net": "torchrl_a2.modules.hybrid_machine:load_hybrid_machine",
@@ -339,7 +339,7 @@ def load_with_payload(path, device=None) -> tuple:
     loader reads is a :class:`CheckpointError` naming the file and the kinds known.
 
     Examples:
-        >>> from torchrl_a2.pretrained import pretrained_path
+        >>> from torchrl_a2.core.pretrained import pretrained_path
         >>> net, payload = load_with_payload(pretrained_path("dobnet"))
         >>> type(net).__name__, payload["kind"]
         ('DOBNet', 'dobnet')

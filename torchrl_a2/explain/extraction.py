@@ -19,15 +19,15 @@ from torchrl_a2.analysis.minimize import MAX_CLAUSES, WORK_LIMIT
 from torchrl_a2.analysis.minimize.budget import check_work_limit
 from torchrl_a2.analysis.diagrams import episode_to_dot, kmmn_to_dot, render, write_dot
 from torchrl_a2.analysis.keymachine import KeyMooreMachine
-from torchrl_a2.analysis.machine_policy import MachinePolicy, action_agreement
+from torchrl_a2.explain.machine_policy import MachinePolicy, action_agreement
 from torchrl_a2.analysis.switching import AxisSwitchingReport, analyse_cycles
-from torchrl_a2.artifacts import SCHEMA_VERSION, atomic_write_json, atomic_write_text, save_torch
-from torchrl_a2.devices import on_device, resolve_device
+from torchrl_a2.core.artifacts import SCHEMA_VERSION, atomic_write_json, atomic_write_text, save_torch
+from torchrl_a2.core.devices import on_device, resolve_device
 from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.evaluation import evaluate, evaluation_episodes
 from torchrl_a2.keys import ACTION_CODE, HIDDEN_CODE, MASK, OBSERVATION_CODE
 from torchrl_a2.presets import check_int_options, config_from_section
-from torchrl_a2.quantized import QuantizedDOBNet, load_quantized
+from torchrl_a2.modules.quantized import QuantizedDOBNet, load_quantized
 
 __all__ = ["ExtractConfig", "record_quantized_codes", "extract_machine", "recorded_steps",
            "tree_warning"]

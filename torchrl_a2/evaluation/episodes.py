@@ -10,7 +10,7 @@ from torchrl.envs import Compose, EnvBase, InitTracker, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules.utils import get_primers_from_module
 
-from torchrl_a2.devices import on_device, resolve_device
+from torchrl_a2.core.devices import on_device, resolve_device
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 
 __all__ = ["EvaluationResult", "evaluate", "evaluation_episodes", "regulation_error", "regulation_window",

@@ -22,7 +22,7 @@ import re
 import time
 from pathlib import Path
 
-from torchrl_a2.artifacts import atomic_write_json, atomic_write_text, read_json
+from torchrl_a2.core.artifacts import atomic_write_json, atomic_write_text, read_json
 from torchrl_a2.errors import MissingArtifact, SweepConfigError
 
 __all__ = ["expand_sweep", "run_sweep", "load_sweep", "run_configuration", "require_ray", "MAX_SWEEP_CONFIGURATIONS",
@@ -214,7 +214,7 @@ def run_configuration(config: dict, run_dir: str) -> dict:
 
 def _versioned(path: Path, what: str) -> dict:
     """A run's JSON artifact, its ``schema_version`` checked (a newer release's refused by name)."""
-    from torchrl_a2.artifacts import check_schema
+    from torchrl_a2.core.artifacts import check_schema
     from torchrl_a2.errors import ArtifactError
 
     obj = read_json(path, what)
@@ -237,7 +237,7 @@ def run_sweep(sweep: dict, out, address: str | None = None, num_cpus: int | None
     check_sweep_directory(out, sweep)  # a file, a directory of something else, another sweep: refused
     ray = require_ray()
     out.mkdir(parents=True, exist_ok=True)
-    from torchrl_a2.artifacts import DirectoryLock
+    from torchrl_a2.core.artifacts import DirectoryLock
     lock = DirectoryLock(out).acquire()  # one sweep at a time in a directory (the second refused at once)
     try:
         check_sweep_directory(out, sweep)  # again under the lock
