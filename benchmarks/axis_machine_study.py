@@ -28,7 +28,7 @@ from pathlib import Path
 import torch
 
 from torchrl_a2.core.artifacts import atomic_write_json
-from torchrl_a2.explain.axis_extraction import extract_axis_machine
+from torchrl_a2.explain.extraction import extract_machine
 from torchrl_a2.controllers import make_reference
 from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.evaluation import evaluate
@@ -72,10 +72,10 @@ save()
 
 
 def extraction(episodes: int) -> dict:
-    """The extract stage's summary for ``episodes`` recorded episodes (``extract_axis_machine``)."""
+    """The extract stage's summary for ``episodes`` recorded episodes (``extract_machine``)."""
     with tempfile.TemporaryDirectory() as folder:
         t0 = time.perf_counter()
-        extract_axis_machine(checkpoint, folder, {"episodes": episodes, "key_episodes": args.key_episodes,
+        extract_machine(checkpoint, folder, {"episodes": episodes, "key_episodes": args.key_episodes,
                                                   "policy_episodes": args.policy_episodes, "diagram_episodes": 0},
                              progress=False)
         summary = json.loads((Path(folder) / "summary.json").read_text())

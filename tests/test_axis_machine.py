@@ -197,28 +197,31 @@ def test_task_weight_adds_the_regulation_loss_of_the_same_rollout(tmp_path):
 
 
 def test_axis_machine_policy_refuses_other_nets_and_bad_observations():
-    from torchrl_a2.explain.axis_extraction import axis_machine_policy, record_axis_codes
+    from torchrl_a2.explain.platform import AxisMachineSource, record_axis_codes
 
     net = _net()
     records, _ = record_axis_codes(net, episodes=4, seed=0, platform=PLATFORM)
     reduced = minimize(MooreMachine.from_rollouts(records, on_conflict="raise"))
     other = AxisMooreNet(BalancedTernaryQuantizer.fit(torch.randn(400, 2), code_width=8, role="observation"), TINY)
     with pytest.raises(ValueError, match="observation codes have width 6 but the net writes width 8"):
-        axis_machine_policy(other, reduced)
-    policy = axis_machine_policy(net, reduced)
-    init = torch.ones(3, 1, dtype=torch.bool)
-    with pytest.raises(ValueError, match="observation"):
-        policy(TensorDict(observation=torch.zeros(3, 6), is_init=init, batch_size=[3]))
+        AxisMachineSource(other).machine_policy(reduced)
+    policy = AxisMachineSource(net).machine_policy(reduced)  # one machine per axis of a [*B, 6] observation
+    init = torch.ones(1, 1, dtype=torch.bool)
+    with pytest.raises(ValueError, match=r"'observation' of shape \[1, 5\]"):
+        policy(TensorDict(observation=torch.zeros(1, 5), is_init=init, batch_size=[1]))
     with pytest.raises(ValueError, match="NaN"):
-        policy(TensorDict(observation=torch.full((3, 2), float("nan")), is_init=init, batch_size=[3]))
-    td = policy(TensorDict(observation=records["observation"][:3, 0], is_init=init, batch_size=[3]))
-    torch.testing.assert_close(td["action"], records["action"][:3, 0])  # recorded step: the net's action
+        policy(TensorDict(observation=torch.full((1, 6), float("nan")), is_init=init, batch_size=[1]))
+    rows = [0, 4, 8]  # episode 0's x, y and z axis-episodes (axis-major rows)
+    obs = records["observation"][rows, 0].T.reshape(1, 6)  # [q_x, q_y, q_z, v_x, v_y, v_z]
+    td = policy(TensorDict(observation=obs, is_init=init, batch_size=[1]))
+    torch.testing.assert_close(td["action"], records["action"][rows, 0].reshape(1, 3))  # the net's action
+    assert td["machine_fallback"].shape == (1, 3)
 
 
 def test_extraction_refuses_a_platform_of_another_saturation(tmp_path):
-    from torchrl_a2.explain.axis_extraction import extract_axis_machine
+    from torchrl_a2.explain.extraction import extract_machine
 
     save_axis_machine(tmp_path / "axis.pt", _net())
     with pytest.raises(ValueError, match=r"action_bound is \[1.5, 1.5, 1.5\]"):
-        extract_axis_machine(tmp_path / "axis.pt", tmp_path / "m", {"episodes": 4, "key_episodes": 2},
-                             platform={"action_bound": 1.5, "max_steps": 20}, progress=False)
+        extract_machine(tmp_path / "axis.pt", tmp_path / "m", {"episodes": 4, "key_episodes": 2},
+                        platform={"action_bound": 1.5, "max_steps": 20}, progress=False)

@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from torchrl_a2.analysis import MooreMachine
-from torchrl_a2.explain.axis_extraction import record_axis_codes
+from torchrl_a2.explain.platform import record_axis_codes
 from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.evaluation import evaluate
 from torchrl_a2.explain.complete import complete_machine, minimize_complete

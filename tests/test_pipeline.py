@@ -107,7 +107,7 @@ def test_shipped_coarse_net_has_codes_that_repeat_and_a_machine_that_can_be_chec
     from torchrl_a2.analysis.io import load_machine
     from torchrl_a2.explain.machine_policy import MachinePolicy
     from torchrl_a2.envs import PlatformConfig
-    from torchrl_a2.explain.extraction import ExtractConfig, _machine_as_policy
+    from torchrl_a2.explain.platform import QuantizedNetSource
     from torchrl_a2.core.pretrained import load_pretrained
 
     cfg = {"episodes": 60, "key_episodes": 10, "diagram_episodes": 0, "policy_episodes": 20}
@@ -124,7 +124,7 @@ def test_shipped_coarse_net_has_codes_that_repeat_and_a_machine_that_can_be_chec
     original = MachinePolicy.from_quantized.__func__  # the same run with the observation-group fallback
     monkeypatch.setattr(MachinePolicy, "from_quantized",
                         classmethod(lambda cls, m, q, device=None: original(cls, m, q, device, fallback="group")))
-    group = _machine_as_policy(qnet, reduced, ExtractConfig.from_dict(cfg), PlatformConfig(), None)
+    group = QuantizedNetSource(qnet).fidelity(reduced, qnet.policy, PlatformConfig(), 20, 30001, 200)
     assert group["action_agreement"] < fidelity["action_agreement"] / 2
 
 

@@ -1,10 +1,13 @@
 """Explain any recurrent TorchRL policy: ``explain(policy, env) -> Explanation``, over one extraction path.
 
-The path: a code source is made for the policy (the ``machine_net`` route trains a
-:class:`~torchrl_a2.modules.MooreMachineNet` to imitate it by DAgger), its codes are recorded in the
-env, the Moore machine is built, completed by querying the source on every (reachable state, recorded
-code) pair, minimized (exactly, by partition refinement, when complete), reduced to its key machine
-and cycles, and run ALONE in the env on held-out episodes beside the policy.
+The path, the same for every thing explained: a code source is made for the policy (the
+``machine_net`` route trains a :class:`~torchrl_a2.modules.MooreMachineNet` to imitate it by
+DAgger; the package's own nets come as ready sources, :mod:`~torchrl_a2.explain.platform`), its
+codes are recorded, the Moore machine is built, completed by querying the source on every
+(reachable state, recorded code) pair where its codes are finite, minimized (exactly, by partition
+refinement, when complete), verified on every recorded step, reduced to its key machine and
+cycles, and run ALONE on held-out episodes beside the policy. The pipeline's extract stage is this
+path too (:func:`~torchrl_a2.explain.extraction.extract_machine`).
 """
 from __future__ import annotations
 
@@ -16,6 +19,9 @@ from torchrl.modules.utils import get_primers_from_module
 from tqdm.auto import tqdm
 
 from torchrl_a2.analysis import KeyMooreMachine, MooreMachine, minimize
+from torchrl_a2.analysis.minimize import MAX_CLAUSES, WORK_LIMIT
+from torchrl_a2.analysis.minimize.budget import check_work_limit
+from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.modules import BalancedTernaryQuantizer
 from torchrl_a2.modules.moore_net import MooreMachineNet, MooreMachineNetConfig
 
@@ -42,16 +48,22 @@ class ExplainConfig:
             multiple of the env's batch size: one episode a batch row).
         key_episodes, threshold: the key machine's studied episodes and attention threshold.
         fidelity_episodes: held-out episodes the machine runs alone on.
-        seed: training rounds use ``seed + r``, the recording ``seed + 10_000``, fidelity ``seed + 20_000``.
+        seed: training rounds use ``seed + r``, the recording ``seed + 10_000``, fidelity ``seed + 20_000``
+            (unless ``record_seed`` / ``fidelity_seed`` say otherwise).
         max_steps: the step cap of an episode.
         observation_digits: digits of the observation code (balanced ternary, fitted to the policy's rollouts).
         action_levels: levels per entry of a continuous (Box) action.
         net: the machine network's shape.
         imitation: DAgger's settings (its ``seed`` and ``max_steps`` are this config's).
-        max_states: the completion stops growing the machine here (then it is minimized as a partial one).
+        max_states: the completion stops growing the machine here (then the recorded machine alone
+            is minimized, and it falls back on the pairs the recording missed).
         restarts, target_agreement: imitation starts again from other initial weights, up to
             ``restarts`` times, until a training agrees with the policy on ``target_agreement`` of the steps.
         observation_key: the env's vector observation (default ``"observation"``).
+        complete: complete the machine of a source with finite codes (else only what was recorded).
+        minimize_time_limit, minimize_work_limit, minimize_max_clauses: the budgets of
+            :func:`~torchrl_a2.analysis.minimize` for a machine that is not complete.
+        record_seed, fidelity_seed: the recorded and the held-out episodes' seeds (default: above).
     """
 
     route: str = "machine_net"
@@ -69,12 +81,18 @@ class ExplainConfig:
     observation_key: str | None = None
     restarts: int = 3
     target_agreement: float = 0.99
+    complete: bool = True
+    minimize_time_limit: float = 20.0
+    minimize_work_limit: int | None = WORK_LIMIT
+    minimize_max_clauses: int = MAX_CLAUSES
+    record_seed: int | None = None
+    fidelity_seed: int | None = None
 
     def __post_init__(self):
         if self.route not in ROUTES:
             raise ExplainInputError(f"route must be one of {ROUTES}, got {self.route!r}")
         for name in ("episodes", "key_episodes", "fidelity_episodes", "max_steps", "observation_digits",
-                     "action_levels", "max_states", "restarts"):
+                     "action_levels", "max_states", "restarts", "minimize_max_clauses"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ExplainInputError(f"{name} must be a positive int, got {v!r}")
@@ -82,6 +100,19 @@ class ExplainConfig:
             raise ExplainInputError(f"key_episodes ({self.key_episodes}) must be at most episodes ({self.episodes})")
         if not 0 < self.threshold <= 1:
             raise ExplainInputError(f"threshold must be in (0, 1], got {self.threshold!r}")
+        if not isinstance(self.complete, bool):
+            raise ExplainInputError(f"complete must be true or false, got {self.complete!r}")
+        if not float(self.minimize_time_limit) > 0:
+            raise ExplainInputError(f"minimize_time_limit must be > 0 seconds, got {self.minimize_time_limit!r}")
+        check_work_limit("minimize_work_limit", self.minimize_work_limit)
+
+    @property
+    def recording_seed(self) -> int:
+        return self.seed + 10_000 if self.record_seed is None else self.record_seed
+
+    @property
+    def held_out_seed(self) -> int:
+        return self.seed + 20_000 if self.fidelity_seed is None else self.fidelity_seed
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -146,80 +177,121 @@ def train_machine_net(policy, env, config: ExplainConfig | None = None, progress
     return best[1].eval(), best[2]
 
 
-def _machine(source: CodeSource, env, iface: EnvInterface, config: ExplainConfig, timing: dict):
+def _minimized(mmn: MooreMachine, source: CodeSource, config: ExplainConfig, timing: dict):
+    """``mmn`` completed by asking ``source`` (where its codes are finite) and minimized; the completion record."""
     t = time.perf_counter()
-    codes, rollout = source.record(env, config.episodes, config.seed + 10_000, config.max_steps)
-    codes["action"] = rollout[iface.action_key].to(torch.float32).reshape(*codes.shape, -1)
-    mmn = MooreMachine.from_rollouts(codes)
-    timing["record_s"] = time.perf_counter() - t
-    t = time.perf_counter()
-    completed, completion = complete_machine(mmn, source, config.max_states)
+    completion = {"complete": False, "finite_codes": bool(source.finite), "recorded_states": int(mmn.n_states)}
+    completed = None
+    if source.finite and config.complete:
+        completed, completion = complete_machine(mmn, source, config.max_states)
+        completion["finite_codes"] = True
     timing["complete_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    reduced = minimize_complete(completed) if completion["complete"] else minimize(completed)
+    if completed is not None and completion["complete"]:
+        reduced = minimize_complete(completed)
+    else:  # past max_states the recorded machine alone (asking further would not end)
+        reduced = minimize(mmn, time_limit=config.minimize_time_limit, work_limit=config.minimize_work_limit,
+                           max_clauses=config.minimize_max_clauses)
     timing["minimize_s"] = time.perf_counter() - t
-    return mmn, reduced, completion
+    return reduced, completion
+
+
+def extract_path(source: CodeSource, where, config: ExplainConfig, records=None, progress: bool = False) -> dict:
+    """The one extraction path over ``source`` (see the module's docstring) up to the key machine:
+    the recording, the recorded machine, the minimized machine (verified on every recorded step),
+    its completion record, the key machine and the timing. ``records``: where a streaming source
+    writes its codes."""
+    timing = {}
+    t = time.perf_counter()
+    codes, rollout = source.record(where, config.episodes, config.recording_seed, config.max_steps, path=records)
+    timing["record_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    mmn = MooreMachine.from_rollouts(codes, on_conflict=source.on_conflict)
+    timing["build_s"] = time.perf_counter() - t
+    reduced, completion = _minimized(mmn, source, config, timing)
+    verification = reduced.verify(codes)  # the machine replays every recorded step
+    key = KeyMooreMachine.from_machine(reduced, episodes=config.key_episodes, threshold=config.threshold)
+    return {"codes": codes, "rollout": rollout, "recorded": mmn, "reduced": reduced, "verification": verification,
+            "completion": completion, "key": key, "timing": timing}
+
+
+def _machine_net_source(policy, env, config: ExplainConfig, machine_net, progress, timing: dict):
+    """The ``machine_net`` route's source: ``machine_net``, or one trained to imitate ``policy``."""
+    iface = read_env(env, config.observation_key, config.action_levels)
+    _check_policy(policy, iface)
+    history = []
+    t = time.perf_counter()
+    if machine_net is None:
+        machine_net, history = train_machine_net(policy, env, config, progress)
+    timing["imitate_s"] = time.perf_counter() - t
+    return MachineNetSource(machine_net, iface.observation_key, iface.action_key), history
 
 
 def explain(policy, env, config: ExplainConfig | None = None, *, machine_net: MooreMachineNet | None = None,
-            progress: bool = True) -> Explanation:
+            source: CodeSource | None = None, records=None, progress: bool = True) -> Explanation:
     """Explains ``policy`` (any TorchRL policy writing ``env``'s action; recurrent through a primer,
     e.g. a ``GRUModule`` or ``LSTMModule``) in ``env`` (any TorchRL env with a vector observation
-    and a one-hot, categorical or bounded Box action): see the module's docstring.
+    and a one-hot, categorical or bounded Box action, or a :class:`~torchrl_a2.envs.PlatformConfig`
+    for the platform's fixed-seed episodes): see the module's docstring.
 
     ``machine_net``: an already trained machine network to explain the policy with (else one is
-    trained, :func:`train_machine_net`). The same policy, env seed, config and torch version on the
-    same CPU type give the same machine, bit for bit.
+    trained, :func:`train_machine_net`). ``source``: a ready code source instead (a net whose codes
+    are its own, :mod:`~torchrl_a2.explain.platform`); ``records``: where it may stream its codes.
+    The same policy, env seed, config and torch version on the same CPU type give the same
+    machine, bit for bit.
     """
-    config = config if config is not None else ExplainConfig()
-    iface = read_env(env, config.observation_key, config.action_levels)
-    recurrent = _check_policy(policy, iface)
-    requested, config = config, _round_to_batch(config, iface.batch)
+    requested = config = config if config is not None else ExplainConfig()
+    platform = isinstance(env, PlatformConfig)
+    if not platform:
+        config = _round_to_batch(config, read_env(env, config.observation_key, config.action_levels).batch)
     timing, history = {}, []
     bar = tqdm(total=4, desc="explain", disable=not progress, unit="step")
-    t = time.perf_counter()
-    if machine_net is None:
-        bar.set_postfix_str("imitate")
-        machine_net, history = train_machine_net(policy, env, requested, progress)
-    timing["imitate_s"] = time.perf_counter() - t
+    if source is None:
+        bar.set_postfix_str("imitate" if machine_net is None else "check the machine network")
+        source, history = _machine_net_source(policy, env, requested, machine_net, progress, timing)
+    recurrent = get_primers_from_module(policy, warn=False) is not None
     bar.update()
-    source = MachineNetSource(machine_net, iface.observation_key, iface.action_key)
     bar.set_postfix_str("record, complete, minimize")
-    mmn, reduced, completion = _machine(source, env, iface, config, timing)
-    bar.update()
-    key = KeyMooreMachine.from_machine(reduced, episodes=config.key_episodes, threshold=config.threshold)
+    path = extract_path(source, env, config, records, progress)
+    timing.update(path["timing"])
     bar.update()
     bar.set_postfix_str("fidelity")
     t = time.perf_counter()
-    fidelity = machine_fidelity(Explanation(source, reduced, key, {}, {}).machine_policy(), policy, env,
-                                iface.actions, iface.action_key, config.fidelity_episodes, config.seed + 20_000,
-                                config.max_steps)
+    fidelity = source.fidelity(path["reduced"], policy, env, config.fidelity_episodes, config.held_out_seed,
+                               config.max_steps)
+    held_out = fidelity.pop("rollout", None)
     timing["fidelity_s"] = time.perf_counter() - t
-    bar.update()
+    bar.update(2)
     bar.close()
-    summary = _summary(config, env, policy, mmn, reduced, key, completion, recurrent, history, timing)
+    summary = _summary(config, env, policy, source, path, recurrent, history, timing)
     summary["config"] = _jsonable(requested.to_dict())  # as asked (the counts used are in the summary)
-    return Explanation(source, reduced, key, summary, fidelity)
+    worked = {"records": (path["codes"], path["rollout"]), "recorded": path["recorded"],
+              "verification": path["verification"], "held_out": held_out}
+    return Explanation(source, path["reduced"], path["key"], summary, fidelity, worked)
 
 
-def _summary(config, env, policy, mmn, reduced, key, completion, recurrent, history, timing) -> dict:
+def _summary(config, env, policy, source, path, recurrent, history, timing) -> dict:
     from torchrl_a2.analysis import analyse_cycles
-    from torchrl_a2.explain.extraction import recorded_steps, tree_warning
 
+    from .extraction import recorded_steps, tree_warning
+
+    mmn, reduced, key = path["recorded"], path["reduced"], path["key"]
     steps = recorded_steps(mmn)
     warning = tree_warning(int(mmn.n_states), steps, int(reduced.n_states))
     cycles = analyse_cycles(key)
+    notes = {"machine_net": "a Moore machine network trained by DAgger to imitate the policy; its codes are its own",
+             "quantize": "the policy with quantizers inserted (OQ, HQ, AQ); its codes are recorded, never queried"}
     return {
-        "policy": type(policy).__name__, "env": type(env).__name__, "route": config.route,
-        "route_note": "a Moore machine network trained by DAgger to imitate the policy; its codes are its own",
+        "policy": type(policy).__name__, "env": type(env).__name__, "route": source.route,
+        "route_note": notes.get(source.route, ""), "source": source.label,
         "memoryless": not recurrent, "recorded_episodes": config.episodes, "threshold": config.threshold,
         "fidelity_episodes": config.fidelity_episodes,
         "key_episodes": config.key_episodes, "cyclic_episodes": int(cycles.n_cyclic),
         "sizes": {"recorded_steps": steps, "raw_states": int(mmn.n_states), "raw_observations": int(mmn.n_observations),
                   "reduced_states": int(reduced.n_states), "state_lower_bound": int(reduced.lower_bound),
                   "proven_minimal": bool(reduced.proven_minimal), "observation_groups": int(reduced.n_observations),
-                  "key_states": len(key.key_states)},
-        "completion": completion, "imitation": history, "timing": timing,
+                  "key_states": len(key.key_states), "verified": bool(path["verification"].ok)},
+        "completion": path["completion"], "imitation": history, "timing": timing,
         "warnings": [warning] if warning else [], "config": _jsonable(config.to_dict()),
     }
 

@@ -17,13 +17,11 @@ from pathlib import Path
 
 from torchrl_a2.analysis import KeyMooreMachine, ReducedMooreMachine, analyse_cycles
 from torchrl_a2.analysis.diagrams import kmmn_to_dot, render, write_dot
-from torchrl_a2.explain.machine_policy import MachinePolicy
 from torchrl_a2.core.artifacts import SCHEMA_VERSION, atomic_write_json, atomic_write_text, read_json
 from torchrl_a2.errors import ArtifactError
 import torchrl_a2.modules  # noqa: F401  (registers the quantizer kinds Quantizer.from_config reads)
-from torchrl_a2.modules.moore_net import load_moore_machine_net, save_moore_machine_net
 
-from .source import MachineNetSource
+from .source import CodeSource
 
 __all__ = ["Explanation"]
 
@@ -32,26 +30,31 @@ class Explanation:
     """The result of :func:`~torchrl_a2.explain.explain` (see the module's docstring).
 
     Attributes:
-        source: the code source the machine was read from (:class:`~torchrl_a2.explain.MachineNetSource`).
+        source: the code source the machine was read from (:class:`~torchrl_a2.explain.MachineNetSource`,
+            or a platform net's, :mod:`~torchrl_a2.explain.platform`).
         reduced: the minimized machine (:class:`~torchrl_a2.analysis.ReducedMooreMachine`).
         key: the key machine of the studied episodes.
         summary: sizes, recorded and queried shares, timings, warnings, the config.
         fidelity: the machine run alone on held-out episodes beside the policy.
+        records, recorded, verification, held_out: (``worked``'s entries) what
+            :func:`~torchrl_a2.explain.explain` worked from (the recorded codes and rollout, the recorded machine, the check that the minimized
+            machine replays every recorded step, the held-out rollout where the source keeps it);
+            ``None`` after :meth:`load` (they are not saved).
     """
 
-    def __init__(self, source: MachineNetSource, reduced: ReducedMooreMachine, key: KeyMooreMachine,
-                 summary: dict, fidelity: dict):
+    def __init__(self, source: CodeSource, reduced: ReducedMooreMachine, key: KeyMooreMachine,
+                 summary: dict, fidelity: dict, worked: dict | None = None):
         self.source, self.reduced, self.key = source, reduced, key
         self.summary, self.fidelity = summary, fidelity
+        worked = worked or {}
+        self.records, self.recorded = worked.get("records"), worked.get("recorded")
+        self.verification, self.held_out = worked.get("verification"), worked.get("held_out")
         self.cycles = analyse_cycles(key)
 
-    def machine_policy(self) -> MachinePolicy:
-        """The reduced machine as a TorchRL policy: it reads the env's observation, codes it with the
-        source's observation code, and writes the env action of its state's action code."""
-        s = self.source
-        return MachinePolicy(self.reduced, s.code_observation, s.action_of, observation_decoder=s.decode_observation,
-                             observation_width=s.net.observation_size, in_keys=(s.observation_key, "is_init"),
-                             action_key=s.action_key)
+    def machine_policy(self):
+        """The reduced machine as a TorchRL policy (:meth:`CodeSource.machine_policy`): it reads the
+        env's observation, codes it as the source does, and writes the env action of its state."""
+        return self.source.machine_policy(self.reduced)
 
     def key_state_paths(self) -> list[list[int]]:
         """Each studied episode's key-state path (consecutive repeats kept)."""
@@ -87,7 +90,7 @@ class Explanation:
 
     def _write(self, out: Path) -> None:
         (out / "machine").mkdir(parents=True)
-        save_moore_machine_net(out / "source.pt", self.source.net)
+        self.source.save(out / "source.pt")
         self.reduced.to_json(out / "machine" / "reduced.json")
         self.key.to_json(out / "machine" / "kmmn.json")
         dot = kmmn_to_dot(self.key, title=f"key machine of {self.summary.get('policy', 'the policy')}")
@@ -97,7 +100,8 @@ class Explanation:
         except Exception:  # Graphviz missing: the DOT file is the diagram
             pass
         record = {"schema_version": SCHEMA_VERSION, "summary": self.summary, "fidelity": self.fidelity,
-                  "keys": {"observation": self.source.observation_key, "action": self.source.action_key},
+                  "keys": {"observation": getattr(self.source, "observation_key", "observation"),
+                           "action": getattr(self.source, "action_key", "action")},
                   "cycles": {"converged": [None if c is None else list(c) for c in self.cycles.converged]}}
         atomic_write_json(out / "explanation.json", record)
         from .report import explanation_report  # the report reads what was written
@@ -106,16 +110,21 @@ class Explanation:
 
     @classmethod
     def load(cls, directory) -> "Explanation":
-        """Reads :meth:`save`'s folder back (JSON and a weights-only checkpoint: no code runs)."""
+        """Reads :meth:`save`'s folder back (JSON and a weights-only checkpoint of any kind the
+        package writes, through its registry: no code runs)."""
         directory = Path(directory)
         record = read_json(directory / "explanation.json", "explanation")
         if not isinstance(record, dict) or not isinstance(record.get("summary"), dict) \
                 or not isinstance(record.get("fidelity"), dict) or not isinstance(record.get("keys"), dict):
             raise ArtifactError(f"{directory / 'explanation.json'}: expected an object with 'summary', 'fidelity' "
                                 "and 'keys' objects")
-        net, _ = load_moore_machine_net(directory / "source.pt")
+        from torchrl_a2.core.checkpoint import load
+
+        from .platform import source_of
+
         keys = record["keys"]
-        source = MachineNetSource(net, keys.get("observation", "observation"), keys.get("action", "action"))
+        source = source_of(load(directory / "source.pt"), keys.get("observation", "observation"),
+                           keys.get("action", "action"))
         reduced = ReducedMooreMachine.from_json(directory / "machine" / "reduced.json")
         key = KeyMooreMachine.from_json(directory / "machine" / "kmmn.json")
         return cls(source, reduced, key, record["summary"], record["fidelity"])

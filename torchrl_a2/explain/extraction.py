@@ -1,9 +1,10 @@
-"""The run's extraction stage: record codes of the quantized DOB-net, build and reduce its machines,
-run the machine as a policy beside the network, write the machine files (``machine/``)."""
+"""The run's extraction stage: :func:`~torchrl_a2.explain.explain` of the run's net on the platform
+(the one extraction path, over the net's code source, :func:`~torchrl_a2.explain.platform.platform_source`:
+a quantized DOB-net, a per-axis or a hybrid Moore machine network), and the machine files the
+report reads (``machine/``)."""
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -11,25 +12,22 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 from tqdm.auto import tqdm
-from torchrl.modules import set_recurrent_mode
 
-from torchrl_a2.analysis import MooreMachine, RecordsWriter, compact_records, minimize, record_codes
+from torchrl_a2.analysis import MooreMachine, RecordsWriter, compact_records, record_codes
 from torchrl_a2.analysis._codes import unique_int
 from torchrl_a2.analysis.minimize import MAX_CLAUSES, WORK_LIMIT
 from torchrl_a2.analysis.minimize.budget import check_work_limit
 from torchrl_a2.analysis.diagrams import episode_to_dot, kmmn_to_dot, render, write_dot
-from torchrl_a2.analysis.keymachine import KeyMooreMachine
-from torchrl_a2.explain.machine_policy import MachinePolicy, action_agreement
 from torchrl_a2.analysis.switching import AxisSwitchingReport, analyse_cycles
 from torchrl_a2.core.artifacts import SCHEMA_VERSION, atomic_write_json, atomic_write_text, save_torch
 from torchrl_a2.core.devices import on_device, resolve_device
 from torchrl_a2.envs import PlatformConfig
-from torchrl_a2.evaluation import evaluate, evaluation_episodes
+from torchrl_a2.evaluation import evaluation_episodes
 from torchrl_a2.keys import ACTION_CODE, HIDDEN_CODE, MASK, OBSERVATION_CODE
 from torchrl_a2.presets import check_int_options, config_from_section
-from torchrl_a2.modules.quantized import QuantizedDOBNet, load_quantized
+from torchrl_a2.modules.quantized import QuantizedDOBNet
 
-__all__ = ["ExtractConfig", "record_quantized_codes", "extract_machine", "recorded_steps",
+__all__ = ["ExtractConfig", "record_quantized_codes", "extract_machine", "write_run_machine", "recorded_steps",
            "tree_warning"]
 
 @dataclass(frozen=True)
@@ -48,10 +46,10 @@ class ExtractConfig:
         minimize_max_clauses: the exact search's clause budget (:func:`~torchrl_a2.analysis.minimize`'s
             ``max_clauses``, about 0.2 KB of memory a clause): a larger encoding is skipped, and the
             greedy cover and the proven lower bound stand.
-        complete_machine: also complete the machine of a source with finite codes (the per-axis
-            machine network) by asking it every (reachable state, recorded code) pair, minimize that
-            exactly, and run it alone beside the net too (``summary.json``'s ``complete_machine``):
-            it falls back only on codes never recorded. Off by default: it adds about 35 s.
+        complete_machine: complete the machine of a source with finite codes (a Moore machine
+            network) by asking it every (reachable state, recorded code) pair and minimize that
+            exactly: it falls back only on codes never recorded (``summary.json``'s ``completion``
+            says how much was recorded and how much queried). ``false``: the recorded machine only.
         diagram_episodes: per-episode diagrams drawn.
         policy_episodes: episodes the reduced machine runs closed-loop beside the network.
         sweep: thresholds of the key-state count sweep.
@@ -71,11 +69,22 @@ class ExtractConfig:
     minimize_time_limit: float = 20.0
     minimize_work_limit: int | None = WORK_LIMIT
     minimize_max_clauses: int = MAX_CLAUSES
-    complete_machine: bool = False
+    complete_machine: bool = True
     diagram_episodes: int = 8
     policy_episodes: int = 100
     sweep: tuple = (0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 1.0)
     json_state_limit: int = 250_000
+
+    def explain_config(self, platform: PlatformConfig):
+        """The :class:`~torchrl_a2.explain.ExplainConfig` of this stage on ``platform``: recorded from
+        ``seed``, checked on ``seed + 1``'s ``policy_episodes`` held-out episodes."""
+        from torchrl_a2.explain import ExplainConfig
+
+        return ExplainConfig(episodes=self.episodes, key_episodes=self.key_episodes, threshold=self.threshold,
+                             fidelity_episodes=self.policy_episodes, max_steps=platform.max_steps,
+                             complete=self.complete_machine, minimize_time_limit=self.minimize_time_limit,
+                             minimize_work_limit=self.minimize_work_limit, minimize_max_clauses=self.minimize_max_clauses,
+                             record_seed=self.seed, fidelity_seed=self.seed + 1)
 
     @classmethod
     def from_dict(cls, section: dict | None) -> "ExtractConfig":
@@ -127,100 +136,72 @@ def record_quantized_codes(qnet: QuantizedDOBNet, episodes: int, seed: int,
     return writer.close()
 
 
-def extract_machine(quantized_path, out_dir, config: dict, platform: dict | None = None, progress: bool = True,
+def extract_machine(checkpoint, out_dir, config: dict, platform: dict | None = None, progress: bool = True,
                     device=None) -> dict:
-    """Records codes, builds the MMN, minimizes and verifies it, keys it, finds cycles, draws it.
+    """The extract stage: :func:`~torchrl_a2.explain.explain` of the checkpoint's net (a quantized
+    DOB-net, a per-axis or a hybrid Moore machine network) on ``config``'s recorded episodes of the
+    platform, and the files the report reads.
 
-    Writes into ``out_dir``: ``records/`` (the recorded codes, a memory-mapped TensorDict streamed
-    chunk by chunk: :func:`~torchrl_a2.analysis.load_records`), ``mmn.json`` and ``reduced.json``
-    (up to ``json_state_limit`` raw states), ``kmmn.json``, ``kmmn.dot`` (+ ``.svg`` with
-    Graphviz), ``episodes/*.dot|svg``, ``key_states.md``, ``synchronisation.pt`` and
-    ``summary.json`` (last). Everything runs on ``device`` but the machine's construction, which
-    is NumPy on the host.
+    Writes into ``out_dir``: ``records/`` (the recorded codes, memory-mapped; a quantized net's are
+    streamed chunk by chunk: :func:`~torchrl_a2.analysis.load_records`), ``mmn.json`` and
+    ``reduced.json`` (up to ``json_state_limit`` raw states), ``kmmn.json``, ``kmmn.dot`` (+ ``.svg``
+    with Graphviz), ``episodes/*.dot|svg``, ``key_states.md``, ``synchronisation.pt``, what the
+    source adds (a hybrid net: its mode diagram) and ``summary.json`` (last). A quantized net runs
+    on ``device``; a machine network, a small net, on the CPU. Returns the summary's ``sizes``.
     """
+    from torchrl_a2.explain import explain
+    from torchrl_a2.explain.platform import platform_source
+
     cfg = ExtractConfig.from_dict(config)
     out = Path(out_dir)
     (out / "episodes").mkdir(parents=True, exist_ok=True)
     platform_cfg = PlatformConfig.from_dict(platform or {})
-    device = resolve_device(device)
-    qnet, _ = load_quantized(quantized_path, device=device)
-    timing = {}
-    bar, step = extract_progress(progress, cfg.episodes)
-    t = time.perf_counter()
+    source = platform_source(checkpoint, platform_cfg, device)
     (out / "records.pt").unlink(missing_ok=True)  # the in-memory records of older versions
-    data = record_quantized_codes(qnet, cfg.episodes, cfg.seed, platform_cfg, device, path=out / "records",
-                                  progress=progress)
-    timing["record_s"] = time.perf_counter() - t
-    mmn, reduced, report, json_written = build_machine(data, out, cfg, timing, step)
-    key, cycles, rendered = key_machine_and_diagrams(reduced, out, cfg, "KMMN of the quantized DOB-net", data, step)
-
-    step(f"the machine as a policy on {cfg.policy_episodes} held-out episodes")
-    t = time.perf_counter()
-    policy_stats = _machine_as_policy(qnet, reduced, cfg, platform_cfg, device)
-    timing["machine_policy_s"] = time.perf_counter() - t
-    summary = {
-        "episodes": cfg.episodes, "steps": int(data[MASK].shape[1]),
-        **machine_summary(mmn, reduced, report, key, cycles, cfg, timing["minimize_s"], json_written,
-                          action_code_space=3 ** int(qnet.aq.code_width),
-                          studied_actions=data["action"][torch.as_tensor(key.episodes, dtype=torch.long)],
-                          bound=float(platform_cfg.bound_tensor().min())),
-        "distinct_codes": distinct_step_codes(mmn, data),
-        "machine_policy": policy_stats,
-        "timing": timing,
-        "rendered": rendered,
-        "device": str(device),
-    }
-    atomic_write_json(out / "summary.json", summary)
-    step("done")
-    bar.close()
-    return summary["sizes"]
+    explanation = explain(source.policy, platform_cfg, cfg.explain_config(platform_cfg), source=source,
+                          records=out / "records", progress=progress)
+    return write_run_machine(explanation, out, cfg, platform_cfg)
 
 
-def extract_progress(progress: bool, episodes: int, steps: int = 6):
-    """The extract stage's progress bar over its ``steps`` steps and ``step(name)``, which advances it."""
-    bar = tqdm(total=steps, desc="extract", disable=not progress, bar_format="{desc}: {n}/{total} steps {postfix}")
-
-    def step(name: str) -> None:
-        bar.update()
-        bar.set_postfix_str(name)
-
-    bar.set_postfix_str(f"recording {episodes} episodes")
-    return bar, step
-
-
-def build_machine(data, out: Path, cfg: ExtractConfig, timing: dict, step) -> tuple:
-    """The MMN of the records ``data``, minimized and verified on them; ``mmn.json`` and
-    ``reduced.json`` written into ``out`` up to ``cfg.json_state_limit`` raw states. Records the
-    build and minimization seconds in ``timing``; ``step(name)`` reports progress. Returns
-    ``(mmn, reduced, verification report, whether the JSON was written)``."""
-    step("building the MMN")
-    t = time.perf_counter()
-    mmn = MooreMachine.from_rollouts(data, on_conflict="majority")
-    timing["build_s"] = time.perf_counter() - t
-    step("minimizing")
-    t = time.perf_counter()
-    reduced = minimize(mmn, time_limit=cfg.minimize_time_limit, work_limit=cfg.minimize_work_limit,
-                       max_clauses=cfg.minimize_max_clauses)
-    timing["minimize_s"] = time.perf_counter() - t
-    report = reduced.verify(data)
+def write_run_machine(explanation, out: Path, cfg: ExtractConfig, platform: PlatformConfig) -> dict:
+    """The machine files of a run (see :func:`extract_machine`) from an explanation of a platform net."""
+    source, reduced, mmn = explanation.source, explanation.reduced, explanation.recorded
+    codes, rollout = explanation.records
+    if not (out / "records").exists():  # a source that did not stream them there
+        writer = RecordsWriter(out / "records", int(codes.shape[0]))  # int8 codes, memory-mapped
+        writer.write(compact_records(codes))
+        writer.close()
     json_written = mmn.n_states <= cfg.json_state_limit
     if json_written:
         mmn.to_json(out / "mmn.json")
         reduced.to_json(out / "reduced.json")
-    return mmn, reduced, report, json_written
+    title = getattr(source, "key_title", f"KMMN of the {source.label}")
+    cycles, rendered = key_machine_and_diagrams(explanation.key, out, cfg, title, rollout)
+    timing = explanation.summary["timing"]
+    summary = {
+        "episodes": cfg.episodes, "steps": int(codes[MASK].shape[1]),
+        **source.run_summary(explanation),
+        **machine_summary(mmn, reduced, explanation.verification, explanation.key, cycles, cfg, timing["minimize_s"],
+                          json_written, action_code_space=source.action_code_space,
+                          studied_actions=rollout["action"][:cfg.key_episodes],
+                          bound=float(platform.bound_tensor().min())),
+        "completion": explanation.summary["completion"],
+        "machine_policy": source.policy_row(explanation.fidelity),
+        "timing": timing, "rendered": rendered,
+    }
+    if hasattr(source, "write_run_extras"):
+        summary.update(source.write_run_extras(explanation, out, cfg, platform))
+    atomic_write_json(out / "summary.json", summary)
+    return summary["sizes"]
 
 
-def key_machine_and_diagrams(reduced, out: Path, cfg: ExtractConfig, title: str, episodes, step) -> tuple:
-    """The key machine of ``reduced``'s first ``cfg.key_episodes`` episodes and their cycles, written
-    into ``out`` (``kmmn.json``, ``key_states.md``, ``kmmn.dot``/``.svg``, ``episodes/*``), and
-    ``synchronisation.pt`` of the diagrammed episodes, whose ``disturbance`` and ``action`` [T, 3]
-    are ``episodes[e]``'s. Returns ``(key, cycles, rendered)``."""
-    step("key machine and cycles")
-    key = KeyMooreMachine.from_machine(reduced, episodes=cfg.key_episodes, threshold=cfg.threshold)
+def key_machine_and_diagrams(key, out: Path, cfg: ExtractConfig, title: str, episodes) -> tuple:
+    """The key machine ``key`` and its cycles, written into ``out`` (``kmmn.json``, ``key_states.md``,
+    ``kmmn.dot``/``.svg``, ``episodes/*``), and ``synchronisation.pt`` of the diagrammed episodes,
+    whose ``disturbance`` and ``action`` [T, 3] are ``episodes[e]``'s. Returns ``(cycles, rendered)``."""
     key.to_json(out / "kmmn.json")
     cycles = analyse_cycles(key)
     atomic_write_text(out / "key_states.md", key.key_state_table(markdown=True) + "\n")
-    step("diagrams")
     dot = kmmn_to_dot(key, title=title)
     write_dot(dot, out / "kmmn.dot")
     rendered = _try_render(dot, out / "kmmn.svg")
@@ -236,7 +217,7 @@ def key_machine_and_diagrams(reduced, out: Path, cfg: ExtractConfig, title: str,
         {"episode": e, "disturbance": episodes["disturbance"][e].clone(), "action": episodes["action"][e].clone(),
          # positions in the state sequence: 0 is the initial state, k is step k - 1
          "key_steps": [int(k) - 1 for k in key.key_steps(e) if k >= 1]} for e in drawn])
-    return key, cycles, rendered
+    return cycles, rendered
 
 
 def machine_summary(mmn, reduced, report, key, cycles, cfg: ExtractConfig, minimize_seconds: float,
@@ -340,22 +321,3 @@ def _try_render(dot, path: Path) -> bool:
     except RuntimeError as err:  # no Graphviz: the .dot files stand, the report says so
         print(f"[torchrl-a2] {err}")
         return False
-
-
-def _machine_as_policy(qnet, reduced, cfg, platform_cfg, device) -> dict:
-    episodes, seed = cfg.policy_episodes, cfg.seed + 1
-    machine = MachinePolicy.from_quantized(reduced, qnet, device=device)
-    mres = evaluate(machine, platform_cfg, episodes=episodes, seed=seed, return_trajectories=True, device=device)
-    nres = evaluate(qnet.policy, platform_cfg, episodes=episodes, seed=seed, return_trajectories=True, device=device)
-    stats = machine.stats()
-    # Step-level agreement: the network replayed (recurrent mode) on the inputs the machine saw,
-    # its action against the machine's.
-    with torch.no_grad(), set_recurrent_mode(True):
-        td = qnet.policy(mres.rollout.exclude("action").to(device))
-    agreement = action_agreement(mres.rollout["action"], td["action"].cpu(), atol=1e-4)
-    ms, ns = mres.summary(), nres.summary()
-    return {"episodes": episodes, "R": ms["regulation_error"]["mean"], "reward": ms["reward"]["mean"],
-            "network_R": ns["regulation_error"]["mean"], "network_reward": ns["reward"]["mean"],
-            "action_agreement": float(agreement), "fallback": machine.fallback,
-            "fallback_fraction": float(stats["observation_fallbacks"] + stats["transition_fallbacks"]) / max(stats["steps"], 1),
-            "stats": {k: float(v) for k, v in stats.items()}}

@@ -37,19 +37,98 @@ from torchrl_a2.modules.quantization import ternary_round
 from .source import CodeSource
 
 __all__ = ["HybridMachineSource", "MachineHybridController", "hybrid_fidelity", "replay_modes", "share_ci",
-           "HybridExtractConfig", "extract_hybrid_machine", "axis_key_machines", "mode_diagram",
-           "write_hybrid_extraction", "run_machine_hybrid"]
+           "HybridExtractConfig", "extract_hybrid_machine", "extraction_record", "axis_key_machines", "mode_diagram",
+           "run_machine_hybrid"]
+
+
+#: How the report names the net.
+NET_LABEL = "per-axis hybrid Moore machine network (HybridMooreNet)"
 
 
 class HybridMachineSource(CodeSource):
-    """A :class:`~torchrl_a2.modules.HybridMooreNet` as a finite-code source, for completing its
-    machine: a state's next state on a code is the net's transition (the initial state is the zero
-    state, flagged by its extra unit), its action code the next state's mode - 1."""
+    """A :class:`~torchrl_a2.modules.HybridMooreNet` as a finite-code source: its axis-episodes are
+    recorded (:func:`~torchrl_a2.explain.platform.record_axis_codes`), a state's next state on a code
+    is the net's transition (the initial state is the zero state, flagged by its extra unit), its
+    action code the next state's mode - 1; its machine runs alone as :class:`MachineHybridController`.
+
+    ``dobnet``: the DOB-net whose regime the modes are checked against (:meth:`fidelity` needs it).
+    """
 
     finite = True
+    route = "machine_net"
+    label = NET_LABEL
+    key_title = f"KMMN of the {NET_LABEL} (x axis)"  # the key machine studies the x axes
+    action_code_space = 3
 
-    def __init__(self, net: HybridMooreNet):
-        self.net = net.eval()
+    def __init__(self, net: HybridMooreNet, dobnet=None):
+        self.net, self.dobnet = net.eval(), dobnet
+
+
+    @property
+    def policy(self):
+        return self.net.policy
+
+    def record(self, where, episodes: int, seed: int, max_steps: int, path=None):
+        from .platform import record_axis_codes
+        return record_axis_codes(self.net, episodes, seed, where)
+
+    def machine_policy(self, reduced) -> "MachineHybridController":
+        return MachineHybridController(reduced, self.net)
+
+    def fidelity(self, reduced, policy, where, episodes: int, seed: int, max_steps: int) -> dict:
+        """:func:`hybrid_fidelity` (with the held-out ``rollout``), and the names every source's record has."""
+        if self.dobnet is None:
+            raise ValueError("HybridMachineSource.fidelity checks the modes against a DOB-net's regime: pass dobnet=")
+        f = hybrid_fidelity(self.machine_policy(reduced), self.net, self.dobnet, episodes, seed, where)
+        rollout = f.pop("rollout")
+        ratio = f["reward"] / f["net_reward"] if f["net_reward"] else float("nan")
+        return {"episodes": episodes, "seed": seed, "agreement": f["net_agreement"]["share"],
+                "agreement_ci95": f["net_agreement"]["ci95"], "fallback": f["fallback"]["share"],
+                "machine_return": f["reward"], "policy_return": f["net_reward"], "return_ratio": ratio,
+                "R": f["R"], "policy_R": f["net_R"], "hybrid": f, "rollout": rollout}
+
+    def policy_row(self, fidelity: dict) -> dict:
+        """The report's ``machine_policy`` entry."""
+        f = fidelity["hybrid"]
+        return {"episodes": f["episodes"], "R": f["R"], "reward": f["reward"], "network_R": f["net_R"],
+                "network_reward": f.get("net_reward", float("nan")), "action_agreement": f["net_agreement"]["share"],
+                "fallback_fraction": f["fallback"]["share"], "fallback": "recorded"}
+
+    def describe(self, code) -> str:
+        z = self.net.oq.decode(torch.as_tensor(code, dtype=torch.float32)).reshape(-1) * self.net.scale.detach()
+        return f"q={z[0]:.3g} m, v={z[1]:.3g} m/s, d_hat={z[2]:.3g} N"
+
+    def save(self, path) -> None:
+        from torchrl_a2.modules import save_hybrid_machine
+        save_hybrid_machine(path, self.net)
+
+    def run_summary(self, explanation) -> dict:
+        from .platform import code_counts
+
+        data, rollout = explanation.records
+        codes = code_counts(data, rollout)
+        return {"net": NET_LABEL, "per_axis": True, "axis_episodes": int(data.shape[0]),
+                "distinct_codes": {k: v["per_axis"] for k, v in codes.items()},
+                "distinct_codes_joint": {k: v["joint"] for k, v in codes.items()}, "device": "cpu"}
+
+    def write_run_extras(self, explanation, out: Path, cfg, platform) -> dict:
+        """``reduced.json`` (the hybrid stage reads it), the y and z key machines, the readable mode
+        diagram; the summary's ``hybrid_machine`` entry."""
+        explanation.reduced.to_json(out / "reduced.json")
+        ext = extraction_record(explanation, cfg.episodes, cfg.key_episodes, cfg.threshold)
+        for name, k in zip("yz", ext["key_machines"][1:]):
+            k.to_json(out / f"kmmn_{name}.json")
+        diagram, cycle, check = mode_diagram(self.net, ext, platform.dt)
+        figure = _draw_modes(diagram, cycle, out, "Modes of the per-axis hybrid machine")
+        return {"hybrid_machine": {
+            "fidelity": explanation.fidelity["hybrid"], "completion": ext["completion"], "timing": ext["timing"],
+            "key_states_per_axis": [len(k.key_states) for k in ext["key_machines"]],
+            "paper_cyclic_per_axis": [int(c.n_recurrent) for c in ext["cycles"]],
+            "strict_cyclic_per_axis": [int(c.n_cyclic) for c in ext["cycles"]],
+            "mode_diagram": {"figure": figure, "nodes": len(diagram.nodes), "coverage": diagram.coverage,
+                             "cycle": cycle, "caption": diagram.caption(cycle), "held_out": check,
+                             "guards_read": list(GUARD_FEATURES)},
+            "law": [float(x) for x in self.net.law.detach()]}}
 
     def query(self, states: np.ndarray, codes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         s = torch.as_tensor(states, dtype=torch.float32)[:, :-1]
@@ -94,7 +173,7 @@ class MachineHybridController(TensorDictModuleBase):
     Examples:
         >>> from torchrl_a2.analysis import MooreMachine, minimize
         >>> from torchrl_a2.modules import BalancedTernaryQuantizer, HybridMooreNet, HybridMooreNetConfig
-        >>> from torchrl_a2.explain.axis_extraction import record_axis_codes
+        >>> from torchrl_a2.explain.platform import record_axis_codes
         >>> from torchrl_a2.envs import PlatformConfig
         >>> from torchrl_a2.evaluation import evaluate
         >>> oq = BalancedTernaryQuantizer.fit(torch.randn(500, 3), code_width=4, role="observation")
@@ -273,52 +352,40 @@ def axis_key_machines(reduced: ReducedMooreMachine, episodes: int, key_episodes:
                                          threshold=threshold) for a in range(3)]
 
 
+def extraction_record(explanation, episodes: int, key_episodes: int, threshold: float) -> dict:
+    """What the mode diagram and the benchmarks read of a hybrid net's :class:`~torchrl_a2.explain.Explanation`:
+    ``reduced``, ``controller``, ``key_machines`` (x, y, z), ``cycles``, ``records`` (the
+    axis-episodes and their rollout), ``recorded_machine``, ``fidelity`` (:func:`hybrid_fidelity`'s
+    record), ``fidelity_rollout``, ``completion`` and ``timing``."""
+    from torchrl_a2.analysis import analyse_cycles
+
+    keys = axis_key_machines(explanation.reduced, episodes, key_episodes, threshold)
+    completion = {k: v for k, v in explanation.summary["completion"].items() if not isinstance(v, (list, np.ndarray))}
+    return {"reduced": explanation.reduced, "controller": explanation.machine_policy(), "key_machines": keys,
+            "cycles": [analyse_cycles(k) for k in keys], "records": explanation.records,
+            "recorded_machine": explanation.recorded, "fidelity": explanation.fidelity["hybrid"],
+            "fidelity_rollout": explanation.held_out, "completion": completion,
+            "timing": explanation.summary["timing"]}
+
+
 def extract_hybrid_machine(net: HybridMooreNet, dobnet, config: HybridExtractConfig | None = None, platform=None,
                            progress: bool = True) -> dict:
-    """The machine of ``net``'s axis-episodes, completed and minimized; the controller it drives; its
-    key machines and cycles per axis; and its held-out fidelity (:func:`hybrid_fidelity`).
+    """:func:`~torchrl_a2.explain.explain` of ``net`` on the platform (the one extraction path: its
+    axis-episodes recorded, the machine completed by asking the net and minimized exactly, the
+    controller it drives checked on held-out episodes, :func:`hybrid_fidelity`), read as
+    :func:`extraction_record` returns it."""
+    from torchrl_a2.envs import PlatformConfig
 
-    Returns a dict with ``reduced``, ``controller``, ``key_machines`` (x, y, z), ``cycles``,
-    ``records`` (the axis-episodes and their rollout), ``fidelity``, ``completion`` and ``timing``.
-    """
-    import time
-
-    from tqdm.auto import tqdm
-
-    from torchrl_a2.analysis import MooreMachine, analyse_cycles, minimize
-    from torchrl_a2.explain.axis_extraction import record_axis_codes
-
-    from .complete import complete_machine, minimize_complete
+    from . import ExplainConfig, explain
 
     cfg = config if config is not None else HybridExtractConfig()
-    timing, bar = {}, tqdm(total=4, desc="hybrid machine", disable=not progress, unit="step")
-    t = time.perf_counter()
-    data, rollout = record_axis_codes(net, cfg.episodes, cfg.seed, platform)
-    mmn = MooreMachine.from_rollouts(data)
-    timing["record_s"] = time.perf_counter() - t
-    bar.update()
-    t = time.perf_counter()
-    completed, completion = complete_machine(mmn, HybridMachineSource(net), cfg.max_states)
-    # Past max_states the recorded machine alone is minimized (the queries would not end): it then
-    # falls back on every (state, code) pair the recording missed, as the summary's fallback says.
-    reduced = minimize_complete(completed) if completion["complete"] else minimize(mmn)
-    timing["complete_minimize_s"] = time.perf_counter() - t
-    bar.update()
-    keys = axis_key_machines(reduced, cfg.episodes, cfg.key_episodes, cfg.threshold)
-    cycles = [analyse_cycles(k) for k in keys]
-    bar.update()
-    t = time.perf_counter()
-    ctrl = MachineHybridController(reduced, net)
-    fidelity = hybrid_fidelity(ctrl, net, dobnet, cfg.fidelity_episodes, cfg.seed + 1, platform)
-    held_out = fidelity.pop("rollout")
-    timing["fidelity_s"] = time.perf_counter() - t
-    bar.update()
-    bar.close()
-    completion = {k: v for k, v in completion.items() if not isinstance(v, (list, np.ndarray))}
-    return {"reduced": reduced, "controller": ctrl, "key_machines": keys, "cycles": cycles,
-            "records": (data, rollout), "recorded_machine": mmn, "fidelity": fidelity, "fidelity_rollout": held_out,
-            "completion": completion,
-            "timing": timing}
+    platform = platform if platform is not None else PlatformConfig()
+    explain_cfg = ExplainConfig(episodes=cfg.episodes, key_episodes=cfg.key_episodes, threshold=cfg.threshold,
+                                fidelity_episodes=cfg.fidelity_episodes, max_states=cfg.max_states,
+                                record_seed=cfg.seed, fidelity_seed=cfg.seed + 1, max_steps=platform.max_steps)
+    source = HybridMachineSource(net, dobnet)
+    explanation = explain(net.policy, platform, explain_cfg, source=source, progress=progress)
+    return extraction_record(explanation, cfg.episodes, cfg.key_episodes, cfg.threshold)
 
 
 #: What the mode diagram's guards read: the linear mode's law, in N (see ``ModeDiagram``: an
@@ -411,15 +478,6 @@ def mode_diagram(net: HybridMooreNet, ext: dict, dt: float):
     return diagram, cycle, check
 
 
-NET_LABEL = "per-axis hybrid Moore machine network (HybridMooreNet)"
-
-
-def _fidelity_row(fid: dict) -> dict:
-    """The ``machine_policy`` entry the report reads, from :func:`hybrid_fidelity`'s record."""
-    return {"episodes": fid["episodes"], "R": fid["R"], "reward": fid["reward"], "network_R": fid["net_R"],
-            "network_reward": fid.get("net_reward", float("nan")), "action_agreement": fid["net_agreement"]["share"],
-            "fallback_fraction": fid["fallback"]["share"], "fallback": "recorded"}
-
 
 def _draw_modes(diagram, cycle, out, title: str) -> str:
     """``modes.json``, ``modes.dot`` and ``modes.svg`` (Graphviz) or ``modes.png`` (matplotlib); the figure's name."""
@@ -435,62 +493,6 @@ def _draw_modes(diagram, cycle, out, title: str) -> str:
         import matplotlib.pyplot as plt
         plt.close(diagram.plot(out / "modes.png", title=title, cycle=cycle))
         return "modes.png"
-
-
-def write_hybrid_extraction(checkpoint, out_dir, cfg, platform=None, progress: bool = True) -> dict:
-    """The extract stage for a :class:`~torchrl_a2.modules.HybridMooreNet` checkpoint: the machine of its
-    axis-episodes (``cfg``: an :class:`~torchrl_a2.explain.extraction.ExtractConfig`), completed and minimized
-    exactly, verified on every recorded step, its key machine (x axes) with diagrams, the key machines
-    and cycles of all three axes, the readable mode diagram, and the machine-driven controller's
-    held-out fidelity. Writes ``summary.json`` (the report's format, ``hybrid_machine`` added),
-    ``reduced.json``, ``kmmn*.json``, ``modes.*`` and what the key-machine stage writes."""
-    from torchrl_a2.core.artifacts import atomic_write_json
-    from torchrl_a2.explain.axis_extraction import code_counts
-    from torchrl_a2.envs import PlatformConfig
-    from torchrl_a2.explain.extraction import extract_progress, key_machine_and_diagrams, machine_summary
-    from torchrl_a2.modules import load_hybrid_machine
-    from torchrl_a2.core.pretrained import load_pretrained
-
-    out = Path(out_dir)
-    (out / "episodes").mkdir(parents=True, exist_ok=True)
-    platform_cfg = PlatformConfig.from_dict(platform or {})
-    net = load_hybrid_machine(checkpoint)[0].eval()
-    hcfg = HybridExtractConfig(cfg.episodes, cfg.seed, cfg.key_episodes, cfg.threshold, cfg.policy_episodes)
-    ext = extract_hybrid_machine(net, load_pretrained("dobnet"), hcfg, platform_cfg, progress)
-    data, rollout = ext["records"]
-    reduced, mmn = ext["reduced"], ext["recorded_machine"]
-    reduced.to_json(out / "reduced.json")
-    verified = reduced.verify(data)  # the machine replays every recorded step
-    bar, step = extract_progress(False, cfg.episodes, 2)
-    key, cycles, rendered = key_machine_and_diagrams(reduced, out, cfg, f"KMMN of the {NET_LABEL} (x axis)",
-                                                     rollout, step)
-    bar.close()
-    for name, k in zip("yz", ext["key_machines"][1:]):
-        k.to_json(out / f"kmmn_{name}.json")
-    diagram, cycle, check = mode_diagram(net, ext, platform_cfg.dt)
-    figure = _draw_modes(diagram, cycle, out, "Modes of the per-axis hybrid machine")
-    codes = code_counts(data, rollout)
-    summary = {
-        "net": NET_LABEL, "per_axis": True, "episodes": cfg.episodes, "axis_episodes": int(data.shape[0]),
-        "steps": int(data.shape[1]),
-        **machine_summary(mmn, reduced, verified, key, cycles, cfg, ext["timing"]["complete_minimize_s"], True,
-                          action_code_space=3, studied_actions=rollout["action"][:cfg.key_episodes],
-                          bound=float(platform_cfg.bound_tensor().min())),
-        "distinct_codes": {k: v["per_axis"] for k, v in codes.items()},
-        "distinct_codes_joint": {k: v["joint"] for k, v in codes.items()},
-        "machine_policy": _fidelity_row(ext["fidelity"]),
-        "hybrid_machine": {"fidelity": ext["fidelity"], "completion": ext["completion"], "timing": ext["timing"],
-                           "key_states_per_axis": [len(k.key_states) for k in ext["key_machines"]],
-                           "paper_cyclic_per_axis": [int(c.n_recurrent) for c in ext["cycles"]],
-                           "strict_cyclic_per_axis": [int(c.n_cyclic) for c in ext["cycles"]],
-                           "mode_diagram": {"figure": figure, "nodes": len(diagram.nodes), "coverage": diagram.coverage,
-                                            "cycle": cycle, "caption": diagram.caption(cycle),
-                                            "held_out": check, "guards_read": list(GUARD_FEATURES)},
-                           "law": [float(x) for x in net.law.detach()]},
-        "rendered": rendered, "device": "cpu",
-    }
-    atomic_write_json(out / "summary.json", summary)
-    return summary["sizes"]
 
 
 def run_machine_hybrid(checkpoint, machine_dir, out_dir, evaluate_section: dict, platform: dict | None,

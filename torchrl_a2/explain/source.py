@@ -2,16 +2,19 @@
 
 A *code source* is the thing whose Moore machine is extracted. It can
 
-* :meth:`CodeSource.record` its codes closed-loop in an env: the ``[E, T]`` TensorDict that
-  :meth:`~torchrl_a2.analysis.MooreMachine.from_rollouts` reads;
-* :meth:`CodeSource.code_observation`: the observation code it would read, so the extracted
-  machine can run alone in the env; :meth:`CodeSource.action_of`: the env action of an action code;
+* :meth:`CodeSource.record` its codes closed-loop (in a TorchRL env, or on the platform's
+  fixed-seed episodes): the ``[R, T]`` TensorDict that
+  :meth:`~torchrl_a2.analysis.MooreMachine.from_rollouts` reads, and the rollout it came from;
+* :meth:`CodeSource.machine_policy`: the extracted machine run ALONE as a TorchRL policy (it reads
+  the env's observation, codes it as the source does, and writes the env action of its state);
+* :meth:`CodeSource.fidelity`: that machine on held-out episodes beside the policy it explains;
 * :meth:`CodeSource.describe` a code in the env's own terms, for labels;
 * when its codes are finite, :meth:`CodeSource.query` its next state for any (state, observation
   code) pair, so its machine can be made complete (:func:`~torchrl_a2.explain.complete_machine`).
 
 :class:`MachineNetSource` is the source of the ``machine_net`` route: a
-:class:`~torchrl_a2.modules.MooreMachineNet`.
+:class:`~torchrl_a2.modules.MooreMachineNet`. The platform's nets have theirs in
+:mod:`~torchrl_a2.explain.platform` and :mod:`~torchrl_a2.explain.hybrid`.
 """
 from __future__ import annotations
 
@@ -25,26 +28,51 @@ from torchrl_a2.modules.quantization import ternary_round
 
 from .envs import policy_env, rollout_episodes
 
-__all__ = ["CodeSource", "MachineNetSource", "AxisMachineSource"]
+__all__ = ["CodeSource", "MachineNetSource"]
 
 
 class CodeSource:
-    """The protocol (see the module's docstring); subclasses implement every method."""
+    """The protocol (see the module's docstring).
+
+    Attributes:
+        finite: whether :meth:`query` is defined (the machine can then be completed).
+        route: how the codes came about (``"machine_net"``, ``"quantize"``).
+        label: how a report names the thing explained.
+        on_conflict: what :meth:`~torchrl_a2.analysis.MooreMachine.from_rollouts` does with a state
+            recorded emitting two actions (``"raise"``: a deterministic source never does).
+    """
 
     finite = False
+    route = "machine_net"
+    label = "policy"
+    on_conflict = "raise"
 
-    def record(self, env, episodes: int, seed: int, max_steps: int) -> tuple[TensorDict, TensorDict]:
-        """``(codes [E, T], rollout [E, T])`` of ``episodes`` deterministic episodes from ``seed``."""
+    @property
+    def policy(self):
+        """The source as a TorchRL policy (the thing whose codes are recorded)."""
         raise NotImplementedError
 
-    def code_observation(self, observation: torch.Tensor) -> torch.Tensor:
+    def record(self, where, episodes: int, seed: int, max_steps: int, path=None) -> tuple[TensorDict, TensorDict]:
+        """``(codes [R, T], rollout [E, T])`` of ``episodes`` deterministic episodes from ``seed``
+        (``R = E`` rows, or one row per factor of each episode); ``path``: where a source that
+        streams its codes writes them (memory-mapped)."""
         raise NotImplementedError
 
-    def decode_observation(self, code) -> torch.Tensor:
+    def machine_policy(self, reduced):
+        """``reduced`` run alone as a TorchRL policy writing the env action and ``machine_fallback``."""
         raise NotImplementedError
 
-    def action_of(self, action_code) -> torch.Tensor:
+    def action_match(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        """Per action entry: whether two env actions are the same choice (``bool [..., k]``)."""
         raise NotImplementedError
+
+    def fidelity(self, reduced, policy, where, episodes: int, seed: int, max_steps: int) -> dict:
+        """:meth:`machine_policy` on ``episodes`` held-out episodes of ``seed`` beside ``policy``
+        (:func:`~torchrl_a2.explain.machine_fidelity`)."""
+        from .fidelity import machine_fidelity
+
+        return machine_fidelity(self.machine_policy(reduced), policy, where, self.action_match,
+                                getattr(self, "action_key", "action"), episodes, seed, max_steps)
 
     def describe(self, code) -> str:
         raise NotImplementedError
@@ -52,6 +80,10 @@ class CodeSource:
     def query(self, states: np.ndarray, codes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(next state codes [N, M, k], action codes of the next states [N, M, a])`` of recorded
         state codes ``[N, k + 1]`` (the last unit 1 for the initial state) and observation codes ``[M, w]``."""
+        raise NotImplementedError
+
+    def save(self, path) -> None:
+        """The source's weights, as a checkpoint of its kind (:func:`torchrl_a2.core.checkpoint.load` reads it)."""
         raise NotImplementedError
 
 
@@ -63,18 +95,23 @@ class MachineNetSource(CodeSource):
     """
 
     finite = True
+    label = "Moore machine network"
 
     def __init__(self, net: MooreMachineNet, observation_key: str = "observation", action_key="action",
                  observation_names=None):
         self.net, self.observation_key, self.action_key = net.eval(), observation_key, action_key
         self.observation_names = observation_names
 
-    def module(self):
+    @property
+    def policy(self):
         return self.net.policy(self.observation_key, self.action_key)
 
-    def record(self, env, episodes: int, seed: int, max_steps: int) -> tuple[TensorDict, TensorDict]:
-        module = self.module()
-        td = rollout_episodes(policy_env(env, module), module, episodes, seed, max_steps)
+    def module(self):
+        return self.policy
+
+    def record(self, where, episodes: int, seed: int, max_steps: int, path=None) -> tuple[TensorDict, TensorDict]:
+        module = self.policy
+        td = rollout_episodes(policy_env(where, module), module, episodes, seed, max_steps)
         e, t = td.shape
         hidden = td[HIDDEN_CODE].to(torch.float32)
         k = self.net.state_units
@@ -83,7 +120,21 @@ class MachineNetSource(CodeSource):
                            hidden_code=torch.cat([hidden, torch.zeros(e, t, 1)], -1),
                            action_code=td[ACTION_CODE].to(torch.float32), mask=td["valid"],
                            initial_hidden_code=initial, batch_size=[e, t])
+        codes["action"] = td[self.action_key].to(torch.float32).reshape(e, t, -1)
         return codes, td
+
+    def machine_policy(self, reduced):
+        """The reduced machine as a TorchRL policy: it reads the env's observation, codes it with the
+        net's observation code, and writes the env action of its state's action code."""
+        from .machine_policy import MachinePolicy
+
+        return MachinePolicy(reduced, self.code_observation, self.action_of, observation_decoder=self.decode_observation,
+                             observation_width=self.net.observation_size, in_keys=(self.observation_key, "is_init"),
+                             action_key=self.action_key)
+
+    def action_match(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        from .fidelity import same_level
+        return same_level(self.net.actions)(a, b)
 
     def code_observation(self, observation: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():
@@ -114,34 +165,6 @@ class MachineNetSource(CodeSource):
             action = self.net.actions.code(self.net.action_index(nxt))
         return nxt.numpy().astype(np.int8), action.numpy().astype(np.int8)
 
-
-class AxisMachineSource(CodeSource):
-    """The per-axis :class:`~torchrl_a2.modules.AxisMooreNet` as a finite-code source, for completing
-    its machine: a state's next state on an observation code reads the previous action, which is
-    the level the state emits (the zero action for the initial state, flagged by its extra unit)."""
-
-    finite = True
-
-    def __init__(self, net):
-        self.net = net.eval()
-
-    def query(self, states: np.ndarray, codes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        net = self.net
-        initial = torch.as_tensor(states[:, -1] == 1)
-        s = torch.as_tensor(states, dtype=torch.float32)[:, :-1]
-        c = torch.as_tensor(codes, dtype=torch.float32)
-        n, m = len(s), len(c)
-        with torch.no_grad():
-            level = net.config.bound * torch.tanh(net.head(s)).squeeze(-1)
-            steps = len(net.action_levels) - 1
-            index = torch.round((level + net.config.bound) / (2 * net.config.bound) * steps)
-            prev = index / steps * 2 * net.config.bound - net.config.bound
-            prev = torch.where(initial, torch.zeros_like(prev), prev)  # the initial state: the zero action
-            decoded = net.oq.decode(c)
-            inputs = torch.cat([decoded.unsqueeze(0).expand(n, m, -1),
-                                (prev / net.config.bound).reshape(n, 1, 1).expand(n, m, 1),
-                                s.unsqueeze(1).expand(n, m, -1)], -1)
-            nxt = ternary_round(torch.tanh(net.transition(inputs)))
-            a = net.config.bound * torch.tanh(net.head(nxt)).squeeze(-1)
-            a_index = torch.round((a + net.config.bound) / (2 * net.config.bound) * steps)
-        return nxt.numpy().astype(np.int8), net.action_code(a_index).numpy().astype(np.int8)
+    def save(self, path) -> None:
+        from torchrl_a2.modules.moore_net import save_moore_machine_net
+        save_moore_machine_net(path, self.net)

@@ -569,34 +569,17 @@ def _is_per_axis_net(path: Path) -> bool:
     return checkpoint_kind(path) in ("axis_moore_net", "hybrid_moore_net")
 
 
-def _extractor(path: Path):
-    """The extract stage's function for the checkpoint's kind (one per kind of source)."""
-    kind = checkpoint_kind(path)
-    if kind == "hybrid_moore_net":
-        from torchrl_a2.explain.hybrid import write_hybrid_extraction
-
-        def extract(checkpoint, folder, cfg, platform, progress, device):
-            from torchrl_a2.explain.extraction import ExtractConfig
-            return write_hybrid_extraction(checkpoint, folder, ExtractConfig.from_dict(cfg), platform, progress)
-        return extract
-    if kind == "axis_moore_net":
-        from torchrl_a2.explain.axis_extraction import extract_axis_machine
-        return lambda checkpoint, folder, cfg, platform, progress, device: extract_axis_machine(
-            checkpoint, folder, cfg, platform, progress=progress, device=device)
-    from torchrl_a2.explain.extraction import extract_machine
-    return lambda checkpoint, folder, cfg, platform, progress, device: extract_machine(
-        checkpoint, folder, cfg, platform, progress=progress, device=device)
-
-
 def stage_extract(run: Run, quantized: Path, progress=True, device=None) -> Path:
     """The machine of ``quantized``: a quantized DOB-net or a per-axis (hybrid) Moore machine network."""
     cfg = apply_run_seed(run.config).get("extract", {})
     inputs = {"extract": cfg, "platform": run.config.get("platform"), "quantized": _file_digest(quantized)}
-    extract = _extractor(quantized)
+    from torchrl_a2.explain.extraction import extract_machine
+
     axis = _is_per_axis_net(quantized)  # a small net, extracted on the CPU
 
     def work(folder):
-        summary = extract(quantized, folder, cfg, run.config.get("platform", {}), progress, device)
+        summary = extract_machine(quantized, folder, cfg, run.config.get("platform", {}), progress=progress,
+                                  device=device)
         return {"summary": summary, "device": "cpu" if axis else str(device or "cpu")}
     return _stage(run, "extract", inputs, ["machine/summary.json", "machine/kmmn.json"], work)
 

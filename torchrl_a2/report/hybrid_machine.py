@@ -1,7 +1,7 @@
 """The report's first section for a hybrid Moore machine network: its modes at a glance, checked.
 
 Reads ``machine/summary.json``'s ``hybrid_machine`` entry (written by
-:func:`~torchrl_a2.explain.hybrid.write_hybrid_extraction`) and copies the mode diagram into
+:meth:`~torchrl_a2.explain.hybrid.HybridMachineSource.write_run_extras`) and copies the mode diagram into
 ``figures/``. Usage: ``hybrid_machine_lines(run_dir / "machine", summary, run_dir / "figures")``.
 """
 from __future__ import annotations
