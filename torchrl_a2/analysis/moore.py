@@ -8,7 +8,10 @@ import numpy as np
 from tensordict import TensorDictBase
 
 
-from ._codes import codes_to_strs, strs_to_codes, unique_int, unique_inverse, unique_rows, unique_rows_of
+from torchrl_a2.errors import RecordsError
+from torchrl_a2.keys import HIDDEN_CODE
+
+from ._codes import codes_to_strs, hash_keys, pack_codes, strs_to_codes, unique_int, unique_inverse, unique_rows, unique_rows_of
 from ._data import Rollouts, read_rollouts
 from ._json import (MachineFileError, as_ints, check_type, dump_json, read_bool, read_field, read_ints,
                     read_codes, read_machine, read_mean_action, read_offsets)
@@ -66,16 +69,35 @@ def _group_conflicts(key_a: np.ndarray, key_b: np.ndarray, value: np.ndarray, n_
     """Unique (key, value) with counts, the majority value per key and the conflicting keys."""
     n_b = int(key_b.max()) + 1 if len(key_b) else 1
     key = key_a * n_b + key_b
-    # (key, value) through the key's dense rank: key * n_values would overflow int64 with millions
-    # of states, observations and successors (8M each: 5e20).
-    key_first, key_rank = unique_inverse(key)
-    combo = key_rank * np.int64(n_values) + value
-    first, _, counts = unique_inverse(combo, return_counts=True)
-    uniq = combo[first]
-    ukey, uval = key[key_first][uniq // n_values], uniq % n_values
-    # Majority per key: sort by (key, -count), first row of each key wins (ties: lowest value).
-    order = np.lexsort((uval, -counts, ukey))
-    ukey, uval, counts = ukey[order], uval[order], counts[order]
+    if len(key) and (int(key.max()) + 1) * int(n_values) < 2 ** 62:
+        # (key, value) as one integer: one sort of the values, no stable argsort.
+        combo = np.sort(key * np.int64(n_values) + value)
+        head = np.empty(len(combo), dtype=bool)
+        head[0] = True
+        np.not_equal(combo[1:], combo[:-1], out=head[1:])
+        starts = np.flatnonzero(head)
+        uniq, counts = combo[starts], np.diff(np.append(starts, len(combo)))
+        del combo, head
+        ukey, uval = uniq // n_values, uniq % n_values
+    else:
+        # (key, value) through the key's dense rank: key * n_values would overflow int64 with
+        # millions of states, observations and successors (8M each: 5e20).
+        key_first, key_rank = unique_inverse(key)
+        combo = key_rank * np.int64(n_values) + value
+        first, _, counts = unique_inverse(combo, return_counts=True)
+        uniq = combo[first]
+        ukey, uval = key[key_first][uniq // n_values], uniq % n_values
+    return _majority(ukey, uval, counts, n_b)
+
+
+def _majority(ukey: np.ndarray, uval: np.ndarray, counts: np.ndarray, n_b: int):
+    """:func:`_group_conflicts` from the unique (key, value) pairs, sorted by (key, value)."""
+    if len(ukey) > 1 and bool((ukey[1:] == ukey[:-1]).any()):
+        # Majority per key: sort by (key, -count), first row of each key wins (ties: lowest value).
+        order = np.lexsort((uval, -counts, ukey))
+        ukey, uval, counts = ukey[order], uval[order], counts[order]
+    else:  # one value per key (no conflict): already in that order
+        return ukey // n_b, ukey % n_b, uval, counts, []
     head = np.ones(len(ukey), dtype=bool)
     head[1:] = ukey[1:] != ukey[:-1]
     starts = np.flatnonzero(head)
@@ -86,6 +108,213 @@ def _group_conflicts(key_a: np.ndarray, key_b: np.ndarray, value: np.ndarray, n_
         conflicts.append((int(ukey[s]), tuple(int(v) for v in uval[s:s + size]),
                           tuple(int(c) for c in counts[s:s + size])))
     return ukey[head] // n_b, ukey[head] % n_b, uval[head], total, conflicts
+
+
+#: Steps per chunk of episodes that :meth:`MooreMachine.from_rollouts` reads at a time: per-step
+#: codes (and decoded actions) are only ever held for one chunk, as compact integer ids beyond it.
+CHUNK_STEPS = 1 << 17
+
+
+class _Collision(Exception):
+    """Two different codes share a 64-bit hash: the build falls back to sorting the full codes."""
+
+
+class _CodeTable:
+    """The distinct codes of one key met so far, looked up by a 64-bit key each: the packed code
+    itself for codes of up to 32 trits, else its hash, checked against the full packed code (a
+    collision raises :class:`_Collision`). A code gets a slot when first met; :meth:`ids` numbers
+    the codes by first position, as :func:`unique_rows_of` does."""
+
+    def __init__(self, width: int):
+        self.width, self.n = width, 0
+        self.sorted_keys, self.sorted_slot = np.zeros(0, np.uint64), np.zeros(0, np.int64)
+        self.packed, self.rows, self.first = [], [], []
+
+    def add(self, codes: np.ndarray, positions: np.ndarray) -> np.ndarray:
+        """Slots of the rows of ``codes`` ``[n, D]``, found at global ``positions`` (increasing)."""
+        packed = pack_codes(codes)
+        key = packed[:, 0] if packed.shape[1] == 1 else hash_keys(packed)
+        slot = np.full(len(key), -1, dtype=np.int64)
+        if self.n:
+            at = np.minimum(np.searchsorted(self.sorted_keys, key), self.n - 1)
+            hit = self.sorted_keys[at] == key
+            slot[hit] = self.sorted_slot[at[hit]]
+            np.minimum.at(self.first_pos, slot[hit], positions[hit])  # an initial code of a later chunk
+        miss = np.flatnonzero(slot < 0)
+        if len(miss):
+            first, inverse = unique_inverse(key[miss])
+            slot[miss] = self.n + inverse
+            new = miss[first]  # sorted by key; each its first row among the misses
+            self.packed.append(packed[new])
+            self.rows.append(np.asarray(codes[new], dtype=np.int8))
+            self.first.append(positions[new])
+            keys = np.concatenate([self.sorted_keys, key[new]])
+            order = np.argsort(keys, kind="stable")
+            self.sorted_keys = keys[order]
+            self.sorted_slot = np.concatenate([self.sorted_slot, self.n + np.arange(len(new))])[order]
+            self.n += len(new)
+            self.packed, self.rows, self.first = ([np.concatenate(x)] for x in (self.packed, self.rows, self.first))
+        if packed.shape[1] > 1 and not (self.packed[0][slot] == packed).all():
+            raise _Collision
+        return slot
+
+    @property
+    def first_pos(self) -> np.ndarray:
+        return self.first[0]
+
+    def ids(self) -> tuple[np.ndarray, np.ndarray]:
+        """The codes numbered by first position (``[U, D]``) and the id of each slot."""
+        if not self.n:
+            return np.zeros((0, self.width), dtype=np.int8), np.zeros(0, dtype=np.int64)
+        order = np.argsort(self.first_pos, kind="stable")
+        id_of_slot = np.empty(self.n, dtype=np.int64)
+        id_of_slot[order] = np.arange(self.n)
+        return self.rows[0][order], id_of_slot
+
+
+@dataclass
+class _Indexed:
+    """The recorded steps as compact integer ids: what :meth:`MooreMachine.from_rollouts` builds on."""
+
+    offsets: np.ndarray  # [E + 1] episode offsets of the valid steps
+    hidden_codes: np.ndarray
+    hidden_index: np.ndarray  # [N]
+    init_index: np.ndarray | None  # [E]
+    observation_codes: np.ndarray
+    obs_index: np.ndarray  # [N]
+    action_codes: np.ndarray
+    action_index: np.ndarray  # [E + N] with initial action codes, else [N]
+    has_initial_action: bool
+    mean_action: np.ndarray | None  # [states, D]
+
+
+def _index_in_memory(data: TensorDictBase) -> _Indexed:
+    """:class:`_Indexed` of ``data`` read whole (flat layouts, and the exact path after a collision)."""
+    rollouts = read_rollouts(data)
+    n_ep = rollouts.n_episodes
+    init = rollouts.initial_hidden_code
+    # The parts are uniqued without concatenating them: the steps' codes may be a memory map.
+    hidden_codes, hidden_index = unique_rows_of([rollouts.hidden_code] if init is None
+                                                else [init, rollouts.hidden_code])
+    init_index = None
+    if init is not None:
+        init_index, hidden_index = hidden_index[:n_ep], hidden_index[n_ep:]
+    observation_codes, obs_index = unique_rows(rollouts.observation_code)
+    action_all = rollouts.action_code
+    if rollouts.initial_action_code is not None:
+        action_all = np.concatenate([rollouts.initial_action_code, action_all])
+    action_codes, action_index = unique_rows(action_all)
+    mean_action = None
+    if "action" in rollouts.extras and rollouts.extras["action"].ndim == 2:
+        act = rollouts.extras["action"]
+        mean_action = np.zeros((len(hidden_codes), act.shape[1]))
+        np.add.at(mean_action, hidden_index, act)
+    return _Indexed(rollouts.offsets, hidden_codes, hidden_index, init_index, observation_codes, obs_index,
+                    action_codes.reshape(-1, rollouts.action_code.shape[1]), action_index,
+                    rollouts.initial_action_code is not None, mean_action)
+
+
+def _episode_chunks(data: TensorDictBase):
+    """``data`` as consecutive ranges of episodes, each about :data:`CHUNK_STEPS` steps (slices of
+    the TensorDict: a memory-mapped record is read range by range); None for a flat ``[N]`` layout."""
+    if not isinstance(data, TensorDictBase):
+        return None
+    probe = data.get(HIDDEN_CODE, None)
+    if data.batch_dims == 2:
+        n_ep, n_t = data.batch_size
+    elif data.batch_dims == 1 and probe is not None and probe.ndim == 3:
+        n_ep, n_t = probe.shape[:2]
+    else:
+        return None
+    if n_ep == 0 or n_t == 0:
+        return None
+    per = max(1, CHUNK_STEPS // n_t)
+    return [(e, data[e:e + per]) for e in range(0, n_ep, per)]
+
+
+def _read_chunk(data: TensorDictBase, chunk: TensorDictBase) -> Rollouts:
+    """:func:`read_rollouts` of a chunk; refused data is refused as the whole would be (same message)."""
+    try:
+        return read_rollouts(chunk)
+    except RecordsError:
+        read_rollouts(data)  # raises the error the whole data gives, with its episode numbers
+        raise
+
+
+def _index_streamed(data: TensorDictBase, chunks) -> _Indexed:
+    """:class:`_Indexed` read chunk by chunk: per step only a slot (int64) per key is kept; the ids
+    are the slots numbered by first appearance, so the result is :func:`_index_in_memory`'s."""
+    n_ep = len(data) if data.batch_dims == 1 else data.batch_size[0]
+    # Slots per key and chunk; "i"/"j": of the initial hidden/action codes (before every step, as read whole).
+    tables, slots, lengths, sums = {}, {"h": [], "o": [], "a": [], "i": [], "j": []}, [], [None, 0]
+    has_init, has_init_action, steps = False, False, 0
+    for e0, chunk in chunks:
+        ro = _read_chunk(data, chunk)
+        if not tables:
+            has_init, has_init_action = ro.initial_hidden_code is not None, ro.initial_action_code is not None
+            tables = {k: _CodeTable(c.shape[1]) for k, c in
+                      (("h", ro.hidden_code), ("o", ro.observation_code), ("a", ro.action_code))}
+        pos = n_ep + steps + np.arange(ro.n_steps)
+        eps = e0 + np.arange(ro.n_episodes)
+        if has_init:
+            slots["i"].append(tables["h"].add(ro.initial_hidden_code, eps))
+        if has_init_action:
+            slots["j"].append(tables["a"].add(ro.initial_action_code, eps))
+        slots["h"].append(tables["h"].add(ro.hidden_code, pos))
+        slots["o"].append(tables["o"].add(ro.observation_code, pos - n_ep))
+        slots["a"].append(tables["a"].add(ro.action_code, pos))
+        act = ro.extras.get("action")
+        if act is not None and act.ndim == 2:
+            sums = [_slot_sums(sums[0], slots["h"][-1], act, tables["h"].n), sums[1] + 1]
+        lengths.append(ro.lengths)
+        steps += ro.n_steps
+    return _indexed_from_slots(tables, slots, lengths, sums, has_init_action)
+
+
+def _slot_sums(acc: np.ndarray | None, slot: np.ndarray, act: np.ndarray, n_slots: int) -> np.ndarray:
+    """``acc`` (per slot sums of the decoded actions so far, grown to ``n_slots``) plus a chunk's,
+    added step after step as ``np.add.at`` over all steps would (the same floating-point sums)."""
+    out = np.zeros((n_slots, act.shape[1]))
+    if acc is not None:
+        out[:len(acc)] = acc
+    for c in range(act.shape[1]):
+        np.add.at(out[:, c], slot, act[:, c])
+    return out
+
+
+def _indexed_from_slots(tables, slots, lengths, sums, has_init_action) -> _Indexed:
+    """The slots of :func:`_index_streamed` as ids numbered by first appearance."""
+    (h_codes, h_id), (o_codes, o_id), (a_codes, a_id) = (tables[k].ids() for k in "hoa")
+    # Per step a slot becomes an id: in place, chunk by chunk (no second [N] array per key).
+    hidden_index, obs_index, action_index = (_map_inplace(slots[k], ids) for k, ids in
+                                             (("h", h_id), ("o", o_id), ("a", a_id)))
+    init_index = _map_inplace(slots["i"], h_id) if slots["i"] else None
+    if slots["j"]:
+        action_index = np.concatenate([_map_inplace(slots["j"], a_id), action_index])
+    mean_action = None
+    if sums[1] and sums[1] == len(lengths):  # decoded actions in every chunk
+        mean_action = np.zeros((len(h_codes), sums[0].shape[1]))
+        mean_action[h_id[:len(sums[0])]] = sums[0]
+    offsets = np.concatenate([[0], np.cumsum(np.concatenate(lengths))]).astype(np.int64)
+    return _Indexed(offsets, h_codes, hidden_index, init_index, o_codes, obs_index, a_codes, action_index,
+                    has_init_action, mean_action)
+
+
+def _map_inplace(parts: list, id_of_slot: np.ndarray) -> np.ndarray:
+    for part in parts:
+        part[:] = id_of_slot[part]
+    return np.concatenate(parts) if len(parts) != 1 else parts[0]
+
+
+def _index(data: TensorDictBase) -> _Indexed:
+    """The recorded steps as ids: streamed chunk by chunk where the layout allows, else read whole."""
+    chunks = _episode_chunks(data)
+    if chunks is None:
+        return _index_in_memory(data)
+    try:
+        return _index_streamed(data, chunks)
+    except _Collision:  # about 1e-6 for millions of codes: sort the full codes instead, exact either way
+        return _index_in_memory(data)
 
 
 class MooreMachine(MachineGraph):
@@ -148,22 +377,14 @@ class MooreMachine(MachineGraph):
         """
         if on_conflict not in ("raise", "majority"):
             raise ValueError(f"on_conflict must be 'raise' or 'majority', got {on_conflict!r}")
-        rollouts = read_rollouts(data)
+        ix = _index(data)
+        rollouts = Rollouts(observation_code=None, hidden_code=None, action_code=None, offsets=ix.offsets)
         n_ep = rollouts.n_episodes
-        init = rollouts.initial_hidden_code
-        # The parts are uniqued without concatenating them: the steps' codes may be a memory map.
-        hidden_codes, hidden_index = unique_rows_of([rollouts.hidden_code] if init is None
-                                                    else [init, rollouts.hidden_code])
-        init_index = None
-        if init is not None:
-            init_index, hidden_index = hidden_index[:n_ep], hidden_index[n_ep:]
-        observation_codes, obs_index = unique_rows(rollouts.observation_code)
-        action_all = rollouts.action_code
-        if rollouts.initial_action_code is not None:
-            action_all = np.concatenate([rollouts.initial_action_code, action_all])
-        action_codes, action_index = unique_rows(action_all)
+        hidden_codes, hidden_index, init_index = ix.hidden_codes, ix.hidden_index, ix.init_index
+        observation_codes, obs_index = ix.observation_codes, ix.obs_index
+        action_codes, action_index = ix.action_codes, ix.action_index
         emit_state = hidden_index
-        if rollouts.initial_action_code is not None:
+        if ix.has_initial_action:
             emit_state = np.concatenate([init_index, hidden_index])
         n_states, n_actions = len(hidden_codes), max(1, len(action_codes))
 
@@ -212,16 +433,13 @@ class MooreMachine(MachineGraph):
             episode_states[pos] = hidden_index
             episode_states[ep_offsets[:-1]] = init_index
             episode_obs = obs_index
-        mean_action = None
-        if "action" in rollouts.extras and rollouts.extras["action"].ndim == 2:
-            act = rollouts.extras["action"]
-            mean_action = np.zeros((n_states, act.shape[1]))
-            np.add.at(mean_action, hidden_index, act)
+        mean_action = ix.mean_action  # per-state sums of the decoded actions
+        if mean_action is not None:
             counts = np.bincount(hidden_index, minlength=n_states)
             mean_action[counts > 0] /= counts[counts > 0, None]
             mean_action[counts == 0] = np.nan
         return cls(hidden_codes=hidden_codes, observation_codes=observation_codes,
-                   action_codes=action_codes.reshape(-1, rollouts.action_code.shape[1]), state_action=state_action,
+                   action_codes=action_codes, state_action=state_action,
                    state_count=state_count, transition_state=t_state, transition_observation=t_obs,
                    transition_next=t_next, transition_count=t_count, episode_state_index=episode_states,
                    episode_observation_index=episode_obs, episode_offsets=ep_offsets,

@@ -50,8 +50,7 @@ from .._codes import unique_int, unique_inverse
 from ..moore import MooreMachine
 from .budget import WorkBudget, check_work_limit
 from .exact import MAX_CLAUSES, _sat_residue
-from .incompatibility import (_class_cliques, _incompatible_from_constraints, _shared_observation_constraints,
-                              incompatible_pairs, state_lower_bound)
+from .incompatibility import _class_cliques, _incompatible_streamed, incompatible_pairs, state_lower_bound
 from .merging import _greedy_closed_partition, _repair_for_observations, closed_partition_is_valid
 from .observations import _colour_observations, _observation_clique, _refine_for_observations
 from ..reduced import ReducedMooreMachine
@@ -159,9 +158,8 @@ def minimize(machine: MooreMachine, *, time_limit: float = 20.0, work_limit: int
 def _lower_bound(machine: MooreMachine, max_group, stats: dict):
     """Steps 1-2: incompatible pairs ``(ip, iq)``, the clique of each action class, the bound."""
     t0 = time.perf_counter()
-    constraints = _shared_observation_constraints(machine, max_group)
-    ip, iq = _incompatible_from_constraints(machine, constraints)
-    stats["constraint_pairs"] = int(len(constraints.p))
+    ip, iq, n_constraints = _incompatible_streamed(machine, max_group)  # the constraint pairs in chunks
+    stats["constraint_pairs"] = int(n_constraints)
     stats["incompatible_pairs"] = int(len(ip))
     t1 = time.perf_counter()
     cliques, clique_exact = _class_cliques(machine, ip, iq)

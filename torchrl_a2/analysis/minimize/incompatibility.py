@@ -119,6 +119,156 @@ def _incompatible_from_constraints(machine: MooreMachine, c: _Constraints) -> tu
     return keys // n, keys % n
 
 
+#: Constraint pairs generated at a time by :func:`_incompatible_streamed` (each chunk's pairs are
+#: reduced to their keys before the next is made: no [pairs] array of every field is ever held).
+PAIR_CHUNK = 1 << 20
+#: Below this many (state, state) keys an edge's two keys are packed into one int64 (31 bits each).
+PACK_LIMIT = 2 ** 31
+
+
+def _paired_transitions(machine: MooreMachine, max_group: int | None):
+    """The transitions of defined-action sources, sorted by (observation, action) then most
+    evidence first (ties: index), at most ``max_group`` per run: what
+    :func:`_shared_observation_constraints` pairs; and the run key of each."""
+    act, src, obs = machine.state_action, machine.transition_state, machine.transition_observation
+    n_act = machine.n_actions + 1
+    idx = np.flatnonzero(act[src] >= 0)
+    key = obs[idx] * n_act + act[src[idx]]
+    if max_group is None:
+        order = idx[np.argsort(key, kind="stable")]
+        return order, obs[order] * n_act + act[src[order]]
+    evidence = np.bincount(src, minlength=machine.n_states)[src[idx]]
+    top = int(evidence.max()) if len(evidence) else 0
+    if len(key) and (int(key.max()) + 1) * (top + 1) < 2 ** 62:  # one stable sort, as lexsort orders
+        order = np.argsort(key * np.int64(top + 1) + (top - evidence), kind="stable")
+    else:
+        order = np.lexsort((-evidence, key))
+    key_sorted = key[order]
+    head = np.ones(len(order), dtype=bool)
+    head[1:] = key_sorted[1:] != key_sorted[:-1]
+    run_start = np.maximum.accumulate(np.where(head, np.arange(len(order)), 0))
+    keep = (np.arange(len(order)) - run_start) < max_group
+    return idx[order[keep]], key_sorted[keep]
+
+
+def _dont_care_pairs(machine: MooreMachine) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs of a don't-care source's transition with every other on its observation (dc-dc once)."""
+    src, obs = machine.transition_state, machine.transition_observation
+    defined = machine.state_action[src] >= 0
+    dc = np.flatnonzero(~defined)
+    if not len(dc):
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    by_obs = np.argsort(obs, kind="stable")
+    sorted_obs = obs[by_obs]
+    lo = np.searchsorted(sorted_obs, obs[dc], "left")
+    hi = np.searchsorted(sorted_obs, obs[dc], "right")
+    counts = hi - lo
+    rep = np.repeat(dc, counts)
+    pos = np.repeat(lo, counts) + (np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts))
+    other = by_obs[pos]
+    keep = (other != rep) & ~((~defined[other]) & (other < rep))  # dc-dc pairs once
+    return rep[keep], other[keep]
+
+
+def _pair_keys(machine: MooreMachine, p: np.ndarray, q: np.ndarray, pn: np.ndarray, qn: np.ndarray):
+    """For transition pairs (sources ``p``, ``q``, successors ``pn``, ``qn``): how many constrain
+    (different successors), the keys of the directly incompatible source pairs, and
+    (successor pair, source pair) keys of the others."""
+    act = machine.state_action
+    n = np.int64(machine.n_states)
+    keep = pn != qn
+    p, q, pn, qn = p[keep], q[keep], pn[keep], qn[keep]
+    pair_key = np.minimum(p, q) * n + np.maximum(p, q)
+    lo, hi = np.minimum(pn, qn), np.maximum(pn, qn)
+    a_lo, a_hi = act[lo], act[hi]
+    base = (a_lo >= 0) & (a_hi >= 0) & (a_lo != a_hi)
+    linked = ~base
+    return len(p), pair_key[base], lo[linked] * n + hi[linked], pair_key[linked]
+
+
+class _Edges:
+    """Propagation edges (successor pair -> source pair), stored as they come: packed two keys in one
+    int64 when pair keys fit 31 bits (then sorted in place), else as two arrays."""
+
+    def __init__(self, n_states: int, capacity: int):
+        self.packed = n_states * n_states < PACK_LIMIT
+        self.size = 0
+        self.a = np.empty(capacity, dtype=np.int64)
+        self.b = None if self.packed else np.empty(capacity, dtype=np.int64)
+
+    def add(self, nxt: np.ndarray, pair: np.ndarray) -> None:
+        sl = slice(self.size, self.size + len(nxt))
+        if self.packed:
+            self.a[sl] = (nxt << 31) | pair
+        else:
+            self.a[sl], self.b[sl] = nxt, pair
+        self.size += len(nxt)
+
+    def sorted_by_successor(self) -> tuple[np.ndarray, np.ndarray]:
+        a = self.a[:self.size]
+        if self.packed:
+            a.sort()
+            return a >> 31, a & np.int64(2 ** 31 - 1)
+        order = np.argsort(a)
+        return a[order], self.b[:self.size][order]
+
+
+def _incompatible_streamed(machine: MooreMachine, max_group: int | None) -> tuple[np.ndarray, np.ndarray, int]:
+    """``(ip, iq, constraint pairs)`` as :func:`_incompatible_from_constraints` of
+    :func:`_shared_observation_constraints` gives them, the pairs made and reduced chunk by chunk,
+    the propagation a breadth-first search over sorted keys."""
+    order, run_key = _paired_transitions(machine, max_group)
+    starts = np.flatnonzero(np.r_[True, run_key[1:] != run_key[:-1]]) if len(run_key) else np.zeros(0, np.int64)
+    sizes = np.diff(np.append(starts, len(order)))
+    pairs = sizes * (sizes - 1) // 2
+    dc_a, dc_b = _dont_care_pairs(machine)
+    edges = _Edges(machine.n_states, int(pairs.sum()) + len(dc_a))
+    base, n_constraints = [], 0
+    total = int(pairs.sum())
+    run_ends = np.append(np.searchsorted(np.cumsum(pairs), np.arange(PAIR_CHUNK, total, PAIR_CHUNK), "right"),
+                         len(starts)).tolist()
+    lo_run = 0
+    for hi_run in run_ends:
+        hi_run = min(max(hi_run, lo_run + 1), len(starts))  # whole runs, at least one a chunk
+        if lo_run >= hi_run:
+            continue
+        lo, hi = starts[lo_run], (starts[hi_run] if hi_run < len(starts) else len(order))
+        i, j = _pairs_in_runs(run_key[lo:hi])
+        # The run's sources and successors gathered once: each pair then reads nearby rows.
+        src, dst = machine.transition_state[order[lo:hi]], machine.transition_next[order[lo:hi]]
+        n_c, b_keys, nxt, pair = _pair_keys(machine, src[i], src[j], dst[i], dst[j])
+        n_constraints += n_c
+        base.append(unique_int(b_keys))
+        edges.add(nxt, pair)
+        lo_run = hi_run
+    src, dst = machine.transition_state, machine.transition_next
+    n_c, b_keys, nxt, pair = _pair_keys(machine, src[dc_a], src[dc_b], dst[dc_a], dst[dc_b])
+    n_constraints += n_c
+    base.append(unique_int(b_keys))
+    edges.add(nxt, pair)
+    reached = _reach(unique_int(np.concatenate(base)), *edges.sorted_by_successor())
+    n = np.int64(machine.n_states)
+    return reached // n, reached % n, n_constraints
+
+
+def _reach(base: np.ndarray, nxt: np.ndarray, pair: np.ndarray) -> np.ndarray:
+    """Sorted keys reached from ``base`` over edges ``nxt -> pair`` (``nxt`` sorted)."""
+    reached, frontier = base, base
+    while len(frontier):
+        lo = np.searchsorted(nxt, frontier, "left")
+        count = np.searchsorted(nxt, frontier, "right") - lo
+        hit = count > 0
+        lo, count = lo[hit], count[hit]
+        if not len(lo):
+            break
+        at = np.repeat(lo - (np.cumsum(count) - count), count) + np.arange(int(count.sum()))
+        found = unique_int(pair[at])
+        pos = np.minimum(np.searchsorted(reached, found), len(reached) - 1)
+        frontier = found[reached[pos] != found]
+        reached = np.sort(np.concatenate([reached, frontier]))
+    return reached
+
+
 def incompatible_pairs(machine: MooreMachine, max_group: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Incompatible pairs ``(p, q)``, ``p < q``, among states of the same (or no) action.
 
@@ -126,7 +276,8 @@ def incompatible_pairs(machine: MooreMachine, max_group: int | None = None) -> t
     not listed. ``max_group`` limits the pairs examined per (observation, action) to the
     states of most evidence: the pairs found are then a (still proven) subset.
     """
-    return _incompatible_from_constraints(machine, _shared_observation_constraints(machine, max_group))
+    ip, iq, _ = _incompatible_streamed(machine, max_group)
+    return ip, iq
 
 
 # ====================================================================== cliques
