@@ -48,7 +48,7 @@ LONG_FUNCTIONS = {
     "torchrl_a2/evaluation/episodes.py::evaluate": 68,
     "torchrl_a2/training/qbn.py::collect_rollout_data": 67,
     "torchrl_a2/modules/graph.py::insert_quantizers": 66,
-    "torchrl_a2/analysis/recording.py::record_codes": 64,
+    "torchrl_a2/explain/recording.py::record_codes": 64,
     "torchrl_a2/analysis/minimize/observations.py::_colour_observations": 61,
     "torchrl_a2/analysis/reduced.py::ReducedMooreMachine.verify": 61,
     "torchrl_a2/explain/imitate.py::imitate_policy": 61,

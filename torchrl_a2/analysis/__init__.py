@@ -11,7 +11,8 @@ From rollouts of a quantized recurrent policy (a TensorDict ``[E, T]`` of
 - :class:`KeyMooreMachine` — key states by attention, transitions through relay states;
 - :mod:`~torchrl_a2.analysis.switching` — converged and recurring cycles of key states;
 - :mod:`~torchrl_a2.analysis.diagrams` — DOT / SVG / PNG, networkx;
-- :func:`record_codes` — the codes of any quantized TorchRL policy in an env, as the above read them;
+- :func:`record_codes` — the codes of any quantized TorchRL policy in an env, as the above read them
+  (it runs an env: :mod:`torchrl_a2.explain.recording`; the name here is a lazy alias);
 - :class:`MachinePolicy` — the reduced machine run as a TorchRL policy (it lives with the
   explanation machinery, :mod:`torchrl_a2.explain.machine_policy`; the name here is a lazy alias);
 - :func:`save_machine` / :func:`load_machine` — every machine's JSON file (:mod:`~torchrl_a2.analysis.io`);
@@ -36,7 +37,7 @@ from .switching import canonical_cycle, converged_cycle, periodic_tail, simple_c
 from .diagrams import episode_to_dot, kmmn_to_dot, machine_to_dot, render, to_networkx, write_dot
 from .exchange import from_aalpy, to_aalpy
 from .io import load_machine, save_machine
-from .recording import RecordsWriter, compact_records, load_records, record_codes
+from .recording import RecordsWriter, compact_records, load_records
 
 # What users call; the building blocks (the minimization's bounds, the cycle primitives, the default
 # threshold) stay importable from their modules.
@@ -51,7 +52,8 @@ __all__ = [
 
 #: Names that moved up to the explanation machinery (they run in envs): kept here as lazy aliases, so
 #: that importing the analysis never imports the layer above it.
-_MOVED = {"MachinePolicy": "torchrl_a2.explain.machine_policy", "action_agreement": "torchrl_a2.explain.machine_policy"}
+_MOVED = {"MachinePolicy": "torchrl_a2.explain.machine_policy", "action_agreement": "torchrl_a2.explain.machine_policy",
+          "record_codes": "torchrl_a2.explain.recording"}
 
 
 def __getattr__(name: str):

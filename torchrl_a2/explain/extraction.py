@@ -13,7 +13,7 @@ import torch
 from tensordict import TensorDict
 from tqdm.auto import tqdm
 
-from torchrl_a2.analysis import MooreMachine, RecordsWriter, compact_records, record_codes
+from torchrl_a2.analysis import MooreMachine, RecordsWriter, compact_records
 from torchrl_a2.analysis._codes import unique_int
 from torchrl_a2.analysis.minimize import MAX_CLAUSES, WORK_LIMIT
 from torchrl_a2.analysis.minimize.budget import check_work_limit
@@ -25,6 +25,8 @@ from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.evaluation import evaluation_episodes
 from torchrl_a2.keys import ACTION_CODE, HIDDEN_CODE, MASK, OBSERVATION_CODE
 from torchrl_a2.presets import check_int_options, config_from_section
+
+from .recording import record_codes
 from torchrl_a2.modules.quantized import QuantizedDOBNet
 
 __all__ = ["ExtractConfig", "record_quantized_codes", "extract_machine", "write_run_machine", "recorded_steps",
@@ -110,7 +112,7 @@ class ExtractConfig:
 def record_quantized_codes(qnet: QuantizedDOBNet, episodes: int, seed: int,
                            platform: PlatformConfig | None = None, device=None, path=None,
                            progress: bool = False) -> TensorDict:
-    """:func:`~torchrl_a2.analysis.record_codes` of the fully quantized DOB-net on :func:`evaluate`'s
+    """:func:`~torchrl_a2.explain.recording.record_codes` of the fully quantized DOB-net on :func:`evaluate`'s
     fixed-seed episodes of ``seed`` (chunks of 1000, each chunk's own seed), run on ``device``.
 
     Without ``path``: one ``[E, T]`` TensorDict in memory. With ``path``: each chunk is streamed
