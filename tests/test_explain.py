@@ -220,3 +220,22 @@ def test_episode_counts_round_up_to_the_env_batch(parity):
     assert ex.summary["recorded_episodes"] == 32 and ex.fidelity["episodes"] == 32
     assert ex.summary["config"]["episodes"] == 20  # as asked; the counts used are beside it
     assert ex.fidelity["agreement"] == 1.0
+
+
+def test_an_exploding_step_is_skipped_and_the_weights_stay_finite(monkeypatch):
+    """A non-finite loss (an exploding unroll) skips its optimizer step: without the guard, Adam turns
+    every weight NaN and the imitation keeps them (found on masked CartPole with 12 state units)."""
+    import torchrl_a2.explain.imitate as imitate_module
+    from torchrl_a2.explain import train_machine_net
+
+    real, calls = imitate_module._sequence_loss, []
+
+    def exploding(*args, **kwargs):
+        calls.append(1)
+        loss = real(*args, **kwargs)
+        return loss * float("inf") if len(calls) == 2 else loss
+    monkeypatch.setattr(imitate_module, "_sequence_loss", exploding)
+    config = small_config(imitation=ImitationConfig(rounds=2, episodes_per_round=16, updates_per_round=3,
+                                                    batch_episodes=16, anneal_rounds=1))
+    net, history = train_machine_net(CountTeacher(2), ModularCountEnv(16, seed=2), config, progress=False)
+    assert len(calls) == 6 and all(bool(torch.isfinite(p).all()) for p in net.parameters())

@@ -184,7 +184,8 @@ def imitate_policy(net: MooreMachineNet, policy, env, observation_key: str, acti
             m = data["memory"][data["valid"]]
             memory_scale = (m.mean(0), m.std(0).clamp_min(1e-3) / config.memory_weight ** 0.5)
         agree = (data["label"] == td["action_choice"].reshape(data["label"].shape)).all(-1)[data["valid"]]
-        if net.rounding == 1.0 and r > 0 and float(agree.float().mean()) >= best[0]:
+        finite = all(bool(torch.isfinite(p).all()) for p in net.parameters())
+        if finite and net.rounding == 1.0 and r > 0 and float(agree.float().mean()) >= best[0]:
             best = (float(agree.float().mean()), {k: v.clone() for k, v in net.state_dict().items()})
         kept = (kept + [data])[-config.keep_rounds:]
         pool = _stack(kept)
@@ -197,8 +198,11 @@ def imitate_policy(net: MooreMachineNet, policy, env, observation_key: str, acti
             loss = _sequence_loss(net, pool[idx], horizon, memory_head if net.rounding < 1.0 else None, memory_scale)
             optimizer.zero_grad()
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(params, 1.0)
-            optimizer.step()
+            norm = torch.nn.utils.clip_grad_norm_(params, 1.0)
+            # An exploding unroll's infinite gradient is clipped to NaN, and Adam would then make
+            # every weight NaN: such a step is skipped.
+            if bool(torch.isfinite(loss)) and bool(torch.isfinite(norm)):
+                optimizer.step()
             schedule.step()
         history.append({"round": r, "loss": float(loss.detach()), "agreement_before": float(agree.float().mean()),
                         "steps": int(data["valid"].sum())})
