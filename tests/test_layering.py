@@ -51,7 +51,6 @@ LONG_FUNCTIONS = {
     "torchrl_a2/explain/recording.py::record_codes": 64,
     "torchrl_a2/analysis/minimize/observations.py::_colour_observations": 61,
     "torchrl_a2/analysis/reduced.py::ReducedMooreMachine.verify": 61,
-    "torchrl_a2/explain/imitate.py::imitate_policy": 61,
 }
 
 #: ``__init__`` methods over the limit today (-> parameters, ``self`` excluded).

@@ -196,14 +196,7 @@ def imitate_policy(net: MooreMachineNet, policy, env, observation_key: str, acti
         for _ in range(config.updates_per_round):
             idx = torch.randint(pool.shape[0], (min(config.batch_episodes, pool.shape[0]),), generator=generator)
             loss = _sequence_loss(net, pool[idx], horizon, memory_head if net.rounding < 1.0 else None, memory_scale)
-            optimizer.zero_grad()
-            loss.backward()
-            norm = torch.nn.utils.clip_grad_norm_(params, 1.0)
-            # An exploding unroll's infinite gradient is clipped to NaN, and Adam would then make
-            # every weight NaN: such a step is skipped.
-            if bool(torch.isfinite(loss)) and bool(torch.isfinite(norm)):
-                optimizer.step()
-            schedule.step()
+            _guarded_step(optimizer, schedule, params, loss)
         history.append({"round": r, "loss": float(loss.detach()), "agreement_before": float(agree.float().mean()),
                         "steps": int(data["valid"].sum())})
         bar.set_postfix(loss=f"{float(loss.detach()):.3f}", agree=f"{history[-1]['agreement_before']:.3f}")
@@ -214,6 +207,17 @@ def imitate_policy(net: MooreMachineNet, policy, env, observation_key: str, acti
         history.append({"kept_weights_of_round": max(h["round"] for h in history if h["agreement_before"] == best[0]) - 1,
                         "agreement": best[0]})
     return history
+
+
+def _guarded_step(optimizer, schedule, params, loss: torch.Tensor) -> None:
+    """One optimizer step on ``loss``, skipped where the loss or its gradient is not finite: an
+    exploding unroll's infinite gradient is clipped to NaN, and Adam would then make every weight NaN."""
+    optimizer.zero_grad()
+    loss.backward()
+    norm = torch.nn.utils.clip_grad_norm_(params, 1.0)
+    if bool(torch.isfinite(loss)) and bool(torch.isfinite(norm)):
+        optimizer.step()
+    schedule.step()
 
 
 def _stack(datasets: list[TensorDict]) -> TensorDict:
