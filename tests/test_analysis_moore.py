@@ -263,3 +263,36 @@ def test_wide_codes_unique_and_lookup_through_hashes_stay_exact(monkeypatch, col
     query = np.concatenate([a[:500], rng.integers(-1, 2, size=(300, 70)).astype(np.int8)])
     found = index.lookup(query)
     assert np.array_equal(uniq[found[:500]], a[:500]) and (found[500:] == -1).all()
+
+
+def test_machines_are_built_from_their_tables_or_the_same_keywords():
+    """Each machine's constructor takes its tables (a frozen dataclass) or their fields as keywords
+    (issue 28): both build the same machine, and a wrong keyword names the machine's constructor."""
+    from torchrl_a2.analysis import KeyMooreMachine, ReducedMooreMachine, minimize
+    from torchrl_a2.analysis.keymachine import KeyTables
+    from torchrl_a2.analysis.moore import MooreTables
+    from torchrl_a2.analysis.reduced import ReducedTables
+
+    data = synthetic_machine_data(n_states=6, n_actions=4, n_episodes=10, n_steps=20, seed=0).data
+    mmn = MooreMachine.from_rollouts(data)
+    reduced = minimize(mmn)
+    kmmn = KeyMooreMachine.from_machine(reduced, threshold=0.5, structural=True)
+    for machine, tables_type in ((mmn, MooreTables), (reduced, ReducedTables), (kmmn, KeyTables)):
+        tables = machine.tables
+        assert isinstance(tables, tables_type) and type(machine)(tables) == machine
+        with pytest.raises(AttributeError):  # frozen
+            tables.attention = None
+    keywords = {f: getattr(mmn, f) for f in MooreMachine._ARRAYS}
+    assert MooreMachine(**keywords, has_initial=True, state_mean_action=mmn.state_mean_action) == mmn
+    assert MooreMachine(**keywords).state_action.dtype == np.int64
+    with pytest.raises(TypeError, match=r"MooreMachine.__init__\(\) got an unexpected keyword argument 'hidden'"):
+        MooreMachine(**keywords, hidden=1)
+    with pytest.raises(TypeError, match=r"ReducedMooreMachine.__init__\(\) missing 1 required keyword-only "
+                                        r"argument: 'has_initial'"):
+        ReducedMooreMachine(**{f: getattr(reduced, f) for f in ReducedMooreMachine._ARRAYS}, lower_bound=1,
+                            observation_lower_bound=1)
+    with pytest.raises(TypeError, match="not both"):
+        MooreMachine(mmn.tables, has_initial=False)
+    with pytest.raises(ValueError, match=r"threshold must be in \(0, 1\]"):
+        KeyMooreMachine([], attention=[1], initial_states=[0], episodes=[0], threshold=0, episode_key_visits=[[0]],
+                        episode_key_steps=[[0]], observed_transitions=[])

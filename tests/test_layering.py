@@ -33,31 +33,22 @@ LAZY_UPWARD = {
 #: Functions over the limit today (``path::qualified name`` -> lines, decorators excluded).
 LONG_FUNCTIONS = {
     "torchrl_a2/training/a2c.py::train_actor_critic": 105,
-    "torchrl_a2/analysis/synthetic.py::synthetic_machine_data": 101,
     "torchrl_a2/training/coarse.py::train_coarse_codes": 96,
     "torchrl_a2/training/quantize.py::quantize_dobnet": 96,
-    "torchrl_a2/analysis/_data.py::read_rollouts": 95,
-    "torchrl_a2/analysis/moore.py::MooreMachine.from_rollouts": 93,
     "torchrl_a2/training/distill.py::distill": 90,
     "torchrl_a2/training/imitate.py::imitate": 89,
     "torchrl_a2/training/qbn.py::train_quantizer": 87,
     "torchrl_a2/training/axis_imitation.py::imitate_axis_machine": 86,
     "torchrl_a2/training/backprop.py::backprop_finetune": 77,
-    "torchrl_a2/analysis/minimize/__init__.py::minimize": 75,
     "torchrl_a2/training/qbn.py::refine_codebook": 71,
     "torchrl_a2/evaluation/episodes.py::evaluate": 68,
     "torchrl_a2/training/qbn.py::collect_rollout_data": 67,
     "torchrl_a2/modules/graph.py::insert_quantizers": 66,
     "torchrl_a2/explain/recording.py::record_codes": 64,
-    "torchrl_a2/analysis/minimize/observations.py::_colour_observations": 61,
-    "torchrl_a2/analysis/reduced.py::ReducedMooreMachine.verify": 61,
 }
 
 #: ``__init__`` methods over the limit today (-> parameters, ``self`` excluded).
 WIDE_INITS = {
-    "torchrl_a2/analysis/reduced.py::ReducedMooreMachine.__init__": 19,
-    "torchrl_a2/analysis/moore.py::MooreMachine.__init__": 15,
-    "torchrl_a2/analysis/keymachine.py::KeyMooreMachine.__init__": 10,
     "torchrl_a2/explain/machine_policy.py::MachinePolicy.__init__": 9,
 }
 

@@ -131,6 +131,28 @@ def read_rollouts(data: TensorDictBase, require_actions: bool = True) -> Rollout
             ``("collector", "traj_ids")`` or ``episode``.
         require_actions: whether ``action_code`` must be present.
     """
+    data, n_ep, n_t = _episode_layout(data)
+    needed = CODE_KEYS if require_actions else CODE_KEYS[:2]
+    missing = [k for k in needed if k not in data.keys()]
+    if missing:
+        raise RecordsError(
+            f"rollout data is missing key(s) {missing}; it holds {sorted(map(str, data.keys()))}"
+        )
+    mask, lengths = _valid_mask(data, n_ep, n_t)
+    flat = mask.reshape(-1)
+    codes = _step_codes(data, flat, n_ep, n_t)
+    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+    out = Rollouts(offsets=offsets, **codes)
+    for key, width_of in ((INITIAL_HIDDEN_CODE, HIDDEN_CODE), (INITIAL_ACTION_CODE, ACTION_CODE)):
+        arr = _initial_codes(data, key, width_of, codes, n_ep, n_t)
+        if arr is not None:
+            setattr(out, key, arr)
+    out.extras.update(_extras(data, flat, n_ep, n_t))
+    return out
+
+
+def _episode_layout(data: TensorDictBase) -> tuple[TensorDictBase, int, int]:
+    """The data as episodes x steps (a flat ``[N]`` TensorDict reshaped by episode id), and its sizes."""
     if not isinstance(data, TensorDictBase):
         raise TypeError(f"rollout data must be a TensorDict, got {type(data).__name__}")
     probe = data.get(HIDDEN_CODE, None)
@@ -147,12 +169,12 @@ def read_rollouts(data: TensorDictBase, require_actions: bool = True) -> Rollout
         n_ep, n_t = data.batch_size
     if n_ep == 0 or n_t == 0:
         raise RecordsError(f"empty data: {n_ep} episodes of {n_t} steps")
-    needed = CODE_KEYS if require_actions else CODE_KEYS[:2]
-    missing = [k for k in needed if k not in data.keys()]
-    if missing:
-        raise RecordsError(
-            f"rollout data is missing key(s) {missing}; it holds {sorted(map(str, data.keys()))}"
-        )
+    return data, n_ep, n_t
+
+
+def _valid_mask(data: TensorDictBase, n_ep: int, n_t: int) -> tuple[np.ndarray, np.ndarray]:
+    """The valid steps ``[E, T]`` (all when there is no ``mask``) and each episode's length; the
+    mask must mark a non-empty prefix of every episode."""
     mask = data.get(MASK, None)
     if mask is None:
         mask = np.ones((n_ep, n_t), dtype=bool)
@@ -176,7 +198,11 @@ def read_rollouts(data: TensorDictBase, require_actions: bool = True) -> Rollout
             f"`mask` must mark a prefix of each episode (valid steps first, then padding); "
             f"episode(s) {bad[:10].tolist()} have gaps"
         )
-    flat = mask.reshape(-1)
+    return mask, lengths
+
+
+def _step_codes(data: TensorDictBase, flat: np.ndarray, n_ep: int, n_t: int) -> dict:
+    """The per-step codes of the valid steps, ``[N, D]`` each (an empty ``action_code`` when absent)."""
     codes = {}
     for key in CODE_KEYS:
         if key not in data.keys():
@@ -188,24 +214,33 @@ def read_rollouts(data: TensorDictBase, require_actions: bool = True) -> Rollout
         codes[key] = arr if flat.all() else arr[flat]
     if ACTION_CODE not in codes:
         codes[ACTION_CODE] = np.zeros((int(flat.sum()), 0), dtype=np.int8)
-    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
-    out = Rollouts(offsets=offsets, **codes)
-    for key, width_of in ((INITIAL_HIDDEN_CODE, HIDDEN_CODE), (INITIAL_ACTION_CODE, ACTION_CODE)):
-        value = data.get(key, None)
-        if value is None:
-            continue
-        arr = _codes_of(value, key)
-        # A [E, T] TensorDict cannot hold [E, D] entries: accept them expanded over the
-        # steps ([E, T, D], step 0 is read) or, in a batch-[E] TensorDict, as [E, D].
-        if arr.ndim == 3 and arr.shape[:2] == (n_ep, n_t):
-            arr = arr[:, 0]
-        width = _width(arr, key, (n_ep,))
-        expected = codes[width_of].shape[1]
-        if width != expected:
-            raise RecordsError(
-                f"inconsistent code widths: `{key}` has width {width}, `{width_of}` has {expected}"
-            )
-        setattr(out, key, np.ascontiguousarray(arr))
+    return codes
+
+
+def _initial_codes(data: TensorDictBase, key: str, width_of: str, codes: dict, n_ep: int, n_t: int):
+    """The per-episode code ``[E, D]`` recorded under ``key`` (None when absent), as wide as the
+    step codes ``codes[width_of]``."""
+    value = data.get(key, None)
+    if value is None:
+        return None
+    arr = _codes_of(value, key)
+    # A [E, T] TensorDict cannot hold [E, D] entries: accept them expanded over the
+    # steps ([E, T, D], step 0 is read) or, in a batch-[E] TensorDict, as [E, D].
+    if arr.ndim == 3 and arr.shape[:2] == (n_ep, n_t):
+        arr = arr[:, 0]
+    width = _width(arr, key, (n_ep,))
+    expected = codes[width_of].shape[1]
+    if width != expected:
+        raise RecordsError(
+            f"inconsistent code widths: `{key}` has width {width}, `{width_of}` has {expected}"
+        )
+    return np.ascontiguousarray(arr)
+
+
+def _extras(data: TensorDictBase, flat: np.ndarray, n_ep: int, n_t: int) -> dict:
+    """The extra per-step values (:data:`EXTRA_KEYS` recorded as ``[E, T, ...]`` tensors) of the valid
+    steps, as float64."""
+    extras = {}
     for key in EXTRA_KEYS:
         value = data.get(key, None)
         if value is None or not isinstance(value, torch.Tensor):
@@ -213,5 +248,5 @@ def read_rollouts(data: TensorDictBase, require_actions: bool = True) -> Rollout
         arr = _to_numpy(value)
         if arr.shape[:2] != (n_ep, n_t):
             continue
-        out.extras[key] = arr.reshape((n_ep * n_t,) + arr.shape[2:])[flat].astype(np.float64)
-    return out
+        extras[key] = arr.reshape((n_ep * n_t,) + arr.shape[2:])[flat].astype(np.float64)
+    return extras

@@ -22,11 +22,11 @@ import numpy as np
 
 from ._json import (MachineFileError, as_ints, check_type, dump_json, is_int, read_field, read_ints, read_machine)
 from ._codes import str_to_code, unique_int
-from .machine import Edges, MachineGraph
+from .machine import Edges, MachineGraph, adopt_tables, convert_fields, int64_array, tables_of
 from .moore import MooreMachine
 from .reduced import ReducedMooreMachine
 
-__all__ = ["KeyState", "KeyTransition", "KeyMooreMachine", "DEFAULT_THRESHOLD", "DEFAULT_EPISODES"]
+__all__ = ["KeyState", "KeyTransition", "KeyMooreMachine", "KeyTables", "DEFAULT_THRESHOLD", "DEFAULT_EPISODES"]
 
 DEFAULT_THRESHOLD = 0.85
 DEFAULT_EPISODES = 20
@@ -155,6 +155,41 @@ def _structural_links(key_states: np.ndarray, is_key: np.ndarray, successors) ->
     return links
 
 
+@dataclass(frozen=True, kw_only=True, eq=False)
+class KeyTables:
+    """The fields of a :class:`KeyMooreMachine` (converted when built; ``threshold`` checked).
+
+    ``episode_key_visits[i]``: the key index of every key-state visit of studied episode ``i``, in
+    order, uncollapsed; ``episode_key_steps[i]``: the position of that visit in the episode's state
+    sequence. ``initial_states`` are the underlying machine's (the attribute ``machine_initial_states``).
+    """
+
+    key_states: Sequence[KeyState]
+    attention: np.ndarray
+    initial_states: np.ndarray
+    episodes: Sequence[int]
+    threshold: float
+    episode_key_visits: Sequence[Sequence[int]]
+    episode_key_steps: Sequence[Sequence[int]]
+    observed_transitions: Sequence[KeyTransition]
+    structural_transitions: Sequence[KeyTransition] | None = None
+    machine_type: str = "MooreMachine"
+
+    def __post_init__(self):
+        def arrays(seqs):
+            return [np.asarray(v, dtype=np.int64) for v in seqs]
+
+        convert_fields(self, {"key_states": list, "attention": int64_array, "initial_states": int64_array,
+                              "episodes": lambda v: [int(e) for e in v], "threshold": _check_threshold,
+                              "episode_key_visits": arrays, "episode_key_steps": arrays,
+                              "observed_transitions": list,
+                              "structural_transitions": lambda v: None if v is None else list(v)})
+
+
+#: Fields of :class:`KeyTables` kept under another attribute name on a :class:`KeyMooreMachine`.
+_RENAMED = {"initial_states": "machine_initial_states"}
+
+
 class KeyMooreMachine(MachineGraph):
     """The key Moore machine network: key states and the transitions between them.
 
@@ -186,23 +221,19 @@ class KeyMooreMachine(MachineGraph):
         True
     """
 
-    def __init__(self, key_states: Sequence[KeyState], *, attention, initial_states, episodes: Sequence[int],
-                 threshold: float, episode_key_visits: Sequence[Sequence[int]],
-                 episode_key_steps: Sequence[Sequence[int]], observed_transitions: Sequence[KeyTransition],
-                 structural_transitions: Sequence[KeyTransition] | None = None,
-                 machine_type: str = "MooreMachine"):
-        self.key_states = list(key_states)
-        self.attention = np.asarray(attention, dtype=np.int64)
-        self.machine_initial_states = np.asarray(initial_states, dtype=np.int64)
-        self.episodes = [int(e) for e in episodes]
-        self.threshold = _check_threshold(threshold)
-        # Per studied episode: the key index of every key-state visit, in order, uncollapsed,
-        # and the position of that visit in the episode's state sequence.
-        self.episode_key_visits = [np.asarray(v, dtype=np.int64) for v in episode_key_visits]
-        self.episode_key_steps = [np.asarray(v, dtype=np.int64) for v in episode_key_steps]
-        self.observed_transitions = list(observed_transitions)
-        self.structural_transitions = None if structural_transitions is None else list(structural_transitions)
-        self.machine_type = machine_type
+    def __init__(self, key_states: Sequence[KeyState] | KeyTables | None = None, /, **given):
+        """From a :class:`KeyTables`, or from the key states and the other fields as keywords
+        (``KeyMooreMachine(keys, attention=..., ...)``); each field becomes the attribute of the same
+        name, ``initial_states`` the attribute ``machine_initial_states``."""
+        tables = key_states if isinstance(key_states, KeyTables) else None
+        if key_states is not None and tables is None:
+            given = {"key_states": key_states, **given}
+        adopt_tables(self, tables_of("KeyMooreMachine", KeyTables, tables, given), _RENAMED)
+
+    @property
+    def tables(self) -> KeyTables:
+        """The KMMN's fields as a :class:`KeyTables` (``KeyMooreMachine(k.tables) == k``)."""
+        return KeyTables(**{f.name: getattr(self, _RENAMED.get(f.name, f.name)) for f in fields(KeyTables)})
 
     # ------------------------------------------------------------------ building
     @classmethod

@@ -18,6 +18,7 @@ Examples:
 """
 from __future__ import annotations
 
+from dataclasses import fields
 from typing import NamedTuple
 
 import numpy as np
@@ -25,6 +26,52 @@ import numpy as np
 from ._codes import codes_to_strs
 
 __all__ = ["MachineGraph", "Edges"]
+
+
+def tables_of(owner: str, table_type: type, tables, given: dict):
+    """The tables a machine's constructor was given: ``tables`` (a ``table_type``) or, in the
+    keyword form, a ``table_type`` built from the keywords ``given``. A missing or unknown keyword
+    is the :class:`TypeError` a signature would raise, naming ``owner``'s constructor."""
+    if tables is not None:
+        if not isinstance(tables, table_type):
+            raise TypeError(f"{owner}() takes a {table_type.__name__}, got {type(tables).__name__}")
+        if given:
+            raise TypeError(f"{owner}() takes a {table_type.__name__} or keywords, not both: got {sorted(given)}")
+        return tables
+    try:
+        return table_type(**given)
+    except TypeError as err:
+        raise TypeError(str(err).replace(f"{table_type.__qualname__}.__init__()",
+                                         f"{owner}.__init__()")) from None
+
+
+def adopt_tables(machine, tables, renamed: dict | None = None) -> None:
+    """Sets each field of ``tables`` as the attribute of ``machine`` of the same name (or of its
+    name in ``renamed``), so machines keep their plain, public attributes."""
+    for f in fields(tables):
+        setattr(machine, (renamed or {}).get(f.name, f.name), getattr(tables, f.name))
+
+
+def int8_array(value) -> np.ndarray:
+    return np.asarray(value, dtype=np.int8)
+
+
+def int64_array(value) -> np.ndarray:
+    return np.asarray(value, dtype=np.int64)
+
+
+def optional_int64_array(value) -> np.ndarray | None:
+    return None if value is None else np.asarray(value, dtype=np.int64)
+
+
+def optional_float64_array(value) -> np.ndarray | None:
+    return None if value is None else np.asarray(value, dtype=np.float64)
+
+
+def convert_fields(tables, convert: dict) -> None:
+    """Sets each field ``name`` of the frozen dataclass ``tables`` to ``convert[name](value)``."""
+    for name, to in convert.items():
+        object.__setattr__(tables, name, to(getattr(tables, name)))
 
 
 class Edges(NamedTuple):

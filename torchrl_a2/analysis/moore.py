@@ -1,7 +1,7 @@
 """The Moore machine network (MMN) recorded from the codes of a quantized recurrent policy."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields as dataclass_fields
 from pathlib import Path
 
 import numpy as np
@@ -15,9 +15,10 @@ from ._codes import codes_to_strs, hash_keys, pack_codes, strs_to_codes, unique_
 from ._data import Rollouts, read_rollouts
 from ._json import (MachineFileError, as_ints, check_type, dump_json, read_bool, read_field, read_ints,
                     read_codes, read_machine, read_mean_action, read_offsets)
-from .machine import Edges, MachineGraph
+from .machine import (Edges, MachineGraph, adopt_tables, convert_fields, int8_array, int64_array,
+                      optional_float64_array, tables_of)
 
-__all__ = ["MooreMachine", "Conflict", "recorded_transitions"]
+__all__ = ["MooreMachine", "MooreTables", "Conflict", "recorded_transitions"]
 
 
 @dataclass(frozen=True)
@@ -317,6 +318,105 @@ def _index(data: TensorDictBase) -> _Indexed:
         return _index_in_memory(data)
 
 
+def _state_actions(ix: _Indexed, n_states: int) -> tuple[np.ndarray, list[Conflict]]:
+    """The action each state emits (-1 where none was recorded; the most frequent where several
+    were) and the states that emitted several."""
+    emit_state = ix.hidden_index
+    if ix.has_initial_action:
+        emit_state = np.concatenate([ix.init_index, ix.hidden_index])
+    s_keys, _, s_action, _, action_conflicts = _group_conflicts(
+        emit_state, np.zeros_like(emit_state), ix.action_index, max(1, len(ix.action_codes)))
+    state_action = np.full(n_states, -1, dtype=np.int64)
+    state_action[s_keys] = s_action
+    return state_action, [Conflict("action", k, -1, v, c) for k, v, c in action_conflicts]
+
+
+def _transitions(rollouts: Rollouts, ix: _Indexed, n_states: int) -> tuple[tuple, list[Conflict]]:
+    """The recorded transitions ``(state, observation, successor, count)`` (the most frequent
+    successor where several were, counted by its own steps only) and the pairs that had several."""
+    src, obs, dst = recorded_transitions(rollouts, ix.hidden_index, ix.obs_index, ix.init_index)
+    t_state, t_obs, t_next, t_count, trans_conflicts = _group_conflicts(src, obs, dst, n_states)
+    conflicts = []
+    if trans_conflicts:
+        n_obs_max = int(obs.max()) + 1
+        conflicts = [Conflict("transition", k // n_obs_max, k % n_obs_max, v, c) for k, v, c in trans_conflicts]
+        # Counts of a conflicting pair: only the kept successor's.
+        kept = {(c.state, c.observation): c.counts[0] for c in conflicts}
+        for i in range(len(t_state)):
+            key = (int(t_state[i]), int(t_obs[i]))
+            if key in kept:
+                t_count[i] = kept[key]
+    return (t_state, t_obs, t_next, t_count), conflicts
+
+
+def _refuse_conflicts(conflicts: list[Conflict]) -> None:
+    """Raises the ValueError listing (the first five of) the data's contradictions."""
+    shown = "; ".join(str(c) for c in conflicts[:5])
+    raise ValueError(
+        f"the recorded data contradicts itself in {len(conflicts)} place(s): {shown}"
+        f"{' ...' if len(conflicts) > 5 else ''}. A deterministic quantized policy should "
+        f"not produce this; pass on_conflict='majority' to keep the most frequent choice "
+        f"(the conflicts are then listed in `machine.conflicts`)"
+    )
+
+
+def _episode_sequences(rollouts: Rollouts, ix: _Indexed) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-episode state and observation sequences, flat, and their offsets (initial state first
+    when recorded)."""
+    hidden_index, init_index, obs_index = ix.hidden_index, ix.init_index, ix.obs_index
+    if init_index is None:
+        later = ~rollouts.is_first_step()
+        return hidden_index, obs_index[later], rollouts.offsets
+    lengths = rollouts.lengths
+    ep_offsets = np.concatenate([[0], np.cumsum(lengths + 1)])
+    episode_states = np.empty(ep_offsets[-1], dtype=np.int64)
+    pos = np.arange(rollouts.n_steps) + np.repeat(np.arange(rollouts.n_episodes), lengths) + 1
+    episode_states[pos] = hidden_index
+    episode_states[ep_offsets[:-1]] = init_index
+    return episode_states, obs_index, ep_offsets
+
+
+def _state_mean_actions(ix: _Indexed, n_states: int) -> np.ndarray | None:
+    """The mean decoded action of each state (NaN where none was recorded), from the per-state sums
+    in ``ix`` (divided in place); None without decoded actions."""
+    mean_action = ix.mean_action
+    if mean_action is not None:
+        counts = np.bincount(ix.hidden_index, minlength=n_states)
+        mean_action[counts > 0] /= counts[counts > 0, None]
+        mean_action[counts == 0] = np.nan
+    return mean_action
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class MooreTables:
+    """The arrays of a :class:`MooreMachine` (converted to their dtypes when built).
+
+    Codes are ``int8`` rows, indices and counts ``int64``. The per-episode sequences are flat: the
+    states of episode ``e`` are ``episode_state_index[episode_offsets[e]:episode_offsets[e + 1]]``.
+    """
+
+    hidden_codes: np.ndarray
+    observation_codes: np.ndarray
+    action_codes: np.ndarray
+    state_action: np.ndarray
+    state_count: np.ndarray
+    transition_state: np.ndarray
+    transition_observation: np.ndarray
+    transition_next: np.ndarray
+    transition_count: np.ndarray
+    episode_state_index: np.ndarray
+    episode_observation_index: np.ndarray
+    episode_offsets: np.ndarray
+    has_initial: bool = False
+    conflicts: list = ()
+    state_mean_action: np.ndarray | None = None
+
+    def __post_init__(self):
+        convert_fields(self, {**dict.fromkeys(("hidden_codes", "observation_codes", "action_codes"), int8_array),
+                              **dict.fromkeys(MooreMachine._ARRAYS[3:], int64_array),
+                              "has_initial": bool, "conflicts": list, "state_mean_action": optional_float64_array})
+
+
 class MooreMachine(MachineGraph):
     """A Moore machine recorded from rollouts: raw codes indexed, transitions as observed.
 
@@ -338,27 +438,15 @@ class MooreMachine(MachineGraph):
         True
     """
 
-    def __init__(self, *, hidden_codes, observation_codes, action_codes, state_action, state_count,
-                 transition_state, transition_observation, transition_next, transition_count,
-                 episode_state_index, episode_observation_index, episode_offsets,
-                 has_initial=False, conflicts=(), state_mean_action=None):
-        self.hidden_codes = np.asarray(hidden_codes, dtype=np.int8)
-        self.observation_codes = np.asarray(observation_codes, dtype=np.int8)
-        self.action_codes = np.asarray(action_codes, dtype=np.int8)
-        self.state_action = np.asarray(state_action, dtype=np.int64)
-        self.state_count = np.asarray(state_count, dtype=np.int64)
-        self.transition_state = np.asarray(transition_state, dtype=np.int64)
-        self.transition_observation = np.asarray(transition_observation, dtype=np.int64)
-        self.transition_next = np.asarray(transition_next, dtype=np.int64)
-        self.transition_count = np.asarray(transition_count, dtype=np.int64)
-        # Flat per-episode sequences: states of episode e are
-        # episode_state_index[episode_offsets[e] : episode_offsets[e + 1]].
-        self.episode_state_index = np.asarray(episode_state_index, dtype=np.int64)
-        self.episode_observation_index = np.asarray(episode_observation_index, dtype=np.int64)
-        self.episode_offsets = np.asarray(episode_offsets, dtype=np.int64)
-        self.has_initial = bool(has_initial)
-        self.conflicts = list(conflicts)
-        self.state_mean_action = None if state_mean_action is None else np.asarray(state_mean_action, dtype=np.float64)
+    def __init__(self, tables: MooreTables | None = None, /, **given):
+        """From a :class:`MooreTables`, or from its fields as keywords (``MooreMachine(hidden_codes=...,
+        ...)``); each field becomes the attribute of the same name."""
+        adopt_tables(self, tables_of("MooreMachine", MooreTables, tables, given))
+
+    @property
+    def tables(self) -> MooreTables:
+        """The machine's arrays as a :class:`MooreTables` (``MooreMachine(m.tables) == m``)."""
+        return MooreTables(**{f.name: getattr(self, f.name) for f in dataclass_fields(MooreTables)})
 
     # ------------------------------------------------------------------ building
     @classmethod
@@ -379,71 +467,22 @@ class MooreMachine(MachineGraph):
             raise ValueError(f"on_conflict must be 'raise' or 'majority', got {on_conflict!r}")
         ix = _index(data)
         rollouts = Rollouts(observation_code=None, hidden_code=None, action_code=None, offsets=ix.offsets)
-        n_ep = rollouts.n_episodes
-        hidden_codes, hidden_index, init_index = ix.hidden_codes, ix.hidden_index, ix.init_index
-        observation_codes, obs_index = ix.observation_codes, ix.obs_index
-        action_codes, action_index = ix.action_codes, ix.action_index
-        emit_state = hidden_index
-        if ix.has_initial_action:
-            emit_state = np.concatenate([init_index, hidden_index])
-        n_states, n_actions = len(hidden_codes), max(1, len(action_codes))
-
-        conflicts: list[Conflict] = []
-        s_keys, _, s_action, _, action_conflicts = _group_conflicts(
-            emit_state, np.zeros_like(emit_state), action_index, n_actions)
-        state_action = np.full(n_states, -1, dtype=np.int64)
-        state_action[s_keys] = s_action
-        conflicts += [Conflict("action", k, -1, v, c) for k, v, c in action_conflicts]
-
-        src, obs, dst = recorded_transitions(rollouts, hidden_index, obs_index, init_index)
-        t_state, t_obs, t_next, t_count, trans_conflicts = _group_conflicts(src, obs, dst, n_states)
-        if trans_conflicts:
-            n_obs_max = int(obs.max()) + 1
-            conflicts += [Conflict("transition", k // n_obs_max, k % n_obs_max, v, c)
-                          for k, v, c in trans_conflicts]
-            # Counts of a conflicting pair: only the kept successor's.
-            kept = {(c.state, c.observation): c.counts[0] for c in conflicts if c.kind == "transition"}
-            for i in range(len(t_state)):
-                key = (int(t_state[i]), int(t_obs[i]))
-                if key in kept:
-                    t_count[i] = kept[key]
+        n_states = len(ix.hidden_codes)
+        state_action, conflicts = _state_actions(ix, n_states)
+        (t_state, t_obs, t_next, t_count), transition_conflicts = _transitions(rollouts, ix, n_states)
+        conflicts += transition_conflicts
         if conflicts and on_conflict == "raise":
-            shown = "; ".join(str(c) for c in conflicts[:5])
-            raise ValueError(
-                f"the recorded data contradicts itself in {len(conflicts)} place(s): {shown}"
-                f"{' ...' if len(conflicts) > 5 else ''}. A deterministic quantized policy should "
-                f"not produce this; pass on_conflict='majority' to keep the most frequent choice "
-                f"(the conflicts are then listed in `machine.conflicts`)"
-            )
-
-        visits = hidden_index if init_index is None else np.concatenate([init_index, hidden_index])
-        state_count = np.bincount(visits, minlength=n_states)
-        # Per-episode sequences (initial state first when recorded).
-        lengths = rollouts.lengths
-        if init_index is None:
-            episode_states = hidden_index
-            ep_offsets = rollouts.offsets
-            later = ~rollouts.is_first_step()
-            episode_obs = obs_index[later]
-        else:
-            ep_lengths = lengths + 1
-            ep_offsets = np.concatenate([[0], np.cumsum(ep_lengths)])
-            episode_states = np.empty(ep_offsets[-1], dtype=np.int64)
-            pos = np.arange(rollouts.n_steps) + np.repeat(np.arange(n_ep), lengths) + 1
-            episode_states[pos] = hidden_index
-            episode_states[ep_offsets[:-1]] = init_index
-            episode_obs = obs_index
-        mean_action = ix.mean_action  # per-state sums of the decoded actions
-        if mean_action is not None:
-            counts = np.bincount(hidden_index, minlength=n_states)
-            mean_action[counts > 0] /= counts[counts > 0, None]
-            mean_action[counts == 0] = np.nan
-        return cls(hidden_codes=hidden_codes, observation_codes=observation_codes,
-                   action_codes=action_codes, state_action=state_action,
-                   state_count=state_count, transition_state=t_state, transition_observation=t_obs,
-                   transition_next=t_next, transition_count=t_count, episode_state_index=episode_states,
-                   episode_observation_index=episode_obs, episode_offsets=ep_offsets,
-                   has_initial=init_index is not None, conflicts=conflicts, state_mean_action=mean_action)
+            _refuse_conflicts(conflicts)
+        init_index = ix.init_index
+        visits = ix.hidden_index if init_index is None else np.concatenate([init_index, ix.hidden_index])
+        episode_states, episode_obs, ep_offsets = _episode_sequences(rollouts, ix)
+        return cls(hidden_codes=ix.hidden_codes, observation_codes=ix.observation_codes,
+                   action_codes=ix.action_codes, state_action=state_action,
+                   state_count=np.bincount(visits, minlength=n_states), transition_state=t_state,
+                   transition_observation=t_obs, transition_next=t_next, transition_count=t_count,
+                   episode_state_index=episode_states, episode_observation_index=episode_obs,
+                   episode_offsets=ep_offsets, has_initial=init_index is not None, conflicts=conflicts,
+                   state_mean_action=_state_mean_actions(ix, n_states))
 
     # ------------------------------------------------------------------ views
     @property

@@ -1,7 +1,7 @@
 """The reduced (minimized) Moore machine: groups of raw states and observations."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields as dataclass_fields
 from pathlib import Path
 
 import numpy as np
@@ -10,12 +10,13 @@ from tensordict import TensorDictBase
 
 from ._codes import CodeIndex, codes_to_strs, strs_to_codes, unique_int
 from ._data import read_rollouts
-from .machine import Edges, MachineGraph
+from .machine import (Edges, MachineGraph, adopt_tables, convert_fields, int8_array, int64_array,
+                      optional_float64_array, optional_int64_array, tables_of)
 from ._json import (MAX_DENSE_CELLS, MachineFileError, as_ints, check_type, dump_json, read_bool, read_field,
                     read_int, read_ints, read_codes, read_machine, read_mean_action, read_offsets)
 from .moore import MooreMachine, recorded_transitions
 
-__all__ = ["ReducedMooreMachine", "VerificationReport"]
+__all__ = ["ReducedMooreMachine", "ReducedTables", "VerificationReport"]
 
 
 @dataclass
@@ -57,6 +58,51 @@ def _map_codes(index: CodeIndex, codes, name: str):
     return torch.from_numpy(out) if is_tensor else out
 
 
+@dataclass(frozen=True, kw_only=True, eq=False)
+class ReducedTables:
+    """The arrays of a :class:`ReducedMooreMachine` (converted to their dtypes when built), its
+    proven bounds, its ``stats`` and the raw machine it came from (``source``, or None).
+
+    ``recorded_offsets`` / ``recorded_observations``: the raw observation codes recorded from each
+    group (CSR: group g's are ``recorded_observations[recorded_offsets[g]:recorded_offsets[g + 1]]``,
+    sorted), for a machine policy that follows recorded transitions; None for machines saved without
+    them.
+    """
+
+    hidden_codes: np.ndarray
+    state_group: np.ndarray
+    observation_codes: np.ndarray
+    observation_group: np.ndarray
+    action_codes: np.ndarray
+    group_action: np.ndarray
+    transition: np.ndarray
+    transition_count: np.ndarray
+    group_count: np.ndarray
+    episode_group_index: np.ndarray
+    episode_offsets: np.ndarray
+    has_initial: bool
+    lower_bound: int
+    observation_lower_bound: int
+    group_mean_action: np.ndarray | None = None
+    stats: dict | None = None
+    source: MooreMachine | None = None
+    recorded_offsets: np.ndarray | None = None
+    recorded_observations: np.ndarray | None = None
+
+    def __post_init__(self):
+        codes = ("hidden_codes", "observation_codes", "action_codes")
+        convert_fields(self, {name: int8_array if name in codes else int64_array
+                              for name in ReducedMooreMachine._ARRAYS})
+        convert_fields(self, {"has_initial": bool, "lower_bound": int, "observation_lower_bound": int,
+                              "group_mean_action": optional_float64_array, "stats": lambda v: dict(v or {}),
+                              "recorded_offsets": optional_int64_array, "recorded_observations": optional_int64_array})
+        n_states = self.transition.shape[0]
+        if self.recorded_offsets is not None and (len(self.recorded_offsets) != n_states + 1
+                                                  or self.recorded_offsets[-1] != len(self.recorded_observations)):
+            raise ValueError(f"recorded_offsets must have {n_states + 1} entries ending at "
+                             f"{len(self.recorded_observations)}, got {len(self.recorded_offsets)}")
+
+
 class ReducedMooreMachine(MachineGraph):
     """A minimized Moore machine: state groups, observation groups and their transitions.
 
@@ -79,41 +125,18 @@ class ReducedMooreMachine(MachineGraph):
         (True, True)
     """
 
-    def __init__(self, *, hidden_codes, state_group, observation_codes, observation_group, action_codes,
-                 group_action, transition, transition_count, group_count, episode_group_index,
-                 episode_offsets, has_initial, lower_bound, observation_lower_bound,
-                 group_mean_action=None, stats=None, source: MooreMachine | None = None,
-                 recorded_offsets=None, recorded_observations=None):
-        self.hidden_codes = np.asarray(hidden_codes, dtype=np.int8)
-        self.state_group = np.asarray(state_group, dtype=np.int64)
-        self.observation_codes = np.asarray(observation_codes, dtype=np.int8)
-        self.observation_group = np.asarray(observation_group, dtype=np.int64)
-        self.action_codes = np.asarray(action_codes, dtype=np.int8)
-        self.group_action = np.asarray(group_action, dtype=np.int64)
-        self.transition = np.asarray(transition, dtype=np.int64)
-        self.transition_count = np.asarray(transition_count, dtype=np.int64)
-        self.group_count = np.asarray(group_count, dtype=np.int64)
-        self.episode_group_index = np.asarray(episode_group_index, dtype=np.int64)
-        self.episode_offsets = np.asarray(episode_offsets, dtype=np.int64)
-        self.has_initial = bool(has_initial)
-        self.lower_bound = int(lower_bound)
-        self.observation_lower_bound = int(observation_lower_bound)
-        self.group_mean_action = None if group_mean_action is None else np.asarray(group_mean_action, dtype=np.float64)
-        self.stats = dict(stats or {})
-        self.source = source
-        # The raw observation codes recorded from each group (CSR: group g's are
-        # recorded_observations[recorded_offsets[g]:recorded_offsets[g + 1]], sorted), for a
-        # machine policy that follows recorded transitions; None for machines saved without them.
-        self.recorded_offsets = None if recorded_offsets is None else np.asarray(recorded_offsets, dtype=np.int64)
-        self.recorded_observations = (None if recorded_observations is None
-                                      else np.asarray(recorded_observations, dtype=np.int64))
-        if self.recorded_offsets is not None and (len(self.recorded_offsets) != self.n_states + 1
-                                                  or self.recorded_offsets[-1] != len(self.recorded_observations)):
-            raise ValueError(f"recorded_offsets must have {self.n_states + 1} entries ending at "
-                             f"{len(self.recorded_observations)}, got {len(self.recorded_offsets)}")
+    def __init__(self, tables: ReducedTables | None = None, /, **given):
+        """From a :class:`ReducedTables`, or from its fields as keywords
+        (``ReducedMooreMachine(hidden_codes=..., ...)``); each field becomes the attribute of the same name."""
+        adopt_tables(self, tables_of("ReducedMooreMachine", ReducedTables, tables, given))
         self._hidden_index: CodeIndex | None = None
         self._observation_index: CodeIndex | None = None
         self._action_index: CodeIndex | None = None
+
+    @property
+    def tables(self) -> ReducedTables:
+        """The machine's arrays as a :class:`ReducedTables` (``ReducedMooreMachine(r.tables) == r``)."""
+        return ReducedTables(**{f.name: getattr(self, f.name) for f in dataclass_fields(ReducedTables)})
 
     @classmethod
     def from_partition(cls, machine: MooreMachine, state_group: np.ndarray, observation_group: np.ndarray,
@@ -275,27 +298,41 @@ class ReducedMooreMachine(MachineGraph):
                 raise ValueError("verify() needs data: this machine has no source machine (loaded from JSON?)")
             data = self.source
         if isinstance(data, MooreMachine):
-            raw_h = self.hidden_index.lookup(data.hidden_codes)
-            raw_o = self.observation_index.lookup(data.observation_codes)
-            raw_a = self.action_index.lookup(data.action_codes) if data.n_actions else np.zeros(0, np.int64)
-            src, obs, dst = (raw_h[data.transition_state], raw_o[data.transition_observation],
-                             raw_h[data.transition_next])
-            emitted = np.flatnonzero(data.state_action >= 0)
-            act_state, act_code = raw_h[emitted], raw_a[data.state_action[emitted]]
+            recorded = self._ids_of_machine(data)
         elif isinstance(data, TensorDictBase):
-            rollouts = read_rollouts(data)
-            hidden = self.hidden_index.lookup(rollouts.hidden_code)
-            observation = self.observation_index.lookup(rollouts.observation_code)
-            initial = None
-            if rollouts.initial_hidden_code is not None:
-                initial = self.hidden_index.lookup(rollouts.initial_hidden_code)
-            src, obs, dst = recorded_transitions(rollouts, hidden, observation, initial)
-            act_state, act_code = hidden, self.action_index.lookup(rollouts.action_code)
-            if rollouts.initial_action_code is not None and initial is not None:
-                act_state = np.concatenate([initial, act_state])
-                act_code = np.concatenate([self.action_index.lookup(rollouts.initial_action_code), act_code])
+            recorded = self._ids_of_rollouts(data)
         else:
             raise TypeError(f"verify() takes a TensorDict or a MooreMachine, got {type(data).__name__}")
+        return self._check(*recorded)
+
+    def _ids_of_machine(self, data: MooreMachine) -> tuple:
+        """The transitions ``(source, observation, successor)`` and actions ``(state, action)`` that
+        ``data`` recorded, as raw ids of this machine (-1: a code it never recorded)."""
+        raw_h = self.hidden_index.lookup(data.hidden_codes)
+        raw_o = self.observation_index.lookup(data.observation_codes)
+        raw_a = self.action_index.lookup(data.action_codes) if data.n_actions else np.zeros(0, np.int64)
+        src, obs, dst = (raw_h[data.transition_state], raw_o[data.transition_observation],
+                         raw_h[data.transition_next])
+        emitted = np.flatnonzero(data.state_action >= 0)
+        return src, obs, dst, raw_h[emitted], raw_a[data.state_action[emitted]]
+
+    def _ids_of_rollouts(self, data: TensorDictBase) -> tuple:
+        """:meth:`_ids_of_machine` of recorded rollouts: every step, the initial state's when recorded."""
+        rollouts = read_rollouts(data)
+        hidden = self.hidden_index.lookup(rollouts.hidden_code)
+        observation = self.observation_index.lookup(rollouts.observation_code)
+        initial = None
+        if rollouts.initial_hidden_code is not None:
+            initial = self.hidden_index.lookup(rollouts.initial_hidden_code)
+        src, obs, dst = recorded_transitions(rollouts, hidden, observation, initial)
+        act_state, act_code = hidden, self.action_index.lookup(rollouts.action_code)
+        if rollouts.initial_action_code is not None and initial is not None:
+            act_state = np.concatenate([initial, act_state])
+            act_code = np.concatenate([self.action_index.lookup(rollouts.initial_action_code), act_code])
+        return src, obs, dst, act_state, act_code
+
+    def _check(self, src, obs, dst, act_state, act_code) -> VerificationReport:
+        """How many of the recorded transitions and actions (raw ids) the groups do not reproduce."""
         examples = []
         unknown_t = (src < 0) | (obs < 0) | (dst < 0)
         unknown_a = (act_state < 0) | (act_code < 0)
@@ -316,7 +353,7 @@ class ReducedMooreMachine(MachineGraph):
         bad_a = predicted_a != act_code[ok_a]
         if bad_a.any():
             i = np.flatnonzero(bad_a)[0]
-            examples.append(f"group {self.state_group[act_state[ok_a][i]]} emits action {predicted_a[i]}, "
+            examples.append(f"group {self.state_group[act_state[ok_a]][i]} emits action {predicted_a[i]}, "
                             f"recorded {act_code[ok_a][i]}")
         return VerificationReport(
             n_transitions=len(src), n_actions=len(act_state),

@@ -155,7 +155,33 @@ def synthetic_machine_data(
     action_codes = np.stack([(digits // 3 ** k) % 3 for k in range(action_width)], 1).astype(np.int8) - 1
     symbol_pref = rng.dirichlet(np.full(n_symbols, 0.5), size=n_states).cumsum(1)
     symbol_pref[:, -1] = 1.0
+    pools = _raw_pools(rng, n_states, n_symbols, hidden_codes_per_state, observation_codes_per_symbol,
+                       hidden_width, observation_width, zipf_exponent)
+    hidden_ids, obs_ids = _walk(rng, pools, symbol_pref, transition, n_episodes, n_steps)
+    action_index = state_action[pools.hidden_state[hidden_ids]]
+    data = _recorded_data(pools, hidden_ids, obs_ids, action_codes[action_index], initial_state)
+    return SyntheticMachine(data, n_states, transition, state_action, action_codes, pools.hidden,
+                            pools.hidden_state, pools.observation, pools.observation_symbol, _decode_action)
 
+
+@dataclass
+class _Pools:
+    """The raw code pools of a planted machine and how the walk draws from them."""
+
+    hidden: np.ndarray  # every raw hidden code, the initial (all zeros) last
+    hidden_state: np.ndarray  # the logical state of each (-1 for the initial code)
+    observation: np.ndarray
+    observation_symbol: np.ndarray
+    hidden_perm: np.ndarray  # [n_states, per state]: a random order of each state's pool
+    observation_perm: np.ndarray  # [n_symbols, per symbol]
+    hidden_cdf: np.ndarray  # the Zipf-like skew within a state's pool
+    observation_cdf: np.ndarray
+    salt: np.uint64  # of the deterministic raw successor
+
+
+def _raw_pools(rng, n_states, n_symbols, hidden_codes_per_state, observation_codes_per_symbol,
+               hidden_width, observation_width, zipf_exponent) -> _Pools:
+    """Draws each state's pool of raw hidden codes and each symbol's pool of raw observation codes."""
     n_hidden_pool = n_states * hidden_codes_per_state
     hidden_pool = _random_unique_codes(rng, n_hidden_pool, hidden_width, forbid_zero=True)
     hidden_pool = np.concatenate([hidden_pool, np.zeros((1, hidden_width), dtype=np.int8)])
@@ -165,46 +191,53 @@ def synthetic_machine_data(
     # A random order of each pool, so that frequent codes are not the lowest raw ids.
     hidden_perm = rng.permuted(np.arange(n_hidden_pool).reshape(n_states, -1), axis=1)
     obs_perm = rng.permuted(np.arange(len(observation_pool)).reshape(n_symbols, -1), axis=1)
-    h_cdf = _zipf_cdf(hidden_codes_per_state, zipf_exponent)
-    o_cdf = _zipf_cdf(observation_codes_per_symbol, zipf_exponent)
-    salt = np.uint64(rng.integers(1, 2 ** 62))
+    return _Pools(hidden_pool, hidden_pool_state, observation_pool, observation_pool_symbol, hidden_perm, obs_perm,
+                  _zipf_cdf(hidden_codes_per_state, zipf_exponent),
+                  _zipf_cdf(observation_codes_per_symbol, zipf_exponent), np.uint64(rng.integers(1, 2 ** 62)))
 
+
+def _walk(rng, pools: _Pools, symbol_pref, transition, n_episodes: int, n_steps: int):
+    """The raw hidden and observation ids ``[n_episodes, n_steps]`` of the recorded episodes."""
     hidden_ids = np.empty((n_episodes, n_steps), dtype=np.int64)
     obs_ids = np.empty((n_episodes, n_steps), dtype=np.int64)
     logical = np.zeros(n_episodes, dtype=np.int64)  # the initial code behaves like state 0
-    raw = np.full(n_episodes, n_hidden_pool, dtype=np.int64)
-    n_obs_pool = np.uint64(len(observation_pool))
+    raw = np.full(n_episodes, len(pools.hidden) - 1, dtype=np.int64)
+    n_obs_pool = np.uint64(len(pools.observation))
+    per_state = pools.hidden_perm.shape[1]
     for t in range(n_steps):
         symbol = (rng.random(n_episodes)[:, None] > symbol_pref[logical]).sum(1)
-        obs = obs_perm[symbol, np.searchsorted(o_cdf, rng.random(n_episodes))]
+        obs = pools.observation_perm[symbol, np.searchsorted(pools.observation_cdf, rng.random(n_episodes))]
         logical = transition[logical, symbol]
         # The raw successor depends only on (raw state, raw observation): deterministic.
-        u = _mix64(raw.astype(np.uint64) * n_obs_pool + obs.astype(np.uint64) + salt)
+        u = _mix64(raw.astype(np.uint64) * n_obs_pool + obs.astype(np.uint64) + pools.salt)
         u = (u >> np.uint64(11)).astype(np.float64) / float(2 ** 53)
-        raw = hidden_perm[logical, np.minimum(np.searchsorted(h_cdf, u), hidden_codes_per_state - 1)]
+        raw = pools.hidden_perm[logical, np.minimum(np.searchsorted(pools.hidden_cdf, u), per_state - 1)]
         hidden_ids[:, t], obs_ids[:, t] = raw, obs
+    return hidden_ids, obs_ids
 
-    action_index = state_action[hidden_pool_state[hidden_ids]]
-    action_code = torch.from_numpy(action_codes[action_index])
 
-    def decode_action(code: torch.Tensor) -> torch.Tensor:
-        """A stand-in decoder: 2 N per trit on the first three trits."""
-        code = torch.as_tensor(code, dtype=torch.float32)
-        out = 2.0 * code[..., :3]
-        if out.shape[-1] < 3:
-            out = torch.cat([out, out.new_zeros(out.shape[:-1] + (3 - out.shape[-1],))], -1)
-        return out
+def _decode_action(code: torch.Tensor) -> torch.Tensor:
+    """A stand-in decoder: 2 N per trit on the first three trits."""
+    code = torch.as_tensor(code, dtype=torch.float32)
+    out = 2.0 * code[..., :3]
+    if out.shape[-1] < 3:
+        out = torch.cat([out, out.new_zeros(out.shape[:-1] + (3 - out.shape[-1],))], -1)
+    return out
 
+
+def _recorded_data(pools: _Pools, hidden_ids, obs_ids, action_codes: np.ndarray, initial_state: bool) -> TensorDict:
+    """The rollouts ``[E, T]`` in the package's layout, from the raw ids and the emitted action codes."""
+    n_episodes, n_steps = hidden_ids.shape
+    action_code = torch.from_numpy(action_codes)
     fields = {
-        OBSERVATION_CODE: torch.from_numpy(observation_pool[obs_ids]),
-        HIDDEN_CODE: torch.from_numpy(hidden_pool[hidden_ids]),
+        OBSERVATION_CODE: torch.from_numpy(pools.observation[obs_ids]),
+        HIDDEN_CODE: torch.from_numpy(pools.hidden[hidden_ids]),
         ACTION_CODE: action_code,
-        "action": decode_action(action_code),
+        "action": _decode_action(action_code),
     }
     if initial_state:
         # [E, T] TensorDicts hold per-episode codes expanded over the steps (step 0 is read).
+        hidden_width = pools.hidden.shape[1]
         fields[INITIAL_HIDDEN_CODE] = torch.zeros(n_episodes, 1, hidden_width, dtype=torch.int8).expand(
             n_episodes, n_steps, hidden_width)
-    data = TensorDict(fields, batch_size=[n_episodes, n_steps])
-    return SyntheticMachine(data, n_states, transition, state_action, action_codes, hidden_pool,
-                            hidden_pool_state, observation_pool, observation_pool_symbol, decode_action)
+    return TensorDict(fields, batch_size=[n_episodes, n_steps])

@@ -119,6 +119,29 @@ def minimize(machine: MooreMachine, *, time_limit: float = 20.0, work_limit: int
         >>> reduced.n_states, reduced.proven_minimal
         (8, True)
     """
+    _check_options(machine, time_limit, work_limit, max_clauses)
+    budget, budgets = _step_budgets(work_limit, time_limit)
+    t0 = time.perf_counter()
+    stats: dict = {"raw_states": machine.n_states, "raw_observations": machine.n_observations}
+    ip, iq, cliques, lower = _lower_bound(machine, max_group, stats)
+    labels, confident, upper = _upper_bound(machine, budget("greedy"), stats)
+    if exact and upper > lower:
+        labels, upper, lower = _exact_residue(machine, ip, iq, cliques, lower, upper, labels, confident,
+                                              budget, max_gap, stats, max_clauses)
+    stats.setdefault("sat", [])
+    state_group, obs_group, obs_lower = _observation_groups(machine, labels, budget, stats)
+    _record_budgets(budgets, stats)
+    stats["seconds_total"] = time.perf_counter() - t0
+    reduced = ReducedMooreMachine.from_partition(machine, state_group, obs_group, min(lower, upper), obs_lower,
+                                                 stats=stats)
+    report = reduced.verify(machine)
+    if not report.ok:
+        raise RuntimeError(f"internal error: the reduced machine does not reproduce its data: {report}")
+    return reduced
+
+
+def _check_options(machine, time_limit, work_limit, max_clauses) -> None:
+    """Refuses what :func:`minimize` cannot run on: not a MooreMachine, an empty one, a bad limit."""
     if not isinstance(machine, MooreMachine):
         raise TypeError(f"minimize() takes a MooreMachine, got {type(machine).__name__}")
     if machine.n_states == 0:
@@ -129,30 +152,24 @@ def minimize(machine: MooreMachine, *, time_limit: float = 20.0, work_limit: int
     if isinstance(time_limit, bool) or not isinstance(time_limit, (int, float)) or not time_limit > 0:
         raise ValueError(f"time_limit must be a number of seconds > 0, got {time_limit!r}")
 
+
+def _step_budgets(work_limit: int | None, time_limit: float):
+    """``budget(step, cap=None)``, which starts a step's :class:`WorkBudget` (at most ``cap``
+    seconds when given), and the dict that keeps each step's budget by name."""
+    budgets: dict = {}
+
     def budget(step: str, cap: float | None = None) -> WorkBudget:  # one a step, from when it starts
         b = WorkBudget(work_limit, time_limit if cap is None else min(cap, time_limit))
         budgets[step] = b
         return b
-    budgets: dict = {}
-    t0 = time.perf_counter()
-    stats: dict = {"raw_states": machine.n_states, "raw_observations": machine.n_observations}
-    ip, iq, cliques, lower = _lower_bound(machine, max_group, stats)
-    labels, confident, upper = _upper_bound(machine, budget("greedy"), stats)
-    if exact and upper > lower:
-        labels, upper, lower = _exact_residue(machine, ip, iq, cliques, lower, upper, labels, confident,
-                                              budget, max_gap, stats, max_clauses)
-    stats.setdefault("sat", [])
-    state_group, obs_group, obs_lower = _observation_groups(machine, labels, budget, stats)
+    return budget, budgets
+
+
+def _record_budgets(budgets: dict, stats: dict) -> None:
+    """``stats["budget"]``: what each step spent; ``stats["budget_bound"]``: which limit bound, if any."""
     stats["budget"] = {step: b.record() for step, b in budgets.items()}
     bounds = {b.bound for b in budgets.values()}
     stats["budget_bound"] = "time" if "time" in bounds else ("operations" if "operations" in bounds else None)
-    stats["seconds_total"] = time.perf_counter() - t0
-    reduced = ReducedMooreMachine.from_partition(machine, state_group, obs_group, min(lower, upper), obs_lower,
-                                                 stats=stats)
-    report = reduced.verify(machine)
-    if not report.ok:
-        raise RuntimeError(f"internal error: the reduced machine does not reproduce its data: {report}")
-    return reduced
 
 
 def _lower_bound(machine: MooreMachine, max_group, stats: dict):

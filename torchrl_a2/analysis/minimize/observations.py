@@ -42,54 +42,63 @@ def _colour_observations(n_obs: int, t_obs: np.ndarray, g_src: np.ndarray, g_dst
     ob, gs, gd, starts, stops = _observation_entries(n_obs, t_obs, g_src, g_dst, n_groups)
     n_entries = stops - starts
     order = np.lexsort((np.arange(n_obs), -n_entries))
-    capacity = 64
-    table = np.full((capacity, n_groups), -1, dtype=np.int32)
-    n_colours = 0
+    colours = _Colours(n_groups)
     colour = np.full(n_obs, -1, dtype=np.int64)
-
-    def new_colour() -> int:
-        nonlocal table, capacity, n_colours
-        if n_colours == capacity:
-            capacity *= 2
-            grown = np.full((capacity, n_groups), -1, dtype=np.int32)
-            grown[:n_colours] = table[:n_colours]
-            table = grown
-        n_colours += 1
-        return n_colours - 1
-
     multi = order[n_entries[order] > 1]
     for o in multi.tolist():
         a, b = starts[o], stops[o]
         g, d = gs[a:b], gd[a:b]
-        sub = table[:n_colours, g]
+        sub = colours.table[:colours.n, g]
         agree = sub == d
         fits = ((sub < 0) | agree).all(1)
-        k = int(np.argmax(np.where(fits, agree.sum(1), -1))) if fits.any() else new_colour()
-        table[k, g] = d
+        k = int(np.argmax(np.where(fits, agree.sum(1), -1))) if fits.any() else colours.new()
+        colours.table[k, g] = d
         colour[o] = k
-    # Observations with one entry (block g -> d) all go where their first one goes: the
-    # first colour already mapping g to d, else the first leaving g open, else a new one.
     single = order[n_entries[order] == 1]
     if len(single):
-        g1, d1 = gs[starts[single]], gd[starts[single]]
-        pair = g1 * np.int64(n_groups) + d1
-        first, inverse = unique_inverse(pair)
-        chosen = np.empty(len(first), dtype=np.int64)
-        # In the order of each pair's first (most constrained) observation.
-        for u in np.argsort(first, kind="stable").tolist():
-            g, d = int(g1[first[u]]), int(d1[first[u]])
-            column = table[:n_colours, g]
-            hit = np.flatnonzero(column == d)
-            if len(hit):
-                k = int(hit[0])
-            else:
-                free = np.flatnonzero(column < 0)
-                k = int(free[0]) if len(free) else new_colour()
-                table[k, g] = d
-            chosen[u] = k
-        colour[single] = chosen[inverse]
+        colour[single] = _colour_single_entries(colours, gs[starts[single]], gd[starts[single]], n_groups)
     colour[colour < 0] = 0
-    return colour, max(n_colours, 1)
+    return colour, max(colours.n, 1)
+
+
+class _Colours:
+    """The observation colours so far: row ``k`` of :attr:`table` is colour ``k``'s partial function
+    block -> successor block (-1: open); the table grows as colours are opened."""
+
+    def __init__(self, n_groups: int, capacity: int = 64):
+        self.table = np.full((capacity, n_groups), -1, dtype=np.int32)
+        self.n = 0
+
+    def new(self) -> int:
+        """Opens a colour (every block open) and returns its number."""
+        if self.n == len(self.table):
+            grown = np.full((2 * len(self.table), self.table.shape[1]), -1, dtype=np.int32)
+            grown[:self.n] = self.table[:self.n]
+            self.table = grown
+        self.n += 1
+        return self.n - 1
+
+
+def _colour_single_entries(colours: _Colours, g1: np.ndarray, d1: np.ndarray, n_groups: int) -> np.ndarray:
+    """The colours of the observations with one entry each (block ``g1[i]`` -> ``d1[i]``, most
+    constrained first): all those of one entry go where their first one goes, the first colour
+    already mapping g to d, else the first leaving g open, else a new one."""
+    pair = g1 * np.int64(n_groups) + d1
+    first, inverse = unique_inverse(pair)
+    chosen = np.empty(len(first), dtype=np.int64)
+    # In the order of each pair's first (most constrained) observation.
+    for u in np.argsort(first, kind="stable").tolist():
+        g, d = int(g1[first[u]]), int(d1[first[u]])
+        column = colours.table[:colours.n, g]
+        hit = np.flatnonzero(column == d)
+        if len(hit):
+            k = int(hit[0])
+        else:
+            free = np.flatnonzero(column < 0)
+            k = int(free[0]) if len(free) else colours.new()
+            colours.table[k, g] = d
+        chosen[u] = k
+    return chosen[inverse]
 
 
 def _refine_for_observations(machine: MooreMachine, labels: np.ndarray, budget: WorkBudget,
