@@ -105,8 +105,12 @@ def test_conflicts_are_reported_not_overwritten():
     observations = [[0, 2], [0, 2], [0, 2]]
     actions = [[1, 2], [1, 2], [3, 3]]
     data = rollouts(states, observations, actions)
-    with pytest.raises(ValueError, match="contradicts itself in 2 place"):
+    from torchrl_a2.errors import A2Error, RecordedConflictError
+
+    with pytest.raises(RecordedConflictError, match="contradicts itself in 2 place") as refused:
         MooreMachine.from_rollouts(data)
+    # a package error (the fuzzed loaders may raise only those) and still a ValueError
+    assert isinstance(refused.value, A2Error) and isinstance(refused.value, ValueError)
     mmn = MooreMachine.from_rollouts(data, on_conflict="majority")
     kinds = sorted(c.kind for c in mmn.conflicts)
     assert kinds == ["action", "transition"]

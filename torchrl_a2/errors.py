@@ -48,7 +48,12 @@ class SweepConfigError(ArtifactError):
     """A sweep file (or sweep dict) is malformed: an unknown key or option, a bad grid, too many points."""
 
 
-__all__ += ["MachineFileError", "RecordsError", "SweepConfigError"]
+class RecordedConflictError(A2Error, ValueError):
+    """Recorded codes contradict themselves (a state emitting two actions, or a (state, observation)
+    pair with two successors) where a machine was asked to refuse that (``on_conflict="raise"``)."""
+
+
+__all__ += ["MachineFileError", "RecordsError", "SweepConfigError", "RecordedConflictError"]
 
 
 class RunDirectoryError(A2Error, ValueError):

@@ -8,7 +8,7 @@ import numpy as np
 from tensordict import TensorDictBase
 
 
-from torchrl_a2.errors import RecordsError
+from torchrl_a2.errors import RecordedConflictError, RecordsError
 from torchrl_a2.keys import HIDDEN_CODE
 
 from ._codes import codes_to_strs, hash_keys, pack_codes, strs_to_codes, unique_int, unique_inverse, unique_rows, unique_rows_of
@@ -350,9 +350,10 @@ def _transitions(rollouts: Rollouts, ix: _Indexed, n_states: int) -> tuple[tuple
 
 
 def _refuse_conflicts(conflicts: list[Conflict]) -> None:
-    """Raises the ValueError listing (the first five of) the data's contradictions."""
+    """Raises the :class:`~torchrl_a2.errors.RecordedConflictError` listing (the first five of) the
+    data's contradictions (a ``ValueError``, as before)."""
     shown = "; ".join(str(c) for c in conflicts[:5])
-    raise ValueError(
+    raise RecordedConflictError(
         f"the recorded data contradicts itself in {len(conflicts)} place(s): {shown}"
         f"{' ...' if len(conflicts) > 5 else ''}. A deterministic quantized policy should "
         f"not produce this; pass on_conflict='majority' to keep the most frequent choice "
