@@ -225,3 +225,25 @@ def test_extraction_refuses_a_platform_of_another_saturation(tmp_path):
     with pytest.raises(ValueError, match=r"action_bound is \[1.5, 1.5, 1.5\]"):
         extract_machine(tmp_path / "axis.pt", tmp_path / "m", {"episodes": 4, "key_episodes": 2},
                         platform={"action_bound": 1.5, "max_steps": 20}, progress=False)
+
+
+def test_cli_explains_a_platform_net_as_its_own_code_source(tmp_path, capsys):
+    """``torchrl-a2 explain --policy CHECKPOINT``: the one extraction path over the net's own codes on
+    the platform's episodes; the saved explanation reloads and runs its machine per axis."""
+    from tensordict import TensorDict
+
+    from torchrl_a2.explain import Explanation
+    from torchrl_a2.pipeline.cli import main
+
+    save_axis_machine(tmp_path / "axis.pt", _net())
+    args = ["explain", "--policy", str(tmp_path / "axis.pt"), "--episodes", "4", "--set", "key_episodes=2",
+            "--set", "fidelity_episodes=2", "--no-progress"]
+    assert main([*args, "--out", str(tmp_path / "ex")]) == 0
+    ex = Explanation.load(tmp_path / "ex")
+    assert ex.summary["completion"]["complete"] and ex.summary["sizes"]["verified"]
+    assert ex.summary["route"] == "machine_net" and 0.0 <= ex.fidelity["entry_agreement"] <= 1.0
+    td = ex.machine_policy()(TensorDict(observation=torch.zeros(1, 6), is_init=torch.ones(1, 1, dtype=torch.bool),
+                                        batch_size=[1]))
+    assert td["action"].shape == (1, 3) and td["machine_fallback"].shape == (1, 3)
+    assert main([*args, "--out", str(tmp_path / "ex2"), "--env", "CartPole-v1"]) == 2
+    assert "explained on the platform's fixed-seed episodes" in capsys.readouterr().err

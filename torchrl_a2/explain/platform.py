@@ -290,16 +290,18 @@ class QuantizedNetSource(CodeSource):
         m_ret, n_ret = ms["reward"]["mean"], ns["reward"]["mean"]
         return {"episodes": episodes, "seed": seed, "R": ms["regulation_error"]["mean"], "reward": m_ret,
                 "network_R": ns["regulation_error"]["mean"], "network_reward": n_ret,
-                "action_agreement": float(agreement), "fallback": machine.fallback, "fallback_fraction": fallback,
+                "action_agreement": float(agreement), "fallback_mode": machine.fallback, "fallback_fraction": fallback,
                 "stats": {k: float(v) for k, v in stats.items()},
                 # the names every source's record has (explain's report reads them)
                 "agreement": float(agreement), "machine_return": m_ret, "policy_return": n_ret,
-                "return_ratio": m_ret / n_ret if n_ret else float("nan"), "policy_R": ns["regulation_error"]["mean"]}
+                "return_ratio": m_ret / n_ret if n_ret else float("nan"), "policy_R": ns["regulation_error"]["mean"],
+                "fallback": fallback}
 
     def policy_row(self, fidelity: dict) -> dict:
-        keys = ("episodes", "R", "reward", "network_R", "network_reward", "action_agreement", "fallback",
-                "fallback_fraction", "stats")
-        return {k: fidelity[k] for k in keys}
+        """The report's ``machine_policy`` entry (``fallback``: how the machine falls back)."""
+        row = {k: fidelity[k] for k in ("episodes", "R", "reward", "network_R", "network_reward", "action_agreement")}
+        return {**row, "fallback": fidelity["fallback_mode"], "fallback_fraction": fidelity["fallback_fraction"],
+                "stats": fidelity["stats"]}
 
     def describe(self, code) -> str:
         value = self.net.oq.decode(torch.as_tensor(code, dtype=torch.float32)).reshape(-1).tolist()

@@ -236,24 +236,59 @@ def _factory(spec: str, what: str):
     return factory()
 
 
+#: The checkpoint kinds explained as their own code source on the platform (``--env platform``).
+PLATFORM_KINDS = ("quantized_dobnet", "axis_moore_net", "hybrid_moore_net")
+
+
+def _platform_checkpoint(spec: str):
+    """The checkpoint of a platform net ``spec`` names (a shipped name or a file of its kind), or None."""
+    from torchrl_a2.core import pretrained
+    from torchrl_a2.core.checkpoint import checkpoint_kind
+
+    if spec in pretrained.EXPLAINABLE_PRETRAINED and not Path(spec).exists():  # a file of that name wins
+        return pretrained.pretrained_path(spec)
+    if ":" not in spec and Path(spec).is_file():
+        kind = checkpoint_kind(spec)
+        if kind not in PLATFORM_KINDS:
+            raise ValueError(f"--policy {spec}: a {kind!r} checkpoint; a checkpoint explained as its own source is "
+                             f"one of {', '.join(PLATFORM_KINDS)}")
+        return Path(spec)
+    return None
+
+
 def _explain_inputs(args):
+    """``(policy, env, source)``: a platform net comes as its own code source on the platform's episodes."""
     from torchrl_a2.core import pretrained
 
+    checkpoint = _platform_checkpoint(args.policy)
+    if checkpoint is not None:
+        if args.env not in (None, "platform"):
+            raise ValueError(f"--policy {args.policy}: a platform net is explained on the platform's fixed-seed "
+                             f"episodes (--env platform), not on {args.env!r}")
+        from torchrl_a2.envs import PlatformConfig
+        from torchrl_a2.explain.platform import platform_source
+
+        platform = PlatformConfig()
+        source = platform_source(checkpoint, platform)
+        return source.policy, platform, source
     RECURRENT_POLICIES = pretrained.RECURRENT_PRETRAINED
     if args.policy in RECURRENT_POLICIES:
-        load_pretrained = pretrained.load_pretrained
-        policy = load_pretrained(args.policy)
+        policy = pretrained.load_pretrained(args.policy)
     elif ":" in args.policy:
         policy = _factory(args.policy, "policy")
     else:
-        raise ValueError(f"--policy {args.policy!r}: expected a shipped policy ({', '.join(RECURRENT_POLICIES)}) "
+        raise ValueError(f"--policy {args.policy!r}: expected a shipped policy ({', '.join(RECURRENT_POLICIES)}), "
+                         f"a platform net ({', '.join(pretrained.EXPLAINABLE_PRETRAINED)} or a checkpoint of its kind) "
                          "or module:factory")
+    if args.env in (None, "platform"):
+        raise ValueError(f"--policy {args.policy}: give --env (a gymnasium id or module:factory); --env platform "
+                         "is for the package's platform nets")
     if ":" in args.env:
         env = _factory(args.env, "env")
     else:
         from torchrl.envs import GymEnv
         env = GymEnv(args.env)
-    return policy, env
+    return policy, env, None
 
 
 def _explain_config(args):
@@ -303,8 +338,8 @@ def _cmd_explain(args) -> int:
             return 0
         diff = sorted(k for k in set(old or {}) | set(config.to_dict()) if (old or {}).get(k) != config.to_dict().get(k))
         raise ValueError(f"{out} holds an explanation of another config (differs in {diff}); choose another --out")
-    policy, env = _explain_inputs(args)
-    ex = explain(policy, env, config, progress=not args.no_progress)
+    policy, env, source = _explain_inputs(args)
+    ex = explain(policy, env, config, source=source, progress=not args.no_progress)
     ex.save(out)
     print(json.dumps({"sizes": ex.summary["sizes"], "fidelity": ex.fidelity}, indent=2))
     for w in ex.summary.get("warnings", []):
@@ -430,10 +465,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("explain", "explain any recurrent TorchRL policy: a Moore machine network imitating it, its minimized "
                        "and key machines, run alone on held-out episodes beside the policy")
-    p.add_argument("--policy", required=True, help="a shipped recurrent policy (see torchrl_a2.core.pretrained) or "
-                                                   "module:factory returning a TorchRL policy")
-    p.add_argument("--env", required=True, help="a gymnasium id (run as torchrl's GymEnv) or module:factory "
-                                                "returning a TorchRL env")
+    p.add_argument("--policy", required=True, help="a shipped recurrent policy (see torchrl_a2.core.pretrained), "
+                                                   "module:factory returning a TorchRL policy, or one of the "
+                                                   "package's platform nets: a shipped name (axis_machine, "
+                                                   "hybrid_machine, quantized, coarse) or a checkpoint of its kind, "
+                                                   "explained as its own code source")
+    p.add_argument("--env", default=None, help="a gymnasium id (run as torchrl's GymEnv), module:factory returning "
+                                               "a TorchRL env, or 'platform' (the platform's fixed-seed episodes: "
+                                               "the default, and the only env, of a platform net)")
     out_option(p)
     p.add_argument("--route", default="machine_net", choices=["machine_net"], help="where the codes come from")
     p.add_argument("--episodes", type=int, default=200, help="episodes recorded for the machine")
