@@ -130,6 +130,7 @@ def test_no_import_cycle_in_analysis():
 #: package and the packages of lower layers only. The pieces users compose sit below the machinery
 #: that runs stages (docs/architecture.md draws it).
 LAYERS = (
+    ("torchrl_a2._lazy",),
     ("torchrl_a2.errors", "torchrl_a2.keys"),
     ("torchrl_a2.core",),
     ("torchrl_a2.presets", "torchrl_a2.envs"),
@@ -185,7 +186,8 @@ def test_lazy_upward_imports_are_still_there():
     ("core/artifacts", {"torchrl_a2.errors"}),
     ("core/devices", set()),
     ("core/pretrained", set()),
-    ("errors", set()),
+    ("_lazy", set()),
+    ("errors", {"torchrl_a2._lazy"}),
     ("keys", set()),
 ])
 def test_leaf_modules_import_no_layer_above(module, allowed):

@@ -11,7 +11,7 @@ Importing it registers the gymnasium twin ``torchrl_a2/DisturbedPlatform-v0`` (2
 """
 from __future__ import annotations
 
-import importlib
+from torchrl_a2._lazy import lazy_exports
 
 __version__ = "0.1.0"  # the one source of the version (pyproject reads it)
 
@@ -49,14 +49,4 @@ from torchrl_a2.envs.registration import register_gymnasium as _register_gymnasi
 _register_gymnasium()
 
 
-def __getattr__(name: str):
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'torchrl_a2' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(globals(), _EXPORTS)

@@ -19,6 +19,8 @@ Examples:
 """
 from __future__ import annotations
 
+from torchrl_a2._lazy import lazy_exports
+
 __all__ = ["A2Error", "ArtifactError", "MissingArtifact"]
 
 
@@ -77,16 +79,4 @@ _ELSEWHERE = {"CheckpointError": "torchrl_a2.core.checkpoint", "MissingCheckpoin
               "StageMismatch": "torchrl_a2.pipeline", "MissingStageOutput": "torchrl_a2.pipeline"}
 
 
-def __getattr__(name: str):
-    module = _ELSEWHERE.get(name)
-    if module is None:
-        raise AttributeError(f"module 'torchrl_a2.errors' has no attribute {name!r}")
-    import importlib
-
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_ELSEWHERE))
+__getattr__, __dir__ = lazy_exports(globals(), _ELSEWHERE)

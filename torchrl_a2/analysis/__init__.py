@@ -25,6 +25,8 @@ Examples:
     >>> reduced.n_states, reduced.proven_minimal, reduced.verify(synth.data).ok
     (8, True, True)
 """
+from torchrl_a2._lazy import lazy_exports
+
 from .machine import Edges, MachineGraph
 from .moore import Conflict, MooreMachine
 from .reduced import ReducedMooreMachine, VerificationReport
@@ -56,12 +58,4 @@ _MOVED = {"MachinePolicy": "torchrl_a2.explain.machine_policy", "action_agreemen
           "record_codes": "torchrl_a2.explain.recording"}
 
 
-def __getattr__(name: str):
-    module = _MOVED.get(name)
-    if module is None:
-        raise AttributeError(f"module 'torchrl_a2.analysis' has no attribute {name!r}")
-    import importlib
-
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
+__getattr__, __dir__ = lazy_exports(globals(), _MOVED)

@@ -5,7 +5,7 @@ The names load on first use, so importing :mod:`torchrl_a2.envs.registration` (w
 """
 from __future__ import annotations
 
-import importlib
+from torchrl_a2._lazy import lazy_exports
 
 from torchrl_a2.envs.registration import EPISODE_STEPS, GYM_ID, register_gymnasium
 
@@ -23,15 +23,4 @@ register_gymnasium()
 __all__ = [*_EXPORTS, "register_gymnasium", "GYM_ID", "EPISODE_STEPS"]
 
 
-def __getattr__(name: str):
-    """Loads an exported name from its submodule on first use."""
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'torchrl_a2.envs' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(globals(), _EXPORTS)
