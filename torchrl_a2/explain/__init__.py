@@ -279,11 +279,12 @@ def _summary(config, env, policy, source, path, recurrent, history, timing) -> d
     steps = recorded_steps(mmn)
     warning = tree_warning(int(mmn.n_states), steps, int(reduced.n_states))
     cycles = analyse_cycles(key)
-    notes = {"machine_net": "a Moore machine network trained by DAgger to imitate the policy; its codes are its own",
-             "quantize": "the policy with quantizers inserted (OQ, HQ, AQ); its codes are recorded, never queried"}
+    note = getattr(source, "note", None) or (
+        "a Moore machine network trained by DAgger to imitate the policy; its codes are its own" if history
+        else "a Moore machine network given to explain the policy; its codes are its own")
+    where = "the platform's fixed-seed episodes" if isinstance(env, PlatformConfig) else type(env).__name__
     return {
-        "policy": type(policy).__name__, "env": type(env).__name__, "route": source.route,
-        "route_note": notes.get(source.route, ""), "source": source.label,
+        "policy": type(policy).__name__, "env": where, "route": source.route, "route_note": note, "source": source.label,
         "memoryless": not recurrent, "recorded_episodes": config.episodes, "threshold": config.threshold,
         "fidelity_episodes": config.fidelity_episodes,
         "key_episodes": config.key_episodes, "cyclic_episodes": int(cycles.n_cyclic),

@@ -58,6 +58,7 @@ class HybridMachineSource(CodeSource):
     route = "machine_net"
     label = NET_LABEL
     key_title = f"KMMN of the {NET_LABEL} (x axis)"  # the key machine studies the x axes
+    note = "the hybrid Moore machine network's own codes: one machine per axis, whose modes switch the controller"
     action_code_space = 3
 
     def __init__(self, net: HybridMooreNet, dobnet=None):

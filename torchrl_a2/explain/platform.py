@@ -162,6 +162,7 @@ class AxisMachineSource(CodeSource):
     route = "machine_net"
     label = "per-axis Moore machine network (AxisMooreNet)"
     key_title = "KMMN of the per-axis Moore machine network (x axis)"  # the key machine studies the x axes
+    note = "the per-axis Moore machine network's own codes: one machine shared by the three axes, run per axis"
     factors = len(AXIS_GROUPS)
 
     def __init__(self, net):
@@ -244,6 +245,7 @@ class QuantizedNetSource(CodeSource):
     finite = False
     route = "quantize"
     label = "quantized DOB-net"
+    note = "the quantized DOB-net's codes (OQ, HQ and AQ inserted): recorded, never queried"
     on_conflict = "majority"  # a quantized net's raw codes may collide: the majority action stands
 
     def __init__(self, qnet, device=None):
