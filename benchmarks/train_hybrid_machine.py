@@ -10,7 +10,7 @@ every ``--eval-every`` iterations (``--eval-episodes`` episodes of seed 10000) i
 
     python benchmarks/train_hybrid_machine.py --out runs/hybrid8                 # stage 1, imitation
     python benchmarks/train_hybrid_machine.py --out runs/hybrid8t --init runs/hybrid8/hybrid_machine.pt \\
-        --task-weight 1 --lr 1e-4 --lr-min 1e-5 --iterations 600 --eval-every 50 --eval-episodes 500 --seed 21
+        --task-weight 1 --lr 1e-4 --lr-min 1e-5 --iterations 400 --eval-every 50 --eval-episodes 500 --seed 21
 """
 import argparse
 import json
