@@ -68,19 +68,8 @@ def _shared_observation_constraints(machine: MooreMachine, max_group: int | None
     i, j = _pairs_in_runs(obs[order] * n_act + act[src[order]])
     a, b = order[i], order[j]
     # Pairs with a don't-care source (few: initial states): with every source on that observation.
-    dc = np.flatnonzero(~defined)
-    if len(dc):
-        by_obs = np.argsort(obs, kind="stable")
-        sorted_obs = obs[by_obs]
-        lo = np.searchsorted(sorted_obs, obs[dc], "left")
-        hi = np.searchsorted(sorted_obs, obs[dc], "right")
-        counts = hi - lo
-        rep = np.repeat(dc, counts)
-        pos = np.repeat(lo, counts) + (np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts))
-        other = by_obs[pos]
-        keep = (other != rep) & ~((~defined[other]) & (other < rep))  # dc-dc pairs once
-        a = np.concatenate([a, rep[keep]])
-        b = np.concatenate([b, other[keep]])
+    da, db = _dont_care_pairs(machine)
+    a, b = np.concatenate([a, da]), np.concatenate([b, db])
     p, q, pn, qn = src[a], src[b], dst[a], dst[b]
     swap = p > q
     p, q = np.where(swap, q, p), np.where(swap, p, q)
