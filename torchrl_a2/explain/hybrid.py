@@ -115,7 +115,8 @@ class HybridMachineSource(CodeSource):
     def write_run_extras(self, explanation, out: Path, cfg, platform) -> dict:
         """``reduced.json`` (the hybrid stage reads it), the y and z key machines, the readable mode
         diagram; the summary's ``hybrid_machine`` entry."""
-        explanation.reduced.to_json(out / "reduced.json")
+        if not (out / "reduced.json").exists():  # the run writer's, unless the recording was too large for JSON
+            explanation.reduced.to_json(out / "reduced.json")
         ext = extraction_record(explanation, cfg.episodes, cfg.key_episodes, cfg.threshold)
         for name, k in zip("yz", ext["key_machines"][1:]):
             k.to_json(out / f"kmmn_{name}.json")
