@@ -31,7 +31,7 @@ TASKS = {
     "masked_cartpole": ("masked_cartpole_gru", 16, ExplainConfig(
         episodes=192, fidelity_episodes=96, key_episodes=20, max_steps=500, observation_digits=8,
         net=MooreMachineNetConfig(12, (64, 64), (32,)), restarts=1,
-        imitation=ImitationConfig(rounds=10, episodes_per_round=32, updates_per_round=50, batch_episodes=16,
+        imitation=ImitationConfig(rounds=16, episodes_per_round=32, updates_per_round=100, batch_episodes=16,
                                   anneal_rounds=4))),
 }
 
