@@ -16,7 +16,7 @@ from torchrl_a2.training import (AxisImitationConfig, closed_loop_norms, fit_axi
                                  imitate_axis_machine)
 from torchrl_a2.training.backprop import regulation_loss
 
-axis_module = importlib.import_module("torchrl_a2.training.axis_imitation")
+loop_module = importlib.import_module("torchrl_a2.training.loop")  # where the schedule reads cosine_lr
 TINY = AxisMooreNetConfig(state_units=3, cells=(16,), action_cells=(8,))
 PLATFORM = PlatformConfig(max_steps=20)
 CFG = AxisImitationConfig(iterations=4, episodes=8, lr=3e-3, eval_every=2, eval_episodes=4, checkpoint_every=1)
@@ -151,7 +151,7 @@ def test_imitation_resumes_to_the_same_weights(tmp_path, monkeypatch, cfg):
     teacher = _teacher()
     straight = _net()
     imitate_axis_machine(straight, teacher, tmp_path / "a", cfg, PLATFORM, logger=None, progress=False)
-    original = axis_module.cosine_lr
+    original = loop_module.cosine_lr
 
     def interrupt(step, *args):
         if step == 3:
@@ -159,10 +159,10 @@ def test_imitation_resumes_to_the_same_weights(tmp_path, monkeypatch, cfg):
         return original(step, *args)
 
     resumed = _net()
-    monkeypatch.setattr(axis_module, "cosine_lr", interrupt)
+    monkeypatch.setattr(loop_module, "cosine_lr", interrupt)
     with pytest.raises(KeyboardInterrupt):
         imitate_axis_machine(resumed, teacher, tmp_path / "b", cfg, PLATFORM, logger=None, progress=False)
-    monkeypatch.setattr(axis_module, "cosine_lr", original)
+    monkeypatch.setattr(loop_module, "cosine_lr", original)
     fresh = _net()
     imitate_axis_machine(fresh, teacher, tmp_path / "b", cfg, PLATFORM, logger=None, progress=False)
     for p, q in zip(straight.parameters(), fresh.parameters()):

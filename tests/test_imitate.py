@@ -10,7 +10,7 @@ from torchrl_a2.modules import DOBNet, DOBNetConfig, action_quantizer, hidden_qu
 from torchrl_a2.modules.quantized import QuantizedDOBNet
 from torchrl_a2.training.imitate import ImitationConfig, imitate
 
-imitate_module = importlib.import_module("torchrl_a2.training.imitate")
+loop_module = importlib.import_module("torchrl_a2.training.loop")  # where the schedule reads cosine_lr
 TINY = DOBNetConfig(hidden_size=8, head_cells=(8,), critic_cells=(8,), aux_horizons=())
 CONFIG = PlatformConfig(max_steps=20)
 CFG = ImitationConfig(rounds=3, episodes_per_round=8, updates_per_round=10, batch_size=8, lr=3e-3,
@@ -18,6 +18,7 @@ CFG = ImitationConfig(rounds=3, episodes_per_round=8, updates_per_round=10, batc
 
 
 def _pair(seed=1):
+    torch.manual_seed(seed + 1000)  # the teacher too: not whatever the tests before left in the generator
     teacher = DOBNet(TINY, max_steps=20)
     torch.manual_seed(seed)
     student = QuantizedDOBNet(DOBNet(TINY, max_steps=20), observation_quantizer(6, 8, (16,), (16,), seed=0),
@@ -64,7 +65,7 @@ def test_imitate_resumes_to_the_same_weights(tmp_path, monkeypatch):
     teacher, straight = _pair()
     imitate(straight, teacher, tmp_path / "a", CFG, CONFIG, logger=None, progress=False)
     _, resumed = _pair()
-    original, calls = imitate_module.cosine_lr, {"n": 0}
+    original, calls = loop_module.cosine_lr, {"n": 0}
 
     def interrupt(step, *args):
         calls["n"] += 1
@@ -72,10 +73,10 @@ def test_imitate_resumes_to_the_same_weights(tmp_path, monkeypatch):
             raise KeyboardInterrupt
         return original(step, *args)
 
-    monkeypatch.setattr(imitate_module, "cosine_lr", interrupt)
+    monkeypatch.setattr(loop_module, "cosine_lr", interrupt)
     with pytest.raises(KeyboardInterrupt):
         imitate(resumed, teacher, tmp_path / "b", CFG, CONFIG, logger=None, progress=False)
-    monkeypatch.setattr(imitate_module, "cosine_lr", original)
+    monkeypatch.setattr(loop_module, "cosine_lr", original)
     _, fresh = _pair()
     imitate(fresh, teacher, tmp_path / "b", CFG, CONFIG, logger=None, progress=False)
     for p, q in zip(straight.parameters(), fresh.parameters()):

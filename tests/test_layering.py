@@ -8,8 +8,10 @@
   imports only the leaf modules :mod:`torchrl_a2.core.artifacts` and :mod:`torchrl_a2.errors`, the
   second nothing of the package (a loader is imported when a checkpoint of its kind is loaded);
 * no function over :data:`MAX_FUNCTION_LINES` lines (argument parsers excepted) and no
-  ``__init__`` over :data:`MAX_INIT_PARAMETERS` parameters, but for today's, listed with their
-  size: a listed one may shrink, never grow, and a new one fails (issue 28).
+  ``__init__`` over :data:`MAX_INIT_PARAMETERS` parameters (issue 28);
+* the device is resolved only by entry points: ``resolve_device`` is called in public functions and
+  methods (no name on the way starts with ``_``), never in a private helper, which takes a resolved
+  ``torch.device`` (the CLI's one ``_device`` of the parsed arguments excepted).
 """
 from __future__ import annotations
 
@@ -30,27 +32,12 @@ LAZY_UPWARD = {
     ("torchrl_a2.analysis.keymachine", "torchrl_a2.analysis.exchange"),
 }
 
-#: Functions over the limit today (``path::qualified name`` -> lines, decorators excluded).
-LONG_FUNCTIONS = {
-    "torchrl_a2/training/a2c.py::train_actor_critic": 105,
-    "torchrl_a2/training/coarse.py::train_coarse_codes": 96,
-    "torchrl_a2/training/quantize.py::quantize_dobnet": 96,
-    "torchrl_a2/training/distill.py::distill": 90,
-    "torchrl_a2/training/imitate.py::imitate": 89,
-    "torchrl_a2/training/qbn.py::train_quantizer": 87,
-    "torchrl_a2/training/axis_imitation.py::imitate_axis_machine": 86,
-    "torchrl_a2/training/backprop.py::backprop_finetune": 77,
-    "torchrl_a2/training/qbn.py::refine_codebook": 71,
-    "torchrl_a2/evaluation/episodes.py::evaluate": 68,
-    "torchrl_a2/training/qbn.py::collect_rollout_data": 67,
-    "torchrl_a2/modules/graph.py::insert_quantizers": 66,
-    "torchrl_a2/explain/recording.py::record_codes": 64,
-}
+#: Functions over the limit (``path::qualified name`` -> lines, decorators excluded): none is left;
+#: the ratchet stays so that one cannot come back unnoticed.
+LONG_FUNCTIONS: dict[str, int] = {}
 
-#: ``__init__`` methods over the limit today (-> parameters, ``self`` excluded).
-WIDE_INITS = {
-    "torchrl_a2/explain/machine_policy.py::MachinePolicy.__init__": 9,
-}
+#: ``__init__`` methods over the limit (-> parameters, ``self`` excluded): none is left.
+WIDE_INITS: dict[str, int] = {}
 
 
 def _module_name(path: Path) -> str:
@@ -248,3 +235,33 @@ def _parameters(node: ast.FunctionDef) -> int:
 def test_no_constructor_over_the_parameter_limit():
     found = _measure(lambda name, node: _parameters(node) if name.endswith(".__init__") else None)
     _check_ratchet(found, WIDE_INITS, MAX_INIT_PARAMETERS, "__init__ methods with parameters", "WIDE_INITS")
+
+
+#: Private callers of ``resolve_device`` allowed: the CLI turns its parsed ``--device`` into one.
+DEVICE_RESOLVERS = {"torchrl_a2/pipeline/cli.py::_device"}
+
+
+def _device_resolutions():
+    """``path::qualified name`` of every function that calls ``resolve_device``, with its call count."""
+    out: dict[str, int] = {}
+    for path in sorted(PACKAGE.rglob("*.py")):
+        rel = path.relative_to(PACKAGE.parent).as_posix()
+        for name, node in _functions(path):
+            calls = [n for n in ast.walk(node) if isinstance(n, ast.Call)
+                     and getattr(n.func, "id", getattr(n.func, "attr", None)) == "resolve_device"]
+            nested = {id(c) for child in ast.walk(node) if child is not node
+                      and isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef)) for c in ast.walk(child)}
+            own = [c for c in calls if id(c) not in nested]
+            if own:
+                out[f"{rel}::{name}"] = len(own)
+    return out
+
+
+def test_only_entry_points_resolve_the_device():
+    found = _device_resolutions()
+    assert found, "no resolve_device call found: the check reads nothing"
+    private = sorted(k for k in found if k not in DEVICE_RESOLVERS
+                     and any(part.startswith("_") and not part.startswith("__") for part in k.split("::")[1].split(".")))
+    assert not private, f"private helpers resolve the device (take a resolved torch.device instead): {private}"
+    twice = {k: v for k, v in found.items() if v > 1}
+    assert not twice, f"the device resolved more than once in one function: {twice}"

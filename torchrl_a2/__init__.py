@@ -27,6 +27,7 @@ _EXPORTS = {
     "MooreMachine": "torchrl_a2.analysis", "ReducedMooreMachine": "torchrl_a2.analysis",
     "KeyMooreMachine": "torchrl_a2.analysis", "minimize": "torchrl_a2.analysis",
     "record_codes": "torchrl_a2.explain.recording", "MachinePolicy": "torchrl_a2.explain.machine_policy",
+    "MachinePolicyKeys": "torchrl_a2.explain.machine_policy",
     "evaluate": "torchrl_a2.evaluation",
     "load_pretrained": "torchrl_a2.core.pretrained",
     "DisturbanceObserverPD": "torchrl_a2.controllers", "SaturatedPD": "torchrl_a2.controllers",

@@ -48,13 +48,14 @@ __all__ = [
     "KeyMooreMachine", "KeyState", "KeyTransition", "CycleReport", "AxisSwitchingReport", "analyse_cycles",
     "kmmn_to_dot", "machine_to_dot", "episode_to_dot", "render", "write_dot", "to_networkx", "to_aalpy", "from_aalpy",
     "save_machine", "load_machine",
-    "record_codes", "compact_records", "RecordsWriter", "load_records", "MachinePolicy", "action_agreement", "SyntheticMachine", "synthetic_machine_data",
+    "record_codes", "compact_records", "RecordsWriter", "load_records", "MachinePolicy", "MachinePolicyKeys", "action_agreement", "SyntheticMachine", "synthetic_machine_data",
 ]
 
 
 #: Names that moved up to the explanation machinery (they run in envs): kept here as lazy aliases, so
 #: that importing the analysis never imports the layer above it.
-_MOVED = {"MachinePolicy": "torchrl_a2.explain.machine_policy", "action_agreement": "torchrl_a2.explain.machine_policy",
+_MOVED = {"MachinePolicy": "torchrl_a2.explain.machine_policy", "MachinePolicyKeys": "torchrl_a2.explain.machine_policy",
+          "action_agreement": "torchrl_a2.explain.machine_policy",
           "record_codes": "torchrl_a2.explain.recording"}
 
 

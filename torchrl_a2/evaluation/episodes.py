@@ -134,39 +134,45 @@ def evaluate(
     """
     if not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be a positive int, got {episodes!r}")
-    if isinstance(env_or_config, EnvBase):
-        base = env_or_config
-        device = base.device if base.device is not None else resolve_device(device)
-        chunk = base.batch_size.numel()
-        if episodes % chunk:
-            raise ValueError(f"episodes ({episodes}) must be a multiple of the env batch size ({chunk})")
-        make = lambda i, n: base  # noqa: E731
-        base.set_seed(seed)
-    else:
-        config = env_or_config if env_or_config is not None else PlatformConfig()
-        if not isinstance(config, PlatformConfig):
-            raise ValueError(f"env_or_config must be an EnvBase or a PlatformConfig, got {type(config).__name__}")
-        chunk = min(batch_size, episodes)
-        device = resolve_device(device)
-        make = lambda i, n: evaluation_episodes(n, seed, config, i, device)  # noqa: E731
-    rewards, errors, saturation, rollouts = [], [], [], []
+    make, chunk, device = _episode_chunks(env_or_config, episodes, seed, batch_size, resolve_device(device))
     # Moved once (a copy when it lives elsewhere): every chunk runs the same module.
     policy = on_device(policy, device) if isinstance(policy, torch.nn.Module) else policy
     exploration = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
-    for i in range(math.ceil(episodes / chunk)):
-        n = min(chunk, episodes - i * chunk)
-        base_env = make(i, n)
-        chunk_policy = policy if isinstance(policy, torch.nn.Module) else policy(base_env)
-        env = make_policy_env(base_env, chunk_policy)
-        steps = base_env.config.max_steps if hasattr(base_env, "config") else 200
-        with torch.no_grad(), set_exploration_type(exploration):
-            td = env.rollout(steps, chunk_policy, break_when_any_done=False)
-        states = state_trajectory(td)
-        rewards.append(td["next", "reward"].sum((1, 2)))
-        errors.append(regulation_error(states, *regulation_window(steps)))
-        bound = td["next", "prev_action"].abs().amax().clamp_min(1e-6)
-        saturation.append((td["next", "prev_action"].abs() >= 0.999 * bound).float().mean((1, 2)))
-        if return_trajectories:
-            rollouts.append(td.cpu())
+    chunks = [_run_chunk(policy, make(i, min(chunk, episodes - i * chunk)), exploration, return_trajectories)
+              for i in range(math.ceil(episodes / chunk))]
+    rewards, errors, saturation, rollouts = zip(*chunks)
     rollout = torch.cat(rollouts, 0) if return_trajectories else None
     return EvaluationResult(torch.cat(rewards).cpu(), torch.cat(errors).cpu(), torch.cat(saturation).cpu(), rollout, seed)
+
+
+def _episode_chunks(env_or_config, episodes: int, seed: int, batch_size: int, device):
+    """``(make, chunk, device)``: ``make(i, n)`` is the env of chunk ``i`` (``n`` episodes), ``chunk``
+    the episodes per chunk and ``device`` where they run. An env is seeded here and reused by every
+    chunk; a config gets fresh fixed-seed episodes per chunk (:func:`evaluation_episodes`)."""
+    if isinstance(env_or_config, EnvBase):
+        base = env_or_config
+        device = base.device if base.device is not None else device
+        chunk = base.batch_size.numel()
+        if episodes % chunk:
+            raise ValueError(f"episodes ({episodes}) must be a multiple of the env batch size ({chunk})")
+        base.set_seed(seed)
+        return (lambda i, n: base), chunk, device
+    config = env_or_config if env_or_config is not None else PlatformConfig()
+    if not isinstance(config, PlatformConfig):
+        raise ValueError(f"env_or_config must be an EnvBase or a PlatformConfig, got {type(config).__name__}")
+    return (lambda i, n: evaluation_episodes(n, seed, config, i, device)), min(batch_size, episodes), device
+
+
+def _run_chunk(policy, base_env: EnvBase, exploration, keep_rollout: bool):
+    """One chunk's episodes: ``(reward [n], R [n], saturated fraction [n], rollout on the CPU or None)``."""
+    # A function ``env -> policy`` is bound to this chunk's env (the privileged teacher reads it).
+    chunk_policy = policy if isinstance(policy, torch.nn.Module) else policy(base_env)
+    env = make_policy_env(base_env, chunk_policy)
+    steps = base_env.config.max_steps if hasattr(base_env, "config") else 200
+    with torch.no_grad(), set_exploration_type(exploration):
+        td = env.rollout(steps, chunk_policy, break_when_any_done=False)
+    reward = td["next", "reward"].sum((1, 2))
+    error = regulation_error(state_trajectory(td), *regulation_window(steps))
+    bound = td["next", "prev_action"].abs().amax().clamp_min(1e-6)
+    saturation = (td["next", "prev_action"].abs() >= 0.999 * bound).float().mean((1, 2))
+    return reward, error, saturation, (td.cpu() if keep_rollout else None)

@@ -33,6 +33,7 @@ from torchrl_a2.analysis.reduced import ReducedMooreMachine
 from torchrl_a2.controllers.hybrid import AXIS_MODES, axis_modes
 from torchrl_a2.modules.hybrid_machine import HybridMooreNet
 from torchrl_a2.modules.quantization import ternary_round
+from torchrl_a2.keys import ACTION_CODE
 
 from .source import CodeSource
 
@@ -257,7 +258,7 @@ def replay_modes(step_fn, observation: torch.Tensor, prev_action: torch.Tensor) 
 def _net_modes(net: HybridMooreNet):
     def step(observation, prev_action, state):
         _, state, codes = net.step(observation, prev_action, state)
-        return (codes["action_code"][..., 0] + 1).long(), state
+        return (codes[ACTION_CODE][..., 0] + 1).long(), state
     return step
 
 
@@ -468,7 +469,7 @@ def mode_diagram(net: HybridMooreNet, ext: dict, dt: float):
     from torchrl_a2.analysis.modes import ModeDiagram
 
     data, rollout = ext["records"]
-    modes = (data["action_code"][..., 0] + 1).long().numpy()
+    modes = (data[ACTION_CODE][..., 0] + 1).long().numpy()
     diagram = ModeDiagram.fit(modes, guard_features(net, rollout), GUARD_FEATURES, GUARD_UNITS, dt, laws=_laws(net),
                               mode_names=list(AXIS_MODES),
                               key_states=_key_of_steps(ext["reduced"], ext["key_machines"][0], modes.shape))

@@ -17,12 +17,12 @@ from dataclasses import asdict, dataclass
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from tqdm.auto import tqdm
 
 from torchrl.envs import Compose
 from torchrl.modules.utils import get_primers_from_module
 
 from torchrl_a2.modules.moore_net import MooreMachineNet
+from torchrl_a2.training.loop import LoopSettings, Recipe, train
 
 from .envs import ExplainInputError, policy_env, rollout_episodes
 
@@ -149,6 +149,67 @@ def _check_teacher(td: TensorDict, action_key) -> None:
         raise ExplainInputError(f"the policy wrote NaN or infinite values under {action_key!r}")
 
 
+class _DAggerRecipe(Recipe):
+    """DAgger's rounds for :func:`imitate_policy`: a round's data is the mixture's fresh episodes added
+    to the pool of the last ``keep_rounds`` rounds (with the round's horizon), its loss a sampled
+    batch's sequence loss; the weights that agreed best before a round's training are kept aside."""
+
+    name, desc = "imitate", "imitate (DAgger)"
+
+    def __init__(self, net: MooreMachineNet, policy, env, observation_key: str, action_key: str,
+                 config: ImitationConfig):
+        self.net, self.policy, self.config = net, policy, config
+        self.observation_key, self.action_key = observation_key, action_key
+        self.student = net.policy(observation_key, action_key)
+        self.memory_keys = _memory_keys(policy) if config.memory_weight > 0 else []
+        self.run_env = policy_env(env, policy, self.student)
+        self.generator = torch.Generator().manual_seed(config.seed)
+        with torch.random.fork_rng():
+            torch.manual_seed(config.seed)
+            width = sum(policy_env(env, policy).observation_spec[k[1:]].shape[len(env.batch_size):].numel()
+                        for k in self.memory_keys)
+            self.memory_head = torch.nn.Linear(net.state_units, width) if self.memory_keys else None
+        self.params = [*net.parameters(), *(self.memory_head.parameters() if self.memory_head is not None else [])]
+        self.memory_scale, self.kept, self.history = None, [], []
+        self.best = (-1.0, None)  # the weights that agreed best with the policy on a round's fresh episodes
+
+    def collect(self, r: int) -> tuple:
+        net, config = self.net, self.config
+        net.rounding = min(1.0, r / config.anneal_rounds) if config.anneal_rounds else 1.0
+        mixture = _Mixture(self.policy, self.student, self.action_key, config.beta ** r, self.generator)
+        td = rollout_episodes(self.run_env, mixture, config.episodes_per_round, config.seed + r, config.max_steps)
+        _check_teacher(td, self.action_key)
+        data = _round_data(td, net, self.observation_key, self.memory_keys)
+        if self.memory_head is not None and self.memory_scale is None:  # standardized on the policy's own rollouts
+            m = data["memory"][data["valid"]]
+            self.memory_scale = (m.mean(0), m.std(0).clamp_min(1e-3) / config.memory_weight ** 0.5)
+        agree = float((data["label"] == td["action_choice"].reshape(data["label"].shape)).all(-1)[data["valid"]]
+                      .float().mean())
+        finite = all(bool(torch.isfinite(p).all()) for p in net.parameters())
+        if finite and net.rounding == 1.0 and r > 0 and agree >= self.best[0]:
+            self.best = (agree, {k: v.clone() for k, v in net.state_dict().items()})
+        self.kept = (self.kept + [data])[-config.keep_rounds:]
+        pool = _stack(self.kept)
+        # A curriculum on the horizon while the rounding is blended in: a memory is learned on short
+        # prefixes first (parity over 20 steps was learned from scratch in 1 of 6 seeds without it).
+        longest = int(pool["valid"].sum(1).max())
+        horizon = longest if net.rounding == 1.0 else max(2, round(longest * (r + 1) / (config.anneal_rounds + 1)))
+        return pool, horizon, agree, int(data["valid"].sum())
+
+    def loss(self, data: tuple, r: int, update: int) -> torch.Tensor:
+        pool, horizon = data[0], data[1]
+        idx = torch.randint(pool.shape[0], (min(self.config.batch_episodes, pool.shape[0]),), generator=self.generator)
+        return _sequence_loss(self.net, pool[idx], horizon, self.memory_head if self.net.rounding < 1.0 else None,
+                              self.memory_scale)
+
+    def record(self, data: tuple, r: int, losses: list[float], metrics: dict) -> dict:
+        self.history.append({"round": r, "loss": losses[-1], "agreement_before": data[2], "steps": data[3]})
+        return dict(self.history[-1])
+
+    def postfix(self, record: dict, summary: dict) -> dict:
+        return {"loss": f"{record['loss']:.3f}", "agree": f"{record['agreement_before']:.3f}"}
+
+
 def imitate_policy(net: MooreMachineNet, policy, env, observation_key: str, action_key: str,
                    config: ImitationConfig | None = None, progress: bool = True) -> list[dict]:
     """Trains ``net`` in place to imitate ``policy`` in ``env`` (see the module's docstring).
@@ -157,67 +218,22 @@ def imitate_policy(net: MooreMachineNet, policy, env, observation_key: str, acti
     policy's choice, the steps collected). Uses a generator of its own: the global RNG is left as it was.
     """
     config = config if config is not None else ImitationConfig()
-    student = net.policy(observation_key, action_key)
-    memory_keys = _memory_keys(policy) if config.memory_weight > 0 else []
-    memory_head, memory_scale = None, None
-    run_env = policy_env(env, policy, student)
-    generator = torch.Generator().manual_seed(config.seed)
-    with torch.random.fork_rng():
-        torch.manual_seed(config.seed)
-        width = sum(policy_env(env, policy).observation_spec[k[1:]].shape[len(env.batch_size):].numel()
-                    for k in memory_keys)
-        memory_head = torch.nn.Linear(net.state_units, width) if memory_keys else None
-    params = [*net.parameters(), *(memory_head.parameters() if memory_head is not None else [])]
-    optimizer = torch.optim.Adam(params, lr=config.lr)
-    total = config.rounds * config.updates_per_round
-    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=total, eta_min=config.lr_min)
-    kept, history = [], []
-    best = (-1.0, None)  # the weights that agreed best with the policy on a round's fresh episodes
-    bar = tqdm(range(config.rounds), desc="imitate (DAgger)", disable=not progress, unit="round")
-    for r in bar:
-        net.rounding = min(1.0, r / config.anneal_rounds) if config.anneal_rounds else 1.0
-        mixture = _Mixture(policy, student, action_key, config.beta ** r, generator)
-        td = rollout_episodes(run_env, mixture, config.episodes_per_round, config.seed + r, config.max_steps)
-        _check_teacher(td, action_key)
-        data = _round_data(td, net, observation_key, memory_keys)
-        if memory_head is not None and memory_scale is None:  # standardized on the policy's own rollouts
-            m = data["memory"][data["valid"]]
-            memory_scale = (m.mean(0), m.std(0).clamp_min(1e-3) / config.memory_weight ** 0.5)
-        agree = (data["label"] == td["action_choice"].reshape(data["label"].shape)).all(-1)[data["valid"]]
-        finite = all(bool(torch.isfinite(p).all()) for p in net.parameters())
-        if finite and net.rounding == 1.0 and r > 0 and float(agree.float().mean()) >= best[0]:
-            best = (float(agree.float().mean()), {k: v.clone() for k, v in net.state_dict().items()})
-        kept = (kept + [data])[-config.keep_rounds:]
-        pool = _stack(kept)
-        # A curriculum on the horizon while the rounding is blended in: a memory is learned on short
-        # prefixes first (parity over 20 steps was learned from scratch in 1 of 6 seeds without it).
-        longest = int(pool["valid"].sum(1).max())
-        horizon = longest if net.rounding == 1.0 else max(2, round(longest * (r + 1) / (config.anneal_rounds + 1)))
-        for _ in range(config.updates_per_round):
-            idx = torch.randint(pool.shape[0], (min(config.batch_episodes, pool.shape[0]),), generator=generator)
-            loss = _sequence_loss(net, pool[idx], horizon, memory_head if net.rounding < 1.0 else None, memory_scale)
-            _guarded_step(optimizer, schedule, params, loss)
-        history.append({"round": r, "loss": float(loss.detach()), "agreement_before": float(agree.float().mean()),
-                        "steps": int(data["valid"].sum())})
-        bar.set_postfix(loss=f"{float(loss.detach()):.3f}", agree=f"{history[-1]['agreement_before']:.3f}")
-    bar.close()
+    recipe = _DAggerRecipe(net, policy, env, observation_key, action_key, config)
+    optimizer = torch.optim.Adam(recipe.params, lr=config.lr)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=config.rounds * config.updates_per_round,
+                                                          eta_min=config.lr_min)
+    # An exploding unroll's infinite gradient clips to NaN, and Adam would then make every weight NaN:
+    # such a step is skipped.
+    settings = LoopSettings(config.rounds, config.updates_per_round, grad_clip=1.0, counter=None,
+                            skip_nonfinite=True, unit="round")
+    train(recipe, net, optimizer, settings, clip_groups=[recipe.params], schedule=schedule, progress=progress)
     net.rounding = 1.0
+    history, best = recipe.history, recipe.best
     if best[1] is not None:  # training can undo a round's gains (straight-through rounding): keep the best
         net.load_state_dict(best[1])
         history.append({"kept_weights_of_round": max(h["round"] for h in history if h["agreement_before"] == best[0]) - 1,
                         "agreement": best[0]})
     return history
-
-
-def _guarded_step(optimizer, schedule, params, loss: torch.Tensor) -> None:
-    """One optimizer step on ``loss``, skipped where the loss or its gradient is not finite: an
-    exploding unroll's infinite gradient is clipped to NaN, and Adam would then make every weight NaN."""
-    optimizer.zero_grad()
-    loss.backward()
-    norm = torch.nn.utils.clip_grad_norm_(params, 1.0)
-    if bool(torch.isfinite(loss)) and bool(torch.isfinite(norm)):
-        optimizer.step()
-    schedule.step()
 
 
 def _stack(datasets: list[TensorDict]) -> TensorDict:

@@ -9,16 +9,39 @@ of ``h_t``.
 """
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
 
 from torchrl_a2.analysis.reduced import ReducedMooreMachine
 
-__all__ = ["MachinePolicy", "action_agreement", "check_code_widths"]
+__all__ = ["MachinePolicy", "MachinePolicyKeys", "action_agreement", "check_code_widths"]
+
+
+@dataclass(frozen=True)
+class MachinePolicyKeys:
+    """The keys a :class:`MachinePolicy` reads and writes.
+
+    Args:
+        observation: the raw observation read.
+        is_init: the is-init flag read (``InitTracker``'s).
+        action: where the action is written.
+        state: the machine-state key (read at the root, written under ``"next"``).
+
+    Examples:
+        >>> MachinePolicyKeys(observation="pixels").state
+        'machine_state'
+    """
+
+    observation: NestedKey = "observation"
+    is_init: NestedKey = "is_init"
+    action: NestedKey = "action"
+    state: NestedKey = "machine_state"
 
 
 class MachinePolicy(TensorDictModuleBase):
@@ -60,9 +83,8 @@ class MachinePolicy(TensorDictModuleBase):
         observation_decoder: optional ``code [*B, Do] -> observation [*B, Do_raw]`` (e.g. the OQ
             decoder): unknown codes then fall back to the recorded code whose decoded value is nearest.
         observation_width: optional raw observation width, checked on every call.
-        in_keys: the observation and is-init keys.
-        action_key: where the action is written.
-        state_key: the machine-state key (read at the root, written under ``"next"``).
+        keys: the keys read and written (:class:`MachinePolicyKeys`; default ``observation``,
+            ``is_init``, ``action`` and ``machine_state``).
         fallback: ``"recorded"`` or ``"group"`` (see above); default ``"recorded"`` when the
             machine has its recorded codes per group, else ``"group"``.
 
@@ -83,31 +105,24 @@ class MachinePolicy(TensorDictModuleBase):
 
     def __init__(self, machine: ReducedMooreMachine, observation_encoder: Callable[[torch.Tensor], torch.Tensor],
                  action_decoder: Callable[[torch.Tensor], torch.Tensor], *,
-                 in_keys: Sequence = ("observation", "is_init"), action_key="action", state_key="machine_state",
+                 keys: MachinePolicyKeys = MachinePolicyKeys(),
                  observation_decoder: Callable[[torch.Tensor], torch.Tensor] | None = None,
                  observation_width: int | None = None, fallback: str | None = None):
         super().__init__()
         if not isinstance(machine, ReducedMooreMachine):
             raise TypeError(f"MachinePolicy runs a ReducedMooreMachine, got {type(machine).__name__}")
-        if len(in_keys) != 2:
-            raise ValueError(f"in_keys must be (observation key, is-init key), got {list(in_keys)}")
+        if not isinstance(keys, MachinePolicyKeys):
+            raise TypeError(f"keys must be a MachinePolicyKeys, got {type(keys).__name__}")
         if machine.n_states == 0 or machine.n_observations == 0:
             raise ValueError("the machine has no state or observation groups")
-        has_recorded = machine.recorded_offsets is not None
-        fallback = ("recorded" if has_recorded else "group") if fallback is None else fallback
-        if fallback not in ("recorded", "group"):
-            raise ValueError(f"fallback must be 'recorded' or 'group', got {fallback!r}")
-        if fallback == "recorded" and not has_recorded:
-            raise ValueError("fallback='recorded' needs the codes recorded from each group, which this machine was "
-                             "saved without (an older reduced.json?); use fallback='group'")
-        self.fallback = fallback
+        self.fallback = fallback = _resolve_fallback(machine, fallback)
         self.machine = machine
         self.observation_encoder = observation_encoder
         self.action_decoder = action_decoder
-        self.observation_key, self.is_init_key = in_keys
-        self.state_key = state_key
-        self.in_keys = [self.observation_key, self.is_init_key, state_key]
-        self.out_keys = [action_key, ("next", state_key), "machine_fallback"]
+        self.observation_key, self.is_init_key = keys.observation, keys.is_init
+        self.state_key = keys.state
+        self.in_keys = [self.observation_key, self.is_init_key, self.state_key]
+        self.out_keys = [keys.action, ("next", self.state_key), "machine_fallback"]
         self.initial_group = _most_common_first_group(machine)
         self.register_buffer("group_action", torch.as_tensor(machine.group_action, dtype=torch.long),
                              persistent=False)
@@ -344,6 +359,19 @@ def _most_common_first_group(machine: ReducedMooreMachine) -> int:
     if len(first) == 0:
         return 0
     return int(np.argmax(np.bincount(first, minlength=machine.n_states)))  # ties: lowest group
+
+
+def _resolve_fallback(machine: ReducedMooreMachine, fallback: str | None) -> str:
+    """``fallback`` checked against what ``machine`` kept (``None``: ``"recorded"`` when it kept the
+    codes recorded from each group, else ``"group"``)."""
+    has_recorded = machine.recorded_offsets is not None
+    fallback = ("recorded" if has_recorded else "group") if fallback is None else fallback
+    if fallback not in ("recorded", "group"):
+        raise ValueError(f"fallback must be 'recorded' or 'group', got {fallback!r}")
+    if fallback == "recorded" and not has_recorded:
+        raise ValueError("fallback='recorded' needs the codes recorded from each group, which this machine was "
+                         "saved without (an older reduced.json?); use fallback='group'")
+    return fallback
 
 
 def nearest_rows(query: np.ndarray, points: np.ndarray, allowed: np.ndarray | None = None,

@@ -73,20 +73,38 @@ def record_codes(policy, env: EnvBase, episodes: int | None = None, seed: int | 
                          "(torchrl_a2.modules.graph.insert_quantizers(policy, hidden=...))")
     if seed is not None:
         env.set_seed(seed)
+    td = _rollouts(policy, env, episodes // n, n, max_steps)
+    for key in (OBSERVATION_CODE, HIDDEN_CODE, action_code_key):
+        if key not in td.keys():
+            raise ValueError(f"the policy's rollout has no {key!r}: insert the quantizer writing it, or pass "
+                             f"action_code_key= (e.g. 'action' for a one-hot discrete action)")
+    out = _codes(td, hq, action_code_key)
+    aq = _quantizer_of(policy, ACTION_CODE) if action_code_key == ACTION_CODE else None
+    if aq is not None:
+        out[INITIAL_ACTION_CODE] = _initial_action_code(aq, *out.shape, out[HIDDEN_CODE].device)
+    for key in EXTRA_KEYS:
+        if key in td.keys():
+            out[key] = td[key]
+    return out
+
+
+def _rollouts(policy, env: EnvBase, rollouts: int, n: int, max_steps: int) -> TensorDictBase:
+    """``rollouts`` deterministic rollouts of ``policy`` in ``env`` (batch ``n``), as one ``[E, T]``
+    TensorDict; a rollout that ended earlier than the longest is padded (``_valid`` marks its real steps)."""
     run_env = policy_env(env, policy)
     chunks = []
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        for _ in range(episodes // n):
+        for _ in range(rollouts):
             td = run_env.rollout(max_steps, policy, break_when_any_done=False, break_when_all_done=True)
             chunks.append(td.reshape(n, td.shape[-1]) if td.ndim != 2 else td)
     steps = max(td.shape[-1] for td in chunks)
     if any(td.shape[-1] != steps for td in chunks):  # an earlier end in one rollout: pad it, masked out
         chunks = [_pad(td, steps) for td in chunks]
-    td = torch.cat(chunks, 0)
-    for key in (OBSERVATION_CODE, HIDDEN_CODE, action_code_key):
-        if key not in td.keys():
-            raise ValueError(f"the policy's rollout has no {key!r}: insert the quantizer writing it, or pass "
-                             f"action_code_key= (e.g. 'action' for a one-hot discrete action)")
+    return torch.cat(chunks, 0)
+
+
+def _codes(td: TensorDictBase, hq, action_code_key: str) -> TensorDict:
+    """The codes, mask and initial hidden code of the rollouts ``td`` ``[E, T]`` (``hq``: the HQ)."""
     E, T = td.shape
     done = td["next", "done"].reshape(E, T).long()
     mask = ((done.cumsum(1) - done) == 0) & td.get("_valid", torch.ones(E, T, dtype=torch.bool, device=done.device))
@@ -94,21 +112,19 @@ def record_codes(policy, env: EnvBase, episodes: int | None = None, seed: int | 
     with torch.no_grad():
         zero_state = torch.zeros(E, hq.in_features, device=module_device(hq) or hidden.device)
         initial = torch.cat([hq.encode(zero_state).to(hidden.device), hidden.new_ones(E, 1)], -1)
-    out = TensorDict(
+    return TensorDict(
         observation_code=td[OBSERVATION_CODE], hidden_code=torch.cat([hidden, hidden.new_zeros(E, T, 1)], -1),
         action_code=td[action_code_key].to(hidden.dtype), mask=mask,
         # per-episode codes, repeated along time to live in the [E, T] TensorDict
         initial_hidden_code=initial.unsqueeze(1).expand(E, T, -1), batch_size=[E, T])
-    aq = _quantizer_of(policy, ACTION_CODE) if action_code_key == ACTION_CODE else None
-    if aq is not None:
-        with torch.no_grad():
-            zero = aq.encode(torch.zeros(1, aq.in_features, device=module_device(aq) or hidden.device))
-            zero = zero.to(hidden.device).expand(E, -1)
-        out[INITIAL_ACTION_CODE] = zero.unsqueeze(1).expand(E, T, -1)
-    for key in EXTRA_KEYS:
-        if key in td.keys():
-            out[key] = td[key]
-    return out
+
+
+def _initial_action_code(aq, E: int, T: int, device) -> torch.Tensor:
+    """AQ's code of the zero action applied before the first step, ``[E, T, code]`` on ``device``."""
+    with torch.no_grad():
+        zero = aq.encode(torch.zeros(1, aq.in_features, device=module_device(aq) or device))
+        zero = zero.to(device).expand(E, -1)
+    return zero.unsqueeze(1).expand(E, T, -1)
 
 
 def _pad(td: TensorDictBase, steps: int) -> TensorDictBase:

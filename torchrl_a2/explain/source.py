@@ -126,11 +126,11 @@ class MachineNetSource(CodeSource):
     def machine_policy(self, reduced):
         """The reduced machine as a TorchRL policy: it reads the env's observation, codes it with the
         net's observation code, and writes the env action of its state's action code."""
-        from .machine_policy import MachinePolicy
+        from .machine_policy import MachinePolicy, MachinePolicyKeys
 
         return MachinePolicy(reduced, self.code_observation, self.action_of, observation_decoder=self.decode_observation,
-                             observation_width=self.net.observation_size, in_keys=(self.observation_key, "is_init"),
-                             action_key=self.action_key)
+                             observation_width=self.net.observation_size,
+                             keys=MachinePolicyKeys(observation=self.observation_key, action=self.action_key))
 
     def action_match(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         from .fidelity import same_level

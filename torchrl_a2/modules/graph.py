@@ -359,6 +359,36 @@ def _insert_hidden(root, hq, hidden_key, code_key):
     return _apply(root, replacements), replacements
 
 
+def _insert_all(policy, quantizers: dict, keys: dict, codes: dict):
+    """Inserts the quantizers given (``quantizers[role]`` not None) one role after the other, each
+    on ``keys[role]`` and writing ``codes[role]``.
+
+    Returns ``(new_root, moved)`` with ``moved = {id(original leaf): [the modules it became]}``,
+    composed over the insertions, to rewire a critic the same way.
+    """
+    moved = {id(leaf): [leaf] for leaf in _leaves(policy)}
+    new = policy
+    for role in ("observation", "action", "hidden"):
+        quantizer = quantizers[role]
+        if quantizer is None:
+            continue
+        _check_role(quantizer, role)
+        _check_not_quantized(new, codes[role])
+        new, replacements = _insert_role(new, role, quantizer, keys[role], codes[role])
+        moved = {k: [m for old in v for m in replacements.get(id(old), [old])] for k, v in moved.items()}
+    return new, moved
+
+
+def _insert_role(root, role: str, quantizer: Quantizer, key: NestedKey | None, code_key: NestedKey):
+    """One insertion: OQ on the observation key, AQ on the deterministic action key (found from
+    ``key`` when None), HQ around the RNN (``key``: its hidden key, when there are several)."""
+    if role == "hidden":
+        return _insert_hidden(root, quantizer, key, code_key)
+    if role == "action":
+        key = _deterministic_action_key(root, key, quantizer.in_features)
+    return _insert_on_key(root, key, quantizer, code_key)
+
+
 # --- public API -----------------------------------------------------------------------------------
 def insert_quantizers(policy: TensorDictSequential, observation: Quantizer | None = None, action: Quantizer | None = None,
                       hidden: Quantizer | None = None, *, critic: TensorDictModuleBase | None = None,
@@ -398,28 +428,9 @@ def insert_quantizers(policy: TensorDictSequential, observation: Quantizer | Non
     """
     _check_supported(policy)
     codes = {**DEFAULT_CODE_KEYS, **(code_keys or {})}
-    # Where every original leaf went, composed over the steps, to rewire a critic the same way.
-    moved = {id(leaf): [leaf] for leaf in _leaves(policy)}
-    new = policy
-
-    def step(result):
-        nonlocal new, moved
-        new, replacements = result
-        moved = {k: [m for old in v for m in replacements.get(id(old), [old])] for k, v in moved.items()}
-
-    if observation is not None:
-        _check_role(observation, "observation")
-        _check_not_quantized(new, codes["observation"])
-        step(_insert_on_key(new, observation_key, observation, codes["observation"]))
-    if action is not None:
-        _check_role(action, "action")
-        _check_not_quantized(new, codes["action"])
-        key = _deterministic_action_key(new, action_key, action.in_features)
-        step(_insert_on_key(new, key, action, codes["action"]))
-    if hidden is not None:
-        _check_role(hidden, "hidden")
-        _check_not_quantized(new, codes["hidden"])
-        step(_insert_hidden(new, hidden, hidden_key, codes["hidden"]))
+    quantizers = {"observation": observation, "action": action, "hidden": hidden}
+    keys = {"observation": observation_key, "action": action_key, "hidden": hidden_key}
+    new, moved = _insert_all(policy, quantizers, keys, codes)
     if example_input is not None:
         with torch.no_grad():
             new(example_input.clone())

@@ -30,6 +30,7 @@ from torch import nn
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import TensorDictPrimer
 
+from torchrl_a2.keys import ACTION_CODE, HIDDEN_CODE, OBSERVATION_CODE
 from torchrl_a2.modules.quantization import Quantizer, _mlp, ternary_round
 
 __all__ = ["HybridMooreNetConfig", "HybridMooreNet", "HybridMooreNetPolicy", "save_hybrid_machine",
@@ -182,8 +183,8 @@ class HybridMooreNet(nn.Module):
         weight = hard + soft - soft.detach()  # straight through the mode's choice
         lin = self.linear_action(z.reshape(b * 3, 4))
         action = weight[:, 0] * -self.config.bound + weight[:, 1] * lin + weight[:, 2] * self.config.bound
-        codes = {"observation_code": obs_code.reshape(b, 3, -1), "hidden_code": new_s.detach().reshape(b, 3, k),
-                 "action_code": (logits.argmax(-1) - 1).to(soft.dtype).reshape(b, 3, 1),
+        codes = {OBSERVATION_CODE: obs_code.reshape(b, 3, -1), HIDDEN_CODE: new_s.detach().reshape(b, 3, k),
+                 ACTION_CODE: (logits.argmax(-1) - 1).to(soft.dtype).reshape(b, 3, 1),
                  "mode_logits": logits.reshape(b, 3, MODE_LEVELS)}  # for the imitation's mode loss
         return action.reshape(b, 3), (new_s.reshape(b, 3, k), *observer), codes
 
@@ -218,7 +219,7 @@ class HybridMooreNetPolicy(TensorDictModuleBase):
         super().__init__()
         self.net = net
         self.in_keys = ["observation", "prev_action", "step_count", *self.state_keys]
-        self.out_keys = ["action", "mode", "observation_code", "hidden_code", "action_code",
+        self.out_keys = ["action", "mode", OBSERVATION_CODE, HIDDEN_CODE, ACTION_CODE,
                          *(("next", *k) for k in self.state_keys)]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -236,7 +237,7 @@ class HybridMooreNetPolicy(TensorDictModuleBase):
             state = (s, carried[1].reshape(-1, 3), carried[2].reshape(-1, 3), steps)
         action, new_state, codes = self.net.step(flat_obs, flat_prev, state)
         tensordict.set("action", action.reshape(*batch, 3))
-        tensordict.set("mode", (codes["action_code"][..., 0] + 1).long().reshape(*batch, 3))
+        tensordict.set("mode", (codes[ACTION_CODE][..., 0] + 1).long().reshape(*batch, 3))
         for key, value in codes.items():
             tensordict.set(key, value.reshape(*batch, 3, -1))
         for key, value in zip(self.state_keys, new_state[:3]):

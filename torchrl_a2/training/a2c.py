@@ -11,7 +11,6 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, replace
 from functools import partial
 from pathlib import Path
-import time
 
 import torch
 from torchrl.collectors import Collector, MultiSyncCollector
@@ -20,12 +19,11 @@ from torchrl.modules import set_recurrent_mode
 from torchrl.modules.utils import get_primers_from_module
 from torchrl.objectives import A2CLoss, ClipPPOLoss
 from torchrl.objectives.value import GAE
-from tqdm.auto import tqdm
 
 from torchrl_a2.core.devices import resolve_device
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
-from torchrl_a2.training.common import (ResumableState, evaluation_metrics, isolated_rng, log_record, make_logger,
-                                       require_positive)
+from torchrl_a2.training.common import ResumableState, evaluation_metrics, isolated_rng, make_logger, require_positive
+from torchrl_a2.training.loop import LoopSettings, Recipe, train
 
 __all__ = ["ActorCriticConfig", "train_actor_critic"]
 
@@ -80,7 +78,7 @@ def _training_env(config: ActorCriticConfig, platform: PlatformConfig, actor, se
     # Raw rewards are about -17 a step early on: scale them or the critic loss explodes.
     transforms.append(RewardScaling(loc=0.0, scale=config.reward_scale))
     # TransformedEnv moves the transforms (primers, scaling) to the env's device.
-    return TransformedEnv(DisturbedPlatformEnv(config.envs, platform, device=resolve_device(device), seed=seed),
+    return TransformedEnv(DisturbedPlatformEnv(config.envs, platform, device=device, seed=seed),
                           Compose(*transforms))
 
 
@@ -94,7 +92,6 @@ def _worker_env(config: ActorCriticConfig, platform: PlatformConfig, actor, seed
 def _collector(config: ActorCriticConfig, platform: PlatformConfig, actor, seed: int, total_frames: int,
                device=None):
     """The single- or multi-process collector; ``device`` holds its env, its policy and its batches."""
-    device = resolve_device(device)
     if config.num_workers == 1:
         return Collector(_training_env(config, platform, actor, seed, device), actor,
                          frames_per_batch=config.frames_per_batch, total_frames=total_frames,
@@ -105,6 +102,76 @@ def _collector(config: ActorCriticConfig, platform: PlatformConfig, actor, seed:
     # cat_results=0: each worker's [envs / num_workers, T] batch joins along the batch, not time.
     return MultiSyncCollector(makers, actor, frames_per_batch=config.frames_per_batch, total_frames=total_frames,
                               cat_results=0, policy_device=device, env_device=device, storing_device=device)
+
+
+class _ActorCriticRecipe(Recipe):
+    """A2C/PPO's data (a collector's batch, with GAE's advantages) and loss (TorchRL's ``A2CLoss`` or
+    ``ClipPPOLoss``); the record keeps the last epoch's losses."""
+
+    def __init__(self, actor, critic, config: ActorCriticConfig, platform: PlatformConfig, eval_policy, name: str,
+                 device: torch.device):
+        self.actor, self.critic, self.config, self.platform = actor, critic, config, platform
+        self.eval_policy, self.name, self.device = eval_policy, name, device
+        self.frames, self.collector, self.batches, self.losses = 0, None, None, None
+
+    def _start(self, iteration: int) -> None:
+        """The loss, GAE and the collector, built at the first iteration run: after a resumed state
+        is loaded (its RNG), as before, and never when no frames are left."""
+        cfg = self.config
+        if cfg.algorithm == "a2c":
+            self.loss_module = A2CLoss(self.actor, self.critic, entropy_coeff=cfg.entropy_coeff,
+                                       critic_coeff=cfg.critic_coeff, loss_critic_type="smooth_l1")
+        else:
+            self.loss_module = ClipPPOLoss(self.actor, self.critic, clip_epsilon=cfg.ppo_clip,
+                                           entropy_coeff=cfg.entropy_coeff, critic_coeff=cfg.critic_coeff,
+                                           loss_critic_type="smooth_l1")
+        self.advantage = GAE(gamma=cfg.gamma, lmbda=cfg.lmbda, value_network=self.critic, deactivate_vmap=True)
+        remaining = cfg.total_frames - self.frames
+        # A fresh env seed per resumed segment keeps a resumed run deterministic.
+        self.collector = _collector(cfg, self.platform, self.actor, cfg.seed * 7919 + iteration,
+                                    -(-remaining // cfg.frames_per_batch) * cfg.frames_per_batch, self.device)
+        self.batches = iter(self.collector)
+
+    def collect(self, iteration: int):
+        if self.collector is None:
+            self._start(iteration)
+        batch = next(self.batches)
+        with set_recurrent_mode(True), torch.no_grad():
+            self.advantage(batch)
+        self.frames += batch.numel()
+        return batch
+
+    def loss(self, batch, iteration: int, update: int) -> torch.Tensor:
+        with set_recurrent_mode(True):
+            self.losses = self.loss_module(batch)
+        return sum(v for k, v in self.losses.items() if k.startswith("loss_"))
+
+    def after_updates(self, batch, iteration: int) -> None:
+        self.collector.update_policy_weights_()
+
+    def record(self, batch, iteration, losses, metrics) -> dict:
+        return {"frames": self.frames,
+                "train_reward": batch["next", "reward"].mean().item() / self.config.reward_scale,
+                **{k: v.item() for k, v in self.losses.items() if k.startswith("loss_")}}
+
+    def evaluate(self) -> dict:
+        return evaluation_metrics(self.eval_policy, self.platform, self.config.eval_episodes, self.config.eval_seed,
+                                  self.device)
+
+    def postfix(self, record: dict, summary: dict) -> dict:
+        return {"R": f"{summary.get('eval_R', float('nan')):.3f}"}
+
+    def state_dict(self) -> dict:
+        return {"frames": self.frames}
+
+    def load_state_dict(self, payload: dict) -> None:
+        self.frames = payload["frames"]
+
+    def close(self) -> None:
+        if self.collector is not None:
+            threads = torch.get_num_threads()
+            self.collector.shutdown()
+            torch.set_num_threads(threads)  # closing a multi-process env can reset the thread count
 
 
 @isolated_rng
@@ -152,64 +219,10 @@ def train_actor_critic(actor, critic, run_dir, config: ActorCriticConfig | None 
     optimizer = torch.optim.Adam([{"params": actor_params, "lr": config.lr},
                                   {"params": critic_params, "lr": config.critic_lr}])
     torch.manual_seed(config.seed)
-    start, frames, history, elapsed = 0, 0, [], 0.0
-    if resume and state.exists():
-        payload = state.load(model, optimizer)
-        start, frames, history, elapsed = payload["iteration"], payload["frames"], payload["history"], payload["elapsed"]
-    if config.algorithm == "a2c":
-        loss_module = A2CLoss(actor, critic, entropy_coeff=config.entropy_coeff, critic_coeff=config.critic_coeff,
-                              loss_critic_type="smooth_l1")
-    else:
-        loss_module = ClipPPOLoss(actor, critic, clip_epsilon=config.ppo_clip, entropy_coeff=config.entropy_coeff,
-                                  critic_coeff=config.critic_coeff, loss_critic_type="smooth_l1")
-    advantage = GAE(gamma=config.gamma, lmbda=config.lmbda, value_network=critic, deactivate_vmap=True)
-    remaining = config.total_frames - frames
-    if remaining <= 0:
-        return history[-1] if history else {}
-    # A fresh env seed per resumed segment keeps a resumed run deterministic.
-    collector = _collector(config, platform, actor, config.seed * 7919 + start,
-                           -(-remaining // config.frames_per_batch) * config.frames_per_batch, device)
-    log = make_logger(logger, run_dir / "logs", name)
-    summary = history[-1] if history else {}
-    t0 = time.perf_counter() - elapsed
-    total_batches = -(-config.total_frames // config.frames_per_batch)
-    bar = tqdm(total=total_batches, initial=start, desc=name, disable=not progress)
-    it = start
-    try:
-        for batch in collector:
-            with set_recurrent_mode(True):
-                with torch.no_grad():
-                    advantage(batch)
-                epochs = 1 if config.algorithm == "a2c" else config.ppo_epochs
-                for _ in range(epochs):
-                    losses = loss_module(batch)
-                    total = sum(v for k, v in losses.items() if k.startswith("loss_"))
-                    optimizer.zero_grad()
-                    total.backward()
-                    torch.nn.utils.clip_grad_norm_(actor_params, config.grad_clip)
-                    torch.nn.utils.clip_grad_norm_(critic_params, config.grad_clip)
-                    optimizer.step()
-            collector.update_policy_weights_()
-            it += 1
-            frames += batch.numel()
-            record = {"iteration": it, "frames": frames, "wall_s": time.perf_counter() - t0,
-                      "train_reward": batch["next", "reward"].mean().item() / config.reward_scale,
-                      **{k: v.item() for k, v in losses.items() if k.startswith("loss_")}}
-            if it % config.eval_every == 0 or frames >= config.total_frames:
-                record.update(evaluation_metrics(eval_policy, platform, config.eval_episodes, config.eval_seed,
-                                                 device))
-                history.append(record)
-                summary = record
-            log_record(log, name, record, frames)
-            bar.update(1)
-            bar.set_postfix(R=f"{summary.get('eval_R', float('nan')):.3f}")
-            if it % config.checkpoint_every == 0 or frames >= config.total_frames:
-                state.save(it, model, optimizer, frames=frames, history=history, elapsed=record["wall_s"])
-            if frames >= config.total_frames:
-                break
-    finally:
-        threads = torch.get_num_threads()
-        collector.shutdown()
-        torch.set_num_threads(threads)  # closing a multi-process env can reset the thread count
-        bar.close()
-    return summary
+    recipe = _ActorCriticRecipe(actor, critic, config, platform, eval_policy, name, device)
+    # Every batch holds frames_per_batch frames: the run ends at the batch reaching total_frames.
+    settings = LoopSettings(-(-config.total_frames // config.frames_per_batch),
+                            1 if config.algorithm == "a2c" else config.ppo_epochs, config.grad_clip,
+                            config.eval_every, config.checkpoint_every)
+    return train(recipe, model, optimizer, settings, clip_groups=[actor_params, critic_params], state=state,
+                 resume=resume, logger=make_logger(logger, run_dir / "logs", name), progress=progress).summary

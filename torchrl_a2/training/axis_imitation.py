@@ -16,10 +16,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 import math
 from pathlib import Path
-import time
 
 import torch
-from tqdm.auto import tqdm
 
 from torchrl_a2.controllers.hybrid import axis_modes
 from torchrl_a2.core.devices import on_device, resolve_device
@@ -27,8 +25,9 @@ from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import evaluation_episodes, regulation_window
 from torchrl_a2.modules import AxisMooreNet, BalancedTernaryQuantizer, DOBNet
 from torchrl_a2.training.backprop import BackpropConfig, closed_loop_norms, regulation_loss
-from torchrl_a2.training.common import (ResumableState, cosine_lr, evaluation_metrics, isolated_rng, log_record,
-                                        make_logger, require_lr_range, require_positive)
+from torchrl_a2.training.common import (ResumableState, evaluation_metrics, isolated_rng, make_logger, require_lr_range,
+                                        require_positive)
+from torchrl_a2.training.loop import CosineSchedule, LoopSettings, Recipe, train
 
 __all__ = ["AxisImitationConfig", "imitate_axis_machine", "fit_axis_observation_quantizer", "fit_hybrid_machine_inputs"]
 
@@ -180,6 +179,38 @@ def _labelled_step(net, teacher: DOBNet, config: AxisImitationConfig, bound: tor
     return step
 
 
+class _AxisImitationRecipe(Recipe):
+    """Fresh closed-loop episodes each iteration; the loss is the mean per-step imitation error (and,
+    weighted, the task loss through the dynamics)."""
+
+    def __init__(self, net, teacher: DOBNet, config: AxisImitationConfig, platform: PlatformConfig, name: str,
+                 device: torch.device):
+        self.net, self.config, self.platform, self.name, self.device = net, config, platform, name, device
+        self.losses: list[torch.Tensor] = []
+        self.step = _labelled_step(net, teacher, config, platform.bound_tensor(device), self.losses)
+
+    def loss(self, data, iteration: int, update: int) -> torch.Tensor:
+        config, platform = self.config, self.platform
+        env = DisturbedPlatformEnv(config.episodes, platform, device=self.device,
+                                   seed=config.seed * 1_000_003 + iteration)
+        self.losses.clear()
+        norms = closed_loop_norms(self.step, env.reset()["observation"], env.disturbance_params, platform)
+        loss = torch.stack(self.losses).mean()
+        if config.task_weight:
+            window = regulation_window(platform.max_steps)
+            loss = loss + config.task_weight * regulation_loss(norms, window, TASK.temperature, TASK.max_weight)
+        return loss
+
+    def record(self, data, iteration, losses, metrics) -> dict:
+        frames = (iteration + 1) * self.config.episodes * self.platform.max_steps
+        return {"frames": frames, **super().record(data, iteration, losses, metrics)}
+
+    def evaluate(self) -> dict:
+        with torch.no_grad():
+            return evaluation_metrics(self.net.policy, self.platform, self.config.eval_episodes,
+                                      self.config.eval_seed, self.device)
+
+
 @isolated_rng
 def imitate_axis_machine(net: AxisMooreNet, teacher: DOBNet, run_dir, config: AxisImitationConfig | None = None,
                          platform: PlatformConfig | None = None, logger: str | None = "csv", progress: bool = True,
@@ -213,47 +244,11 @@ def imitate_axis_machine(net: AxisMooreNet, teacher: DOBNet, run_dir, config: Ax
     params = [p for p in net.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(params, lr=config.lr)
     torch.manual_seed(config.seed)
-    start, frames, history, elapsed, best = 0, 0, [], 0.0, None
-    if resume and state.exists():
-        payload = state.load(net, optimizer)
-        start, frames, history, elapsed, best = (payload["iteration"], payload["frames"], payload["history"],
-                                                 payload["elapsed"], payload["best"])
-    log = make_logger(logger, run_dir / "logs", name)
-    losses: list[torch.Tensor] = []
-    bound = platform.bound_tensor(device)
-
-    step = _labelled_step(net, teacher, config, bound, losses)
-
-    bar = tqdm(range(start, config.iterations), desc=name, disable=not progress, initial=start,
-               total=config.iterations)
-    t0 = time.perf_counter() - elapsed
-    for it in bar:
-        for group in optimizer.param_groups:
-            group["lr"] = cosine_lr(it, config.iterations, config.lr, config.lr_min)
-        env = DisturbedPlatformEnv(config.episodes, platform, device=device, seed=config.seed * 1_000_003 + it)
-        losses.clear()
-        norms = closed_loop_norms(step, env.reset()["observation"], env.disturbance_params, platform)
-        loss = torch.stack(losses).mean()
-        if config.task_weight:
-            window = regulation_window(platform.max_steps)
-            loss = loss + config.task_weight * regulation_loss(norms, window, TASK.temperature, TASK.max_weight)
-        optimizer.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
-        optimizer.step()
-        frames += config.episodes * platform.max_steps
-        record = {"iteration": it + 1, "frames": frames, "wall_s": time.perf_counter() - t0, "loss": loss.item()}
-        if (it + 1) % config.eval_every == 0 or it + 1 == config.iterations:
-            with torch.no_grad():
-                record.update(evaluation_metrics(net.policy, platform, config.eval_episodes, config.eval_seed, device))
-            history.append(record)
-            if best is None or record["eval_R"] < best["record"]["eval_R"]:
-                best = {"record": record, "state_dict": {k: v.detach().clone() for k, v in net.state_dict().items()}}
-        log_record(log, name, record, frames)
-        bar.set_postfix(loss=f"{record['loss']:.4f}", R=f"{best['record']['eval_R'] if best else float('nan'):.3f}")
-        if (it + 1) % config.checkpoint_every == 0 or it + 1 == config.iterations:
-            state.save(it + 1, net, optimizer, frames=frames, history=history, elapsed=record["wall_s"], best=best)
-    if best is None:
+    settings = LoopSettings(config.iterations, 1, config.grad_clip, config.eval_every, config.checkpoint_every,
+                            best=("eval_R", "min"))
+    result = train(_AxisImitationRecipe(net, teacher, config, platform, name, device), net, optimizer, settings,
+                   clip_groups=[params], schedule=CosineSchedule(config.lr, config.lr_min, config.iterations),
+                   state=state, resume=resume, logger=make_logger(logger, run_dir / "logs", name), progress=progress)
+    if result.best is None:
         raise RuntimeError(f"{name}: no evaluation was recorded (iterations {config.iterations})")
-    net.load_state_dict(best["state_dict"])
-    return {**best["record"], "history": history}
+    return {**result.best, "history": result.history}  # ``net`` holds the best weights

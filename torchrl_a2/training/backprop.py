@@ -8,17 +8,14 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 from pathlib import Path
-import time
 from typing import Callable
 
 import torch
-from tqdm.auto import tqdm
 
 from torchrl_a2.core.devices import resolve_device
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig, platform_step
-from torchrl_a2.training.common import (ResumableState, cosine_lr, evaluation_metrics, isolated_rng, log_record,
-                                        make_logger,
-                                        require_positive)
+from torchrl_a2.training.common import ResumableState, evaluation_metrics, isolated_rng, make_logger, require_positive
+from torchrl_a2.training.loop import CosineSchedule, LoopSettings, Recipe, train
 
 __all__ = ["BackpropConfig", "closed_loop_norms", "regulation_loss", "backprop_finetune"]
 
@@ -92,6 +89,41 @@ def _dobnet_step(net):
     return step
 
 
+class _BackpropRecipe(Recipe):
+    """Fresh episodes each iteration; the loss is :func:`regulation_loss` of the differentiable closed loop."""
+
+    def __init__(self, step_fn: Callable, policy, config: BackpropConfig, platform: PlatformConfig, name: str,
+                 device: torch.device):
+        self.step_fn, self.policy, self.config, self.platform = step_fn, policy, config, platform
+        self.name, self.device, self.frames = name, device, 0
+        self.env = DisturbedPlatformEnv(config.episodes, platform, device=device, seed=config.seed)
+
+    def loss(self, data, iteration: int, update: int):
+        td = self.env.reset()
+        norms = closed_loop_norms(self.step_fn, td["observation"], self.env.disturbance_params, self.platform)
+        self.frames += norms.shape[0] * self.platform.max_steps
+        lo, hi = self.config.window
+        loss = regulation_loss(norms, self.config.window, self.config.temperature, self.config.max_weight)
+        return loss, {"train_R": norms[:, lo:hi + 1].max(1).values.mean().item()}
+
+    def record(self, data, iteration, losses, metrics) -> dict:
+        return {"frames": self.frames, **super().record(data, iteration, losses, metrics)}
+
+    def evaluate(self) -> dict:
+        return evaluation_metrics(self.policy, self.platform, self.config.eval_episodes, self.config.eval_seed,
+                                  self.device)
+
+    def postfix(self, record: dict, summary: dict) -> dict:
+        return {"loss": f"{record['loss']:.3f}", "R": f"{summary.get('eval_R', float('nan')):.3f}"}
+
+    def state_dict(self) -> dict:
+        return {"frames": self.frames, "env_rng": self.env._generator.get_state()}
+
+    def load_state_dict(self, payload: dict) -> None:
+        self.frames = payload["frames"]
+        self.env._generator.set_state(payload["env_rng"])
+
+
 @isolated_rng
 def backprop_finetune(net, run_dir, config: BackpropConfig | None = None, platform: PlatformConfig | None = None,
                       step_fn: Callable | None = None, policy=None, params=None, logger: str | None = "csv",
@@ -134,39 +166,8 @@ def backprop_finetune(net, run_dir, config: BackpropConfig | None = None, platfo
     state = ResumableState(run_dir / f"{name}_state.pt", f"{name}_state", state_config, device)
     optimizer = torch.optim.Adam(params, lr=config.lr)
     torch.manual_seed(config.seed)
-    env = DisturbedPlatformEnv(config.episodes, platform, device=device, seed=config.seed)
-    start, history, elapsed, frames = 0, [], 0.0, 0
-    if resume and state.exists():
-        payload = state.load(net, optimizer)
-        start, history, elapsed, frames = payload["iteration"], payload["history"], payload["elapsed"], payload["frames"]
-        env._generator.set_state(payload["env_rng"])
-    log = make_logger(logger, run_dir / "logs", name)
-    lo, hi = config.window
-    summary = history[-1] if history else {}
-    t0 = time.perf_counter() - elapsed
-    bar = tqdm(range(start, config.iterations), desc=name, disable=not progress, initial=start,
-               total=config.iterations)
-    for it in bar:
-        for group in optimizer.param_groups:
-            group["lr"] = cosine_lr(it, config.iterations, config.lr, config.lr_min)
-        td = env.reset()
-        norms = closed_loop_norms(step_fn, td["observation"], env.disturbance_params, platform)
-        frames += norms.shape[0] * platform.max_steps
-        window = norms[:, lo:hi + 1]
-        loss = regulation_loss(norms, config.window, config.temperature, config.max_weight)
-        optimizer.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
-        optimizer.step()
-        record = {"iteration": it + 1, "frames": frames, "wall_s": time.perf_counter() - t0, "loss": loss.item(),
-                  "train_R": window.max(1).values.mean().item()}
-        if (it + 1) % config.eval_every == 0 or it + 1 == config.iterations:
-            record.update(evaluation_metrics(policy, platform, config.eval_episodes, config.eval_seed, device))
-            history.append(record)
-            summary = record
-        log_record(log, name, record, frames)
-        bar.set_postfix(loss=f"{record['loss']:.3f}", R=f"{summary.get('eval_R', float('nan')):.3f}")
-        if (it + 1) % config.checkpoint_every == 0 or it + 1 == config.iterations:
-            state.save(it + 1, net, optimizer, history=history, elapsed=record["wall_s"], frames=frames,
-                       env_rng=env._generator.get_state())
-    return summary
+    recipe = _BackpropRecipe(step_fn, policy, config, platform, name, device)
+    settings = LoopSettings(config.iterations, 1, config.grad_clip, config.eval_every, config.checkpoint_every)
+    return train(recipe, net, optimizer, settings, clip_groups=[params],
+                 schedule=CosineSchedule(config.lr, config.lr_min, config.iterations), state=state, resume=resume,
+                 logger=make_logger(logger, run_dir / "logs", name), progress=progress).summary

@@ -21,10 +21,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 from pathlib import Path
-import time
 
 import torch
-from tqdm.auto import tqdm
 
 from torchrl_a2.core.devices import resolve_device
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
@@ -33,8 +31,8 @@ from torchrl_a2.modules.quantization import Quantizer
 from torchrl_a2.modules.quantized import QuantizedDOBNet
 from torchrl_a2.presets import check_int_options
 from torchrl_a2.training.backprop import closed_loop_norms, regulation_loss
-from torchrl_a2.training.common import (ResumableState, cosine_lr, evaluation_metrics, isolated_rng, log_record,
-                                        make_logger, require_lr_range)
+from torchrl_a2.training.common import ResumableState, evaluation_metrics, isolated_rng, make_logger, require_lr_range
+from torchrl_a2.training.loop import CosineSchedule, LoopSettings, Recipe, train
 
 __all__ = ["CoarseCodeConfig", "train_coarse_codes"]
 
@@ -134,7 +132,7 @@ class _LoopStep:
 
 def _closed_loop_samples(qnet: QuantizedDOBNet, episodes: int, seed: int, platform: PlatformConfig, device=None):
     """Observations and GRU states ``[episodes * steps, .]`` of ``qnet``'s closed loop (no gradient), on ``device``."""
-    env = DisturbedPlatformEnv(episodes, platform, device=resolve_device(device), seed=seed)
+    env = DisturbedPlatformEnv(episodes, platform, device=device, seed=seed)
     td = env.reset()
     observations, states = [], []
     gru = qnet.net.observer.gru
@@ -152,16 +150,85 @@ def _closed_loop_samples(qnet: QuantizedDOBNet, episodes: int, seed: int, platfo
     return torch.cat(observations) * scale, torch.cat(states)
 
 
+class _PretrainRecipe(Recipe):
+    """A quantizer's reconstruction of batches of 512 rows of ``data`` (drawn on the CPU generator)."""
+
+    name = "pretrain"
+
+    def __init__(self, quantizer: Quantizer, data: torch.Tensor, generator: torch.Generator):
+        self.quantizer, self.data, self.generator, self.last = quantizer, data, generator, float("nan")
+
+    def loss(self, data, iteration: int, update: int) -> torch.Tensor:
+        batch = self.data[torch.randint(len(self.data), (512,), generator=self.generator).to(self.data.device)]
+        return ((self.quantizer(batch)[0] - batch) ** 2).mean()
+
+    def record(self, data, iteration, losses, metrics) -> dict:
+        self.last = losses[-1]
+        return super().record(data, iteration, losses, metrics)
+
+
 def _pretrain(quantizer: Quantizer, data: torch.Tensor, steps: int, lr: float, generator: torch.Generator) -> float:
+    """Fits ``quantizer`` to ``data`` by ``steps`` Adam steps; returns the last step's loss (NaN if none)."""
     optimizer = torch.optim.Adam(quantizer.parameters(), lr=lr)
-    loss = torch.tensor(float("nan"))
-    for _ in range(steps):
-        batch = data[torch.randint(len(data), (512,), generator=generator).to(data.device)]  # CPU draws
-        loss = ((quantizer(batch)[0] - batch) ** 2).mean()
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-    return float(loss.detach())
+    recipe = _PretrainRecipe(quantizer, data, generator)
+    if steps:  # LoopSettings needs an iteration at least
+        train(recipe, quantizer, optimizer, LoopSettings(steps, counter=None), progress=False)
+    return recipe.last
+
+
+def _pretraining(net: DOBNet, oq: Quantizer, hq: Quantizer, action_quantizer: Quantizer, config: CoarseCodeConfig,
+                 platform: PlatformConfig, device) -> dict:
+    """Pretrains OQ and HQ on the closed loop of ``net`` with AQ only; returns the run's first record."""
+    generator = torch.Generator().manual_seed(config.seed)
+    observations, states = _closed_loop_samples(QuantizedDOBNet(net, None, action_quantizer, None),
+                                                config.pretrain_episodes, config.seed + 3, platform, device)
+    return {"iteration": 0, "pretrain_observation_mse": _pretrain(oq, observations, config.pretrain_steps, 1e-3,
+                                                                  generator),
+            "pretrain_hidden_mse": _pretrain(hq, states, config.pretrain_steps, 1e-3, generator)}
+
+
+class _CoarseRecipe(Recipe):
+    """Backpropagation through the closed loop with ``alpha``-blended quantizers: the task loss plus
+    the quantizers' reconstruction; the record's ``loss`` is the task's."""
+
+    def __init__(self, qnet: QuantizedDOBNet, config: CoarseCodeConfig, platform: PlatformConfig, name: str,
+                 device: torch.device):
+        self.qnet, self.config, self.platform, self.name, self.device = qnet, config, platform, name, device
+        self.env = DisturbedPlatformEnv(config.episodes, platform, device=device, seed=config.seed + 2)
+        self.step = _LoopStep(qnet)
+
+    def collect(self, iteration: int):
+        self.step.alpha = min(1.0, iteration / self.config.ramp) if self.config.ramp else 1.0
+        return self.env.reset()
+
+    def loss(self, td, iteration: int, update: int) -> torch.Tensor:
+        cfg, (lo, hi) = self.config, self.config.window
+        self.step.errors = []
+        norms = closed_loop_norms(self.step, td["observation"], self.env.disturbance_params, self.platform)
+        self.window = norms[:, lo:hi + 1]
+        self.task = regulation_loss(norms, cfg.window, cfg.temperature)
+        self.reconstruction = torch.stack(self.step.errors).mean()
+        return self.task + cfg.reconstruction_weight * self.reconstruction
+
+    def record(self, td, iteration, losses, metrics) -> dict:
+        return {"alpha": self.step.alpha, "loss": self.task.item(), "reconstruction": self.reconstruction.item(),
+                "train_R": self.window.max(1).values.mean().item()}
+
+    def log_step(self, record: dict, iteration: int) -> int:
+        return (iteration + 1) * self.config.episodes * self.platform.max_steps  # frames simulated
+
+    def evaluate(self) -> dict:
+        return evaluation_metrics(self.qnet.policy, self.platform, self.config.eval_episodes, self.config.eval_seed,
+                                  self.device)
+
+    def postfix(self, record: dict, summary: dict) -> dict:
+        return {"alpha": f"{self.step.alpha:.2f}", "R": f"{summary.get('eval_R', float('nan')):.3f}"}
+
+    def state_dict(self) -> dict:
+        return {"env_rng": self.env._generator.get_state()}
+
+    def load_state_dict(self, payload: dict) -> None:
+        self.env._generator.set_state(payload["env_rng"])
 
 
 @isolated_rng
@@ -212,52 +279,14 @@ def train_coarse_codes(net: DOBNet, action_quantizer: Quantizer, run_dir, config
     state = ResumableState(run_dir / f"{name}_state.pt", f"{name}_state",
                            {name: asdict(config), "net": net.config.to_dict(), "platform": platform.to_dict()},
                            device)
-    start, history, elapsed = 0, [], 0.0
-    env = DisturbedPlatformEnv(config.episodes, platform, device=device, seed=config.seed + 2)
-    if resume and state.exists():
-        payload = state.load(qnet, optimizer)
-        start, history, elapsed = payload["iteration"], payload["history"], payload["elapsed"]
-        env._generator.set_state(payload["env_rng"])
-    else:
-        generator = torch.Generator().manual_seed(config.seed)
-        observations, states = _closed_loop_samples(QuantizedDOBNet(net, None, action_quantizer, None),
-                                                    config.pretrain_episodes, config.seed + 3, platform, device)
-        history.append({"iteration": 0, "pretrain_observation_mse": _pretrain(oq, observations, config.pretrain_steps,
-                                                                             1e-3, generator),
-                        "pretrain_hidden_mse": _pretrain(hq, states, config.pretrain_steps, 1e-3, generator)})
-    log = make_logger(logger, run_dir / "logs", name)
-    step = _LoopStep(qnet)
-    lo, hi = config.window
-    summary = history[-1]
-    t0 = time.perf_counter() - elapsed
-    bar = tqdm(range(start, config.iterations), desc=name, disable=not progress, initial=start,
-               total=config.iterations)
-    for it in bar:
-        step.alpha = min(1.0, it / config.ramp) if config.ramp else 1.0
-        for group in optimizer.param_groups:
-            group["lr"] = cosine_lr(it, config.iterations, config.lr, config.lr_min)
-        step.errors = []
-        td = env.reset()
-        norms = closed_loop_norms(step, td["observation"], env.disturbance_params, platform)
-        window = norms[:, lo:hi + 1]
-        task = regulation_loss(norms, config.window, config.temperature)
-        reconstruction = torch.stack(step.errors).mean()
-        optimizer.zero_grad()
-        (task + config.reconstruction_weight * reconstruction).backward()
-        # Clipped apart: the reconstruction gradient must not crowd out the task's.
-        torch.nn.utils.clip_grad_norm_(net_params, 1.0)
-        torch.nn.utils.clip_grad_norm_(quantizer_params, 1.0)
-        optimizer.step()
-        record = {"iteration": it + 1, "alpha": step.alpha, "loss": task.item(), "reconstruction": reconstruction.item(),
-                  "train_R": window.max(1).values.mean().item(), "wall_s": time.perf_counter() - t0}
-        if (it + 1) % config.eval_every == 0 or it + 1 == config.iterations:
-            record.update(evaluation_metrics(qnet.policy, platform, config.eval_episodes, config.eval_seed,
-                                             device))
-            history.append(record)
-            summary = record
-        log_record(log, name, record, (it + 1) * config.episodes * platform.max_steps)
-        bar.set_postfix(alpha=f"{step.alpha:.2f}", R=f"{summary.get('eval_R', float('nan')):.3f}")
-        if (it + 1) % config.checkpoint_every == 0 or it + 1 == config.iterations:
-            state.save(it + 1, qnet, optimizer, history=history, elapsed=record["wall_s"],
-                       env_rng=env._generator.get_state())
-    return qnet, summary
+    recipe = _CoarseRecipe(qnet, config, platform, name, device)
+    # A resumed run has its own history (the pretraining's record first) and pretrains nothing.
+    history = [] if resume and state.exists() else [_pretraining(net, oq, hq, action_quantizer, config, platform,
+                                                                 device)]
+    settings = LoopSettings(config.iterations, grad_clip=1.0, eval_every=config.eval_every,
+                            checkpoint_every=config.checkpoint_every)
+    # Clipped apart: the reconstruction gradient must not crowd out the task's.
+    result = train(recipe, qnet, optimizer, settings, clip_groups=[net_params, quantizer_params],
+                   schedule=CosineSchedule(config.lr, config.lr_min, config.iterations), state=state, resume=resume,
+                   logger=make_logger(logger, run_dir / "logs", name), progress=progress, history=history)
+    return qnet, result.summary

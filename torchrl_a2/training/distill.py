@@ -10,22 +10,19 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 from pathlib import Path
-import time
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
-from tqdm.auto import tqdm
 
 from torchrl_a2.core.devices import resolve_device
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import make_policy_env
 from torchrl_a2.modules import DOBNet
-from torchrl_a2.training.common import (ResumableState, cosine_lr, evaluation_metrics, isolated_rng, log_record,
-                                        make_logger,
-                                        require_positive)
+from torchrl_a2.training.common import ResumableState, evaluation_metrics, isolated_rng, make_logger, require_positive
+from torchrl_a2.training.loop import CosineSchedule, LoopSettings, Recipe, train
 from torchrl_a2.controllers.teacher import RecedingHorizonTeacher
 
 __all__ = ["DistillConfig", "DAggerPolicy", "distill"]
@@ -90,6 +87,62 @@ def _aux_targets(env: DisturbedPlatformEnv, horizons, steps: int) -> torch.Tenso
     return env.config.disturbance.value(params, times).view(E, steps, len(horizons), 3)
 
 
+class _DistillRecipe(Recipe):
+    """DAgger's data (the student's rollouts, labelled by the teacher) and loss (action error plus the
+    disturbance head's)."""
+
+    name = "distill"
+
+    def __init__(self, net: DOBNet, config: DistillConfig, platform: PlatformConfig, device: torch.device):
+        self.net, self.config, self.platform, self.frames = net, config, platform, 0
+        self.mix_generator = torch.Generator().manual_seed(config.seed + 1)
+        self.base_env = DisturbedPlatformEnv(config.episodes_per_round, platform, device=device, seed=config.seed)
+        self.env = make_policy_env(self.base_env, net.policy)
+        self.buffer = ReplayBuffer(storage=LazyTensorStorage(config.buffer_episodes, device=device),
+                                   sampler=RandomSampler(), batch_size=config.batch_size)
+        self.teacher = RecedingHorizonTeacher(platform, config.teacher_horizon, config.teacher_iterations)
+        self.device = device
+
+    def collect(self, iteration: int) -> None:
+        cfg, steps, horizons = self.config, self.platform.max_steps, self.net.config.aux_horizons
+        policy = DAggerPolicy(self.net.policy, self.teacher, self.base_env, cfg.beta_decay ** iteration,
+                              self.mix_generator)
+        with torch.no_grad():
+            td = self.env.rollout(steps, policy, break_when_any_done=False)
+        self.frames += td.numel()
+        self.buffer.extend(TensorDict(
+            observation=td["observation"], prev_action=td["prev_action"], teacher_action=td["teacher_action"],
+            aux_target=(_aux_targets(self.base_env, horizons, steps) if horizons
+                        else torch.zeros(*td.shape, 0, 3, device=td["observation"].device)),
+            batch_size=td.shape[:1]))
+
+    def loss(self, data, iteration: int, update: int) -> torch.Tensor:
+        batch, net = self.buffer.sample(), self.net
+        features, _ = net.observe_sequence(batch["observation"], batch["prev_action"])
+        loss = torch.nn.functional.mse_loss(net.act(features), batch["teacher_action"])
+        if net.config.aux_horizons and self.config.aux_weight > 0:
+            aux = torch.nn.functional.mse_loss(net.predict_disturbance(features) / 3.0, batch["aux_target"] / 3.0)
+            loss = loss + self.config.aux_weight * aux
+        return loss
+
+    def record(self, data, iteration, losses, metrics) -> dict:
+        return {"frames": self.frames, **super().record(data, iteration, losses, metrics)}
+
+    def evaluate(self) -> dict:
+        return evaluation_metrics(self.net.policy, self.platform, self.config.eval_episodes, self.config.eval_seed,
+                                  self.device)
+
+    def state_dict(self) -> dict:
+        return {"frames": self.frames, "mix_rng": self.mix_generator.get_state(),
+                "env_rng": self.base_env._generator.get_state(), "buffer": self.buffer[:].clone()}
+
+    def load_state_dict(self, payload: dict) -> None:
+        self.frames = payload["frames"]
+        self.mix_generator.set_state(payload["mix_rng"])
+        self.base_env._generator.set_state(payload["env_rng"])
+        self.buffer.extend(payload["buffer"].to(self.device))  # saved on the CPU
+
+
 @isolated_rng
 def distill(net: DOBNet, run_dir, config: DistillConfig | None = None, platform: PlatformConfig | None = None,
             logger: str | None = "csv", progress: bool = True, resume: bool = True, device=None) -> dict:
@@ -118,66 +171,15 @@ def distill(net: DOBNet, run_dir, config: DistillConfig | None = None, platform:
     net.to(device)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    steps = platform.max_steps
-    horizons = net.config.aux_horizons
     state = ResumableState(run_dir / "distill_state.pt", "distill_state",
                            {"distill": asdict(config), "net": net.config.to_dict(), "platform": platform.to_dict()},
                            device)
     optimizer = torch.optim.Adam(net.parameters(), lr=config.lr)
     torch.manual_seed(config.seed)
-    mix_generator = torch.Generator().manual_seed(config.seed + 1)
-    base_env = DisturbedPlatformEnv(config.episodes_per_round, platform, device=device, seed=config.seed)
-    env = make_policy_env(base_env, net.policy)
-    buffer = ReplayBuffer(storage=LazyTensorStorage(config.buffer_episodes, device=device), sampler=RandomSampler(),
-                          batch_size=config.batch_size)
-    start, frames, history, elapsed = 0, 0, [], 0.0
-    if resume and state.exists():
-        payload = state.load(net, optimizer)
-        start, frames, history, elapsed = payload["iteration"], payload["frames"], payload["history"], payload["elapsed"]
-        mix_generator.set_state(payload["mix_rng"])
-        base_env._generator.set_state(payload["env_rng"])
-        buffer.extend(payload["buffer"].to(device))  # saved on the CPU
-    log = make_logger(logger, run_dir / "logs", "distill")
-    teacher = RecedingHorizonTeacher(platform, config.teacher_horizon, config.teacher_iterations)
-    summary = history[-1] if history else {}
+    recipe = _DistillRecipe(net, config, platform, device)
+    settings = LoopSettings(config.rounds, config.updates_per_round, config.grad_clip, config.eval_every,
+                            config.checkpoint_every, counter="round", unit="round")
     total_updates = config.rounds * config.updates_per_round
-    bar = tqdm(range(start, config.rounds), desc="distill", disable=not progress, initial=start, total=config.rounds)
-    t0 = time.perf_counter() - elapsed
-    for rnd in bar:
-        policy = DAggerPolicy(net.policy, teacher, base_env, config.beta_decay ** rnd, mix_generator)
-        with torch.no_grad():
-            td = env.rollout(steps, policy, break_when_any_done=False)
-        frames += td.numel()
-        buffer.extend(TensorDict(
-            observation=td["observation"], prev_action=td["prev_action"], teacher_action=td["teacher_action"],
-            aux_target=(_aux_targets(base_env, horizons, steps) if horizons
-                        else torch.zeros(*td.shape, 0, 3, device=td["observation"].device)),
-            batch_size=td.shape[:1]))
-        losses = []
-        for k in range(config.updates_per_round):
-            for group in optimizer.param_groups:
-                group["lr"] = cosine_lr(rnd * config.updates_per_round + k, total_updates, config.lr, config.lr_min)
-            batch = buffer.sample()
-            features, _ = net.observe_sequence(batch["observation"], batch["prev_action"])
-            loss = torch.nn.functional.mse_loss(net.act(features), batch["teacher_action"])
-            if horizons and config.aux_weight > 0:
-                aux = torch.nn.functional.mse_loss(net.predict_disturbance(features) / 3.0, batch["aux_target"] / 3.0)
-                loss = loss + config.aux_weight * aux
-            optimizer.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(net.parameters(), config.grad_clip)
-            optimizer.step()
-            losses.append(loss.item())
-        wall = time.perf_counter() - t0
-        record = {"round": rnd + 1, "frames": frames, "wall_s": wall, "loss": sum(losses) / len(losses)}
-        if (rnd + 1) % config.eval_every == 0 or rnd + 1 == config.rounds:
-            record.update(evaluation_metrics(net.policy, platform, config.eval_episodes, config.eval_seed, device))
-            history.append(record)
-            summary = record
-        log_record(log, "distill", record, frames)
-        bar.set_postfix(loss=f"{record['loss']:.4f}", R=f"{summary.get('eval_R', float('nan')):.3f}")
-        if (rnd + 1) % config.checkpoint_every == 0 or rnd + 1 == config.rounds:
-            state.save(rnd + 1, net, optimizer, frames=frames, history=history, elapsed=wall,
-                       mix_rng=mix_generator.get_state(), env_rng=base_env._generator.get_state(),
-                       buffer=buffer[:].clone())
-    return summary
+    return train(recipe, net, optimizer, settings, schedule=CosineSchedule(config.lr, config.lr_min, total_updates),
+                 state=state, resume=resume, logger=make_logger(logger, run_dir / "logs", "distill"),
+                 progress=progress).summary

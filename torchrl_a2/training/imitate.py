@@ -17,21 +17,18 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 from pathlib import Path
-import time
 
 import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
-from tqdm.auto import tqdm
 
 from torchrl_a2.core.devices import on_device, resolve_device
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import make_policy_env
 from torchrl_a2.modules import DOBNet
-from torchrl_a2.training.common import (ResumableState, cosine_lr, evaluation_metrics, isolated_rng, log_record,
-                                        make_logger,
-                                        require_positive)
+from torchrl_a2.training.common import ResumableState, evaluation_metrics, isolated_rng, make_logger, require_positive
+from torchrl_a2.training.loop import CosineSchedule, LoopSettings, Recipe, train
 
 __all__ = ["ImitationConfig", "imitate", "trainable_parameters"]
 
@@ -82,6 +79,54 @@ def trainable_parameters(student, train_quantizers: bool) -> list[torch.nn.Param
     return [p for p in student.parameters() if id(p) not in frozen]
 
 
+class _ImitationRecipe(Recipe):
+    """The quantized student's rollouts, labelled on replayed sequences by the continuous teacher:
+    its action error plus, weighted, its GRU state's error."""
+
+    def __init__(self, student, teacher: DOBNet, config: ImitationConfig, platform: PlatformConfig, name: str,
+                 device: torch.device):
+        self.student, self.teacher, self.config, self.platform = student, teacher, config, platform
+        self.name, self.device, self.frames = name, device, 0
+        self.base_env = DisturbedPlatformEnv(config.episodes_per_round, platform, device=device, seed=config.seed)
+        self.env = make_policy_env(self.base_env, student.policy)
+        self.buffer = ReplayBuffer(storage=LazyTensorStorage(config.buffer_episodes, device=device),
+                                   sampler=RandomSampler(), batch_size=config.batch_size)
+
+    def collect(self, iteration: int) -> None:
+        with torch.no_grad():
+            td = self.env.rollout(self.platform.max_steps, self.student.policy, break_when_any_done=False)
+        self.frames += td.numel()
+        self.buffer.extend(TensorDict(observation=td["observation"], prev_action=td["prev_action"],
+                                      batch_size=td.shape[:1]))
+
+    def loss(self, data, iteration: int, update: int) -> torch.Tensor:
+        batch, student, teacher = self.buffer.sample(), self.student, self.teacher
+        with torch.no_grad():  # the labels: what the continuous net does on these very inputs
+            target_features, _ = teacher.observe_sequence(batch["observation"], batch["prev_action"])
+            target_action = teacher.act(target_features)
+        features = student.observe_sequence(batch["observation"], batch["prev_action"])
+        loss = torch.nn.functional.mse_loss(student.act(features, quantize=False), target_action)
+        if self.config.hidden_weight > 0:
+            loss = loss + self.config.hidden_weight * torch.nn.functional.mse_loss(features, target_features)
+        return loss
+
+    def record(self, data, iteration, losses, metrics) -> dict:
+        return {"frames": self.frames, **super().record(data, iteration, losses, metrics)}
+
+    def evaluate(self) -> dict:
+        return evaluation_metrics(self.student.policy, self.platform, self.config.eval_episodes,
+                                  self.config.eval_seed, self.device)
+
+    def state_dict(self) -> dict:
+        return {"frames": self.frames, "env_rng": self.base_env._generator.get_state(),
+                "buffer": self.buffer[:].clone()}
+
+    def load_state_dict(self, payload: dict) -> None:
+        self.frames = payload["frames"]
+        self.base_env._generator.set_state(payload["env_rng"])
+        self.buffer.extend(payload["buffer"].to(self.device))  # saved on the CPU
+
+
 @isolated_rng
 def imitate(student, teacher: DOBNet, run_dir, config: ImitationConfig | None = None,
             platform: PlatformConfig | None = None, logger: str | None = "csv", progress: bool = True,
@@ -115,60 +160,15 @@ def imitate(student, teacher: DOBNet, run_dir, config: ImitationConfig | None = 
     teacher = on_device(teacher, device)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    steps = platform.max_steps
     state = ResumableState(run_dir / f"{name}_state.pt", f"{name}_state",
                            {name: asdict(config), "student": student.config.to_dict(), "platform": platform.to_dict()},
                            device)
     params = trainable_parameters(student, config.train_quantizers)
     optimizer = torch.optim.Adam(params, lr=config.lr)
     torch.manual_seed(config.seed)
-    base_env = DisturbedPlatformEnv(config.episodes_per_round, platform, device=device, seed=config.seed)
-    policy = student.policy
-    env = make_policy_env(base_env, policy)
-    buffer = ReplayBuffer(storage=LazyTensorStorage(config.buffer_episodes, device=device), sampler=RandomSampler(),
-                          batch_size=config.batch_size)
-    start, frames, history, elapsed = 0, 0, [], 0.0
-    if resume and state.exists():
-        payload = state.load(student, optimizer)
-        start, frames, history, elapsed = payload["iteration"], payload["frames"], payload["history"], payload["elapsed"]
-        base_env._generator.set_state(payload["env_rng"])
-        buffer.extend(payload["buffer"].to(device))  # saved on the CPU
-    log = make_logger(logger, run_dir / "logs", name)
-    summary = history[-1] if history else {}
-    total_updates = config.rounds * config.updates_per_round
-    bar = tqdm(range(start, config.rounds), desc=name, disable=not progress, initial=start, total=config.rounds)
-    t0 = time.perf_counter() - elapsed
-    for rnd in bar:
-        with torch.no_grad():
-            td = env.rollout(steps, policy, break_when_any_done=False)
-        frames += td.numel()
-        buffer.extend(TensorDict(observation=td["observation"], prev_action=td["prev_action"], batch_size=td.shape[:1]))
-        losses = []
-        for k in range(config.updates_per_round):
-            for group in optimizer.param_groups:
-                group["lr"] = cosine_lr(rnd * config.updates_per_round + k, total_updates, config.lr, config.lr_min)
-            batch = buffer.sample()
-            with torch.no_grad():  # the labels: what the continuous net does on these very inputs
-                target_features, _ = teacher.observe_sequence(batch["observation"], batch["prev_action"])
-                target_action = teacher.act(target_features)
-            features = student.observe_sequence(batch["observation"], batch["prev_action"])
-            loss = torch.nn.functional.mse_loss(student.act(features, quantize=False), target_action)
-            if config.hidden_weight > 0:
-                loss = loss + config.hidden_weight * torch.nn.functional.mse_loss(features, target_features)
-            optimizer.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
-            optimizer.step()
-            losses.append(loss.item())
-        wall = time.perf_counter() - t0
-        record = {"round": rnd + 1, "frames": frames, "wall_s": wall, "loss": sum(losses) / len(losses)}
-        if (rnd + 1) % config.eval_every == 0 or rnd + 1 == config.rounds:
-            record.update(evaluation_metrics(policy, platform, config.eval_episodes, config.eval_seed, device))
-            history.append(record)
-            summary = record
-        log_record(log, name, record, frames)
-        bar.set_postfix(loss=f"{record['loss']:.4f}", R=f"{summary.get('eval_R', float('nan')):.3f}")
-        if (rnd + 1) % config.checkpoint_every == 0 or rnd + 1 == config.rounds:
-            state.save(rnd + 1, student, optimizer, frames=frames, history=history, elapsed=wall,
-                       env_rng=base_env._generator.get_state(), buffer=buffer[:].clone())
-    return summary
+    recipe = _ImitationRecipe(student, teacher, config, platform, name, device)
+    settings = LoopSettings(config.rounds, config.updates_per_round, config.grad_clip, config.eval_every,
+                            config.checkpoint_every, counter="round", unit="round")
+    schedule = CosineSchedule(config.lr, config.lr_min, config.rounds * config.updates_per_round)
+    return train(recipe, student, optimizer, settings, clip_groups=[params], schedule=schedule, state=state,
+                 resume=resume, logger=make_logger(logger, run_dir / "logs", name), progress=progress).summary

@@ -26,6 +26,7 @@ from torchrl_a2.core.devices import on_device, resolve_device
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import make_policy_env
 from torchrl_a2.modules.quantization import QBN, BalancedTernaryQuantizer, QuantizedRNNModule
+from torchrl_a2.training.loop import LoopSettings, Recipe, train
 
 __all__ = ["collect_rollout_data", "load_rollout_data", "train_quantizer", "refine_codebook", "fit_balanced_ternary",
            "ternary_codes", "recursive_loss", "rollout_keys", "MAX_LISTED_CODE_WIDTH"]
@@ -95,16 +96,33 @@ def collect_rollout_data(policy, episodes: int, seed: int, platform: PlatformCon
         raise ValueError(f"episodes must be a positive int, got {episodes!r}")
     device = resolve_device(device)
     platform = platform if platform is not None else PlatformConfig()
-    known = rollout_keys(policy)
+    sources = _sources(rollout_keys(policy), keys)
     policy = on_device(policy, device)  # recorded, not trained: the caller's module stays where it is
+    data = _rollout_samples(policy, episodes, seed, platform, sources, batch_size, progress, device)
+    if path is not None:
+        if device.type != "cpu":  # a memmap lives on the CPU (and a CPU one keeps its metadata as before)
+            data = data.cpu()
+        data = data.memmap_(str(path))
+        return ReplayBuffer(storage=TensorStorage(data), batch_size=None)
+    buffer = ReplayBuffer(storage=LazyTensorStorage(data.shape[0], device=device))
+    buffer.extend(data)
+    return buffer
+
+
+def _sources(known: dict, keys: Sequence[str] | dict) -> dict:
+    """``{sample name: rollout key}`` for ``keys`` (a mapping is taken as given; names must be ``known``)."""
     if isinstance(keys, dict):
-        sources = dict(keys)
-    else:
-        unknown = [k for k in keys if k not in known]
-        if unknown:
-            raise ValueError(f"unknown sample names {unknown}: choose among {list(known)} or pass a "
-                             "{name: rollout key} mapping")
-        sources = {k: known[k] for k in keys}
+        return dict(keys)
+    unknown = [k for k in keys if k not in known]
+    if unknown:
+        raise ValueError(f"unknown sample names {unknown}: choose among {list(known)} or pass a "
+                         "{name: rollout key} mapping")
+    return {k: known[k] for k in keys}
+
+
+def _rollout_samples(policy, episodes: int, seed: int, platform: PlatformConfig, sources: dict, batch_size: int,
+                     progress: bool, device: torch.device) -> TensorDict:
+    """The flat samples ``[episodes * steps]`` of ``policy``'s deterministic episodes, in chunks of ``batch_size``."""
     steps = platform.max_steps
     chunks = []
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -117,15 +135,7 @@ def collect_rollout_data(policy, episodes: int, seed: int, platform: PlatformCon
             sample["episode"] = index // steps + i * batch_size
             sample["step"] = index % steps
             chunks.append(TensorDict(sample, batch_size=[n * steps]))
-    data = torch.cat(chunks, 0)
-    if path is not None:
-        if device.type != "cpu":  # a memmap lives on the CPU (and a CPU one keeps its metadata as before)
-            data = data.cpu()
-        data = data.memmap_(str(path))
-        return ReplayBuffer(storage=TensorStorage(data), batch_size=None)
-    buffer = ReplayBuffer(storage=LazyTensorStorage(data.shape[0], device=device))
-    buffer.extend(data)
-    return buffer
+    return torch.cat(chunks, 0)
 
 
 def load_rollout_data(path: str | Path) -> ReplayBuffer:
@@ -248,55 +258,75 @@ def train_quantizer(qbn: QBN, data, key: str, steps: int | None = None, epochs: 
         >>> train_quantizer(aq, x, "action", steps=200, lr=3e-3, progress=False) < before
         True
     """
+    _check_training(loss, steps, epochs)
+    device = resolve_device(device)
+    x = _samples(qbn, data, key).to(device)
+    qbn.to(device)
+    batch_size = min(batch_size, x.shape[0])
+    total = epochs * math.ceil(x.shape[0] / batch_size) if epochs is not None else (1000 if steps is None else steps)
+    opt = _make_optimizer(optimizer, qbn.parameters(), lr)
+    recipe = _QuantizerRecipe(qbn, x, key, batch_size, seed, loss, eta, standardize)
+    qbn.train()
+    if total > 0:
+        train(recipe, qbn, opt, LoopSettings(total, log_every=log_every, counter=None),
+              schedule=_quantizer_cosine(lr, lr_min, total), logger=logger, progress=progress)
+    qbn.eval()
+    recipe.fold_standardization()
+    mse = _reconstruction_mse(qbn, x)
+    if logger is not None:
+        logger.log_scalar(f"qbn/{key}/final_mse", mse, step=total)
+    return mse
+
+
+def _check_training(loss: str, steps: int | None, epochs: int | None) -> None:
+    """Refuses what :func:`train_quantizer` cannot train with: an unknown loss, or both steps and epochs."""
     if loss not in ("mse", "recursive"):
         raise ValueError(f"loss must be 'mse' or 'recursive', got {loss!r}")
     if steps is not None and epochs is not None:
         raise ValueError("pass steps or epochs, not both")
-    device = resolve_device(device)
-    x = _samples(qbn, data, key).to(device)
-    qbn.to(device)
-    n = x.shape[0]
-    batch_size = min(batch_size, n)
-    per_epoch = math.ceil(n / batch_size)
-    total = epochs * per_epoch if epochs is not None else (steps if steps is not None else 1000)
-    opt = _make_optimizer(optimizer, qbn.parameters(), lr)
-    generator = torch.Generator().manual_seed(seed)
-    raw, model = x, qbn
-    if standardize:
-        mean, std = x.mean(0), x.std(0).clamp_min(1e-6)
-        x, model = (x - mean) / std, _StandardizedQBN(qbn, mean, std)
-        qbn.fold_standardization(mean, std, inverse=True)  # a QBN reads raw values; train it in these units
-    qbn.train()
-    order = torch.empty(0, dtype=torch.long)
-    bar = tqdm(range(total), desc=f"train {qbn.role} QBN", disable=not progress)
-    for step in bar:
-        pos = step % per_epoch
+
+
+def _quantizer_cosine(lr: float, lr_min: float | None, total: int) -> Callable[[int], float] | None:
+    """:func:`train_quantizer`'s rate at each step: a cosine from ``lr`` to ``lr_min`` (None: no schedule)."""
+    if lr_min is None:
+        return None
+    # common.cosine_lr's formula with another operation order: switching to it moves the rate by 1e-19
+    # and the shipped quantizers would no longer retrain bit for bit.
+    return lambda step: lr_min + 0.5 * (lr - lr_min) * (1 + math.cos(math.pi * step / total))
+
+
+class _QuantizerRecipe(Recipe):
+    """A QBN's reconstruction of shuffled minibatches, a new order each pass over the samples; with
+    ``standardize``, in standardized units until :meth:`fold_standardization` (see :func:`train_quantizer`)."""
+
+    def __init__(self, qbn: QBN, x: torch.Tensor, key: str, batch_size: int, seed: int, loss: str, eta: float,
+                 standardize: bool):
+        self.qbn, self.model, self.x, self.batch_size, self.kind, self.eta = qbn, qbn, x, batch_size, loss, eta
+        self.name, self.desc, self.per_epoch = f"qbn/{key}", f"train {qbn.role} QBN", math.ceil(x.shape[0] / batch_size)
+        self.generator, self.order = torch.Generator().manual_seed(seed), torch.empty(0, dtype=torch.long)
+        self.scale = (x.mean(0), x.std(0).clamp_min(1e-6)) if standardize else None
+        if self.scale is not None:
+            self.x, self.model = (x - self.scale[0]) / self.scale[1], _StandardizedQBN(qbn, *self.scale)
+            qbn.fold_standardization(*self.scale, inverse=True)  # a QBN reads raw values; train it in these units
+
+    def collect(self, iteration: int) -> torch.Tensor:
+        pos = iteration % self.per_epoch
         if pos == 0:
-            order = torch.randperm(n, generator=generator).to(device)
-        if lr_min is not None:
-            # common.cosine_lr's formula with another operation order: switching to it moves the
-            # rate by 1e-19 and the shipped quantizers would no longer retrain bit for bit.
-            for group in opt.param_groups:
-                group["lr"] = lr_min + 0.5 * (lr - lr_min) * (1 + math.cos(math.pi * step / total))
-        batch = x[order[pos * batch_size:(pos + 1) * batch_size]]
-        if loss == "recursive":
-            value = recursive_loss(model, batch, eta)
-        else:
-            value = torch.nn.functional.mse_loss(model(batch)[0], batch)
-        opt.zero_grad()
-        value.backward()
-        opt.step()
-        if logger is not None and (step % log_every == 0 or step == total - 1):
-            logger.log_scalar(f"qbn/{key}/loss", value.item(), step=step)
-        if step % log_every == 0:
-            bar.set_postfix(loss=f"{value.item():.3g}")
-    qbn.eval()
-    if standardize:
-        qbn.fold_standardization(mean, std)
-    mse = _reconstruction_mse(qbn, raw)
-    if logger is not None:
-        logger.log_scalar(f"qbn/{key}/final_mse", mse, step=total)
-    return mse
+            self.order = torch.randperm(self.x.shape[0], generator=self.generator).to(self.x.device)
+        return self.x[self.order[pos * self.batch_size:(pos + 1) * self.batch_size]]
+
+    def loss(self, batch, iteration: int, update: int) -> torch.Tensor:
+        if self.kind == "recursive":
+            return recursive_loss(self.model, batch, self.eta)
+        return torch.nn.functional.mse_loss(self.model(batch)[0], batch)
+
+    def postfix(self, record: dict, summary: dict) -> dict:
+        return {"loss": f"{record['loss']:.3g}"}
+
+    def fold_standardization(self) -> None:
+        """Folds the standardization back into the QBN, which then reads (and writes) raw values."""
+        if self.scale is not None:
+            self.qbn.fold_standardization(*self.scale)
 
 
 #: The widest code :func:`refine_codebook` lists all codes of (``3**10``): AQ-sized codes, not OQ/HQ ones.
@@ -362,12 +392,7 @@ def refine_codebook(qbn: QBN, data, key: str, rounds: int = 10, steps: int = 200
         >>> refine_codebook(aq, x, "action", rounds=3, steps=300, progress=False) < st
         True
     """
-    _require_trained_kind(qbn)
-    if qbn.code_width > MAX_LISTED_CODE_WIDTH:
-        raise ValueError(f"refine_codebook lists all 3**{qbn.code_width} codes of the {qbn.role} quantizer; "
-                         f"it is meant for code widths up to {MAX_LISTED_CODE_WIDTH} (AQ), not {qbn.code_width}")
-    if not isinstance(rounds, int) or rounds < 1 or not isinstance(steps, int) or steps < 1:
-        raise ValueError(f"rounds and steps must be positive ints, got {rounds!r} and {steps!r}")
+    _check_refinable(qbn, rounds, steps)
     device = resolve_device(device)
     x = _samples(qbn, data, key).to(device)
     qbn.to(device)
@@ -376,28 +401,55 @@ def refine_codebook(qbn: QBN, data, key: str, rounds: int = 10, steps: int = 200
     batch_size = min(batch_size, x.shape[0])
 
     def fit(module, inputs, targets):
-        opt = torch.optim.Adam(module.parameters(), lr=lr)
-        for _ in range(steps):
-            i = torch.randint(x.shape[0], (batch_size,), generator=generator).to(device)
-            loss = torch.nn.functional.mse_loss(module(inputs[i]), targets[i])
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
+        train(_RegressionRecipe(module, inputs, targets, batch_size, generator), module,
+              torch.optim.Adam(module.parameters(), lr=lr), LoopSettings(1, updates=steps, counter=None),
+              progress=False)
 
     qbn.train()
     value = float("nan")
     bar = tqdm(range(rounds), desc=f"refine {qbn.role} codebook", disable=not progress)
     for r in bar:
-        with torch.no_grad():
-            code = torch.cat([qbn.encode(c) for c in x.split(4096)])
-        fit(qbn.decoder, code, x)
-        with torch.no_grad():
-            book = qbn.decode(codes)
-            nearest = codes[torch.cat([torch.cdist(c, book).argmin(-1) for c in x.split(4096)])]
-        fit(qbn.encoder, x, nearest)
-        value = _reconstruction_mse(qbn, x)
+        value = _lloyd_round(qbn, x, codes, fit)
         bar.set_postfix(mse=f"{value:.3g}")
         if logger is not None:
             logger.log_scalar(f"qbn/{key}/refine_mse", value, step=r)
     qbn.eval()
     return value
+
+
+def _check_refinable(qbn: QBN, rounds: int, steps: int) -> None:
+    """Refuses what :func:`refine_codebook` cannot refine: another kind, too wide a code, bad counts."""
+    _require_trained_kind(qbn)
+    if qbn.code_width > MAX_LISTED_CODE_WIDTH:
+        raise ValueError(f"refine_codebook lists all 3**{qbn.code_width} codes of the {qbn.role} quantizer; "
+                         f"it is meant for code widths up to {MAX_LISTED_CODE_WIDTH} (AQ), not {qbn.code_width}")
+    if not isinstance(rounds, int) or rounds < 1 or not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"rounds and steps must be positive ints, got {rounds!r} and {steps!r}")
+
+
+def _lloyd_round(qbn: QBN, x: torch.Tensor, codes: torch.Tensor, fit) -> float:
+    """One round of :func:`refine_codebook`: the decoder fitted to the samples' codes, then the encoder
+    to their nearest codes; returns the reconstruction MSE after it."""
+    with torch.no_grad():
+        code = torch.cat([qbn.encode(c) for c in x.split(4096)])
+    fit(qbn.decoder, code, x)
+    with torch.no_grad():
+        book = qbn.decode(codes)
+        nearest = codes[torch.cat([torch.cdist(c, book).argmin(-1) for c in x.split(4096)])]
+    fit(qbn.encoder, x, nearest)
+    return _reconstruction_mse(qbn, x)
+
+
+class _RegressionRecipe(Recipe):
+    """``module(inputs[i])`` regressed on ``targets[i]`` (squared error), minibatches ``i`` drawn with replacement."""
+
+    name = "qbn/refine"
+
+    def __init__(self, module, inputs: torch.Tensor, targets: torch.Tensor, batch_size: int,
+                 generator: torch.Generator):
+        self.module, self.inputs, self.targets = module, inputs, targets
+        self.batch_size, self.generator = batch_size, generator
+
+    def loss(self, data, iteration: int, update: int) -> torch.Tensor:
+        i = torch.randint(self.inputs.shape[0], (self.batch_size,), generator=self.generator).to(self.inputs.device)
+        return torch.nn.functional.mse_loss(self.module(self.inputs[i]), self.targets[i])

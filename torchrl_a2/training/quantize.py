@@ -15,7 +15,7 @@ from torchrl_a2.core.artifacts import atomic_write_json
 from torchrl_a2.core.devices import resolve_device
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 from torchrl_a2.evaluation import evaluate
-from torchrl_a2.modules import load_dobnet
+from torchrl_a2.modules import DOBNet, load_dobnet
 from torchrl_a2.modules.quantization import (QBN, BalancedTernaryQuantizer, Quantizer, action_quantizer,
                                              hidden_quantizer, load_quantizer, observation_quantizer, save_quantizer)
 from torchrl_a2.presets import check_int_options, config_from_section
@@ -169,7 +169,7 @@ def _qbn_artifact(path: Path, make: callable, kind: str, code_width: int, device
         return qbn, mse
     qbn, mse = make()
     save_quantizer(path, qbn, train_mse=mse)
-    return qbn.to(resolve_device(device)), mse
+    return qbn.to(device), mse
 
 
 def train_qbn_on(path: Path, make: callable, data, key: str, cfg: QuantizeConfig, seed: int = 0, progress: bool = True,
@@ -214,7 +214,7 @@ def _train_hidden_quantizer(qnet: QuantizedDOBNet, cfg: QuantizeConfig, loss: st
     cells = tuple(cfg.hidden_cells)
     # Initialised on the CPU (the same weights on every device), then moved where the loop runs.
     hq = hidden_quantizer(qnet.net.config.hidden_size, cfg.hidden_code, encoder_cells=cells,
-                          decoder_cells=cells[::-1], seed=cfg.seed).to(resolve_device(device))
+                          decoder_cells=cells[::-1], seed=cfg.seed).to(device)
     data = closed_loop_hidden(qnet, cfg.hidden_episodes, cfg.collect_seed + 1, platform, device)
     mse = 0.0
     for r in range(cfg.hidden_rounds):
@@ -269,7 +269,7 @@ def _finetune(qnet: QuantizedDOBNet, out_dir: Path, plan, platform: PlatformConf
     """Finetunes a quantized net in place, stage by stage of a :func:`_finetune_plan`: ``imitate``
     (DAgger on the continuous ``teacher``), ``backprop`` (through the dynamics) or ``a2c``/``ppo``,
     on ``device`` (``qnet`` is moved there in place)."""
-    qnet.to(resolve_device(device))  # before its parameters are listed and its graphs built
+    qnet.to(device)  # before its parameters are listed and its graphs built
     for name, method, config, extra in plan:
         if method == "imitate":
             imitate(qnet, teacher, out_dir, config, platform, logger=logger, progress=progress, name=name,
@@ -337,88 +337,164 @@ def quantize_dobnet(checkpoint, out_dir, config: dict, logger: str | None = "csv
             ``auto``, ``cuda[:N]``); CPU results are unchanged. Every file written holds CPU tensors,
             so a run's artifacts do not depend on where it ran (and a CPU run resumes a GPU one).
     """
-    device = resolve_device(device)
+    run, net, plans = _start_quantize(checkpoint, out_dir, config, logger, progress, resolve_device(device))
+    if "continuous" not in run.metrics:
+        run.note("continuous", run.summary(net.policy))
+    qnet = _oq_aq_net(run, net, plans["finetune"])
+    hidden = _hidden_quantizers(run, qnet)
+    choice = _choose_hidden_quantizer(run, hidden)
+    full = qnet.with_hidden(hidden[choice])
+    if run.cfg.finetune_full:
+        full = _finetune_full(run, full, plans["finetune_full"], choice)
+    save_quantized(run.out_dir / "quantized_dobnet.pt", full, metrics=run.metrics, recipe=run.cfg.to_dict(),
+                   source_checkpoint=str(checkpoint))
+    return run.metrics
+
+
+@dataclass(frozen=True)
+class _QuantizeRun:
+    """What the sub-steps of :func:`quantize_dobnet` share, and the metrics measured so far (read
+    back from ``quantize_metrics.json``: a resumed run skips what they hold)."""
+
+    out_dir: Path
+    cfg: QuantizeConfig
+    platform: PlatformConfig
+    logger: str | None  # the kind of logger, for the finetunings (each makes its own)
+    log: object  # the quantize stage's own logger, for the quantizers' training
+    progress: bool
+    device: torch.device
+    teacher: DOBNet
+    metrics: dict = field(init=False)
+
+    def __post_init__(self):
+        path = self.metrics_path
+        object.__setattr__(self, "metrics", json.loads(path.read_text()) if path.exists() else {})
+
+    @property
+    def metrics_path(self) -> Path:
+        return self.out_dir / "quantize_metrics.json"
+
+    def note(self, key: str, value) -> None:
+        """Records ``metrics[key]``, the file rewritten at once: an interrupted run keeps what it measured."""
+        self.metrics[key] = value
+        atomic_write_json(self.metrics_path, self.metrics)
+
+    def summary(self, policy) -> dict:
+        return _summary(policy, self.platform, self.cfg, self.device)
+
+    def finetune(self, qnet: QuantizedDOBNet, plan) -> None:
+        _finetune(qnet, self.out_dir, plan, self.platform, self.logger, self.progress, self.teacher, self.device)
+
+
+def _start_quantize(checkpoint, out_dir, config: dict, logger, progress: bool, device):
+    """``(run, net, plans)``: the run's settings and metrics so far, the DOB-net to quantize and the
+    finetuning plans, every option checked before anything is trained."""
     out_dir = Path(out_dir)
     cfg = resolve_quantize_config(config)
-    kinds = cfg.hidden_quantizers
-    plans = {name: _finetune_plan(getattr(cfg, name), name) if getattr(cfg, name) else None for name in ("finetune", "finetune_full")}
+    plans = {name: _finetune_plan(getattr(cfg, name), name) if getattr(cfg, name) else None
+             for name in ("finetune", "finetune_full")}
     out_dir.mkdir(parents=True, exist_ok=True)
     platform = PlatformConfig.from_dict(config.get("platform", {}))
     log = make_logger(logger, out_dir / "logs", "quantize")
     net, _ = load_dobnet(checkpoint, device=device)
     # The continuous net the finetunings imitate; ``net`` is finetuned in place.
     teacher, _ = load_dobnet(checkpoint, device=device)
+    _check_fitted_widths(cfg, net.config.hidden_size)
+    return _QuantizeRun(out_dir, cfg, platform, logger, log, progress, device, teacher), net, plans
+
+
+def _check_fitted_widths(cfg: QuantizeConfig, hidden_size: int) -> None:
+    """Refuses a balanced-ternary code wider than the quantizer can fit (``max_digits`` per feature),
+    before any training: the widths depend on the DOB-net's size, unknown to the config."""
     fitted = [(role, width, code) for role, width, code, used in (
         ("observation", 6, "observation_code", cfg.observation_quantizer == "balanced_ternary"),
-        ("hidden", net.config.hidden_size, "hidden_code", "balanced_ternary" in kinds)) if used]
-    for role, width, code in fitted:  # before any training: a fitted code has at most max_digits per feature
+        ("hidden", hidden_size, "hidden_code", "balanced_ternary" in cfg.hidden_quantizers)) if used]
+    for role, width, code in fitted:
         if not isinstance(getattr(cfg, code), int) or not 1 <= getattr(cfg, code) <= BalancedTernaryQuantizer.max_digits * width:
             raise ValueError(f"quantize.{code} must be an int in [1, {BalancedTernaryQuantizer.max_digits * width}] for the "
                              f"balanced-ternary {role} quantizer ({BalancedTernaryQuantizer.max_digits} digits for each of "
                              f"{width} features), got {getattr(cfg, code)!r}")
-    metrics_path = out_dir / "quantize_metrics.json"
-    metrics = json.loads(metrics_path.read_text()) if metrics_path.exists() else {}
 
-    def note(key, value):
-        metrics[key] = value
-        atomic_write_json(metrics_path, metrics)
 
-    if "continuous" not in metrics:
-        note("continuous", _summary(net.policy, platform, cfg, device))
-    # Step two: observations and actions of the continuous net, then OQ and AQ.
-    finetuned_path = out_dir / "finetuned_oq_aq.pt"
+def _oq_aq_net(run: _QuantizeRun, net, plan) -> QuantizedDOBNet:
+    """Steps two and three: OQ and AQ inserted into ``net``, the quantized net finetuned and saved
+    as ``finetuned_oq_aq.pt``; reloaded from there (its quantizers checked) when it exists."""
+    cfg, finetuned_path = run.cfg, run.out_dir / "finetuned_oq_aq.pt"
     if not finetuned_path.exists():
-        # Recorded only when a quantizer is still to train (a resumed run reloads both).
-        data = None if (out_dir / "oq.pt").exists() and (out_dir / "aq.pt").exists() else collect_rollout_data(
-            net.policy, cfg.collect_episodes, cfg.collect_seed, platform, keys=("observation", "action"),
-            progress=progress, device=device)
-        if cfg.observation_quantizer == "balanced_ternary":
-            oq, oq_mse = _qbn_artifact(out_dir / "oq.pt", lambda: fit_balanced_ternary(
-                data, "observation", cfg.observation_code, "observation"), "balanced_ternary",
-                cfg.observation_code, device)
-        else:
-            oq, oq_mse = train_qbn_on(out_dir / "oq.pt", lambda: observation_quantizer(6, cfg.observation_code,
-                                      seed=cfg.seed), data, "observation", cfg, seed=cfg.seed,
-                                      progress=progress, logger=log, device=device)
-        aq, aq_mse = train_qbn_on(out_dir / "aq.pt", lambda: make_action_quantizer(cfg), data, "action", cfg,
-                                  seed=cfg.seed, progress=progress, logger=log,
-                                  refine_rounds=cfg.action_refine_rounds, device=device)
-        note("train_mse", {"observation": oq_mse, "action": aq_mse})
-        qnet = QuantizedDOBNet(net, oq, aq)
-        if "inserted_oq_aq" not in metrics:
-            note("inserted_oq_aq", _summary(qnet.policy, platform, cfg, device))
+        qnet = QuantizedDOBNet(net, *_observation_and_action_quantizers(run, net))
+        if "inserted_oq_aq" not in run.metrics:
+            run.note("inserted_oq_aq", run.summary(qnet.policy))
         # Step three: finetune the whole quantized net (straight-through gradients through rounding).
-        _finetune(qnet, out_dir, plans["finetune"], platform, logger, progress, teacher, device)
+        run.finetune(qnet, plan)
         save_quantized(finetuned_path, qnet)
-    qnet, _ = load_quantized(finetuned_path, device)
+    qnet, _ = load_quantized(finetuned_path, run.device)
     _check_quantizer(qnet.oq, cfg.observation_quantizer, cfg.observation_code, finetuned_path)
     _check_quantizer(qnet.aq, "qbn", cfg.action_code, finetuned_path)
-    if "finetuned_oq_aq" not in metrics:
-        note("finetuned_oq_aq", _summary(qnet.policy, platform, cfg, device))
-    # Step four: hidden states of the finetuned quantized net, then each HQ kind, inserted as-is.
-    hidden = {}
-    for kind in kinds:
-        hq, mse = _qbn_artifact(out_dir / f"hq_{kind}.pt",
-                                lambda: _make_hidden_quantizer(qnet, cfg, kind, platform, progress, log, device),
-                                "balanced_ternary" if kind == "balanced_ternary" else "qbn", cfg.hidden_code, device)
+    if "finetuned_oq_aq" not in run.metrics:
+        run.note("finetuned_oq_aq", run.summary(qnet.policy))
+    return qnet
+
+
+def _observation_and_action_quantizers(run: _QuantizeRun, net) -> tuple[Quantizer, QBN]:
+    """Step two: OQ and AQ on the continuous net's observations and actions (each reloaded when saved)."""
+    cfg, out_dir, device = run.cfg, run.out_dir, run.device
+    # Recorded only when a quantizer is still to train (a resumed run reloads both).
+    data = None if (out_dir / "oq.pt").exists() and (out_dir / "aq.pt").exists() else collect_rollout_data(
+        net.policy, cfg.collect_episodes, cfg.collect_seed, run.platform, keys=("observation", "action"),
+        progress=run.progress, device=device)
+    if cfg.observation_quantizer == "balanced_ternary":
+        oq, oq_mse = _qbn_artifact(out_dir / "oq.pt", lambda: fit_balanced_ternary(
+            data, "observation", cfg.observation_code, "observation"), "balanced_ternary",
+            cfg.observation_code, device)
+    else:
+        oq, oq_mse = train_qbn_on(out_dir / "oq.pt", lambda: observation_quantizer(6, cfg.observation_code,
+                                  seed=cfg.seed), data, "observation", cfg, seed=cfg.seed,
+                                  progress=run.progress, logger=run.log, device=device)
+    aq, aq_mse = train_qbn_on(out_dir / "aq.pt", lambda: make_action_quantizer(cfg), data, "action", cfg,
+                              seed=cfg.seed, progress=run.progress, logger=run.log,
+                              refine_rounds=cfg.action_refine_rounds, device=device)
+    run.note("train_mse", {"observation": oq_mse, "action": aq_mse})
+    return oq, aq
+
+
+def _saved_kind(hidden_kind: str) -> str:
+    """The quantizer kind an HQ of ``hidden_kind`` is saved as: the trained ones are QBNs."""
+    return "balanced_ternary" if hidden_kind == "balanced_ternary" else "qbn"
+
+
+def _hidden_quantizers(run: _QuantizeRun, qnet: QuantizedDOBNet) -> dict[str, Quantizer]:
+    """Step four: each HQ kind made on the finetuned quantized net (reloaded when saved) and
+    measured inserted as-is, by kind."""
+    cfg, hidden = run.cfg, {}
+    for kind in cfg.hidden_quantizers:
+        hq, mse = _qbn_artifact(run.out_dir / f"hq_{kind}.pt",
+                                lambda: _make_hidden_quantizer(qnet, cfg, kind, run.platform, run.progress, run.log,
+                                                               run.device),
+                                _saved_kind(kind), cfg.hidden_code, run.device)
         hidden[kind] = hq
-        if f"full_{kind}" not in metrics:
-            note(f"full_{kind}", {**_summary(qnet.with_hidden(hq).policy, platform, cfg, device), "train_mse": mse})
-    choice = cfg.hidden_quantizer
+        if f"full_{kind}" not in run.metrics:
+            run.note(f"full_{kind}", {**run.summary(qnet.with_hidden(hq).policy), "train_mse": mse})
+    return hidden
+
+
+def _choose_hidden_quantizer(run: _QuantizeRun, hidden: dict) -> str:
+    """The HQ kind the net keeps: the config's, or for ``"best"`` the lowest validation R as-is."""
+    choice = run.cfg.hidden_quantizer
     if choice == "best":
-        choice = min(hidden, key=lambda k: metrics[f"full_{k}"]["R"])
-    note("hidden_quantizer_used", choice)
-    full = qnet.with_hidden(hidden[choice])
-    if cfg.finetune_full:
-        full_path = out_dir / "finetuned_full.pt"
-        if not full_path.exists():
-            _finetune(full, out_dir, plans["finetune_full"], platform, logger, progress, teacher, device)
-            save_quantized(full_path, full)
-        full, _ = load_quantized(full_path, device)
-        _check_quantizer(full.hq, "balanced_ternary" if choice == "balanced_ternary" else "qbn", cfg.hidden_code,
-                         full_path)
-        if "full_finetuned" not in metrics:
-            note("full_finetuned", _summary(full.policy, platform, cfg, device))
-    save_quantized(out_dir / "quantized_dobnet.pt", full, metrics=metrics, recipe=cfg.to_dict(),
-                   source_checkpoint=str(checkpoint))
-    return metrics
+        choice = min(hidden, key=lambda k: run.metrics[f"full_{k}"]["R"])
+    run.note("hidden_quantizer_used", choice)
+    return choice
+
+
+def _finetune_full(run: _QuantizeRun, full: QuantizedDOBNet, plan, choice: str) -> QuantizedDOBNet:
+    """The fully quantized net finetuned and saved as ``finetuned_full.pt``; reloaded from there (its
+    HQ checked against the ``choice`` of kind) when it exists."""
+    full_path = run.out_dir / "finetuned_full.pt"
+    if not full_path.exists():
+        run.finetune(full, plan)
+        save_quantized(full_path, full)
+    full, _ = load_quantized(full_path, run.device)
+    _check_quantizer(full.hq, _saved_kind(choice), run.cfg.hidden_code, full_path)
+    if "full_finetuned" not in run.metrics:
+        run.note("full_finetuned", run.summary(full.policy))
+    return full
