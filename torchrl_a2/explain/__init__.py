@@ -14,7 +14,9 @@ from __future__ import annotations
 import time
 from dataclasses import asdict, dataclass, field, replace
 
+import numpy as np
 import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules.utils import get_primers_from_module
 from tqdm.auto import tqdm
 
@@ -26,7 +28,7 @@ from torchrl_a2.modules import BalancedTernaryQuantizer
 from torchrl_a2.modules.moore_net import MooreMachineNet, MooreMachineNetConfig
 
 from .complete import complete_machine, minimize_complete
-from .envs import EnvInterface, ExplainInputError, policy_env, read_env, rollout_episodes
+from .envs import EnvInterface, ExplainInputError, check_actions, policy_env, read_env, rollout_episodes
 from .explanation import Explanation
 from .fidelity import machine_fidelity
 from .imitate import ImitationConfig, imitate_policy
@@ -118,11 +120,23 @@ class ExplainConfig:
         return asdict(self)
 
 
-def _check_policy(policy, iface: EnvInterface) -> bool:
-    """Refuses a policy that does not write the env's action; True when it has a recurrent state."""
+def _check_policy(policy, env, iface: EnvInterface) -> bool:
+    """Refuses a policy that does not write the env's action, or whose first action has another
+    shape than the env's spec or is NaN (one reset and one policy call, before any rollout); True
+    when it has a recurrent state."""
     out_keys = list(getattr(policy, "out_keys", []))
     if iface.action_key not in out_keys:
         raise ExplainInputError(f"the policy writes {out_keys}, not the env's action key {iface.action_key!r}")
+    run_env = policy_env(env, policy)
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        action = policy(run_env.reset()).get(iface.action_key)
+    spec = env.full_action_spec[iface.action_key]
+    want = spec.shape[len(env.batch_size):]
+    got = action.shape[len(env.batch_size):]
+    if got != want:
+        raise ExplainInputError(f"the policy's {iface.action_key!r} has shape {list(got)} a step, the env's "
+                                f"{type(spec).__name__} action spec {list(want)} ({iface.actions.kind} action)")
+    check_actions(action, iface.action_key)
     return get_primers_from_module(policy, warn=False) is not None
 
 
@@ -141,6 +155,7 @@ def _fit_observation_code(policy, env, iface: EnvInterface, config: ExplainConfi
     # the config's counts are multiples of the env's batch already (_round_to_batch)
     td = rollout_episodes(policy_env(env, policy), policy, config.imitation.episodes_per_round, config.seed,
                           config.max_steps)
+    check_actions(td[iface.action_key][td["valid"]], iface.action_key)  # before the env's observations are blamed
     obs = td[iface.observation_key][td["valid"]].to(torch.float32)
     if not bool(torch.isfinite(obs).all()):
         raise ExplainInputError(f"the env's {iface.observation_key!r} holds NaN or infinite values")
@@ -155,7 +170,7 @@ def train_machine_net(policy, env, config: ExplainConfig | None = None, progress
     of a round's steps; the best is kept. Deterministic for a seed; the global RNG is left as it was."""
     config = config if config is not None else ExplainConfig()
     iface = read_env(env, config.observation_key, config.action_levels)
-    _check_policy(policy, iface)
+    _check_policy(policy, env, iface)
     config = _round_to_batch(config, iface.batch)
     oq = _fit_observation_code(policy, env, iface, config)
     best = None
@@ -218,7 +233,7 @@ def extract_path(source: CodeSource, where, config: ExplainConfig, records=None,
 def _machine_net_source(policy, env, config: ExplainConfig, machine_net, progress, timing: dict):
     """The ``machine_net`` route's source: ``machine_net``, or one trained to imitate ``policy``."""
     iface = read_env(env, config.observation_key, config.action_levels)
-    _check_policy(policy, iface)
+    _check_policy(policy, env, iface)
     history = []
     t = time.perf_counter()
     if machine_net is None:
@@ -278,6 +293,8 @@ def _summary(config, env, policy, source, path, recurrent, history, timing) -> d
     mmn, reduced, key = path["recorded"], path["reduced"], path["key"]
     steps = recorded_steps(mmn)
     warning = tree_warning(int(mmn.n_states), steps, int(reduced.n_states))
+    actions = int(np.unique(reduced.group_action).size)
+    warnings = [w for w in (warning, _memoryless_warning(recurrent, int(reduced.n_states), actions)) if w]
     cycles = analyse_cycles(key)
     note = getattr(source, "note", None) or (
         "a Moore machine network trained by DAgger to imitate the policy; its codes are its own" if history
@@ -285,7 +302,8 @@ def _summary(config, env, policy, source, path, recurrent, history, timing) -> d
     where = "the platform's fixed-seed episodes" if isinstance(env, PlatformConfig) else type(env).__name__
     return {
         "policy": type(policy).__name__, "env": where, "route": source.route, "route_note": note, "source": source.label,
-        "memoryless": not recurrent, "recorded_episodes": config.episodes, "threshold": config.threshold,
+        "memoryless": not recurrent, "actions_emitted": actions, "recorded_episodes": config.episodes,
+        "threshold": config.threshold,
         "fidelity_episodes": config.fidelity_episodes,
         "key_episodes": config.key_episodes, "cyclic_episodes": int(cycles.n_cyclic),
         "sizes": {"recorded_steps": steps, "raw_states": int(mmn.n_states), "raw_observations": int(mmn.n_observations),
@@ -293,8 +311,18 @@ def _summary(config, env, policy, source, path, recurrent, history, timing) -> d
                   "proven_minimal": bool(reduced.proven_minimal), "observation_groups": int(reduced.n_observations),
                   "key_states": len(key.key_states), "verified": bool(path["verification"].ok)},
         "completion": path["completion"], "imitation": history, "timing": timing,
-        "warnings": [warning] if warning else [], "config": _jsonable(config.to_dict()),
+        "warnings": warnings, "config": _jsonable(config.to_dict()),
     }
+
+
+def _memoryless_warning(recurrent: bool, states: int, actions: int) -> str | None:
+    # a memoryless policy's exact machine has one state per action it emits: more states are a
+    # memory the machine network learned and the policy has not
+    if recurrent or states <= actions:
+        return None
+    return (f"the policy has no recurrent state, yet its machine has {states} states for {actions} actions: the "
+            "machine network imitates it with a memory it does not have (train it longer: more imitation rounds "
+            "or updates)")
 
 
 def _jsonable(d):

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict
-from torchrl.data import Bounded, Categorical, OneHot
+from torchrl.data import Binary, Bounded, Categorical, Composite, MultiCategorical, MultiOneHot, OneHot
 from torchrl.envs import Compose, EnvBase, InitTracker, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules.utils import get_primers_from_module
@@ -18,7 +18,8 @@ from torchrl.modules.utils import get_primers_from_module
 from torchrl_a2.errors import A2Error
 from torchrl_a2.modules.moore_net import ActionLevels
 
-__all__ = ["ExplainInputError", "EnvInterface", "read_env", "policy_env", "rollout_episodes", "valid_steps"]
+__all__ = ["ExplainInputError", "EnvInterface", "read_env", "check_actions", "policy_env", "rollout_episodes",
+           "valid_steps"]
 
 
 class ExplainInputError(A2Error, ValueError):
@@ -36,23 +37,37 @@ class EnvInterface:
     batch: int
 
 
+FLATTEN_HINT = ("flatten a Dict observation's entries into one float vector first (e.g. torchrl's "
+                "CatTensors(in_keys=[...], out_key='observation')) and an image into features")
+
+
 def _vector_observation(env: EnvBase, observation_key: str | None) -> tuple[str, int]:
     spec = env.observation_spec
     keys = [k for k in spec.keys(True, True) if not (isinstance(k, tuple) and k[0] == "next")]
     if observation_key is None:
-        if "observation" not in keys:
-            raise ExplainInputError(f"the env has no 'observation' entry (it has {keys}); pass observation_key=")
+        if "observation" not in spec.keys():
+            raise ExplainInputError(f"the env has no 'observation' entry (it has {keys}): pass observation_key= "
+                                    f"naming its float vector observation, or {FLATTEN_HINT}")
         observation_key = "observation"
-    if observation_key not in keys:
+    if observation_key not in spec.keys(True):
         raise ExplainInputError(f"the env has no observation entry {observation_key!r} (it has {keys})")
     leaf = spec[observation_key]
+    if isinstance(leaf, Composite):  # a gymnasium Dict space, or a nested observation
+        raise ExplainInputError(f"observation {observation_key!r} is a Dict (Composite) of "
+                                f"{list(leaf.keys(True, True))}: only one float vector observation [*batch, D] is "
+                                f"supported; {FLATTEN_HINT}")
     shape = leaf.shape[len(env.batch_size):]
     if len(shape) != 1 or not leaf.dtype.is_floating_point:
         raise ExplainInputError(
             f"observation {observation_key!r} has shape {list(shape)} and dtype {leaf.dtype}: only a float vector "
-            "observation [*batch, D] is supported (flatten images or Dict observations into one vector first, "
-            "e.g. with torchrl's CatTensors or FlattenObservation)")
+            f"observation [*batch, D] is supported ({FLATTEN_HINT}, e.g. with FlattenObservation)")
     return observation_key, int(shape[0])
+
+
+#: Discrete specs that subclass the supported ones but hold several choices per step.
+_MULTI = (MultiOneHot, MultiCategorical, Binary)
+SUPPORTED_ACTIONS = ("supported are one-hot and categorical discrete actions (one choice of n >= 2 a step: a "
+                     "one-hot of shape [n] or a categorical of shape []) and bounded float (Box) vector actions")
 
 
 def _action_levels(env: EnvBase, levels: int) -> tuple[str, ActionLevels]:
@@ -61,18 +76,26 @@ def _action_levels(env: EnvBase, levels: int) -> tuple[str, ActionLevels]:
         raise ExplainInputError(f"the env has {len(keys)} action entries {keys}; one action entry is supported")
     key = keys[0]
     spec = env.full_action_spec[key]
-    if isinstance(spec, OneHot):
-        return key, ActionLevels("one_hot", n=int(spec.shape[-1]))
-    if isinstance(spec, Categorical):
-        return key, ActionLevels("categorical", n=int(spec.n))
-    if isinstance(spec, Bounded) and spec.dtype.is_floating_point:
-        low, high = spec.space.low, spec.space.high
-        low, high = low.reshape(-1, low.shape[-1])[0], high.reshape(-1, high.shape[-1])[0]
-        if not bool(torch.isfinite(low).all() and torch.isfinite(high).all()):
-            raise ExplainInputError(f"action {key!r} is a Box with infinite bounds: bound it (e.g. ClipTransform)")
-        return key, ActionLevels.box(low, high, levels)
-    raise ExplainInputError(f"action {key!r} has a spec of type {type(spec).__name__}: supported are one-hot and "
-                            "categorical discrete actions and bounded float (Box) actions")
+    shape = list(spec.shape[len(env.batch_size):])
+    what = f"action {key!r} has a spec {type(spec).__name__} of shape {shape}"
+    if isinstance(spec, _MULTI):
+        raise ExplainInputError(f"{what}: several discrete choices a step cannot be quantized; {SUPPORTED_ACTIONS}")
+    try:
+        if isinstance(spec, OneHot) and len(shape) == 1:
+            return key, ActionLevels("one_hot", n=int(shape[0]))
+        if isinstance(spec, Categorical) and not shape:  # one int a step (the machine net writes no [1] axis)
+            return key, ActionLevels("categorical", n=int(spec.n))
+        if isinstance(spec, Bounded) and spec.dtype.is_floating_point and len(shape) == 1:
+            low, high = spec.space.low, spec.space.high
+            low, high = low.reshape(-1, low.shape[-1])[0], high.reshape(-1, high.shape[-1])[0]
+            if not bool(torch.isfinite(low).all() and torch.isfinite(high).all()):
+                raise ExplainInputError(f"action {key!r} is a Box with infinite bounds: bound it (e.g. ClipTransform)")
+            return key, ActionLevels.box(low, high, levels)
+    except ExplainInputError:
+        raise
+    except ValueError as err:  # ActionLevels' own check: fewer than 2 choices, or a Box with low >= high
+        raise ExplainInputError(f"{what} that cannot be quantized: {err}") from err
+    raise ExplainInputError(f"{what}: {SUPPORTED_ACTIONS}")
 
 
 def read_env(env: EnvBase, observation_key: str | None = None, action_levels: int = 9) -> EnvInterface:
@@ -82,6 +105,14 @@ def read_env(env: EnvBase, observation_key: str | None = None, action_levels: in
     obs_key, size = _vector_observation(env, observation_key)
     action_key, actions = _action_levels(env, action_levels)
     return EnvInterface(obs_key, size, action_key, actions, max(int(env.batch_size.numel()), 1))
+
+
+def check_actions(action: torch.Tensor, action_key) -> None:
+    """Refuses NaN or infinite actions of the policy, naming the key and how many."""
+    if action.is_floating_point() and not bool(torch.isfinite(action).all()):
+        bad = int((~torch.isfinite(action)).sum())
+        raise ExplainInputError(f"the policy wrote NaN or infinite values under {action_key!r} ({bad} of "
+                                f"{action.numel()} entries): explain a policy whose actions are finite")
 
 
 def policy_env(env: EnvBase, *modules) -> EnvBase:
@@ -116,8 +147,10 @@ def rollout_episodes(env: EnvBase, module, episodes: int, seed: int | None, max_
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(episodes // n):
             # Done rows are reset as they end (an env such as gymnasium's vector env refuses a step
-            # after done); the steps after a row's first end are masked out.
-            td = env.rollout(max_steps, module, break_when_any_done=False)
+            # after done); the steps after a row's first end are masked out. A single env stops at its
+            # end instead: stepping on to max_steps would only make steps to mask (most of them where
+            # episodes end early, as CartPole's do).
+            td = env.rollout(max_steps, module, break_when_any_done=n == 1)
             chunks.append(td.reshape(n, td.shape[-1]))
     steps = max(c.shape[-1] for c in chunks)
     chunks = [_pad(c, steps) for c in chunks]

@@ -61,26 +61,42 @@ class Explanation:
         return [list(map(int, p)) for p in self.key.state_sequences()]
 
     # ------------------------------------------------------------------ files
+    @staticmethod
+    def check_directory(directory) -> Path:
+        """Refuses, before any work, a ``directory`` :meth:`save` would not write: a file, a symlink, or a
+        folder holding something else than an explanation (another run, your files). Usage:
+        ``Explanation.check_directory(out)`` before ``explain(...)``, so a bad ``--out`` costs no training."""
+        directory = Path(directory)
+        if directory.is_symlink():
+            raise ArtifactError(f"{directory} is a symlink: refusing to write through it")
+        if directory.exists() and not directory.is_dir():
+            raise ArtifactError(f"{directory} is an existing file, not a directory")
+        if directory.is_dir() and any(directory.iterdir()) and not (directory / "explanation.json").is_file():
+            held = sorted(p.name for p in directory.iterdir())[:5]
+            raise ArtifactError(f"{directory} exists and holds no explanation (no explanation.json; it holds {held}): "
+                                "refusing to replace it; choose another directory")
+        return directory
+
     def save(self, directory) -> Path:
         """Writes the artifacts into ``directory`` (replacing a previous explanation there whole):
         ``explanation.json``, ``source.pt`` (weights only), ``machine/reduced.json``, ``machine/kmmn.json``,
-        ``machine/kmmn.dot`` (and ``.svg`` with Graphviz) and ``report.md``."""
-        directory = Path(directory)
-        if directory.exists() and not directory.is_dir():
-            raise ArtifactError(f"{directory} is an existing file, not a directory")
-        if directory.is_symlink():
-            raise ArtifactError(f"{directory} is a symlink: refusing to write through it")
+        ``machine/kmmn.dot`` (and ``.svg`` with Graphviz) and ``report.md``. Everything is written into
+        a temporary folder beside it first: a failure leaves ``directory`` as it was."""
+        directory = self.check_directory(directory)
         directory.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", dir=directory.parent))
         try:
             self._write(tmp)
             if directory.exists():
-                if not (directory / "explanation.json").exists():
-                    raise ArtifactError(f"{directory} exists and holds no explanation (no explanation.json): "
-                                        "refusing to replace it; choose another directory")
+                self.check_directory(directory)  # it may have changed while writing
                 old = Path(tempfile.mkdtemp(prefix=f".{directory.name}.old.", dir=directory.parent))
                 os.replace(directory, old / "x")
-                os.replace(tmp, directory)
+                try:
+                    os.replace(tmp, directory)
+                except BaseException:  # put the previous explanation back rather than leave none
+                    os.replace(old / "x", directory)  # (if this fails too, it stays in `old`, hidden, not lost)
+                    old.rmdir()
+                    raise
                 shutil.rmtree(old, ignore_errors=True)
             else:
                 os.replace(tmp, directory)
@@ -131,6 +147,7 @@ class Explanation:
 
     def __repr__(self) -> str:
         f = self.fidelity
-        return (f"Explanation({self.reduced.n_states} states, {len(self.key.key_states)} key states; held-out "
+        kind = "memoryless policy: " if self.summary.get("memoryless") else ""
+        return (f"Explanation({kind}{self.reduced.n_states} states, {len(self.key.key_states)} key states; held-out "
                 f"agreement {f.get('agreement', float('nan')):.3f}, fallback {f.get('fallback', float('nan')):.3f}, "
                 f"return {f.get('machine_return', float('nan')):.4g} vs {f.get('policy_return', float('nan')):.4g})")

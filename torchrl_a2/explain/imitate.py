@@ -102,7 +102,7 @@ class _Mixture(TensorDictModuleBase):
         if self.p_teacher > 0:
             batch = teacher_action.shape[:len(td.batch_size)]
             pick = torch.rand(batch, generator=self.generator) < self.p_teacher
-            pick = pick.reshape(*batch, *([1] * (teacher_action.dim() - len(batch))))
+            pick = pick.reshape(batch + (1,) * (teacher_action.dim() - len(batch)))
             td.set(self.action_key, torch.where(pick, teacher_action, td.get(self.action_key)))
         return td
 

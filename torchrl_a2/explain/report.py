@@ -31,8 +31,10 @@ def explanation_report(explanation) -> str:
              "(the same level of each continuous entry). A fallback is a step whose (state, observation "
              "code) pair the machine never saw.", ""]
     if s.get("memoryless"):
-        lines += ["The policy has no recurrent state: it is explained as a memoryless machine "
-                  "(one state per action it can emit).", ""]
+        lines += ["**Memoryless policy.** The policy has no recurrent state: its action depends on the current "
+                  "observation alone, so it is explained as a memoryless machine, whose exact form has one state "
+                  f"per action it emits (this machine: {sizes['reduced_states']} states, "
+                  f"{s.get('actions_emitted', '?')} actions emitted).", ""]
     lines += ["## The machine", "",
               f"- recorded: {s['recorded_episodes']} episodes, {sizes['recorded_steps']} steps, "
               f"{sizes['raw_states']} raw states, {sizes['raw_observations']} observation codes",

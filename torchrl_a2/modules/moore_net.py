@@ -264,7 +264,7 @@ class MooreMachineNetPolicy(TensorDictModuleBase):
                 state = torch.where(is_init.reshape(-1, 1), torch.zeros_like(state), state)
         index, new_state, code = self.net.step(flat, state)
         action = self.net.actions.value(index)
-        tensordict.set(self.action_key, action.reshape(*batch, *action.shape[1:]))
+        tensordict.set(self.action_key, action.reshape(batch + action.shape[1:]))
         tensordict.set(OBSERVATION_CODE, code.reshape(*batch, -1))
         tensordict.set(HIDDEN_CODE, new_state.detach().reshape(*batch, -1))
         tensordict.set(ACTION_CODE, self.net.actions.code(index).reshape(*batch, -1))

@@ -321,7 +321,7 @@ def _explain_config(args):
 def _cmd_explain(args) -> int:
     import json
 
-    from torchrl_a2.explain import explain
+    from torchrl_a2.explain import Explanation, explain
 
     config = _explain_config(args)
     if args.print_config:
@@ -332,12 +332,14 @@ def _cmd_explain(args) -> int:
     if record.exists():
         from torchrl_a2.core.artifacts import read_json
 
-        old = read_json(record, "explanation").get("summary", {}).get("config")
-        if old == json.loads(json.dumps(config.to_dict())):
+        old = read_json(record, "explanation").get("summary", {}).get("config") or {}
+        new = json.loads(json.dumps(config.to_dict()))  # tuples as the saved JSON holds them: lists
+        if old == new:
             print(f"[torchrl-a2] {out} holds this explanation already (same config): nothing to do")
             return 0
-        diff = sorted(k for k in set(old or {}) | set(config.to_dict()) if (old or {}).get(k) != config.to_dict().get(k))
+        diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
         raise ValueError(f"{out} holds an explanation of another config (differs in {diff}); choose another --out")
+    Explanation.check_directory(out)  # a folder holding anything else is refused before any training
     policy, env, source = _explain_inputs(args)
     ex = explain(policy, env, config, source=source, progress=not args.no_progress)
     ex.save(out)
