@@ -11,6 +11,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules.utils import get_primers_from_module
 
 from torchrl_a2.core.devices import on_device, resolve_device
+from torchrl_a2.core.progress import StepProgress, rollout_bar
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
 
 __all__ = ["EvaluationResult", "evaluate", "evaluation_episodes", "regulation_error", "regulation_window",
@@ -111,6 +112,7 @@ def evaluate(
     return_trajectories: bool = False,
     deterministic: bool = True,
     device=None,
+    progress: bool = False,
 ) -> EvaluationResult:
     """Runs ``episodes`` full episodes of ``policy`` and measures reward and regulation error.
 
@@ -125,6 +127,7 @@ def evaluate(
     policy whose parameters live elsewhere runs as a copy moved there (the caller's module is not
     moved). The episodes are the same on every device (the env draws them on a CPU generator) and
     the result's tensors are on the CPU. With an env, the env's own device is used.
+    ``progress`` shows a bar over the env steps, with their rate and the time left.
 
     Examples:
         >>> from torchrl_a2.controllers import SaturatedPD
@@ -138,8 +141,11 @@ def evaluate(
     # Moved once (a copy when it lives elsewhere): every chunk runs the same module.
     policy = on_device(policy, device) if isinstance(policy, torch.nn.Module) else policy
     exploration = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
-    chunks = [_run_chunk(policy, make(i, min(chunk, episodes - i * chunk)), exploration, return_trajectories)
+    steps = _steps_of(env_or_config) if isinstance(env_or_config, EnvBase) else (env_or_config or PlatformConfig()).max_steps
+    bar = rollout_bar(episodes * steps, "evaluate", progress)
+    chunks = [_run_chunk(policy, make(i, min(chunk, episodes - i * chunk)), exploration, return_trajectories, bar)
               for i in range(math.ceil(episodes / chunk))]
+    bar.close()
     rewards, errors, saturation, rollouts = zip(*chunks)
     rollout = torch.cat(rollouts, 0) if return_trajectories else None
     return EvaluationResult(torch.cat(rewards).cpu(), torch.cat(errors).cpu(), torch.cat(saturation).cpu(), rollout, seed)
@@ -163,14 +169,20 @@ def _episode_chunks(env_or_config, episodes: int, seed: int, batch_size: int, de
     return (lambda i, n: evaluation_episodes(n, seed, config, i, device)), min(batch_size, episodes), device
 
 
-def _run_chunk(policy, base_env: EnvBase, exploration, keep_rollout: bool):
+def _steps_of(base_env: EnvBase) -> int:
+    """The steps of one of ``base_env``'s episodes."""
+    return base_env.config.max_steps if hasattr(base_env, "config") else 200
+
+
+def _run_chunk(policy, base_env: EnvBase, exploration, keep_rollout: bool, bar: StepProgress):
     """One chunk's episodes: ``(reward [n], R [n], saturated fraction [n], rollout on the CPU or None)``."""
     # A function ``env -> policy`` is bound to this chunk's env (the privileged teacher reads it).
     chunk_policy = policy if isinstance(policy, torch.nn.Module) else policy(base_env)
     env = make_policy_env(base_env, chunk_policy)
-    steps = base_env.config.max_steps if hasattr(base_env, "config") else 200
+    steps, target = _steps_of(base_env), bar.done + _steps_of(base_env) * base_env.batch_size.numel()
     with torch.no_grad(), set_exploration_type(exploration):
-        td = env.rollout(steps, chunk_policy, break_when_any_done=False)
+        td = env.rollout(steps, chunk_policy, break_when_any_done=False, callback=bar)
+    bar.finish_rollout(target)
     reward = td["next", "reward"].sum((1, 2))
     error = regulation_error(state_trajectory(td), *regulation_window(steps))
     bound = td["next", "prev_action"].abs().amax().clamp_min(1e-6)

@@ -23,6 +23,7 @@ from tqdm.auto import tqdm
 from torchrl_a2.analysis import KeyMooreMachine, MooreMachine, minimize
 from torchrl_a2.analysis.minimize import MAX_CLAUSES, WORK_LIMIT
 from torchrl_a2.analysis.minimize.budget import check_work_limit
+from torchrl_a2.core.progress import progress_of
 from torchrl_a2.envs import PlatformConfig
 from torchrl_a2.modules import BalancedTernaryQuantizer
 from torchrl_a2.modules.moore_net import MooreMachineNet, MooreMachineNetConfig
@@ -192,13 +193,13 @@ def train_machine_net(policy, env, config: ExplainConfig | None = None, progress
     return best[1].eval(), best[2]
 
 
-def _minimized(mmn: MooreMachine, source: CodeSource, config: ExplainConfig, timing: dict):
+def _minimized(mmn: MooreMachine, source: CodeSource, config: ExplainConfig, timing: dict, progress: bool = False):
     """``mmn`` completed by asking ``source`` (where its codes are finite) and minimized; the completion record."""
     t = time.perf_counter()
     completion = {"complete": False, "finite_codes": bool(source.finite), "recorded_states": int(mmn.n_states)}
     completed = None
     if source.finite and config.complete:
-        completed, completion = complete_machine(mmn, source, config.max_states)
+        completed, completion = complete_machine(mmn, source, config.max_states, progress=progress)
         completion["finite_codes"] = True
     timing["complete_s"] = time.perf_counter() - t
     t = time.perf_counter()
@@ -206,7 +207,7 @@ def _minimized(mmn: MooreMachine, source: CodeSource, config: ExplainConfig, tim
         reduced = minimize_complete(completed)
     else:  # past max_states the recorded machine alone (asking further would not end)
         reduced = minimize(mmn, time_limit=config.minimize_time_limit, work_limit=config.minimize_work_limit,
-                           max_clauses=config.minimize_max_clauses)
+                           max_clauses=config.minimize_max_clauses, progress=progress)
     timing["minimize_s"] = time.perf_counter() - t
     return reduced, completion
 
@@ -218,12 +219,13 @@ def extract_path(source: CodeSource, where, config: ExplainConfig, records=None,
     writes its codes."""
     timing = {}
     t = time.perf_counter()
-    codes, rollout = source.record(where, config.episodes, config.recording_seed, config.max_steps, path=records)
+    with progress_of("record", progress):
+        codes, rollout = source.record(where, config.episodes, config.recording_seed, config.max_steps, path=records)
     timing["record_s"] = time.perf_counter() - t
     t = time.perf_counter()
     mmn = MooreMachine.from_rollouts(codes, on_conflict=source.on_conflict)
     timing["build_s"] = time.perf_counter() - t
-    reduced, completion = _minimized(mmn, source, config, timing)
+    reduced, completion = _minimized(mmn, source, config, timing, progress)
     verification = reduced.verify(codes)  # the machine replays every recorded step
     key = KeyMooreMachine.from_machine(reduced, episodes=config.key_episodes, threshold=config.threshold)
     return {"codes": codes, "rollout": rollout, "recorded": mmn, "reduced": reduced, "verification": verification,
@@ -272,8 +274,9 @@ def explain(policy, env, config: ExplainConfig | None = None, *, machine_net: Mo
     bar.update()
     bar.set_postfix_str("fidelity")
     t = time.perf_counter()
-    fidelity = source.fidelity(path["reduced"], policy, env, config.fidelity_episodes, config.held_out_seed,
-                               config.max_steps)
+    with progress_of("fidelity", progress):
+        fidelity = source.fidelity(path["reduced"], policy, env, config.fidelity_episodes, config.held_out_seed,
+                                   config.max_steps)
     held_out = fidelity.pop("rollout", None)
     timing["fidelity_s"] = time.perf_counter() - t
     bar.update(2)

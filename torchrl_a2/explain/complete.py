@@ -14,6 +14,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from torchrl_a2.analysis.minimize import _relabel_by_first_visit
 from torchrl_a2.analysis.moore import MooreMachine
@@ -64,8 +65,9 @@ class _Index:
         return np.concatenate(self.rows)
 
 
-def _query_all(mmn: MooreMachine, source: CodeSource, max_states: int, block: int, max_transitions: int):
-    """BFS over (state, recorded code): the queried transitions, the grown state and action indexes."""
+def _query_all(mmn: MooreMachine, source: CodeSource, max_states: int, block: int, max_transitions: int, bar):
+    """BFS over (state, recorded code): the queried transitions, the grown state and action indexes
+    (``bar`` counts the states queried out of those found so far)."""
     states, actions = _Index(mmn.hidden_codes), _Index(mmn.action_codes)
     state_action = [np.asarray(mmn.state_action, dtype=np.int64)]
     m = len(mmn.observation_codes)
@@ -83,6 +85,8 @@ def _query_all(mmn: MooreMachine, source: CodeSource, max_states: int, block: in
         action_ids, _ = actions.ids_of(act.reshape(-1, act.shape[-1]))
         state_action.append(action_ids[fresh][np.argsort(ids[fresh], kind="stable")])
         src.append(np.repeat(chunk, m)), obs.append(np.tile(np.arange(m), len(chunk))), dst.append(ids)
+        bar.total = max(states.size, 1)
+        bar.update(int(chunk[-1]) + 1 - done)
         done = int(chunk[-1]) + 1
     cat = (lambda parts: np.concatenate(parts) if parts else np.zeros(0, np.int64))
     return states, actions, np.concatenate(state_action), (cat(src), cat(obs), cat(dst)), complete
@@ -116,19 +120,21 @@ def _merge_recorded(mmn: MooreMachine, qs, qo, qd):
 
 
 def complete_machine(mmn: MooreMachine, source: CodeSource, max_states: int = 20_000,
-                     block: int = 1 << 18, max_transitions: int = 20_000_000) -> tuple[MooreMachine, dict]:
+                     block: int = 1 << 18, max_transitions: int = 20_000_000,
+                     progress: bool = False) -> tuple[MooreMachine, dict]:
     """``mmn`` with every (reachable state, recorded code) pair asked of ``source``.
 
     Stops growing at ``max_states`` states or ``max_transitions`` table entries (states times
     recorded codes; memory grows with it): the machine is then complete only for the states
     queried, and ``info["complete"]`` says so. Returns the machine and ``info``: how many states and
     transitions were recorded and how many queried. Recorded counts and episodes are kept; a
-    queried transition counts 0.
+    queried transition counts 0. ``progress`` shows the states queried out of those found so far.
     """
     if not source.finite:
         raise ValueError("complete_machine needs a source with finite codes (source.finite)")
-    states, actions, state_action, (qs, qo, qd), complete = _query_all(mmn, source, max_states, block,
-                                                                        max_transitions)
+    with tqdm(total=max(mmn.n_states, 1), desc="complete", disable=not progress, unit="state") as bar:
+        states, actions, state_action, (qs, qo, qd), complete = _query_all(mmn, source, max_states, block,
+                                                                            max_transitions, bar)
     ts, to, tn, count = _merge_recorded(mmn, qs, qo, qd)
     n = states.size
     hidden, action_codes = states.array(), actions.array()

@@ -15,6 +15,7 @@ from torchrl.envs import Compose, EnvBase, InitTracker, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules.utils import get_primers_from_module
 
+from torchrl_a2.core.progress import rollout_bar
 from torchrl_a2.errors import A2Error
 from torchrl_a2.modules.moore_net import ActionLevels
 
@@ -143,15 +144,17 @@ def rollout_episodes(env: EnvBase, module, episodes: int, seed: int | None, max_
         raise ExplainInputError(f"episodes ({episodes}) must be a multiple of the env's batch size ({n})")
     if seed is not None:
         env.set_seed(seed)
-    chunks = []
+    chunks, bar = [], rollout_bar(episodes * max_steps)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        for _ in range(episodes // n):
+        for i in range(episodes // n):
             # Done rows are reset as they end (an env such as gymnasium's vector env refuses a step
             # after done); the steps after a row's first end are masked out. A single env stops at its
             # end instead: stepping on to max_steps would only make steps to mask (most of them where
             # episodes end early, as CartPole's do).
-            td = env.rollout(max_steps, module, break_when_any_done=n == 1)
+            td = env.rollout(max_steps, module, break_when_any_done=n == 1, callback=bar)
+            bar.finish_rollout((i + 1) * n * max_steps)
             chunks.append(td.reshape(n, td.shape[-1]))
+    bar.close()
     steps = max(c.shape[-1] for c in chunks)
     chunks = [_pad(c, steps) for c in chunks]
     td = torch.cat(chunks, 0)

@@ -29,6 +29,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_a2.analysis._data import EXTRA_KEYS
 from torchrl_a2.core.devices import module_device
+from torchrl_a2.core.progress import rollout_bar
 from torchrl_a2.keys import ACTION_CODE, HIDDEN_CODE, INITIAL_ACTION_CODE, OBSERVATION_CODE
 
 from .envs import policy_env
@@ -92,11 +93,14 @@ def _rollouts(policy, env: EnvBase, rollouts: int, n: int, max_steps: int) -> Te
     """``rollouts`` deterministic rollouts of ``policy`` in ``env`` (batch ``n``), as one ``[E, T]``
     TensorDict; a rollout that ended earlier than the longest is padded (``_valid`` marks its real steps)."""
     run_env = policy_env(env, policy)
-    chunks = []
+    chunks, bar = [], rollout_bar(rollouts * n * max_steps, "record")
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        for _ in range(rollouts):
-            td = run_env.rollout(max_steps, policy, break_when_any_done=False, break_when_all_done=True)
+        for i in range(rollouts):
+            td = run_env.rollout(max_steps, policy, break_when_any_done=False, break_when_all_done=True,
+                                 callback=bar)
+            bar.finish_rollout((i + 1) * n * max_steps)
             chunks.append(td.reshape(n, td.shape[-1]) if td.ndim != 2 else td)
+    bar.close()
     steps = max(td.shape[-1] for td in chunks)
     if any(td.shape[-1] != steps for td in chunks):  # an earlier end in one rollout: pad it, masked out
         chunks = [_pad(td, steps) for td in chunks]

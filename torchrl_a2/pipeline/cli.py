@@ -72,7 +72,8 @@ def _cmd_evaluate(args) -> int:
     rows = {}
     for name in args.policy:
         policy = (lambda env: resolve_policy("teacher", env)) if name == "teacher" else resolve_policy(name)
-        rows[name] = evaluate(policy, episodes=args.episodes, seed=args.seed, device=device).summary()
+        rows[name] = evaluate(policy, episodes=args.episodes, seed=args.seed, device=device,
+                              progress=not args.no_progress and args.json != "-").summary()
     if args.json == "-":  # the JSON alone on stdout, for pipes
         import json
         print(json.dumps(rows, indent=1))
@@ -401,6 +402,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", help="also write the summaries to this JSON file; '-' writes only the JSON, to stdout")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
     device_option(p)
     p.set_defaults(func=_cmd_evaluate)
 

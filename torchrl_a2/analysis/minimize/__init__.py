@@ -45,6 +45,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from .._codes import unique_int, unique_inverse
 from ..moore import MooreMachine
@@ -80,7 +81,7 @@ def _relabel_by_first_visit(labels: np.ndarray, visit_order: np.ndarray) -> np.n
 
 def minimize(machine: MooreMachine, *, time_limit: float = 20.0, work_limit: int | None = WORK_LIMIT,
              exact: bool = True, max_gap: int = 6, max_group: int | None = 64,
-             max_clauses: int = MAX_CLAUSES) -> ReducedMooreMachine:
+             max_clauses: int = MAX_CLAUSES, progress: bool = False) -> ReducedMooreMachine:
     """Reduces a recorded Moore machine to a closed cover with as few states as it can prove.
 
     The result always reproduces every recorded transition and action (it is verified
@@ -105,6 +106,8 @@ def minimize(machine: MooreMachine, *, time_limit: float = 20.0, work_limit: int
             before any is built (about 0.2 KB each as Python lists); one over the budget is
             skipped (``"skipped (encoding too large)"`` in ``stats["sat"]``), and the greedy
             cover and the lower bound stand.
+        progress: show a bar over the steps (lower bound, greedy cover, exact stage, observation
+            groups, verification), with the bounds found so far.
 
     Details of the run (times, bounds of each stage, SAT answers) are in ``result.stats``.
     The same machine, ``work_limit`` and options give the same result on any machine, as long as
@@ -123,21 +126,41 @@ def minimize(machine: MooreMachine, *, time_limit: float = 20.0, work_limit: int
     budget, budgets = _step_budgets(work_limit, time_limit)
     t0 = time.perf_counter()
     stats: dict = {"raw_states": machine.n_states, "raw_observations": machine.n_observations}
-    ip, iq, cliques, lower = _lower_bound(machine, max_group, stats)
-    labels, confident, upper = _upper_bound(machine, budget("greedy"), stats)
-    if exact and upper > lower:
-        labels, upper, lower = _exact_residue(machine, ip, iq, cliques, lower, upper, labels, confident,
-                                              budget, max_gap, stats, max_clauses)
-    stats.setdefault("sat", [])
-    state_group, obs_group, obs_lower = _observation_groups(machine, labels, budget, stats)
-    _record_budgets(budgets, stats)
-    stats["seconds_total"] = time.perf_counter() - t0
-    reduced = ReducedMooreMachine.from_partition(machine, state_group, obs_group, min(lower, upper), obs_lower,
-                                                 stats=stats)
-    report = reduced.verify(machine)
+    with tqdm(total=5, desc="minimize", disable=not progress, unit="step") as bar:
+        state_group, obs_group, lower, obs_lower = _partitions(machine, budget, exact, max_gap, max_group,
+                                                               max_clauses, stats, bar)
+        _record_budgets(budgets, stats)
+        stats["seconds_total"] = time.perf_counter() - t0
+        reduced = ReducedMooreMachine.from_partition(machine, state_group, obs_group, lower, obs_lower, stats=stats)
+        report = reduced.verify(machine)
+        _advance(bar, states=reduced.n_states)
     if not report.ok:
         raise RuntimeError(f"internal error: the reduced machine does not reproduce its data: {report}")
     return reduced
+
+
+def _partitions(machine: MooreMachine, budget, exact: bool, max_gap: int, max_group, max_clauses: int, stats: dict,
+                bar) -> tuple:
+    """``(state groups, observation groups, state lower bound, observation lower bound)``: the lower
+    bound, the greedy cover, the exact stage where the bounds differ, then the observation groups."""
+    ip, iq, cliques, lower = _lower_bound(machine, max_group, stats)
+    _advance(bar, lower=lower)
+    labels, confident, upper = _upper_bound(machine, budget("greedy"), stats)
+    _advance(bar, lower=lower, upper=upper)
+    if exact and upper > lower:
+        labels, upper, lower = _exact_residue(machine, ip, iq, cliques, lower, upper, labels, confident,
+                                              budget, max_gap, stats, max_clauses)
+    _advance(bar, lower=lower, upper=upper)
+    stats.setdefault("sat", [])
+    state_group, obs_group, obs_lower = _observation_groups(machine, labels, budget, stats)
+    _advance(bar, lower=lower, upper=upper)
+    return state_group, obs_group, min(lower, upper), obs_lower
+
+
+def _advance(bar, **bounds) -> None:
+    """One step of :func:`minimize` done: the bar moves and shows the bounds found so far."""
+    bar.set_postfix(bounds, refresh=False)
+    bar.update()
 
 
 def _check_options(machine, time_limit, work_limit, max_clauses) -> None:
