@@ -145,6 +145,7 @@ def test_a2c_collects_in_worker_processes_reproducibly(tmp_path):
 def test_train_recipe_writes_checkpoint(tmp_path):
     preset = load_preset("quick")
     preset["net"] = {"hidden_size": 8, "head_cells": [8], "critic_cells": [8], "aux_horizons": [0]}
+    preset["train"]["stages"] = ["distill", "backprop"]  # the quick preset backprops alone
     preset["train"]["distill"] = {**TINY_DISTILL.__dict__}
     preset["train"]["backprop"] = {"iterations": 2, "episodes": 4, "eval_every": 2, "eval_episodes": 4}
     preset["evaluate"] = {"episodes": 8, "seed": 0}

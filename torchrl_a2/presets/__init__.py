@@ -1,8 +1,8 @@
 """Embedded run configurations: ``quick`` (minutes), ``paper`` (the paper's counts; the shipped nets' recipe), ``a2c``.
 
 Examples:
-    >>> load_preset("quick")["train"]["stages"]
-    ['distill', 'backprop']
+    >>> load_preset("quick")["train"]["stages"], load_preset("paper")["train"]["stages"]
+    (['backprop'], ['distill', 'backprop'])
 """
 from __future__ import annotations
 
