@@ -6,7 +6,11 @@ For each shipped TorchRL policy (trained with TorchRL's PPO by benchmarks/train_
 it was recorded and how much queried, and the machine run alone on held-out episodes beside the
 policy. Results go to a JSON file (merged by task).
 
-    python benchmarks/explain_policies.py --task parity masked_cartpole --json benchmarks/results/explain_policies.json
+``masked_pendulum`` has a continuous torque: the machine acts with ``action_levels`` evenly spaced
+torques in [-2, 2]. Beside the machine it reports, on the same held-out episodes, the policy with its
+torque rounded to those levels (what the levels alone cost) and uniformly random torques.
+
+    python benchmarks/explain_policies.py --task parity masked_cartpole masked_pendulum --json benchmarks/results/explain_policies.json
 """
 from __future__ import annotations
 
@@ -16,9 +20,13 @@ import time
 from pathlib import Path
 
 import torch
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
 
 from torchrl_a2.core.artifacts import atomic_write_json
 from torchrl_a2.explain import ExplainConfig, ImitationConfig, explain
+from torchrl_a2.explain.envs import read_env
+from torchrl_a2.explain.fidelity import episode_returns, run_episodes
 from torchrl_a2.modules.moore_net import MooreMachineNetConfig
 from torchrl_a2.modules.recurrent_policies import load_recurrent_policy
 
@@ -33,7 +41,41 @@ TASKS = {
         net=MooreMachineNetConfig(12, (64, 64), (32,)), restarts=1,
         imitation=ImitationConfig(rounds=16, episodes_per_round=32, updates_per_round=100, batch_episodes=16,
                                   anneal_rounds=4))),
+    # 3 torque levels (-2, 0, 2): the policy rounded to them loses nothing (-202.6 against its own -207.9
+    # on the held-out episodes), and its machine net imitates them better than 9 levels (agreement 0.78
+    # and a machine return of -729 with 9 levels, 16 rounds of 100 updates).
+    "masked_pendulum": ("masked_pendulum_gru", 16, ExplainConfig(
+        episodes=192, fidelity_episodes=96, key_episodes=20, max_steps=200, observation_digits=8, action_levels=3,
+        net=MooreMachineNetConfig(12, (64, 64), (32,)), restarts=1,
+        imitation=ImitationConfig(rounds=24, episodes_per_round=32, updates_per_round=150, batch_episodes=16,
+                                  anneal_rounds=4))),
 }
+
+
+class _Torque(nn.Module):
+    """The policy's torque rounded to the machine's levels, or (``random``) a uniform random torque."""
+
+    def __init__(self, levels, random: bool):
+        super().__init__()
+        self.levels, self.random = levels, random
+        self.generator = torch.Generator().manual_seed(0)  # the same random torques on every run
+
+    def forward(self, action: torch.Tensor) -> torch.Tensor:
+        if self.random:
+            u = torch.rand(action.shape, generator=self.generator)
+            return self.levels.low + (self.levels.high - self.levels.low) * u
+        return self.levels.value(self.levels.index_of(action))
+
+
+def box_references(policy, env, config: ExplainConfig) -> dict:
+    """Mean returns on the held-out episodes of the policy on the machine's levels and of random torques."""
+    levels = read_env(env, config.observation_key, config.action_levels).actions
+    out = {}
+    for name, random in (("policy_on_levels_return", False), ("random_return", True)):
+        module = TensorDictSequential(policy, TensorDictModule(_Torque(levels, random), ["action"], ["action"]))
+        run, _ = run_episodes(module, env, config.fidelity_episodes, config.held_out_seed, config.max_steps)
+        out[name] = float(episode_returns(run).double().mean())
+    return out
 
 
 def run(task: str, out_dir: Path | None) -> dict:
@@ -45,9 +87,14 @@ def run(task: str, out_dir: Path | None) -> dict:
     wall = time.perf_counter() - t
     if out_dir is not None:
         ex.save(out_dir / task)
-    return {"policy": name, "wall_s": wall, "timing": ex.summary["timing"], "sizes": ex.summary["sizes"],
-            "completion": ex.summary["completion"], "fidelity": ex.fidelity,
-            "imitation_rounds": len(ex.summary["imitation"]), "config": ex.summary["config"]}
+    out = {"policy": name, "wall_s": wall, "timing": ex.summary["timing"], "sizes": ex.summary["sizes"],
+           "completion": ex.summary["completion"], "fidelity": ex.fidelity,
+           "imitation_rounds": len(ex.summary["imitation"]), "config": ex.summary["config"]}
+    if read_env(env, config.observation_key, config.action_levels).actions.kind == "box":
+        out["references"] = box_references(policy, env, config)
+        f = ex.fidelity  # returns are negative on Pendulum: the gap relative to the policy's own return
+        out["references"]["return_gap"] = abs(f["machine_return"] - f["policy_return"]) / abs(f["policy_return"])
+    return out
 
 
 def main() -> None:
@@ -64,7 +111,8 @@ def main() -> None:
         f = r["fidelity"]
         print(f"{task}: {r['sizes']['reduced_states']} states, agreement {f['agreement']:.4f} "
               f"(95% {f['agreement_ci95'][0]:.4f}-{f['agreement_ci95'][1]:.4f}), fallback {f['fallback']:.4f}, "
-              f"return {f['machine_return']:.1f} vs {f['policy_return']:.1f}; {r['wall_s']:.0f} s {r['timing']}")
+              f"return {f['machine_return']:.1f} vs {f['policy_return']:.1f}; {r['wall_s']:.0f} s {r['timing']}"
+              f"{' ' + str(r['references']) if 'references' in r else ''}")
         if args.json is not None:
             atomic_write_json(args.json, results)
 

@@ -76,7 +76,7 @@ def test_assets_are_small_weights_only_files(name):
     path = pretrained_path(name)
     assert path.stat().st_size < 100_000
     payload = torch.load(path, weights_only=True)
-    assert payload["kind"] == "recurrent_policy" and payload["config"]["task"] in ("parity", "masked_cartpole")
+    assert payload["kind"] == "recurrent_policy" and payload["config"]["task"] in ("parity", "masked_cartpole", "masked_pendulum")
     assert payload["metrics"]["test"]["episodes"] >= 100
 
 

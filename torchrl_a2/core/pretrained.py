@@ -42,13 +42,13 @@ __all__ = ["pretrained_path", "load_pretrained", "pretrained_payload", "PRETRAIN
 
 PRETRAINED = {"dobnet": "dobnet.pt", "quantized": "quantized_dobnet.pt", "coarse": "coarse_dobnet.pt",
               "axis_machine": "axis_machine.pt", "hybrid_machine": "hybrid_machine.pt", "parity_gru": "parity_gru.pt",
-              "masked_cartpole_gru": "masked_cartpole_gru.pt"}
+              "masked_cartpole_gru": "masked_cartpole_gru.pt", "masked_pendulum_gru": "masked_pendulum_gru.pt"}
 #: The shipped quantized DOB-nets.
 QUANTIZED_PRETRAINED = ("quantized", "coarse")
 #: The shipped nets a pipeline from the shipped nets can explain (``explain``).
 EXPLAINABLE_PRETRAINED = (*QUANTIZED_PRETRAINED, "axis_machine", "hybrid_machine")
 #: The shipped standard TorchRL recurrent policies, trained by PPO (not by the package's recipes).
-RECURRENT_PRETRAINED = ("parity_gru", "masked_cartpole_gru")
+RECURRENT_PRETRAINED = ("parity_gru", "masked_cartpole_gru", "masked_pendulum_gru")
 
 
 def pretrained_path(name: str) -> Path:
@@ -72,8 +72,8 @@ def load_pretrained(name: str = "dobnet", device=None):
 
     ``dobnet`` gives a :class:`~torchrl_a2.modules.DOBNet`; ``quantized`` and ``coarse`` a
     :class:`~torchrl_a2.modules.quantized.QuantizedDOBNet`; ``axis_machine`` an
-    :class:`~torchrl_a2.modules.AxisMooreNet`; ``hybrid_machine`` a :class:`~torchrl_a2.modules.HybridMooreNet`; ``parity_gru`` and ``masked_cartpole_gru`` a TorchRL
-    ``ProbabilisticActor`` (with its env factory:
+    :class:`~torchrl_a2.modules.AxisMooreNet`; ``hybrid_machine`` a :class:`~torchrl_a2.modules.HybridMooreNet`; ``parity_gru``, ``masked_cartpole_gru`` and
+    ``masked_pendulum_gru`` (continuous torque, a ``TanhNormal``) a TorchRL ``ProbabilisticActor`` (with its env factory:
     :func:`~torchrl_a2.modules.recurrent_policies.load_recurrent_policy`). Its checkpoint payload
     (recipe, metrics) is :func:`pretrained_payload`.
     """

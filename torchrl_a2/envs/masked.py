@@ -3,6 +3,8 @@
 The classic memory benchmark is CartPole with its velocities hidden: the agent sees the cart position
 and the pole angle (entries 0 and 2) and must infer the velocities from their history, which a
 recurrent policy can do and a feed-forward one cannot. :func:`masked_cartpole_env` builds it.
+Its continuous-action counterpart is Pendulum-v1 with the angular velocity hidden (the agent sees
+``[cos θ, sin θ]`` and swings the pole up with a torque in [-2, 2]): :func:`masked_pendulum_env`.
 
 Measured here (2 cores, 1 thread, 200-step random rollouts): ``GymWrapper`` over gymnasium's
 synchronous vector env (``gym.make_vec(..., vectorization_mode="sync")`` with autoreset disabled, so
@@ -30,10 +32,13 @@ from torchrl.data import Bounded, TensorSpec, Unbounded
 from torchrl.envs import ObservationTransform, TransformedEnv
 from torchrl.envs.transforms.transforms import _apply_to_composite
 
-__all__ = ["SelectObservationEntries", "masked_cartpole_env", "CARTPOLE_VISIBLE"]
+__all__ = ["SelectObservationEntries", "masked_cartpole_env", "masked_pendulum_env", "CARTPOLE_VISIBLE",
+           "PENDULUM_VISIBLE"]
 
 #: The entries of CartPole-v1's observation left visible: cart position and pole angle.
 CARTPOLE_VISIBLE = (0, 2)
+#: The entries of Pendulum-v1's observation left visible: cos θ and sin θ (the angular velocity hidden).
+PENDULUM_VISIBLE = (0, 1)
 
 
 class SelectObservationEntries(ObservationTransform):
@@ -99,10 +104,33 @@ def masked_cartpole_env(num_envs: int = 1, seed: int | None = None, device="cpu"
         >>> env.action_spec.shape, env.batch_size
         (torch.Size([2, 2]), torch.Size([2]))
     """
+    return _masked_gym_env("CartPole-v1", num_envs, seed, device, visible)
+
+
+def masked_pendulum_env(num_envs: int = 1, seed: int | None = None, device="cpu",
+                        visible: Sequence[int] = PENDULUM_VISIBLE) -> TransformedEnv:
+    """Pendulum-v1 with only the entries ``visible`` of its observation shown (angular velocity hidden).
+
+    Batched as :func:`masked_cartpole_env` (partial resets by TorchRL; the 200-step time limit sets
+    ``truncated``). The action is a bounded float torque of shape ``[1]`` in [-2, 2]; the reward is
+    ``-(θ² + 0.1 θ̇² + 0.001 u²)`` per step, so returns are negative (about -150 is good).
+
+    Examples:
+        >>> env = masked_pendulum_env(num_envs=2, seed=3)
+        >>> env.observation_spec["observation"].shape, env.action_spec.shape
+        (torch.Size([2, 2]), torch.Size([2, 1]))
+        >>> env.action_spec.space.high[0].item()
+        2.0
+    """
+    return _masked_gym_env("Pendulum-v1", num_envs, seed, device, visible)
+
+
+def _masked_gym_env(name: str, num_envs: int, seed: int | None, device, visible: Sequence[int]) -> TransformedEnv:
     import gymnasium as gym
     from torchrl.envs import GymWrapper
 
-    vec = gym.make_vec("CartPole-v1", num_envs=num_envs, vectorization_mode="sync",
+    # A synchronous vector env without autoreset: TorchRL resets the done rows itself (see above).
+    vec = gym.make_vec(name, num_envs=num_envs, vectorization_mode="sync",
                        vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.DISABLED})
     env = TransformedEnv(GymWrapper(vec, device=device), SelectObservationEntries(visible))
     if seed is not None:
