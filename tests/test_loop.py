@@ -127,3 +127,51 @@ def test_refuses_bad_settings():
         LoopSettings(3, best=("score", "lowest"))
     with pytest.raises(ValueError, match="patience"):
         LoopSettings(3, patience=2)
+    with pytest.raises(ValueError, match="eval_every"):
+        LoopSettings(3, best=("score", "min"))
+
+
+def test_the_guard_reads_the_gradient_without_clipping_and_the_record_counts_skips():
+    model = _model()
+    before = model.weight.detach().clone()
+    result = _run(Fit(model, evals=[1.0], nan_at={0}), model, LoopSettings(1, skip_nonfinite=True, eval_every=1))
+    torch.testing.assert_close(model.weight.detach(), before)
+    assert result.summary["skipped_steps"] == 1
+
+
+def test_an_evaluated_iteration_is_logged_whatever_log_every_says(tmp_path):
+    from torchrl.record.loggers import CSVLogger
+
+    model = _model()
+    logger = CSVLogger(exp_name="fit", log_dir=str(tmp_path))
+    _run(Fit(model), model, LoopSettings(5, eval_every=3, log_every=2), logger=logger)
+    scores = (tmp_path / "fit" / "scalars" / "fit" / "score.csv").read_text().split()
+    assert [int(line.split(",")[0]) for line in scores] == [3, 5]  # iteration 3 evaluated, 5 the last
+
+
+def test_a_nan_evaluation_is_never_the_best():
+    model = _model()
+    result = _run(Fit(model, evals=[float("nan"), 2.0]), model, LoopSettings(2, eval_every=1, best=("score", "min")))
+    assert result.best["score"] == 2.0
+
+
+def test_a_recipe_state_may_not_take_the_loops_keys(tmp_path):
+    class Clash(Fit):
+        def state_dict(self):
+            return {"history": []}
+
+    model = _model()
+    with pytest.raises(ValueError, match="history"):
+        _run(Clash(model), model, LoopSettings(1, checkpoint_every=1),
+             state=ResumableState(tmp_path / "s.pt", "fit_state", {}))
+
+
+def test_the_recipe_is_closed_when_its_state_is_refused(tmp_path):
+    model = _model()
+    _run(Fit(model), model, LoopSettings(1, checkpoint_every=1), state=ResumableState(tmp_path / "s.pt", "fit_state",
+                                                                                      {"lr": 1}))
+    recipe = Fit(model)
+    with pytest.raises(Exception, match="config"):
+        _run(recipe, model, LoopSettings(1, checkpoint_every=1), state=ResumableState(tmp_path / "s.pt", "fit_state",
+                                                                                       {"lr": 2}))
+    assert recipe.closed

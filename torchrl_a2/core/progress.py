@@ -55,6 +55,12 @@ class StepProgress:
     def close(self) -> None:
         self.bar.close()
 
+    def __enter__(self) -> "StepProgress":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()  # closed however the rollouts end
+
 
 
 @contextmanager

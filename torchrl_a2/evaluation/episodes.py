@@ -142,10 +142,9 @@ def evaluate(
     policy = on_device(policy, device) if isinstance(policy, torch.nn.Module) else policy
     exploration = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
     steps = _steps_of(env_or_config) if isinstance(env_or_config, EnvBase) else (env_or_config or PlatformConfig()).max_steps
-    bar = rollout_bar(episodes * steps, "evaluate", progress)
-    chunks = [_run_chunk(policy, make(i, min(chunk, episodes - i * chunk)), exploration, return_trajectories, bar)
-              for i in range(math.ceil(episodes / chunk))]
-    bar.close()
+    with rollout_bar(episodes * steps, "evaluate", progress) as bar:
+        chunks = [_run_chunk(policy, make(i, min(chunk, episodes - i * chunk)), exploration, return_trajectories, bar)
+                  for i in range(math.ceil(episodes / chunk))]
     rewards, errors, saturation, rollouts = zip(*chunks)
     rollout = torch.cat(rollouts, 0) if return_trajectories else None
     return EvaluationResult(torch.cat(rewards).cpu(), torch.cat(errors).cpu(), torch.cat(saturation).cpu(), rollout, seed)

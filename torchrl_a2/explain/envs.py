@@ -144,8 +144,8 @@ def rollout_episodes(env: EnvBase, module, episodes: int, seed: int | None, max_
         raise ExplainInputError(f"episodes ({episodes}) must be a multiple of the env's batch size ({n})")
     if seed is not None:
         env.set_seed(seed)
-    chunks, bar = [], rollout_bar(episodes * max_steps)
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+    chunks = []
+    with rollout_bar(episodes * max_steps) as bar, torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for i in range(episodes // n):
             # Done rows are reset as they end (an env such as gymnasium's vector env refuses a step
             # after done); the steps after a row's first end are masked out. A single env stops at its
@@ -154,7 +154,6 @@ def rollout_episodes(env: EnvBase, module, episodes: int, seed: int | None, max_
             td = env.rollout(max_steps, module, break_when_any_done=n == 1, callback=bar)
             bar.finish_rollout((i + 1) * n * max_steps)
             chunks.append(td.reshape(n, td.shape[-1]))
-    bar.close()
     steps = max(c.shape[-1] for c in chunks)
     chunks = [_pad(c, steps) for c in chunks]
     td = torch.cat(chunks, 0)

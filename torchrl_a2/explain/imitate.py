@@ -226,7 +226,7 @@ def imitate_policy(net: MooreMachineNet, policy, env, observation_key: str, acti
     # such a step is skipped.
     settings = LoopSettings(config.rounds, config.updates_per_round, grad_clip=1.0, counter=None,
                             skip_nonfinite=True, unit="round")
-    train(recipe, net, optimizer, settings, clip_groups=[recipe.params], schedule=schedule, progress=progress)
+    train(recipe, net, optimizer, settings, schedule=schedule, progress=progress)
     net.rounding = 1.0
     history, best = recipe.history, recipe.best
     if best[1] is not None:  # training can undo a round's gains (straight-through rounding): keep the best

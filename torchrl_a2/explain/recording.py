@@ -93,14 +93,14 @@ def _rollouts(policy, env: EnvBase, rollouts: int, n: int, max_steps: int) -> Te
     """``rollouts`` deterministic rollouts of ``policy`` in ``env`` (batch ``n``), as one ``[E, T]``
     TensorDict; a rollout that ended earlier than the longest is padded (``_valid`` marks its real steps)."""
     run_env = policy_env(env, policy)
-    chunks, bar = [], rollout_bar(rollouts * n * max_steps, "record")
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+    chunks = []
+    with rollout_bar(rollouts * n * max_steps, "record") as bar, torch.no_grad(), \
+            set_exploration_type(ExplorationType.DETERMINISTIC):
         for i in range(rollouts):
             td = run_env.rollout(max_steps, policy, break_when_any_done=False, break_when_all_done=True,
                                  callback=bar)
             bar.finish_rollout((i + 1) * n * max_steps)
             chunks.append(td.reshape(n, td.shape[-1]) if td.ndim != 2 else td)
-    bar.close()
     steps = max(td.shape[-1] for td in chunks)
     if any(td.shape[-1] != steps for td in chunks):  # an earlier end in one rollout: pad it, masked out
         chunks = [_pad(td, steps) for td in chunks]

@@ -194,16 +194,13 @@ class _AxisImitationRecipe(Recipe):
         env = DisturbedPlatformEnv(config.episodes, platform, device=self.device,
                                    seed=config.seed * 1_000_003 + iteration)
         self.losses.clear()
+        self.frames = (iteration + 1) * config.episodes * platform.max_steps
         norms = closed_loop_norms(self.step, env.reset()["observation"], env.disturbance_params, platform)
         loss = torch.stack(self.losses).mean()
         if config.task_weight:
             window = regulation_window(platform.max_steps)
             loss = loss + config.task_weight * regulation_loss(norms, window, TASK.temperature, TASK.max_weight)
         return loss
-
-    def record(self, data, iteration, losses, metrics) -> dict:
-        frames = (iteration + 1) * self.config.episodes * self.platform.max_steps
-        return {"frames": frames, **super().record(data, iteration, losses, metrics)}
 
     def evaluate(self) -> dict:
         with torch.no_grad():
@@ -247,7 +244,7 @@ def imitate_axis_machine(net: AxisMooreNet, teacher: DOBNet, run_dir, config: Ax
     settings = LoopSettings(config.iterations, 1, config.grad_clip, config.eval_every, config.checkpoint_every,
                             best=("eval_R", "min"))
     result = train(_AxisImitationRecipe(net, teacher, config, platform, name, device), net, optimizer, settings,
-                   clip_groups=[params], schedule=CosineSchedule(config.lr, config.lr_min, config.iterations),
+                   schedule=CosineSchedule(config.lr, config.lr_min, config.iterations),
                    state=state, resume=resume, logger=make_logger(logger, run_dir / "logs", name), progress=progress)
     if result.best is None:
         raise RuntimeError(f"{name}: no evaluation was recorded (iterations {config.iterations})")

@@ -106,9 +106,6 @@ class _BackpropRecipe(Recipe):
         loss = regulation_loss(norms, self.config.window, self.config.temperature, self.config.max_weight)
         return loss, {"train_R": norms[:, lo:hi + 1].max(1).values.mean().item()}
 
-    def record(self, data, iteration, losses, metrics) -> dict:
-        return {"frames": self.frames, **super().record(data, iteration, losses, metrics)}
-
     def evaluate(self) -> dict:
         return evaluation_metrics(self.policy, self.platform, self.config.eval_episodes, self.config.eval_seed,
                                   self.device)
@@ -168,6 +165,6 @@ def backprop_finetune(net, run_dir, config: BackpropConfig | None = None, platfo
     torch.manual_seed(config.seed)
     recipe = _BackpropRecipe(step_fn, policy, config, platform, name, device)
     settings = LoopSettings(config.iterations, 1, config.grad_clip, config.eval_every, config.checkpoint_every)
-    return train(recipe, net, optimizer, settings, clip_groups=[params],
+    return train(recipe, net, optimizer, settings,
                  schedule=CosineSchedule(config.lr, config.lr_min, config.iterations), state=state, resume=resume,
                  logger=make_logger(logger, run_dir / "logs", name), progress=progress).summary

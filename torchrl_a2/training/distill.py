@@ -125,9 +125,6 @@ class _DistillRecipe(Recipe):
             loss = loss + self.config.aux_weight * aux
         return loss
 
-    def record(self, data, iteration, losses, metrics) -> dict:
-        return {"frames": self.frames, **super().record(data, iteration, losses, metrics)}
-
     def evaluate(self) -> dict:
         return evaluation_metrics(self.net.policy, self.platform, self.config.eval_episodes, self.config.eval_seed,
                                   self.device)

@@ -110,9 +110,6 @@ class _ImitationRecipe(Recipe):
             loss = loss + self.config.hidden_weight * torch.nn.functional.mse_loss(features, target_features)
         return loss
 
-    def record(self, data, iteration, losses, metrics) -> dict:
-        return {"frames": self.frames, **super().record(data, iteration, losses, metrics)}
-
     def evaluate(self) -> dict:
         return evaluation_metrics(self.student.policy, self.platform, self.config.eval_episodes,
                                   self.config.eval_seed, self.device)
@@ -170,5 +167,5 @@ def imitate(student, teacher: DOBNet, run_dir, config: ImitationConfig | None = 
     settings = LoopSettings(config.rounds, config.updates_per_round, config.grad_clip, config.eval_every,
                             config.checkpoint_every, counter="round", unit="round")
     schedule = CosineSchedule(config.lr, config.lr_min, config.rounds * config.updates_per_round)
-    return train(recipe, student, optimizer, settings, clip_groups=[params], schedule=schedule, state=state,
+    return train(recipe, student, optimizer, settings, schedule=schedule, state=state,
                  resume=resume, logger=make_logger(logger, run_dir / "logs", name), progress=progress).summary

@@ -37,7 +37,12 @@ from tqdm.auto import tqdm
 
 from torchrl_a2.training.common import ResumableState, cosine_lr, log_record
 
-__all__ = ["Recipe", "LoopSettings", "TrainingResult", "CosineSchedule", "train"]
+__all__ = ["Recipe", "LoopSettings", "TrainingResult", "CosineSchedule", "train", "RESERVED_STATE_KEYS"]
+
+#: Keys of the resumable state that the loop (and :class:`ResumableState`) write; a recipe's
+#: :meth:`Recipe.state_dict` must use others.
+RESERVED_STATE_KEYS = frozenset({"iteration", "model", "optimizer", "torch_rng", "cuda_rng", "history", "elapsed",
+                                 "best", "stale", "stopped", "schedule"})
 
 
 class Recipe:
@@ -51,6 +56,8 @@ class Recipe:
     #: the prefix of the logged scalars (and the progress bar's label unless ``desc`` is given)
     name: str = "train"
     desc: str | None = None
+    #: env steps simulated so far, where the recipe counts them: put in every record (and the log's step)
+    frames: int | None = None
 
     def collect(self, iteration: int):
         """The iteration's data (``None`` by default: the loss finds its own)."""
@@ -64,9 +71,11 @@ class Recipe:
         """Called after the iteration's optimizer steps (e.g. to push weights to a collector)."""
 
     def record(self, data, iteration: int, losses: list[float], metrics: dict) -> dict:
-        """The fields of the iteration's record besides its counter and ``wall_s`` (by default the
-        mean loss and the mean of every metric over the iteration's updates)."""
-        return {"loss": _mean(losses), **metrics}
+        """The fields of the iteration's record besides its counter and ``wall_s`` (by default
+        :attr:`frames` where counted, the mean loss and the mean of every metric over the
+        iteration's updates, and ``skipped_steps`` where the guard skipped some)."""
+        frames = {} if self.frames is None else {"frames": self.frames}
+        return {**frames, "loss": _mean(losses), **metrics}
 
     def log_step(self, record: dict, iteration: int) -> int:
         """The step a record is logged at: its ``frames`` where it has them, else its iteration (1-based)."""
@@ -77,11 +86,13 @@ class Recipe:
         return {}
 
     def postfix(self, record: dict, summary: dict) -> dict:
-        """What the progress bar shows after an iteration."""
+        """What the progress bar shows after an iteration (``summary``: the best evaluated record
+        with ``best``, else the last; the default reads ``record["loss"]``)."""
         return {"loss": f"{record['loss']:.4f}", "R": f"{summary.get('eval_R', float('nan')):.3f}"}
 
     def state_dict(self) -> dict:
-        """What the resumable state keeps of the recipe beyond the model and the optimizer (RNGs, buffers)."""
+        """What the resumable state keeps of the recipe beyond the model and the optimizer (RNGs,
+        buffers), under keys other than :data:`RESERVED_STATE_KEYS`."""
         return {}
 
     def load_state_dict(self, payload: dict) -> None:
@@ -100,7 +111,7 @@ class LoopSettings:
         updates: optimizer steps an iteration.
         grad_clip: the gradient-norm clip of each of ``clip_groups`` (None: no clipping).
         eval_every: iterations between evaluations; the last iteration is always evaluated (None: never).
-        checkpoint_every: iterations between resumable saves; the last is always saved (with a state).
+        checkpoint_every: iterations between resumable saves, and the last (None: no save, even with a state).
         log_every: iterations between logged records (and the last).
         counter: the record's name for the iteration reached (``"round"``, ``"iteration"``; None: none).
         best: ``(metric, "min" | "max")``: keep the weights of the best evaluation and end with them.
@@ -131,6 +142,8 @@ class LoopSettings:
             raise ValueError(f"best must be (metric, 'min' or 'max'), got {self.best!r}")
         if self.patience is not None and self.best is None:
             raise ValueError("patience counts evaluations without improvement: it needs best=(metric, mode)")
+        if self.best is not None and self.eval_every is None:
+            raise ValueError("best keeps the best evaluated weights: it needs eval_every")
 
 
 @dataclass
@@ -167,6 +180,8 @@ def _mean(values: Sequence[float]) -> float:
 
 
 def _better(value: float, best: dict | None, key: str, mode: str) -> bool:
+    if value != value:  # a NaN evaluation is never the best
+        return False
     if best is None:
         return True
     return value < best[key] if mode == "min" else value > best[key]
@@ -179,32 +194,39 @@ class _Stepper:
         self.optimizer, self.clip_groups, self.settings, self.schedule = optimizer, clip_groups, settings, schedule
         self.is_scheduler = isinstance(schedule, torch.optim.lr_scheduler.LRScheduler)
 
-    def __call__(self, loss: torch.Tensor, step: int) -> None:
+    def __call__(self, loss: torch.Tensor, step: int) -> bool:
+        """One step on ``loss``; False where the guard skipped it."""
         if self.schedule is not None and not self.is_scheduler:
             rate = self.schedule(step)
             for group in self.optimizer.param_groups:
                 group["lr"] = rate
         self.optimizer.zero_grad()
         loss.backward()
-        norms = [torch.nn.utils.clip_grad_norm_(group, self.settings.grad_clip)
-                 for group in self.clip_groups] if self.settings.grad_clip is not None else []
-        if not self.settings.skip_nonfinite or (bool(torch.isfinite(loss))
-                                                and all(bool(torch.isfinite(n)) for n in norms)):
+        clip, guard = self.settings.grad_clip, self.settings.skip_nonfinite
+        # without clipping the guard still reads the gradient norm (an infinite bound clips nothing)
+        norms = [torch.nn.utils.clip_grad_norm_(group, clip if clip is not None else float("inf"))
+                 for group in self.clip_groups] if clip is not None or guard else []
+        stepped = not guard or (bool(torch.isfinite(loss)) and all(bool(torch.isfinite(n)) for n in norms))
+        if stepped:
             self.optimizer.step()
         if self.is_scheduler:
             self.schedule.step()
+        return stepped
 
 
 def _run_updates(recipe: Recipe, data, it: int, stepper: _Stepper, updates: int):
-    losses, metrics = [], {}
+    losses, metrics, skipped = [], {}, 0
     for k in range(updates):
         out = recipe.loss(data, it, k)
         loss, extra = out if isinstance(out, tuple) else (out, {})
-        stepper(loss, it * updates + k)
+        skipped += not stepper(loss, it * updates + k)
         losses.append(loss.item())
         for key, value in extra.items():
             metrics.setdefault(key, []).append(value)
-    return losses, {key: _mean(values) for key, values in metrics.items()}
+    metrics = {key: _mean(values) for key, values in metrics.items()}
+    if skipped:  # said in the record only where the guard skipped a step
+        metrics["skipped_steps"] = skipped
+    return losses, metrics
 
 
 class _Progress:
@@ -229,6 +251,8 @@ class _Progress:
         if self.settings.best is None:
             return
         key, mode = self.settings.best
+        if key not in record:
+            raise KeyError(f"best=({key!r}, {mode!r}) but the evaluation's record has {sorted(record)}")
         if _better(record[key], None if self.best is None else self.best["record"], key, mode):
             self.best = {"record": record,
                          "state_dict": {k: v.detach().clone() for k, v in self.model.state_dict().items()}}
@@ -241,8 +265,11 @@ class _Progress:
         extra = {"best": self.best, "stale": self.stale, "stopped": self.stopped} if self.settings.best else {}
         if isinstance(self.schedule, torch.optim.lr_scheduler.LRScheduler):
             extra["schedule"] = self.schedule.state_dict()
-        self.state.save(iteration, self.model, self.optimizer, history=self.history, elapsed=wall, **extra,
-                        **recipe.state_dict())
+        own = recipe.state_dict()
+        taken = sorted(set(own) & (RESERVED_STATE_KEYS | set(extra)))
+        if taken:
+            raise ValueError(f"{type(recipe).__name__}.state_dict() uses the loop's keys {taken}; name them otherwise")
+        self.state.save(iteration, self.model, self.optimizer, history=self.history, elapsed=wall, **extra, **own)
 
 
 def train(recipe: Recipe, model: torch.nn.Module, optimizer: torch.optim.Optimizer, settings: LoopSettings, *,
@@ -254,8 +281,9 @@ def train(recipe: Recipe, model: torch.nn.Module, optimizer: torch.optim.Optimiz
 
     Args:
         clip_groups: parameter groups clipped apart (default: ``optimizer``'s parameters together).
-        schedule: the learning rate of each optimizer step, a callable of the step (set on every
-            group before the step), or a torch ``LRScheduler`` (stepped after it).
+        schedule: the learning rate of each optimizer step: a callable of the step, whose rate is set
+            on every group before the step (groups with rates of their own need a torch scheduler),
+            or a torch ``LRScheduler``, stepped after every optimizer step (a skipped one included).
         state: the resumable state, saved every ``checkpoint_every`` iterations and resumed when
             ``resume`` and the file exists (a state written for another config is refused).
         logger: every record is logged under ``recipe.name/`` at ``recipe.log_step`` (its ``frames``
@@ -267,20 +295,22 @@ def train(recipe: Recipe, model: torch.nn.Module, optimizer: torch.optim.Optimiz
     stepper = _Stepper(optimizer, clip_groups, settings, schedule)
     run = _Progress(settings, model, optimizer, state, schedule)
     run.history = list(history or [])
-    if state is not None and resume and state.exists():
-        run.resume(recipe)
-    summary = run.history[-1] if run.history else {}
-    bar = tqdm(range(run.start, settings.iterations), desc=recipe.desc or recipe.name, disable=not progress,
-               initial=run.start, total=settings.iterations, unit=settings.unit)
-    t0 = time.perf_counter() - run.elapsed
+    bar = None
     try:
+        if state is not None and resume and state.exists():
+            run.resume(recipe)
+        summary = run.history[-1] if run.history else {}
+        bar = tqdm(range(run.start, settings.iterations), desc=recipe.desc or recipe.name, disable=not progress,
+                   initial=run.start, total=settings.iterations, unit=settings.unit)
+        t0 = time.perf_counter() - run.elapsed
         for it in (() if run.stopped else bar):
             summary = _iteration(recipe, it, stepper, run, settings, summary, t0, logger, bar)
             run.reached = it + 1
             if run.stopped:
                 break
     finally:
-        bar.close()
+        if bar is not None:
+            bar.close()
         recipe.close()
     if run.best is not None:
         model.load_state_dict(run.best["state_dict"])
@@ -299,11 +329,13 @@ def _iteration(recipe: Recipe, it: int, stepper: _Stepper, run: _Progress, setti
     fields = recipe.record(data, it, losses, metrics)
     record = {**head, **({"frames": fields.pop("frames")} if "frames" in fields else {}),
               "wall_s": time.perf_counter() - t0, **fields}
-    if settings.eval_every is not None and ((it + 1) % settings.eval_every == 0 or last):
+    evaluated = settings.eval_every is not None and ((it + 1) % settings.eval_every == 0 or last)
+    if evaluated:
         record.update(recipe.evaluate())
         run.evaluated(record)
         summary = record
-    if logger is not None and ((it + 1) % settings.log_every == 0 or last):
+    last = last or run.stopped
+    if logger is not None and ((it + 1) % settings.log_every == 0 or last or evaluated):
         log_record(logger, recipe.name, record, recipe.log_step(record, it))
     if (it + 1) % settings.log_every == 0 or last:
         bar.set_postfix(recipe.postfix(record, summary if settings.best is None or run.best is None
