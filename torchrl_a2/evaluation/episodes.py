@@ -137,11 +137,10 @@ def evaluate(
     """
     if not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be a positive int, got {episodes!r}")
-    make, chunk, device = _episode_chunks(env_or_config, episodes, seed, batch_size, resolve_device(device))
+    make, chunk, steps, device = _episode_chunks(env_or_config, episodes, seed, batch_size, resolve_device(device))
     # Moved once (a copy when it lives elsewhere): every chunk runs the same module.
     policy = on_device(policy, device) if isinstance(policy, torch.nn.Module) else policy
     exploration = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
-    steps = _steps_of(env_or_config) if isinstance(env_or_config, EnvBase) else (env_or_config or PlatformConfig()).max_steps
     with rollout_bar(episodes * steps, "evaluate", progress) as bar:
         chunks = [_run_chunk(policy, make(i, min(chunk, episodes - i * chunk)), exploration, return_trajectories, bar)
                   for i in range(math.ceil(episodes / chunk))]
@@ -151,8 +150,8 @@ def evaluate(
 
 
 def _episode_chunks(env_or_config, episodes: int, seed: int, batch_size: int, device):
-    """``(make, chunk, device)``: ``make(i, n)`` is the env of chunk ``i`` (``n`` episodes), ``chunk``
-    the episodes per chunk and ``device`` where they run. An env is seeded here and reused by every
+    """``(make, chunk, steps, device)``: ``make(i, n)`` is the env of chunk ``i`` (``n`` episodes),
+    ``chunk`` the episodes per chunk, ``steps`` those of an episode and ``device`` where they run. An env is seeded here and reused by every
     chunk; a config gets fresh fixed-seed episodes per chunk (:func:`evaluation_episodes`)."""
     if isinstance(env_or_config, EnvBase):
         base = env_or_config
@@ -161,11 +160,12 @@ def _episode_chunks(env_or_config, episodes: int, seed: int, batch_size: int, de
         if episodes % chunk:
             raise ValueError(f"episodes ({episodes}) must be a multiple of the env batch size ({chunk})")
         base.set_seed(seed)
-        return (lambda i, n: base), chunk, device
+        return (lambda i, n: base), chunk, _steps_of(base), device
     config = env_or_config if env_or_config is not None else PlatformConfig()
     if not isinstance(config, PlatformConfig):
         raise ValueError(f"env_or_config must be an EnvBase or a PlatformConfig, got {type(config).__name__}")
-    return (lambda i, n: evaluation_episodes(n, seed, config, i, device)), min(batch_size, episodes), device
+    make = lambda i, n: evaluation_episodes(n, seed, config, i, device)  # noqa: E731
+    return make, min(batch_size, episodes), config.max_steps, device
 
 
 def _steps_of(base_env: EnvBase) -> int:
@@ -178,7 +178,8 @@ def _run_chunk(policy, base_env: EnvBase, exploration, keep_rollout: bool, bar: 
     # A function ``env -> policy`` is bound to this chunk's env (the privileged teacher reads it).
     chunk_policy = policy if isinstance(policy, torch.nn.Module) else policy(base_env)
     env = make_policy_env(base_env, chunk_policy)
-    steps, target = _steps_of(base_env), bar.done + _steps_of(base_env) * base_env.batch_size.numel()
+    steps = _steps_of(base_env)
+    target = bar.done + steps * base_env.batch_size.numel()
     with torch.no_grad(), set_exploration_type(exploration):
         td = env.rollout(steps, chunk_policy, break_when_any_done=False, callback=bar)
     bar.finish_rollout(target)
