@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import json
 import math
+import re
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -34,11 +36,44 @@ MAX_DENSE_CELLS = 2 ** 27
 
 
 def dump_json(d: dict, path=None) -> str:
-    """Compact JSON text of ``d``; also written (atomically) to ``path`` when given."""
-    text = json.dumps(d, separators=(",", ":"))
+    """Compact JSON text of ``d``; also written (atomically) to ``path`` when given.
+
+    ``d`` may hold integer NumPy arrays as values (in it or in its nested dicts): they are written
+    as the nested lists their ``tolist()`` gives, character for character, without building those
+    lists (a reduced machine's transition table is millions of numbers).
+
+    Examples:
+        >>> dump_json({"a": np.array([[1, -2]]), "b": {"c": np.arange(3)}, "d": [0.5, None]})
+        '{"a":[[1,-2]],"b":{"c":[0,1,2]},"d":[0.5,null]}'
+    """
+    text = _encode(d)
     if path is not None:
         atomic_write_text(path, text)
     return text
+
+
+def _encode(value) -> str:
+    """``json.dumps(value, separators=(",", ":"))`` of ``value`` with its integer arrays as lists."""
+    if isinstance(value, np.ndarray):
+        return _int_array_text(value)
+    if isinstance(value, dict) and all(isinstance(k, str) for k in value):
+        if not any(isinstance(v, (np.ndarray, dict)) for v in value.values()):
+            return json.dumps(value, separators=(",", ":"))
+        # json.dumps writes a dict as "{" key ":" value ("," ...) "}", its keys as JSON strings
+        return "{" + ",".join(json.dumps(k) + ":" + _encode(v) for k, v in value.items()) + "}"
+    return json.dumps(value, separators=(",", ":"))
+
+
+def _int_array_text(arr: np.ndarray) -> str:
+    """The compact JSON of ``arr.tolist()`` for an integer array (orjson, tensordict's dependency,
+    writes the same digits and separators from the array itself; plain ``json`` without it)."""
+    if arr.dtype.kind not in "iu":
+        raise TypeError(f"dump_json writes integer arrays only, got dtype {arr.dtype}")
+    try:
+        import orjson
+    except ImportError:  # pragma: no cover - orjson comes with tensordict
+        return json.dumps(arr.tolist(), separators=(",", ":"))
+    return orjson.dumps(np.ascontiguousarray(arr), option=orjson.OPT_SERIALIZE_NUMPY).decode()
 
 
 def _source(text_or_path) -> str:
@@ -50,9 +85,14 @@ def _is_text(text_or_path) -> bool:
     return isinstance(text_or_path, str) and text_or_path.lstrip().startswith(("{", "["))
 
 
-def load_json(text_or_path) -> dict:
+def load_json(text_or_path, tables: tuple[str, ...] = ()) -> dict:
     """A dict from JSON text or from the path of a file holding it (:class:`MachineFileError` when
-    the file is not JSON; :class:`~torchrl_a2.errors.MissingArtifact` when it does not exist)."""
+    the file is not JSON; :class:`~torchrl_a2.errors.MissingArtifact` when it does not exist).
+
+    ``tables``: top-level keys whose values, where they are rows of integers written as
+    :func:`dump_json` writes them, are returned as int64 arrays ``[rows, width]`` instead of lists
+    (:func:`as_ints` takes either); any other spelling is read as JSON lists, as without it.
+    """
     if isinstance(text_or_path, (str, Path)) and not _is_text(text_or_path):
         path = Path(text_or_path)
         if not path.is_file():
@@ -66,9 +106,82 @@ def load_json(text_or_path) -> dict:
     else:
         raise MachineFileError(f"expected machine JSON text or a path, got {type(text_or_path).__name__}")
     try:
-        return json.loads(text)
+        fast = _loads_with_tables(text, tables) if tables else None
+        return fast if fast is not None else json.loads(text)
     except (ValueError, RecursionError) as err:  # JSONDecodeError is a ValueError; deep nesting recurses
         raise MachineFileError(f"{_source(text_or_path)} is not valid JSON: {err}") from err
+
+
+_WHITESPACE = re.compile(r"[ \t\n\r]*")  # JSON's, as the json module skips it
+_DECODER = json.JSONDecoder()
+
+
+def _loads_with_tables(text: str, tables: tuple[str, ...]) -> dict | None:
+    """``json.loads(text)`` of a top-level object, the values of ``tables`` read by
+    :func:`_int_rows` where it can; None (read it with ``json.loads``, which also words any error
+    as it would) for anything else."""
+    try:
+        return _scan_object(text, tables)
+    except (ValueError, RecursionError):
+        return None
+
+
+def _scan_object(text: str, tables: tuple[str, ...]) -> dict | None:
+    """:func:`_loads_with_tables`'s scan of the top-level object, key by key (``json``'s own decoder
+    reads every key and every value that is not a table)."""
+    skip = lambda i: _WHITESPACE.match(text, i).end()  # noqa: E731
+    i, out = skip(0), {}
+    if not text.startswith("{", i):
+        return None
+    i = skip(i + 1)
+    if text.startswith("}", i):
+        return out if skip(i + 1) == len(text) else None
+    while True:
+        if not text.startswith('"', i):
+            return None
+        key, i = _DECODER.raw_decode(text, i)
+        i = skip(i)
+        if not text.startswith(":", i):
+            return None
+        i = skip(i + 1)
+        table = _int_rows(text, i) if key in tables else None
+        out[key], i = table if table is not None else _DECODER.raw_decode(text, i)
+        i = skip(i)
+        if text.startswith("}", i):  # later keys win, as in json.loads
+            return out if skip(i + 1) == len(text) else None
+        if not text.startswith(",", i):
+            return None
+        i = skip(i + 1)
+
+
+def _int_rows(text: str, start: int) -> tuple[np.ndarray, int] | None:
+    """``(rows, end)``: the int64 array of the non-empty list of integer rows at ``text[start:]``
+    and where it ends, when it is spelled exactly as :func:`dump_json` writes it (checked by
+    writing the parsed array back: the same characters, so ``json.loads`` would read the same
+    integers); else None."""
+    if not text.startswith("[[", start):
+        return None
+    end = text.find("]]", start) + 2
+    first = text.find("]", start)
+    try:
+        import orjson
+
+        seg = text[start:end].encode("ascii")
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # NumPy warns (or raises) on text it cannot read to its end
+            flat = np.fromstring(seg.translate(_BRACKETS_COMMAS), dtype=np.int64, sep=" ")
+        width = text.count(",", start, first) + 1
+        if end < 2 or flat.size % width:
+            return None
+        rows = flat.reshape(-1, width)
+        if orjson.dumps(rows, option=orjson.OPT_SERIALIZE_NUMPY) != seg:
+            return None
+    except (ImportError, ValueError, UnicodeEncodeError, DeprecationWarning):
+        return None
+    return rows, end
+
+
+_BRACKETS_COMMAS = bytes.maketrans(b"[],", b"   ")
 
 
 def check_type(d: dict, name: str) -> None:
@@ -81,8 +194,9 @@ def check_type(d: dict, name: str) -> None:
 
 
 def read_machine(cls, text_or_path):
-    """``cls.from_dict`` of the JSON at ``text_or_path``, its errors prefixed by the file's name."""
-    d = load_json(text_or_path)
+    """``cls.from_dict`` of the JSON at ``text_or_path``, its errors prefixed by the file's name
+    (the class's ``JSON_TABLES`` read as arrays: :func:`load_json`)."""
+    d = load_json(text_or_path, getattr(cls, "JSON_TABLES", ()))
     try:
         return cls.from_dict(d)
     except MachineFileError as err:
@@ -131,14 +245,17 @@ def as_ints(value, key: str, *, ndim: int = 1, width: int | None = None, lo: int
     """``value`` (nested JSON lists) as an int64 array of ``ndim`` dimensions (rows of ``width``),
     every entry an integer within int64 and in ``[lo, hi)``; refused with the field's name otherwise."""
     what = "a list of integers" if ndim == 1 else f"a list of rows of {width} integers"
-    if not isinstance(value, list):
+    if isinstance(value, np.ndarray) and value.dtype == np.int64:  # load_json's tables: read as int64 already
+        arr = value
+    elif not isinstance(value, list):
         _fail(key, what, value, show=False)
-    if not value:
+    elif not value:
         return np.zeros((0,) if ndim == 1 else (0, width), dtype=np.int64)
-    try:
-        arr = np.asarray(value)
-    except (ValueError, TypeError, OverflowError, RecursionError):
-        arr = None
+    else:
+        try:
+            arr = np.asarray(value)
+        except (ValueError, TypeError, OverflowError, RecursionError):
+            arr = None
     if arr is None or arr.dtype.kind not in "iu" or arr.ndim != ndim or (width is not None and arr.shape[1] != width):
         bad = next((v for v in value if not is_int(v)), None) if ndim == 1 else None
         raise MachineFileError(f"field {key!r}: expected {what} within int64"

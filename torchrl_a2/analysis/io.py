@@ -41,7 +41,7 @@ def save_machine(machine, path) -> Path:
 
 def load_machine(text_or_path):
     """The machine a :func:`save_machine` file (or JSON text) holds, of whichever ``type`` it names."""
-    d = load_json(text_or_path)
+    d = load_json(text_or_path, ReducedMooreMachine.JSON_TABLES)  # the only machine with a table
     kinds = {cls.__name__: cls for cls in (MooreMachine, ReducedMooreMachine, KeyMooreMachine)}
     kind = d.get("type") if isinstance(d, dict) else None
     if not isinstance(kind, str) or kind not in kinds:

@@ -402,7 +402,21 @@ class ReducedMooreMachine(MachineGraph):
         from .exchange import reduced_from_aalpy
         return reduced_from_aalpy(automaton)
 
+    #: The field :func:`~torchrl_a2.analysis._json.load_json` reads as an array: millions of numbers.
+    JSON_TABLES = ("transitions",)
+
     def to_dict(self) -> dict:
+        """The machine as JSON lists and numbers (what :meth:`to_json` writes)."""
+        out = self._json_fields()
+        for k in ("state_group", "observation_group", "group_action", "group_count", "episode_group_index",
+                  "episode_offsets", "transitions"):
+            out[k] = out[k].tolist()
+        if "recorded_observations" in out:
+            out["recorded_observations"] = {k: v.tolist() for k, v in out["recorded_observations"].items()}
+        return out
+
+    def _json_fields(self) -> dict:
+        """:meth:`to_dict` with its integer lists left as arrays (:func:`dump_json` writes them the same)."""
         out = {"type": "ReducedMooreMachine", "version": 1, "has_initial": self.has_initial,
                "lower_bound": self.lower_bound, "observation_lower_bound": self.observation_lower_bound,
                "stats": _jsonable(self.stats)}
@@ -411,14 +425,14 @@ class ReducedMooreMachine(MachineGraph):
             out[k] = {"width": int(arr.shape[1]), "codes": codes_to_strs(arr)}
         for k in ("state_group", "observation_group", "group_action", "group_count",
                   "episode_group_index", "episode_offsets"):
-            out[k] = getattr(self, k).tolist()
+            out[k] = getattr(self, k)
         out["transition_shape"] = list(self.transition.shape)
         # Sparse transitions: (group, observation group, successor, count).
         g, x = np.nonzero(self.transition >= 0)
-        out["transitions"] = np.stack([g, x, self.transition[g, x], self.transition_count[g, x]], 1).tolist()
+        out["transitions"] = np.stack([g, x, self.transition[g, x], self.transition_count[g, x]], 1)
         if self.recorded_offsets is not None:
-            out["recorded_observations"] = {"offsets": self.recorded_offsets.tolist(),
-                                            "observations": self.recorded_observations.tolist()}
+            out["recorded_observations"] = {"offsets": self.recorded_offsets,
+                                            "observations": self.recorded_observations}
         out["group_mean_action"] = None if self.group_mean_action is None else [
             [None if np.isnan(v) else float(v) for v in row] for row in self.group_mean_action]
         return out
@@ -443,7 +457,7 @@ class ReducedMooreMachine(MachineGraph):
 
     def to_json(self, path: str | Path | None = None) -> str:
         """JSON text of the machine (without its source); also written to ``path`` when given."""
-        return dump_json(self.to_dict(), path)
+        return dump_json(self._json_fields(), path)
 
     @classmethod
     def from_json(cls, text_or_path: str | Path) -> "ReducedMooreMachine":

@@ -80,7 +80,11 @@ def record_axis_codes(net, episodes: int, seed: int, platform: PlatformConfig | 
 
 
 def _distinct(x: torch.Tensor) -> int:
-    return len(torch.unique(x.reshape(-1, x.shape[-1]), dim=0))
+    """Distinct rows of ``x [..., w]`` (each row's bytes as one key: ``torch.unique(dim=0)`` took
+    3 s of the default pipeline; ``+ 0.0`` makes -0.0 and 0.0, equal codes, one key)."""
+    rows = np.ascontiguousarray((x.reshape(-1, x.shape[-1]) + 0.0).numpy()) if x.is_floating_point() else \
+        np.ascontiguousarray(x.reshape(-1, x.shape[-1]).numpy())
+    return len(np.unique(rows.view(np.dtype((np.void, rows.dtype.itemsize * rows.shape[1])))))
 
 
 def code_counts(data: TensorDict, rollout: TensorDict) -> dict:
