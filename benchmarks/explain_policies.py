@@ -2,7 +2,8 @@
 "Explaining other policies".
 
 For each shipped TorchRL policy (trained with TorchRL's PPO by benchmarks/train_recurrent_ppo.py):
-``explain`` with the ``machine_net`` route, the time of each step, the machine's sizes, how much of
+``explain`` with the ``machine_net`` route (``--route quantize``: the policy itself with OQ and HQ
+inserted and finetuned, results under ``<task>/quantize``), the time of each step, the machine's sizes, how much of
 it was recorded and how much queried, and the machine run alone on held-out episodes beside the
 policy. Results go to a JSON file (merged by task).
 
@@ -11,6 +12,7 @@ torques in [-2, 2]. Beside the machine it reports, on the same held-out episodes
 torque rounded to those levels (what the levels alone cost) and uniformly random torques.
 
     python benchmarks/explain_policies.py --task parity masked_cartpole masked_pendulum --json benchmarks/results/explain_policies.json
+    python benchmarks/explain_policies.py --route quantize --json benchmarks/results/explain_policies.json
 """
 from __future__ import annotations
 
@@ -24,7 +26,7 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 
 from torchrl_a2.core.artifacts import atomic_write_json
-from torchrl_a2.explain import ExplainConfig, ImitationConfig, explain
+from torchrl_a2.explain import ExplainConfig, ImitationConfig, QuantizeConfig, explain
 from torchrl_a2.explain.envs import read_env
 from torchrl_a2.explain.fidelity import episode_returns, run_episodes
 from torchrl_a2.modules.moore_net import MooreMachineNetConfig
@@ -49,6 +51,26 @@ TASKS = {
         net=MooreMachineNetConfig(12, (64, 64), (32,)), restarts=1,
         imitation=ImitationConfig(rounds=24, episodes_per_round=32, updates_per_round=150, batch_episodes=16,
                                   anneal_rounds=4))),
+}
+
+
+#: The quantize route per task: 6 observation digits and 8 state digits (12 state digits grew masked
+#: CartPole's machine past what can be completed; 8 observation digits too), 12 rounds at lr 1e-3.
+QUANTIZE = QuantizeConfig(hidden_digits=8, rounds=12, episodes_per_round=32, updates_per_round=50, lr=1e-3,
+                          lr_min=3e-5)
+QUANTIZE_TASKS = {
+    "parity": ("parity_gru", 16, ExplainConfig(
+        route="quantize", seed=2, episodes=64, fidelity_episodes=96, key_episodes=20, max_steps=30, observation_digits=2,
+        quantize=QuantizeConfig(hidden_digits=4, rounds=2))),
+    # 100 CartPoles side by side: a TorchRL step's overhead is shared by 100 env steps (192 episodes
+    # of the quantized policy took 87 s on 16 envs, 23 s on 96, on one busy core)
+    "masked_cartpole": ("masked_cartpole_gru", 100, ExplainConfig(
+        route="quantize", episodes=200, fidelity_episodes=100, key_episodes=20, max_steps=500, observation_digits=6,
+        quantize=QuantizeConfig(hidden_digits=8, rounds=8, episodes_per_round=100, updates_per_round=50, lr=1e-3,
+                                lr_min=3e-5))),
+    "masked_pendulum": ("masked_pendulum_gru", 16, ExplainConfig(
+        route="quantize", episodes=192, fidelity_episodes=96, key_episodes=20, max_steps=200, observation_digits=6,
+        action_levels=3, quantize=QUANTIZE)),
 }
 
 
@@ -78,18 +100,19 @@ def box_references(policy, env, config: ExplainConfig) -> dict:
     return out
 
 
-def run(task: str, out_dir: Path | None) -> dict:
-    name, num_envs, config = TASKS[task]
+def run(task: str, out_dir: Path | None, route: str = "machine_net") -> dict:
+    name, num_envs, config = (TASKS if route == "machine_net" else QUANTIZE_TASKS)[task]
     policy, make_env = load_recurrent_policy(name)
     env = make_env(num_envs=num_envs, seed=0)
     t = time.perf_counter()
     ex = explain(policy, env, config, progress=True)
     wall = time.perf_counter() - t
     if out_dir is not None:
-        ex.save(out_dir / task)
+        ex.save(out_dir / (task if route == "machine_net" else f"{task}_{route}"))
     out = {"policy": name, "wall_s": wall, "timing": ex.summary["timing"], "sizes": ex.summary["sizes"],
            "completion": ex.summary["completion"], "fidelity": ex.fidelity,
-           "imitation_rounds": len(ex.summary["imitation"]), "config": ex.summary["config"]}
+           "imitation_rounds": len(ex.summary["imitation"]), "imitation": ex.summary["imitation"],
+           "config": ex.summary["config"]}
     if read_env(env, config.observation_key, config.action_levels).actions.kind == "box":
         out["references"] = box_references(policy, env, config)
         f = ex.fidelity  # returns are negative on Pendulum: the gap relative to the policy's own return
@@ -100,14 +123,19 @@ def run(task: str, out_dir: Path | None) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--task", nargs="+", default=list(TASKS), choices=list(TASKS))
+    parser.add_argument("--route", default="machine_net", choices=["machine_net", "quantize"])
     parser.add_argument("--json", type=Path, default=None, help="merge the results into this JSON file")
     parser.add_argument("--out", type=Path, default=None, help="also save each explanation under OUT/<task>")
     args = parser.parse_args()
     torch.set_num_threads(1)
     results = json.loads(args.json.read_text()) if args.json is not None and args.json.exists() else {}
     for task in args.task:
-        results[task] = run(task, args.out)
-        r = results[task]
+        r = run(task, args.out, args.route)
+        if args.route == "machine_net":
+            results[task] = {**r, "quantize": results.get(task, {}).get("quantize")} if results.get(task, {}).get(
+                "quantize") else r
+        else:
+            results.setdefault(task, {})["quantize"] = r
         f = r["fidelity"]
         print(f"{task}: {r['sizes']['reduced_states']} states, agreement {f['agreement']:.4f} "
               f"(95% {f['agreement_ci95'][0]:.4f}-{f['agreement_ci95'][1]:.4f}), fallback {f['fallback']:.4f}, "

@@ -303,6 +303,7 @@ LOADERS: dict = {
     "recurrent_policy": "torchrl_a2.modules.recurrent_policies:load_recurrent_checkpoint",
     "moore_machine_net": "torchrl_a2.modules.moore_net:load_moore_machine_net",
     "hybrid_moore_net": "torchrl_a2.modules.hybrid_machine:load_hybrid_machine",
+    "quantized_policy_codes": "torchrl_a2.explain.quantize:load_quantized_policy",
 }
 
 

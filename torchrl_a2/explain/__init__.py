@@ -2,7 +2,9 @@
 
 The path, the same for every thing explained: a code source is made for the policy (the
 ``machine_net`` route trains a :class:`~torchrl_a2.modules.MooreMachineNet` to imitate it by
-DAgger; the package's own nets come as ready sources, :mod:`~torchrl_a2.explain.platform`), its
+DAgger; the ``quantize`` route inserts observation and state codes into a copy of the policy and
+finetunes it, :mod:`~torchrl_a2.explain.quantize`; the package's own nets come as ready sources,
+:mod:`~torchrl_a2.explain.platform`), its
 codes are recorded, the Moore machine is built, completed by querying the source on every
 (reachable state, recorded code) pair where its codes are finite, minimized (exactly, by partition
 refinement, when complete), verified on every recorded step, reduced to its key machine and
@@ -33,12 +35,13 @@ from .envs import EnvInterface, ExplainInputError, check_actions, policy_env, re
 from .explanation import Explanation
 from .fidelity import machine_fidelity
 from .imitate import ImitationConfig, imitate_policy
+from .quantize import QuantizeConfig, QuantizedPolicySource, quantize_source
 from .source import CodeSource, MachineNetSource
 
 __all__ = ["explain", "ExplainConfig", "Explanation", "ImitationConfig", "imitate_policy", "CodeSource",
-           "MachineNetSource", "complete_machine", "minimize_complete", "machine_fidelity", "ExplainInputError"]
+           "MachineNetSource", "QuantizeConfig", "QuantizedPolicySource", "complete_machine", "minimize_complete", "machine_fidelity", "ExplainInputError"]
 
-ROUTES = ("machine_net",)
+ROUTES = ("machine_net", "quantize")
 
 
 @dataclass(frozen=True)
@@ -46,7 +49,9 @@ class ExplainConfig:
     """What :func:`explain` records, trains and checks.
 
     Args:
-        route: the code source (``"machine_net"``).
+        route: the code source: ``"machine_net"`` (a Moore machine network trained to imitate the
+            policy) or ``"quantize"`` (the policy itself with OQ and HQ inserted, finetuned:
+            :mod:`~torchrl_a2.explain.quantize`).
         episodes: episodes recorded for the machine (every episode count is rounded up to a
             multiple of the env's batch size: one episode a batch row).
         key_episodes, threshold: the key machine's studied episodes and attention threshold.
@@ -58,6 +63,7 @@ class ExplainConfig:
         action_levels: levels per entry of a continuous (Box) action.
         net: the machine network's shape.
         imitation: DAgger's settings (its ``seed`` and ``max_steps`` are this config's).
+        quantize: the ``quantize`` route's settings (its HQ width and finetuning).
         max_states: the completion stops growing the machine here (then the recorded machine alone
             is minimized, and it falls back on the pairs the recording missed).
         restarts, target_agreement: imitation starts again from other initial weights, up to
@@ -80,6 +86,7 @@ class ExplainConfig:
     action_levels: int = 9
     net: MooreMachineNetConfig = field(default_factory=MooreMachineNetConfig)
     imitation: ImitationConfig = field(default_factory=ImitationConfig)
+    quantize: QuantizeConfig = field(default_factory=QuantizeConfig)
     max_states: int = 20_000
     observation_key: str | None = None
     restarts: int = 3
@@ -148,8 +155,9 @@ def _round_to_batch(config: ExplainConfig, batch: int) -> ExplainConfig:
         return -(-n // batch) * batch
 
     imitation = replace(config.imitation, episodes_per_round=up(config.imitation.episodes_per_round))
+    quantize = replace(config.quantize, episodes_per_round=up(config.quantize.episodes_per_round))
     return replace(config, episodes=up(config.episodes), fidelity_episodes=up(config.fidelity_episodes),
-                   imitation=imitation)
+                   imitation=imitation, quantize=quantize)
 
 
 def _fit_observation_code(policy, env, iface: EnvInterface, config: ExplainConfig) -> BalancedTernaryQuantizer:
@@ -244,6 +252,21 @@ def _machine_net_source(policy, env, config: ExplainConfig, machine_net, progres
     return MachineNetSource(machine_net, iface.observation_key, iface.action_key), history
 
 
+def _quantize_source(policy, env, config: ExplainConfig, progress, timing: dict):
+    """The ``quantize`` route's source: ``policy`` with OQ and HQ inserted, finetuned."""
+    if isinstance(env, PlatformConfig):
+        raise ExplainInputError("the quantize route explains a TorchRL policy in a TorchRL env; the platform's "
+                                "quantized DOB-net comes as its own source (torchrl_a2.explain.platform)")
+    iface = read_env(env, config.observation_key, config.action_levels)
+    _check_policy(policy, env, iface)
+    config = _round_to_batch(config, iface.batch)
+    t = time.perf_counter()
+    source, history = quantize_source(policy, env, iface, config.observation_digits, config.quantize, config.seed,
+                                      config.max_steps, progress)
+    timing["finetune_s"] = time.perf_counter() - t
+    return source, history
+
+
 def explain(policy, env, config: ExplainConfig | None = None, *, machine_net: MooreMachineNet | None = None,
             source: CodeSource | None = None, records=None, progress: bool = True) -> Explanation:
     """Explains ``policy`` (any TorchRL policy writing ``env``'s action; recurrent through a primer,
@@ -263,7 +286,12 @@ def explain(policy, env, config: ExplainConfig | None = None, *, machine_net: Mo
         config = _round_to_batch(config, read_env(env, config.observation_key, config.action_levels).batch)
     timing, history = {}, []
     bar = tqdm(total=4, desc="explain", disable=not progress, unit="step")
-    if source is None:
+    if source is None and config.route == "quantize":
+        if machine_net is not None:
+            raise ExplainInputError("machine_net= is the machine_net route's; the quantize route quantizes the policy")
+        bar.set_postfix_str("quantize and finetune")
+        source, history = _quantize_source(policy, env, requested, progress, timing)
+    elif source is None:
         bar.set_postfix_str("imitate" if machine_net is None else "check the machine network")
         source, history = _machine_net_source(policy, env, requested, machine_net, progress, timing)
     recurrent = get_primers_from_module(policy, warn=False) is not None

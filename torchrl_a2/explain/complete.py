@@ -102,7 +102,7 @@ def _merge_recorded(mmn: MooreMachine, qs, qo, qd):
     rk = mmn.transition_state * m + mmn.transition_observation
     pos = np.minimum(np.searchsorted(keys, rk), max(len(keys) - 1, 0))
     found = (keys[pos] == rk) if len(keys) else np.zeros(len(rk), dtype=bool)
-    wrong = np.flatnonzero(found & (qd[pos] != mmn.transition_next))
+    wrong = np.flatnonzero(found & (qd[pos] != mmn.transition_next)) if len(keys) else np.zeros(0, np.int64)
     if len(wrong):
         i = wrong[0]
         raise RuntimeError(f"the source disagrees with its own recording: state {mmn.transition_state[i]} on code "

@@ -362,6 +362,10 @@ def source_of(module, observation_key: str = "observation", action_key: str = "a
 
     if isinstance(module, MooreMachineNet):
         return MachineNetSource(module, observation_key, action_key)
+    from .quantize import QuantizedPolicy, QuantizedPolicySource
+
+    if isinstance(module, QuantizedPolicy):
+        return QuantizedPolicySource(module)
     for kind, make in ((AxisMooreNet, AxisMachineSource), (HybridMooreNet, HybridMachineSource),
                        (QuantizedDOBNet, QuantizedNetSource)):
         if isinstance(module, kind):

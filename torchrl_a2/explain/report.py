@@ -18,12 +18,18 @@ def _fidelity_lines(f: dict) -> list[str]:
     ]
 
 
+#: Why the default route is the default (measured: docs/explain.md, "Two routes").
+ROUTES_NOTE = ("`machine_net` is the default route: on the benchmark tasks (parity, masked CartPole, masked Pendulum, the "
+               "DOB-net) its machine's worst return ratio was higher than the `quantize` route's (docs/explain.md, "
+               "\"Two routes\"); `quantize` explains the policy's own layers, with its codes inserted.")
+
+
 def explanation_report(explanation) -> str:
     """The markdown report: what was explained, how faithfully, the machine's sizes and key states."""
     s, f = explanation.summary, explanation.fidelity
     sizes, completion = s["sizes"], s.get("completion", {})
     lines = [f"# Explanation of {s.get('policy', 'a policy')}", "",
-             f"Route: `{s['route']}` ({s.get('route_note', '')}). Env: {s.get('env', '?')}.", "",
+             f"Route: `{s['route']}` ({s.get('route_note', '')}). Env: {s.get('env', '?')}.", "", ROUTES_NOTE, "",
              "## How well the machine, run alone, reproduces the policy", "",
              *_fidelity_lines(f), "",
              "The machine acts alone in the env on episodes it was not extracted from; the policy runs "

@@ -574,8 +574,8 @@ class QuantizedRNNModule(TensorDictModuleBase):
 
     The quantized state ``HQ(h_t)`` is both what the next step receives (written to
     ``("next", <hidden key>)``) and what the heads read (it replaces the RNN output key: for the
-    last layer, output == hidden). For an LSTM only ``h`` is quantized; the cell state ``c`` passes
-    through. The code goes to ``code_key`` (``hidden_code``), ``[*B, code_width]``.
+    last layer, output == hidden). For an LSTM only ``h`` is quantized, and the cell state ``c``
+    passes through, unless the HQ is twice as wide: it then codes ``h`` and ``c`` together. The code goes to ``code_key`` (``hidden_code``), ``[*B, code_width]``.
 
     - Sequential mode (collectors, ``env.rollout``): one RNN step (the wrapped module's own
       forward), then HQ.
@@ -610,12 +610,15 @@ class QuantizedRNNModule(TensorDictModuleBase):
         if net.bidirectional:
             raise ValueError("QuantizedRNNModule does not support bidirectional RNNs")
         width = net.num_layers * net.hidden_size
-        if hq.in_features != width:
+        self.is_lstm = isinstance(rnn, LSTMModule)
+        # An LSTM's HQ of twice the width codes h and c together: the whole state is then a function of the code.
+        self.quantize_cell = self.is_lstm and hq.in_features == 2 * width
+        if hq.in_features != width and not self.quantize_cell:
+            also = f" (or 2 * {width} = {2 * width} to quantize the cell state too)" if self.is_lstm else ""
             raise ValueError(f"hidden quantizer has in_features={hq.in_features} but the RNN state "
                              f"{rnn.out_keys[1]!r} has num_layers * hidden_size = {net.num_layers} * "
-                             f"{net.hidden_size} = {width}")
+                             f"{net.hidden_size} = {width}{also}")
         self.rnn, self.hq = rnn, hq
-        self.is_lstm = isinstance(rnn, LSTMModule)
         self.in_keys = list(rnn.in_keys)
         self.out_keys = list(rnn.out_keys) + [code_key]
 
@@ -635,6 +638,12 @@ class QuantizedRNNModule(TensorDictModuleBase):
         """``h [..., L, H]`` -> (reconstruction [..., L, H], code [..., E])."""
         recon, code = self.hq(h.flatten(-2))
         return recon.unflatten(-1, h.shape[-2:]), code
+
+    def _quantize_both(self, h: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """An LSTM's ``h, c [..., L, H]`` coded as one vector: (h, c reconstructed, the code)."""
+        recon, code = self.hq(torch.cat([h.flatten(-2), c.flatten(-2)], -1))
+        h_part, c_part = recon.chunk(2, -1)
+        return h_part.unflatten(-1, h.shape[-2:]), c_part.unflatten(-1, c.shape[-2:]), code
 
     @dispatch(auto_batch_size=False)
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -673,10 +682,14 @@ class QuantizedRNNModule(TensorDictModuleBase):
             if self.is_lstm:
                 _, (h_new, c_new) = net(x[:, t:t + 1], (state, c.transpose(0, 1).contiguous()))
                 c = c_new.transpose(0, 1)
-                cs.append(c)
             else:
                 _, h_new = net(x[:, t:t + 1], state)
-            h, code = self._quantize(h_new.transpose(0, 1))
+            if self.quantize_cell:
+                h, c, code = self._quantize_both(h_new.transpose(0, 1), c)
+            else:
+                h, code = self._quantize(h_new.transpose(0, 1))
+            if self.is_lstm:
+                cs.append(c)
             outs.append(h[:, -1])
             hs.append(h)
             codes.append(code)

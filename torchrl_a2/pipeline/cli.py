@@ -296,7 +296,7 @@ def _explain_config(args):
     """ExplainConfig from the flags and every ``--set`` (a field's type is the default value's)."""
     from dataclasses import replace
 
-    from torchrl_a2.explain import ExplainConfig, ImitationConfig
+    from torchrl_a2.explain import ExplainConfig, ImitationConfig, QuantizeConfig
     from torchrl_a2.modules.moore_net import MooreMachineNetConfig
     from torchrl_a2.presets.overrides import parse_override
 
@@ -315,8 +315,9 @@ def _explain_config(args):
         if old is not None and not isinstance(value, type(old)) and not (isinstance(old, float) and isinstance(value, int)):
             raise ValueError(f"--set {text}: {'.'.join(keys)} expects {type(old).__name__}, got {value!r}")
         node[keys[-1]] = value
-    return replace(ExplainConfig(**{k: v for k, v in d.items() if k not in ("net", "imitation")}),
-                   net=MooreMachineNetConfig(**d["net"]), imitation=ImitationConfig(**d["imitation"]))
+    return replace(ExplainConfig(**{k: v for k, v in d.items() if k not in ("net", "imitation", "quantize")}),
+                   net=MooreMachineNetConfig(**d["net"]), imitation=ImitationConfig(**d["imitation"]),
+                   quantize=QuantizeConfig(**d["quantize"]))
 
 
 def _cmd_explain(args) -> int:
@@ -478,7 +479,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                "a TorchRL env, or 'platform' (the platform's fixed-seed episodes: "
                                                "the default, and the only env, of a platform net)")
     out_option(p)
-    p.add_argument("--route", default="machine_net", choices=["machine_net"], help="where the codes come from")
+    p.add_argument("--route", default="machine_net", choices=["machine_net", "quantize"],
+                   help="where the codes come from: machine_net (a Moore machine network imitating the policy) or "
+                        "quantize (the policy itself with OQ and HQ inserted, finetuned; a GRU policy)")
     p.add_argument("--episodes", type=int, default=200, help="episodes recorded for the machine")
     p.add_argument("--seed", type=int, default=0, help="seeds training, recording (+10000) and fidelity (+20000)")
     p.add_argument("--max-steps", type=int, default=1000, help="the step cap of an episode")
