@@ -177,3 +177,36 @@ def test_pipeline_explains_the_shipped_axis_machine(tmp_path):
     # one machine per axis: its codes repeat within an axis far more than the axes' joint tuples
     assert summary["distinct_codes"]["hidden_code"] < summary["distinct_codes_joint"]["hidden_code"]
     assert "per-axis Moore machine network" in report and "60 axis-episodes" in report
+
+
+def test_a_machine_net_section_is_checked_before_anything_is_written(tmp_path):
+    from test_reliability import _tiny_run_config
+
+    from torchrl_a2.pipeline.stages import default_config
+
+    for section, message in (({"iterations": 0}, "iterations"), ({"state_units": 0}, "machine_net.state_units"),
+                             ({"colour": 1}, "machine_net: .*colour")):
+        with pytest.raises(ValueError, match=message):
+            run_pipeline(tmp_path / "bad", {**_tiny_run_config(), "machine_net": section}, progress=False)
+        assert not (tmp_path / "bad").exists()
+    with pytest.raises(ValueError, match="machine_net trains a machine network for a run that trains its DOB-net"):
+        run_pipeline(tmp_path / "bad", {**default_config(), "machine_net": {"iterations": 2}}, progress=False)
+
+
+@pytest.mark.slow
+def test_a_preset_run_explains_the_machine_network_it_trains(tmp_path):
+    """A run that trains its own DOB-net and a ``machine_net`` section: the per-axis Moore machine
+    network imitating it is trained, evaluated beside it, and its machine is the one explained."""
+    from test_reliability import _tiny_run_config
+
+    config = {**_tiny_run_config(), "machine_net": {
+        "iterations": 2, "episodes": 4, "eval_every": 1, "eval_episodes": 2, "checkpoint_every": 1,
+        "state_units": 3, "observation_digits": 4, "action_digits": 2}}
+    report = run_pipeline(tmp_path / "run", config, logger=None, progress=False)
+    root = tmp_path / "run"
+    from torchrl_a2.core.checkpoint import checkpoint_kind
+    assert checkpoint_kind(root / "machine_net" / "axis_machine.pt") == "axis_moore_net"
+    summary = json.loads((root / "machine" / "summary.json").read_text())
+    assert summary["per_axis"] is True and summary["machine_policy"]["action_agreement"] > 0.9
+    assert "axis_machine" in json.loads((root / "evaluation" / "metrics.json").read_text())["policies"]
+    assert report.is_file()

@@ -33,8 +33,8 @@ __all__ = ["Run", "StageMismatch", "RunDirectoryError", "RunLocked", "check_run_
 
 STAGES = ("train", "quantize", "evaluate", "extract", "hybrid", "report")
 # The folder of each stage's artifacts: every file in it is checksummed in the stage's record.
-STAGE_DIRS = {"train": "train", "quantize": "quantize", "evaluate": "evaluation", "extract": "machine",
-              "hybrid": "hybrid"}
+STAGE_DIRS = {"train": "train", "quantize": "quantize", "machine_net": "machine_net", "evaluate": "evaluation",
+              "extract": "machine", "hybrid": "hybrid"}
 
 
 class MissingStageOutput(MissingArtifact):
@@ -156,6 +156,11 @@ def validate_config(config: dict) -> None:
         raise ValueError("explain names a shipped net; a run that trains its own (a preset or a config "
                          "without source 'shipped') explains the net it quantized")
     resolve_quantize_config(config)
+    if config.get("machine_net"):
+        if config.get("source") == "shipped":
+            raise ValueError("machine_net trains a machine network for a run that trains its DOB-net; a run from "
+                             "the shipped nets explains a shipped one (explain)")
+        machine_net_plan(config)
     ExtractConfig.from_dict(config.get("extract", {}))
     from torchrl_a2.explain.fitted_hybrid import HybridConfig
     HybridConfig.from_dict(config.get("hybrid", {}))
@@ -548,6 +553,57 @@ def stage_quantize(run: Run, checkpoint: Path, logger="csv", progress=True, devi
     return _stage(run, "quantize", inputs, ["quantize/quantized_dobnet.pt"], work)
 
 
+#: The shape of a preset's per-axis Moore machine network (``"machine_net"``; the rest of the
+#: section is :class:`~torchrl_a2.training.AxisImitationConfig`).
+MACHINE_NET_SHAPE = {"state_units": 8, "observation_digits": 8, "action_digits": 3}
+
+
+def machine_net_plan(config: dict) -> tuple[dict, object]:
+    """``(shape, AxisImitationConfig)`` of a run config's ``"machine_net"`` section (refused by name)."""
+    from torchrl_a2.training import AxisImitationConfig
+
+    section = dict(config.get("machine_net") or {})
+    shape = {k: section.pop(k, v) for k, v in MACHINE_NET_SHAPE.items()}
+    for k, v in shape.items():
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ValueError(f"machine_net.{k} must be a positive int, got {v!r}")
+    try:
+        return shape, AxisImitationConfig(**section)
+    except TypeError as err:
+        raise ValueError(f"machine_net: {err} (its options: {sorted(MACHINE_NET_SHAPE)} and AxisImitationConfig's)") \
+            from None
+
+
+def stage_machine_net(run: Run, dobnet: Path, logger="csv", progress=True, device=None) -> Path:
+    """A per-axis Moore machine network trained to imitate the run's DOB-net (``"machine_net"``):
+    the net whose machine a preset's run explains, since its codes are its own."""
+    from torchrl_a2.core.checkpoint import load
+    from torchrl_a2.envs import PlatformConfig
+    from torchrl_a2.modules import AxisMooreNet, AxisMooreNetConfig, save_axis_machine
+    from torchrl_a2.training import fit_axis_observation_quantizer, imitate_axis_machine
+
+    config = apply_run_seed(run.config)
+    shape, recipe = machine_net_plan(config)
+    inputs = {"machine_net": config.get("machine_net"), "platform": config.get("platform"),
+              "dobnet": _file_digest(dobnet)}
+
+    def work(folder):
+        import torch
+
+        teacher, platform = load(dobnet), PlatformConfig.from_dict(config.get("platform", {}))
+        oq = fit_axis_observation_quantizer(teacher, code_width=shape["observation_digits"], platform=platform)
+        with torch.random.fork_rng():
+            torch.manual_seed(recipe.seed)
+            net = AxisMooreNet(oq, AxisMooreNetConfig(state_units=shape["state_units"],
+                                                      action_digits=shape["action_digits"]))
+        best = imitate_axis_machine(net, teacher, folder, recipe, platform=platform, logger=logger, progress=progress,
+                                    device=device)
+        validation = {k: v for k, v in best.items() if k != "history"}
+        save_axis_machine(folder / "axis_machine.pt", net.cpu(), metrics={"validation": validation})
+        return {"validation": validation, "device": str(device or "cpu")}
+    return _stage(run, "machine_net", inputs, ["machine_net/axis_machine.pt"], work)
+
+
 def stage_evaluate(run: Run, dobnet: Path, quantized: Path, progress=True, device=None,
                    axis_machine: Path | None = None) -> Path:
     from torchrl_a2.evaluation.comparison import compare_policies
@@ -676,6 +732,8 @@ def _run_stages(run: Run, config: dict, logger, progress, device) -> Path:
     else:
         dobnet = stage_train(run, logger, progress, device)
         quantized = explained = stage_quantize(run, dobnet, logger, progress, device)
+        if config.get("machine_net"):  # a machine network imitating the DOB-net is what the run explains
+            axis_machine = explained = stage_machine_net(run, dobnet, logger, progress, device)
     evaluate = lambda progress: stage_evaluate(run, dobnet, quantized, progress, device,  # noqa: E731
                                                axis_machine=axis_machine)
     _evaluate_beside_extract(run, evaluate, lambda: stage_extract(run, explained, progress, device), progress,
