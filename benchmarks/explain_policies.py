@@ -66,7 +66,7 @@ QUANTIZE_TASKS = {
     # of the quantized policy took 87 s on 16 envs, 23 s on 96, on one busy core)
     "masked_cartpole": ("masked_cartpole_gru", 100, ExplainConfig(
         route="quantize", episodes=200, fidelity_episodes=100, key_episodes=20, max_steps=500, observation_digits=6,
-        quantize=QuantizeConfig(hidden_digits=8, rounds=8, episodes_per_round=100, updates_per_round=50, lr=1e-3,
+        quantize=QuantizeConfig(hidden_digits=8, rounds=6, episodes_per_round=100, updates_per_round=150, lr=1e-3,
                                 lr_min=3e-5))),
     "masked_pendulum": ("masked_pendulum_gru", 16, ExplainConfig(
         route="quantize", episodes=192, fidelity_episodes=96, key_episodes=20, max_steps=200, observation_digits=6,
