@@ -35,14 +35,14 @@ from torch import nn
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import GRUModule, LSTMModule, set_recurrent_mode
 
-from torchrl_a2.keys import ACTION_CODE, HIDDEN_CODE, OBSERVATION_CODE
+from torchrl_a2.keys import ACTION_CODE, HIDDEN_CODE
 from torchrl_a2.modules import BalancedTernaryQuantizer
 from torchrl_a2.modules.moore_net import ActionLevels
 from torchrl_a2.modules.quantization import Quantizer
 from torchrl_a2.training.loop import LoopSettings, Recipe, train
 
 from .envs import EnvInterface, ExplainInputError, check_actions, policy_env, rollout_episodes
-from .source import CodeSource
+from .source import CodeSource, record_codes
 
 __all__ = ["QuantizeConfig", "QuantizedPolicySource", "quantize_policy", "KIND"]
 
@@ -339,18 +339,7 @@ class QuantizedPolicySource(CodeSource):
         return self.student
 
     def record(self, where, episodes: int, seed: int, max_steps: int, path=None) -> tuple[TensorDict, TensorDict]:
-        module = self.policy
-        td = rollout_episodes(policy_env(where, module), module, episodes, seed, max_steps)
-        e, t = td.shape
-        hidden = td[HIDDEN_CODE].to(torch.float32)
-        k = hidden.shape[-1]
-        initial = torch.cat([torch.zeros(e, t, k), torch.ones(e, t, 1)], -1)
-        codes = TensorDict(observation_code=td[OBSERVATION_CODE].to(torch.float32),
-                           hidden_code=torch.cat([hidden, torch.zeros(e, t, 1)], -1),
-                           action_code=td[ACTION_CODE].to(torch.float32).reshape(e, t, -1), mask=td["valid"],
-                           initial_hidden_code=initial, batch_size=[e, t])
-        codes["action"] = td[self.action_key].to(torch.float32).reshape(e, t, -1)
-        return codes, td
+        return record_codes(self.policy, where, episodes, seed, max_steps, self.action_key)
 
     def machine_policy(self, reduced):
         """The reduced machine as a TorchRL policy: it codes the env's observation with OQ and writes

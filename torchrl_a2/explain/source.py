@@ -28,7 +28,23 @@ from torchrl_a2.modules.quantization import ternary_round
 
 from .envs import policy_env, rollout_episodes
 
-__all__ = ["CodeSource", "MachineNetSource"]
+__all__ = ["CodeSource", "MachineNetSource", "record_codes"]
+
+
+def record_codes(module, where, episodes: int, seed: int, max_steps: int, action_key="action") -> tuple[TensorDict, TensorDict]:
+    """``(codes [E, T], rollout [E, T])`` of ``module`` (writing ``observation_code``, ``hidden_code``
+    and ``action_code``) on ``episodes`` episodes of ``seed``. The recorded ``hidden_code`` gets one
+    extra unit, 1 only for the initial state (before an episode's first step), which emits no action."""
+    td = rollout_episodes(policy_env(where, module), module, episodes, seed, max_steps)
+    e, t = td.shape
+    hidden = td[HIDDEN_CODE].to(torch.float32)
+    initial = torch.cat([torch.zeros(e, t, hidden.shape[-1]), torch.ones(e, t, 1)], -1)
+    codes = TensorDict(observation_code=td[OBSERVATION_CODE].to(torch.float32),
+                       hidden_code=torch.cat([hidden, torch.zeros(e, t, 1)], -1),
+                       action_code=td[ACTION_CODE].to(torch.float32).reshape(e, t, -1), mask=td["valid"],
+                       initial_hidden_code=initial, batch_size=[e, t])
+    codes["action"] = td[action_key].to(torch.float32).reshape(e, t, -1)
+    return codes, td
 
 
 class CodeSource:
@@ -110,18 +126,7 @@ class MachineNetSource(CodeSource):
         return self.policy
 
     def record(self, where, episodes: int, seed: int, max_steps: int, path=None) -> tuple[TensorDict, TensorDict]:
-        module = self.policy
-        td = rollout_episodes(policy_env(where, module), module, episodes, seed, max_steps)
-        e, t = td.shape
-        hidden = td[HIDDEN_CODE].to(torch.float32)
-        k = self.net.state_units
-        initial = torch.cat([torch.zeros(e, t, k), torch.ones(e, t, 1)], -1)
-        codes = TensorDict(observation_code=td[OBSERVATION_CODE].to(torch.float32),
-                           hidden_code=torch.cat([hidden, torch.zeros(e, t, 1)], -1),
-                           action_code=td[ACTION_CODE].to(torch.float32), mask=td["valid"],
-                           initial_hidden_code=initial, batch_size=[e, t])
-        codes["action"] = td[self.action_key].to(torch.float32).reshape(e, t, -1)
-        return codes, td
+        return record_codes(self.policy, where, episodes, seed, max_steps, self.action_key)
 
     def machine_policy(self, reduced):
         """The reduced machine as a TorchRL policy: it reads the env's observation, codes it with the
