@@ -734,10 +734,8 @@ def _run_stages(run: Run, config: dict, logger, progress, device) -> Path:
         quantized = explained = stage_quantize(run, dobnet, logger, progress, device)
         if config.get("machine_net"):  # a machine network imitating the DOB-net is what the run explains
             axis_machine = explained = stage_machine_net(run, dobnet, logger, progress, device)
-    evaluate = lambda progress: stage_evaluate(run, dobnet, quantized, progress, device,  # noqa: E731
-                                               axis_machine=axis_machine)
-    _evaluate_beside_extract(run, evaluate, lambda: stage_extract(run, explained, progress, device), progress,
-                             device)
+    stage_evaluate(run, dobnet, quantized, progress, device, axis_machine=axis_machine)
+    stage_extract(run, explained, progress, device)
     from torchrl_a2.explain.fitted_hybrid import HybridConfig
     if HybridConfig.from_dict(config.get("hybrid")).enabled:
         stage_hybrid(run, dobnet, progress, device, machine_net=axis_machine)
@@ -747,80 +745,6 @@ def _run_stages(run: Run, config: dict, logger, progress, device) -> Path:
     report = stage_report(run)
     _progress(f"done in {time.perf_counter() - t0:.0f} s: {report}")
     return report
-
-
-def _spare_cpus(device) -> bool:
-    """Whether the evaluation may run in a process of its own beside the extraction: on the CPU,
-    with a second core idle for it (``fork`` is POSIX-only; a CUDA context does not survive it).
-    Idle: the last minute's load average, this run's own process included, leaves most of a core
-    (on cores another job keeps busy, a third process only slows both stages down)."""
-    import multiprocessing
-
-    if getattr(device, "type", str(device)) != "cpu" or "fork" not in multiprocessing.get_all_start_methods():
-        return False
-    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return cpus >= 2 and cpus - os.getloadavg()[0] >= 0.75
-
-
-def _evaluate_beside_extract(run: Run, evaluate, extract, progress, device) -> None:
-    """The evaluate and extract stages, which read nothing of each other: the evaluation in a forked
-    process beside the extraction where a second core is free (:func:`_spare_cpus`), one after the
-    other otherwise. Either way each runs the same code on the same inputs, so every number is the
-    same; the evaluation's error wins, as when it ran first."""
-    if not _spare_cpus(device):
-        evaluate(progress)
-        extract()
-        return
-    run._claim()  # config.json and the lock taken here, before two processes could race for them
-    wait = _forked(lambda: evaluate(False))  # one progress bar on the terminal: the extraction's
-    try:
-        extract()
-    except BaseException:
-        wait()  # the evaluation's error first, as in order (else the extraction's)
-        raise
-    wait()
-
-
-def _forked(work):
-    """Starts ``work()`` in a forked process; returns a function that waits for it and re-raises its
-    error. The child leaves through ``os._exit`` (multiprocessing's), so the run's lock it shares is
-    never released by it."""
-    import multiprocessing
-    import pickle
-    import traceback
-
-    ctx = multiprocessing.get_context("fork")
-    receive, send = ctx.Pipe(duplex=False)
-
-    def child():
-        try:
-            work()
-            send.send(None)
-        except BaseException as err:  # noqa: BLE001 - handed to the parent, which raises it
-            try:
-                send.send(pickle.dumps(err))
-            except Exception:  # noqa: BLE001 - an unpicklable error: its text
-                send.send(pickle.dumps(RuntimeError(f"the evaluate stage failed:\n{traceback.format_exc()}")))
-
-    process = ctx.Process(target=child, name="torchrl-a2 evaluate", daemon=True)
-    process.start()
-    send.close()
-
-    def wait():
-        try:
-            err = receive.recv()
-        except EOFError:  # it died without a word (killed, out of memory)
-            process.join()
-            raise RuntimeError(f"the evaluate stage's process ended with exit code {process.exitcode}") from None
-        process.join()
-        if err is None:
-            return
-        try:
-            err = pickle.loads(err)
-        except Exception:  # noqa: BLE001 - an error that cannot be rebuilt here
-            err = RuntimeError("the evaluate stage failed (its error could not be read back)")
-        raise err
-    return wait
 
 
 def rebuild_report(run_dir) -> Path:
