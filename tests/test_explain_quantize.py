@@ -91,8 +91,27 @@ def test_an_lstm_is_quantized_with_its_cell_state():
     assert ex.fidelity["fallback"] == 0.0  # complete: every recorded code is answered from every state
 
 
+class _Skip(torch.nn.Module):
+    """A head reading the RNN's output and the observation itself (a skip connection)."""
+
+    def __init__(self):
+        super().__init__()
+        self.linear = torch.nn.Linear(8 + 2, 2)
+
+    def forward(self, features, observation):
+        logits = self.linear(torch.cat([features, observation], -1))
+        return torch.nn.functional.one_hot(logits.argmax(-1), 2).float()
+
+
 def test_what_the_route_cannot_quantize_is_refused_by_name():
+    from tensordict.nn import TensorDictSequential
+    from torchrl.modules import GRUModule
+
     env = ModularCountEnv(4, seed=0)
+    gru = GRUModule(input_size=2, hidden_size=8, in_keys=["observation", "h"], out_keys=["features", ("next", "h")])
+    skip = TensorDictSequential(gru, TensorDictModule(_Skip(), ["features", "observation"], ["action"]))
+    with pytest.raises(ExplainInputError, match=r"after the RNN \(TensorDictModule\) reads the observation"):
+        explain(skip, env, config(), progress=False)
     memoryless = TensorDictModule(torch.nn.Linear(2, 2), ["observation"], ["action"])
     with pytest.raises(ExplainInputError, match="exactly one torchrl GRUModule or LSTMModule.*route='machine_net'"):
         explain(memoryless, env, config(), progress=False)

@@ -143,14 +143,35 @@ def fit_quantizers(policy, env, iface: EnvInterface, digits: tuple[int, int], ep
             BalancedTernaryQuantizer.fit(hidden, code_width=h, role="hidden"))
 
 
+def _check_moore(policy, rnn, observation_key) -> None:
+    """Refuses, by name, a policy whose action is not a function of its coded state: one reading an
+    env entry besides the observation and its recurrent state, or a layer after the RNN reading the
+    observation (a skip connection)."""
+    from torchrl_a2.modules.graph import _leaves
+
+    known = {observation_key, "is_init", *_state_keys(rnn)}
+    other = [k for k in policy.in_keys if k not in known]
+    if other:
+        raise ExplainInputError(f"the policy also reads {other}: the quantize route codes only the observation "
+                                f"{observation_key!r} and the recurrent state; use route='machine_net'")
+    leaves = _leaves(policy)
+    after = leaves[next(i for i, m in enumerate(leaves) if m is rnn) + 1:] if any(m is rnn for m in leaves) else []
+    skip = [type(m).__name__ for m in after if observation_key in getattr(m, "in_keys", [])]
+    if skip:
+        raise ExplainInputError(f"a layer after the RNN ({skip[0]}) reads the observation {observation_key!r}: the "
+                                "action would depend on the observation, not on the coded state alone (not a Moore "
+                                "machine); use route='machine_net'")
+
+
 def quantize_policy(policy, oq: Quantizer, hq: Quantizer, actions: ActionLevels, observation_key="observation",
                     action_key="action") -> tuple[TensorDictSequential, TensorDictSequential]:
     """``(core, policy)``: a copy of ``policy`` with OQ and HQ inserted (``core``; its parameters are
-    its own, ``policy``'s are untouched), and ``core`` followed by :class:`ActionCode`."""
+    its own, ``policy``'s are untouched; in eval mode, so that dropout never makes a rollout random),
+    and ``core`` followed by :class:`ActionCode`."""
     from torchrl_a2.modules.graph import insert_quantizers
 
-    recurrent_module(policy)
-    core = insert_quantizers(copy.deepcopy(policy), observation=oq, hidden=hq, observation_key=observation_key)
+    _check_moore(policy, recurrent_module(policy), observation_key)
+    core = insert_quantizers(copy.deepcopy(policy), observation=oq, hidden=hq, observation_key=observation_key).eval()
     return core, TensorDictSequential(core, ActionCode(actions, action_key))
 
 
@@ -198,7 +219,7 @@ class _QuantizedDAgger(Recipe):
         self.generator = torch.Generator().manual_seed(seed)
         self.rnn_state = _state_keys(recurrent_module(teacher))
         self.logits = None if iface.actions.kind == "box" else _logits_key(core)
-        self.kept, self.history, self.best = [], [], (-1.0, None)
+        self.kept, self.history, self.best = [], [], (-1.0, 0, None)
 
     def _labelled(self, r: int) -> tuple[TensorDict, float]:
         """The quantized policy's episodes of round ``r``, labelled with the policy's actions."""
@@ -399,6 +420,7 @@ def quantize_source(policy, env, iface: EnvInterface, observation_digits: int, c
     """The ``quantize`` route's source for ``policy`` in ``env``: quantizers fitted on the policy's
     rollouts (seed ``seed``), inserted into a copy, finetuned (rounds from ``seed + 1``); and the
     finetuning's history."""
+    _check_moore(policy, recurrent_module(policy), iface.observation_key)  # before any rollout
     oq, hq = fit_quantizers(policy, env, iface, (observation_digits, config.hidden_digits), config.episodes_per_round,
                             seed, max_steps)
     core, student = quantize_policy(policy, oq, hq, iface.actions, iface.observation_key, iface.action_key)
