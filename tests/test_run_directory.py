@@ -178,7 +178,10 @@ def test_a_stage_killed_or_interrupted_midway_keeps_the_previous_result_and_resu
     for sig in (signal.SIGKILL, signal.SIGINT):
         out = tmp_path / sig.name
         args = [sys.executable, str(script), str(dpath), str(qpath), str(out), json.dumps(config)]
-        proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        # SIGINT's default action restored: a suite started in the background (nohup, `&`) ignores
+        # SIGINT, and its children would inherit that and never be interrupted
+        proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         deadline = time.time() + 300
         while not (out / "machine" / "records" / "meta.json").exists() and time.time() < deadline:
             assert proc.poll() is None, "the run ended before it could be interrupted"
