@@ -42,6 +42,7 @@ from torchrl_a2.modules.quantization import Quantizer
 from torchrl_a2.training.loop import LoopSettings, Recipe, train
 
 from .envs import EnvInterface, ExplainInputError, check_actions, policy_env, rollout_episodes
+from .imitate import _stack  # DAgger's pool of rounds, padded to the longest episode
 from .source import CodeSource, record_codes
 
 __all__ = ["QuantizeConfig", "QuantizedPolicySource", "quantize_policy", "KIND"]
@@ -267,11 +268,6 @@ class _QuantizedDAgger(Recipe):
 
     def postfix(self, record: dict, summary: dict) -> dict:
         return {"loss": f"{record['loss']:.3f}", "agree": f"{record['agreement_before']:.3f}"}
-
-
-def _stack(datasets: list[TensorDict]) -> TensorDict:
-    from .imitate import _stack as stack
-    return stack(datasets)
 
 
 def finetune_quantized(teacher, core, student, env, iface: EnvInterface, config: QuantizeConfig, seed: int,
