@@ -1,11 +1,7 @@
 """explain(policy, env): one extraction path for any recurrent TorchRL policy, checked against it."""
-import subprocess
-import sys
-
 import numpy as np
 import pytest
 import torch
-from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import TensorDictPrimer
@@ -46,7 +42,9 @@ def small_config(**kw) -> ExplainConfig:
     base = dict(episodes=32, fidelity_episodes=32, key_episodes=16, max_steps=30, observation_digits=2, seed=2,
                 restarts=1,
                 net=MooreMachineNetConfig(4, (32,), (16,)),
-                imitation=ImitationConfig(rounds=8, episodes_per_round=32, updates_per_round=100, batch_episodes=32))
+                # 360 updates at lr 6e-3: as sure as 800 at 3e-3 for this seed, in under half the time
+                imitation=ImitationConfig(rounds=6, episodes_per_round=32, updates_per_round=60, batch_episodes=32,
+                                          anneal_rounds=3, lr=6e-3))
     base.update(kw)
     return ExplainConfig(**base)
 
@@ -77,7 +75,8 @@ def test_count_mod_three_policy_gets_its_minimal_machine():
     # seed 1 (measured: seeds 0 and 1 pass, with seed 2 the best of three trainings agreed on 49%; its
     # machine is larger than the minimal one, and the fidelity says so)
     env = ModularCountEnv(16, n_symbols=2, modulus=3, seed=1)
-    ex = explain(CountTeacher(3), env, small_config(seed=1, restarts=3), progress=False)
+    imitation = ImitationConfig(rounds=8, episodes_per_round=32, updates_per_round=100, batch_episodes=32)
+    ex = explain(CountTeacher(3), env, small_config(seed=1, restarts=3, imitation=imitation), progress=False)
     assert ex.fidelity["agreement"] >= 0.99, ex.fidelity
     assert ex.reduced.n_states == minimal_moore_states(2, 3) == 3 and ex.reduced.proven_minimal
 
@@ -175,28 +174,11 @@ def test_image_and_unsupported_action_specs_are_refused_by_key():
         read_env(env)
 
 
-FLUSH_TO_ZERO = """
-import sys, torch
-torch.set_flush_denormal(True)  # as a user's script may do
-from tests.test_explain import CountTeacher, small_config
-from torchrl_a2.envs.memory import ModularCountEnv
-from torchrl_a2.explain import Explanation, explain
-net = Explanation.load(sys.argv[1]).source.net  # the trained machine network: explain() does the rest
-ex = explain(CountTeacher(2), ModularCountEnv(16, seed=2), small_config(), machine_net=net, progress=False)
-assert ex.fidelity["agreement"] == 1.0, ex.fidelity
-print("ok", ex.reduced.n_states)
-"""
-
-
-def test_explain_runs_where_flush_to_zero_is_set(parity, tmp_path):
-    from pathlib import Path
-
-    root = Path(__file__).resolve().parents[1]
-    saved = parity.save(tmp_path / "ex")
-    done = subprocess.run([sys.executable, "-c", FLUSH_TO_ZERO, str(saved)], capture_output=True, text=True,
-                          timeout=300, cwd=root)
-    assert done.returncode == 0, done.stderr[-2000:]
-    assert done.stdout.split() == ["ok", "2"]
+def test_explain_runs_where_flush_to_zero_is_set(parity, tmp_path, flush_to_zero):
+    net = Explanation.load(parity.save(tmp_path / "ex")).source.net  # a saved machine network: explain() does the rest
+    ex = explain(CountTeacher(2), ModularCountEnv(16, seed=2), small_config(), machine_net=net, progress=False)
+    assert ex.fidelity["agreement"] == 1.0, ex.fidelity
+    assert ex.reduced.n_states == 2
 
 
 def test_nothing_is_left_half_written_when_a_save_fails(parity, tmp_path, monkeypatch):

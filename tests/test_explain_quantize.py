@@ -1,6 +1,5 @@
 """The ``quantize`` route: the policy itself with OQ and HQ inserted, finetuned, as its own finite
 machine (completed by querying it, minimized exactly), checked against the unquantized policy."""
-import numpy as np
 import pytest
 import torch
 from tensordict.nn import TensorDictModule
@@ -60,12 +59,10 @@ def test_saved_quantize_explanation_runs_its_machine_without_the_policy(parity, 
         back.source.record(env, 16, 0, 30)
 
 
-def test_same_seed_same_machine():
-    policy, env = gru_policy(), ModularCountEnv(4, seed=0)
-    a, b = (explain(policy, env, config(episodes=8, fidelity_episodes=8, key_episodes=2), progress=False)
-            for _ in range(2))
-    assert a.reduced.n_states == b.reduced.n_states
-    assert np.array_equal(a.reduced.group_action, b.reduced.group_action)
+def test_same_seed_same_machine(parity):
+    policy, env, a, _ = parity
+    b = explain(policy, env, config(), progress=False)
+    assert a.reduced == b.reduced and a.key == b.key
     assert a.summary["imitation"] == b.summary["imitation"] and a.fidelity == b.fidelity
 
 

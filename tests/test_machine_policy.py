@@ -375,37 +375,22 @@ def test_recorded_fallback_survives_json_and_older_files_use_group_tables(setup,
         MachinePolicy(reduced, identity_encoder, synth.decode_action, fallback="nearest")
 
 
-FLUSH_TO_ZERO_SCRIPT = """
-import numpy as np, torch
-torch.set_flush_denormal(True)  # as a user's script may do; SciPy's k-d tree build crashed under it
-from tensordict import TensorDict
-from torchrl_a2.analysis import MooreMachine, minimize, synthetic_machine_data
-from torchrl_a2.explain.machine_policy import MachinePolicy
-synth = synthetic_machine_data(n_states=6, n_actions=4, n_symbols=8, n_episodes=60, n_steps=40,
-                               hidden_codes_per_state=5, observation_codes_per_symbol=20, observation_width=16, seed=0)
-reduced = minimize(MooreMachine.from_rollouts(synth.data))
-rng = np.random.default_rng(0)
-unseen = torch.as_tensor(rng.integers(-1, 2, size=(64, 16)), dtype=torch.float32)
-for fallback in ("recorded", "group"):  # 0/1 coordinates: thermometer codes, and a 0/1 decoder
-    decoder = None if fallback == "recorded" else (lambda c: (c > 0).float())
-    policy = MachinePolicy(reduced, lambda o: o, synth.decode_action, observation_decoder=decoder, fallback=fallback)
-    td = policy(TensorDict(observation=unseen, is_init=torch.ones(64, 1, dtype=torch.bool), batch_size=[64]))
-    td = policy(TensorDict(observation=unseen.flip(0), machine_state=td["next", "machine_state"],
-                           is_init=torch.zeros(64, 1, dtype=torch.bool), batch_size=[64]))
-    assert policy.stats()["observation_fallbacks"] > 0, policy.stats()
-print("ok", len(reduced.observation_codes))
-"""
-
-
-def test_nearest_code_fallback_survives_flush_to_zero():
-    """A process with flush-to-zero set (``torch.set_flush_denormal(True)``) runs both nearest-code
-    fallbacks; with SciPy's k-d tree it died of SIGSEGV (exit 139)."""
-    import subprocess
-    import sys
-
-    done = subprocess.run([sys.executable, "-c", FLUSH_TO_ZERO_SCRIPT], capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, (done.returncode, done.stderr[-2000:])
-    assert done.stdout.startswith("ok")
+def test_nearest_code_fallback_survives_flush_to_zero(flush_to_zero):
+    """Both nearest-code fallbacks run with denormals flushed to zero; with SciPy's k-d tree such a
+    process died of SIGSEGV (exit 139)."""
+    synth = synthetic_machine_data(n_states=6, n_actions=4, n_symbols=8, n_episodes=60, n_steps=40,
+                                   hidden_codes_per_state=5, observation_codes_per_symbol=20, observation_width=16,
+                                   seed=0)
+    reduced = minimize(MooreMachine.from_rollouts(synth.data))
+    unseen = torch.as_tensor(np.random.default_rng(0).integers(-1, 2, size=(64, 16)), dtype=torch.float32)
+    for fallback in ("recorded", "group"):  # 0/1 coordinates: thermometer codes, and a 0/1 decoder
+        decoder = None if fallback == "recorded" else (lambda c: (c > 0).float())
+        policy = MachinePolicy(reduced, lambda o: o, synth.decode_action, observation_decoder=decoder,
+                               fallback=fallback)
+        td = policy(TensorDict(observation=unseen, is_init=torch.ones(64, 1, dtype=torch.bool), batch_size=[64]))
+        policy(TensorDict(observation=unseen.flip(0), machine_state=td["next", "machine_state"],
+                          is_init=torch.zeros(64, 1, dtype=torch.bool), batch_size=[64]))
+        assert policy.stats()["observation_fallbacks"] > 0, policy.stats()
 
 
 def test_nearest_rows_is_the_exhaustive_argmin():
