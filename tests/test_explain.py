@@ -72,11 +72,11 @@ def test_the_machine_alone_holds_on_episodes_twice_as_long_as_any_recorded(parit
 
 @pytest.mark.slow
 def test_count_mod_three_policy_gets_its_minimal_machine():
-    # seed 1 (measured: seeds 0 and 1 pass, with seed 2 the best of three trainings agreed on 49%; its
-    # machine is larger than the minimal one, and the fidelity says so)
-    env = ModularCountEnv(16, n_symbols=2, modulus=3, seed=1)
-    imitation = ImitationConfig(rounds=8, episodes_per_round=32, updates_per_round=100, batch_episodes=32)
-    ex = explain(CountTeacher(3), env, small_config(seed=1, restarts=3, imitation=imitation), progress=False)
+    # explain()'s defaults find it too (80 s; benchmarks/explain_automata.py checks more automata so)
+    env = ModularCountEnv(16, n_symbols=2, modulus=3, seed=0)
+    config = ExplainConfig(max_steps=40, episodes=64, fidelity_episodes=32, key_episodes=16,
+                           imitation=ImitationConfig(rounds=6, updates_per_round=60, lr=6e-3, anneal_rounds=3))
+    ex = explain(CountTeacher(3), env, config, progress=False)
     assert ex.fidelity["agreement"] >= 0.99, ex.fidelity
     assert ex.reduced.n_states == minimal_moore_states(2, 3) == 3 and ex.reduced.proven_minimal
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Categorical, Composite, MultiCategorical, MultiOneHot, OneHot
 from torchrl.envs import Compose, EnvBase, InitTracker, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -147,11 +147,8 @@ def rollout_episodes(env: EnvBase, module, episodes: int, seed: int | None, max_
     chunks = []
     with rollout_bar(episodes * max_steps) as bar, torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for i in range(episodes // n):
-            # Done rows are reset as they end (an env such as gymnasium's vector env refuses a step
-            # after done); the steps after a row's first end are masked out. A single env stops at its
-            # end instead: stepping on to max_steps would only make steps to mask (most of them where
-            # episodes end early, as CartPole's do).
-            td = env.rollout(max_steps, module, break_when_any_done=n == 1, callback=bar)
+            td = (env.rollout(max_steps, module, callback=bar) if n == 1
+                  else _rollout_until_every_row_ended(env, module, max_steps, bar))
             bar.finish_rollout((i + 1) * n * max_steps)
             chunks.append(td.reshape(n, td.shape[-1]))
     steps = max(c.shape[-1] for c in chunks)
@@ -163,6 +160,29 @@ def rollout_episodes(env: EnvBase, module, episodes: int, seed: int | None, max_
                                 "needs a step cap (e.g. torchrl's StepCounter(max_steps) transform) or a larger "
                                 "max_steps")
     return td
+
+
+def _rollout_until_every_row_ended(env: EnvBase, module, max_steps: int, bar) -> TensorDictBase:
+    """``env.rollout(max_steps, module, break_when_any_done=False)``, stopped at the step where every
+    row has ended once: what comes after is masked out, and with a step cap far above the episodes'
+    length (1000 against parity's 20 steps) it was most of the work. TorchRL's rollout either stops at
+    the first end, runs on to ``max_steps``, or (``break_when_all_done``) stops stepping ended rows
+    without resetting them, which an env such as gymnasium's vector env refuses; so this is its
+    loop, stepping and resetting done rows as it does, with that one stop added."""
+    carry, steps = env.reset(), []
+    ended = torch.zeros(env.batch_size, dtype=torch.bool, device=env.device)
+    for t in range(max_steps):
+        carry.update(module(carry))
+        if t == max_steps - 1:  # the last step is not reset, as in TorchRL's rollout
+            step = env.step(carry)
+        else:
+            step, carry = env.step_and_maybe_reset(carry)
+        steps.append(step)
+        bar(env, step)
+        ended |= step["next", "done"].reshape(env.batch_size)
+        if bool(ended.all()):
+            break
+    return torch.stack(steps, len(env.batch_size)).contiguous()
 
 
 def _pad(td: TensorDict, steps: int) -> TensorDict:
