@@ -323,8 +323,10 @@ def _explain_config(args):
 def _cmd_explain(args) -> int:
     import json
 
+    import torch
     from torchrl_a2.explain import Explanation, explain
 
+    torch.set_num_threads(1)  # small nets on few cores, as the other commands: 3-4x faster on 2 busy ones
     config = _explain_config(args)
     if args.print_config:
         print(json.dumps(config.to_dict(), indent=2))
