@@ -37,7 +37,8 @@ TASKS = {
     "parity": ("parity_gru", 16, ExplainConfig(
         seed=2, episodes=64, fidelity_episodes=96, key_episodes=20, max_steps=30, observation_digits=2,
         net=MooreMachineNetConfig(4, (32,), (16,)),
-        imitation=ImitationConfig(rounds=8, episodes_per_round=32, updates_per_round=100, batch_episodes=32))),
+        imitation=ImitationConfig(rounds=6, episodes_per_round=32, updates_per_round=60, batch_episodes=32,
+                                  anneal_rounds=3, lr=6e-3))),
     "masked_cartpole": ("masked_cartpole_gru", 16, ExplainConfig(
         episodes=192, fidelity_episodes=96, key_episodes=20, max_steps=500, observation_digits=8,
         net=MooreMachineNetConfig(12, (64, 64), (32,)), restarts=1,
