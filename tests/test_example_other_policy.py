@@ -1,5 +1,5 @@
-"""examples/analyze_other_policy.py runs end to end and its extracted machine verifies: tiny flags
-(quick), and at its true defaults (about a minute)."""
+"""examples/analyze_other_policy.py runs end to end at its true defaults (about a minute) and its extracted
+machine verifies (a run on tiny flags as well bought nothing this one does not check)."""
 import re
 import subprocess
 import sys
@@ -8,8 +8,6 @@ from pathlib import Path
 import pytest
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "analyze_other_policy.py"
-TINY = ["--frames", "1024", "--num-envs", "4", "--rollout-len", "32", "--epochs", "1", "--max-steps", "60",
-        "--eval-episodes", "4", "--qbn-episodes", "4", "--qbn-steps", "50", "--episodes", "8", "--time-limit", "5"]
 
 
 def _run(tmp_path, *flags) -> str:
@@ -28,11 +26,6 @@ def _run(tmp_path, *flags) -> str:
     assert re.search(r"reduced machine: \d+ states", out), out
     assert "verification: verified: all" in out, out
     return out
-
-
-@pytest.mark.slow  # 8 s: the not-slow subset stays under 90 s
-def test_example_other_policy_runs_and_verifies(tmp_path):
-    _run(tmp_path, *TINY)
 
 
 @pytest.mark.slow
