@@ -51,7 +51,9 @@ class ImitationConfig:
         seed: seeds the initial weights' draw, the mixture and the env (round ``r`` uses ``seed + r``).
     """
 
-    rounds: int = 10
+    # 20: with 10, a random 6-state machine of 3 outputs was imitated on 99.6% of the steps and its
+    # machine had 14 states; with 20 it was exact (benchmarks/explain_automata.py)
+    rounds: int = 20
     episodes_per_round: int = 64
     updates_per_round: int = 100
     batch_episodes: int = 32
