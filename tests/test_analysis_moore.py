@@ -217,6 +217,7 @@ def test_every_machine_offers_the_same_read_only_interface():
         assert type(back) is type(m) and back.to_dict() == m.to_dict()
 
 
+@pytest.mark.slow  # 3-5 s: the quick subset stays near 90 s
 def test_grouping_does_not_overflow_with_millions_of_states_and_observations():
     """(state, observation, successor) keys of 8M-row machines: their product overflows int64."""
     import numpy as np

@@ -127,6 +127,7 @@ def test_checkpoint_round_trip_and_refusals(tmp_path):
         load_axis_machine(tmp_path / "dobnet.pt")
 
 
+@pytest.mark.slow  # 3-5 s: the quick subset stays near 90 s
 def test_imitation_moves_the_machine_to_the_teacher_and_leaves_the_global_rng(tmp_path):
     teacher = load_pretrained("dobnet")  # a random net mixes the axes, which one machine per axis cannot follow
     oq = fit_axis_observation_quantizer(teacher, code_width=6, episodes=4, platform=PLATFORM)
@@ -227,6 +228,7 @@ def test_extraction_refuses_a_platform_of_another_saturation(tmp_path):
                         platform={"action_bound": 1.5, "max_steps": 20}, progress=False)
 
 
+@pytest.mark.slow  # 3-5 s: the quick subset stays near 90 s
 def test_cli_explains_a_platform_net_as_its_own_code_source(tmp_path, capsys):
     """``torchrl-a2 explain --policy CHECKPOINT``: the one extraction path over the net's own codes on
     the platform's episodes; the saved explanation reloads and runs its machine per axis."""

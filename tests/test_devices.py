@@ -46,6 +46,7 @@ def test_on_device_never_moves_the_callers_module():
     assert on_device(lambda x: x, torch.device("cpu")) is not None  # no tensors: returned as is
 
 
+@pytest.mark.slow  # 3-5 s: the quick subset stays near 90 s
 def test_evaluate_on_cpu_is_unchanged_bit_for_bit():
     policy = _tiny_qnet().policy
     default = evaluate(policy, episodes=6, seed=3, return_trajectories=True)

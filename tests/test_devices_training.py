@@ -142,7 +142,8 @@ def _tensors(obj, where=""):
     return out
 
 
-@pytest.mark.parametrize("recipe", sorted(RECIPES))
+@pytest.mark.parametrize("recipe", [pytest.param(r, marks=pytest.mark.slow) if r == "quantize" else r  # 4 s
+                                    for r in sorted(RECIPES)])
 def test_device_cpu_is_the_default_bit_for_bit(recipe, tmp_path):
     """``device="cpu"`` trains the same weights and writes the same files as no device at all."""
     default, files = RECIPES[recipe](tmp_path / "default")

@@ -116,6 +116,7 @@ def test_a_categorical_action_in_an_unbatched_env():
     assert ex.summary["sizes"]["verified"]
 
 
+@pytest.mark.slow  # 3-5 s: the quick subset stays near 90 s
 def test_a_memoryless_policy_is_explained_as_a_memoryless_machine_and_the_report_says_so(tmp_path):
     config = tiny(episodes=16, fidelity_episodes=16, key_episodes=8, seed=2, net=MooreMachineNetConfig(2, (16,), (8,)),
                   imitation=ImitationConfig(rounds=3, anneal_rounds=1, episodes_per_round=16, updates_per_round=40,

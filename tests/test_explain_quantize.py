@@ -80,6 +80,7 @@ def test_continuous_actions_are_rounded_to_their_levels():
     assert 0.0 <= ex.fidelity["agreement"] <= 1.0 and ex.fidelity["fallback"] <= 1.0
 
 
+@pytest.mark.slow  # 3-5 s: the quick subset stays near 90 s
 def test_an_lstm_is_quantized_with_its_cell_state():
     env = ModularCountEnv(4, seed=0)
     ex = explain(lstm_policy(), env, config(episodes=8, fidelity_episodes=8, key_episodes=2), progress=False)

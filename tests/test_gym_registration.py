@@ -31,6 +31,7 @@ def test_import_registers_without_loading_torch():
     assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr[-2000:]
 
 
+@pytest.mark.slow  # a fresh Python that imports torch and torchrl: 5 s of the quick subset
 def test_module_env_id_syntax_from_a_fresh_process_and_check_env_silent():
     proc = _fresh("""
         import sys

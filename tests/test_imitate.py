@@ -61,6 +61,7 @@ def test_imitate_moves_the_student_to_the_teacher_and_keeps_quantizers(tmp_path)
         torch.testing.assert_close(v, teacher_before[k])
 
 
+@pytest.mark.slow  # 3-5 s: the quick subset stays near 90 s
 def test_imitate_resumes_to_the_same_weights(tmp_path, monkeypatch):
     teacher, straight = _pair()
     imitate(straight, teacher, tmp_path / "a", CFG, CONFIG, logger=None, progress=False)

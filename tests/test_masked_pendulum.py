@@ -86,6 +86,7 @@ def _tiny_explanation():
     return explain(policy, env, config, progress=False), make_env
 
 
+@pytest.mark.slow  # 3-5 s: the quick subset stays near 90 s
 def test_tiny_explanation_of_continuous_actions():
     ex, make_env = _tiny_explanation()
     f = ex.fidelity

@@ -30,6 +30,7 @@ def test_record_codes_layout(tmp_path):
     assert data["mask"].all() and "initial_action_code" in data.keys()
 
 
+@pytest.mark.slow  # 3-5 s: the quick subset stays near 90 s
 def test_extract_machine_artifacts(tmp_path):
     _, qpath = _tiny_checkpoints(tmp_path)
     cfg = {"episodes": 6, "key_episodes": 4, "diagram_episodes": 2, "policy_episodes": 4, "minimize_time_limit": 2.0}

@@ -25,6 +25,7 @@ def checkpoint(tmp_path):
     return path
 
 
+@pytest.mark.slow  # 3-5 s: the quick subset stays near 90 s
 def test_quantize_writes_every_artifact_and_resumes(tmp_path, checkpoint):
     out = tmp_path / "q"
     metrics = quantize_dobnet(checkpoint, out, CONFIG, logger=None, progress=False)

@@ -107,6 +107,7 @@ def _fixture_run(tmp_path) -> Path:
     return root
 
 
+@pytest.mark.slow  # 3-5 s: the quick subset stays near 90 s
 def test_report_without_graphviz_still_shows_every_diagram(tmp_path, monkeypatch):
     root = _fixture_run(tmp_path)
     for svg in (root / "machine").rglob("*.svg"):  # an extract stage that ran without Graphviz
@@ -126,6 +127,7 @@ def test_report_without_graphviz_still_shows_every_diagram(tmp_path, monkeypatch
     assert "Drawn with matplotlib" in text  # the episodes still are
 
 
+@pytest.mark.slow  # 3-5 s: the quick subset stays near 90 s
 def test_report_captions_say_what_is_drawn(tmp_path):
     root = _fixture_run(tmp_path)
     text = build_report(root).read_text()

@@ -95,6 +95,7 @@ _HOLDER = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow  # 3-5 s: the quick subset stays near 90 s
 def test_a_second_process_is_refused_at_once_and_the_lock_dies_with_its_holder(tmp_path, capsys):
     from torchrl_a2.pipeline import load_config
     config = {**load_config("quick"), "source": "cli"}  # what `torchrl-a2 extract` runs with
@@ -206,6 +207,7 @@ def _previous_release(tmp_path, monkeypatch) -> tuple[Path, dict]:
     return root, json.loads((root / "config.json").read_text())
 
 
+@pytest.mark.slow  # 3-5 s: the quick subset stays near 90 s
 def test_the_previous_release_run_resumes_and_its_report_is_the_same(tmp_path, monkeypatch, capsys):
     root, config = _previous_release(tmp_path, monkeypatch)
     assert "schema_version" not in json.loads((root / "stages" / "extract.json").read_text())  # schema 1
@@ -261,6 +263,7 @@ def _rewrite(root: Path, path: Path, obj) -> None:
 
 
 # --- the report validates what it reads ------------------------------------------------------------
+@pytest.mark.slow  # 3-5 s: the quick subset stays near 90 s
 def test_the_report_refuses_a_malformed_summary_or_metrics_naming_file_and_field(tmp_path, monkeypatch, capsys):
     from torchrl_a2.pipeline.cli import main
     root, _ = _previous_release(tmp_path, monkeypatch)
@@ -297,6 +300,7 @@ def _distinct_codes(n: int, width: int = 12) -> torch.Tensor:
     return torch.from_numpy(digits.astype(np.float32) - 1)
 
 
+@pytest.mark.slow  # 3-5 s: the quick subset stays near 90 s
 def test_a_tree_of_the_recording_is_reported_as_such(tmp_path, monkeypatch):
     from torchrl_a2.analysis import MooreMachine
     from torchrl_a2.explain.extraction import is_tree_of_recording, recorded_steps, tree_warning

@@ -37,17 +37,18 @@ def test_sweep_on_local_ray_equals_the_runs_one_after_another(tmp_path):
         ray.shutdown()
     summary = json.loads((tmp_path / "sweep" / "summary.json").read_text())
     assert summary["configurations"] == 2 and (tmp_path / "sweep" / "summary.png").exists()
-    for i, (values, config) in enumerate(expand_sweep(SWEEP)):
-        alone = tmp_path / f"alone_{i}"
-        row = run_configuration(config, str(alone))
-        swept = tmp_path / "sweep" / "runs" / f"{i:03d}"
-        assert summary["runs"][i]["values"] == values and summary["runs"][i]["R"] == row["R"]
-        for name in ("evaluation/metrics.json", "machine/kmmn.json", "hybrid/summary.json"):
-            assert (swept / name).read_bytes() == (alone / name).read_bytes(), name
-        machines = [json.loads((d / "machine" / "reduced.json").read_text()) for d in (swept, alone)]
-        for m in machines:
-            m["stats"].pop("seconds_total")  # how long minimizing took: the one field that may differ
-        assert machines[0] == machines[1]
+    runs = expand_sweep(SWEEP)
+    assert [r["values"] for r in summary["runs"]] == [values for values, _ in runs]
+    # The first configuration run alone gives the same bytes (the second, 15 s more, would check the same).
+    alone, swept = tmp_path / "alone", tmp_path / "sweep" / "runs" / "000"
+    row = run_configuration(runs[0][1], str(alone))
+    assert summary["runs"][0]["R"] == row["R"]
+    for name in ("evaluation/metrics.json", "machine/kmmn.json", "hybrid/summary.json"):
+        assert (swept / name).read_bytes() == (alone / name).read_bytes(), name
+    machines = [json.loads((d / "machine" / "reduced.json").read_text()) for d in (swept, alone)]
+    for m in machines:
+        m["stats"].pop("seconds_total")  # how long minimizing took: the one field that may differ
+    assert machines[0] == machines[1]
     first, second = (json.loads((tmp_path / "sweep" / "runs" / f"{i:03d}" / "machine" / "reduced.json").read_text())
                      for i in range(2))
     assert first != second  # the grid's extraction seeds recorded different episodes

@@ -85,6 +85,7 @@ def test_distill_is_deterministic_and_resumes(tmp_path, monkeypatch):
         torch.testing.assert_close(p, q)
 
 
+@pytest.mark.slow  # 3-5 s: the quick subset stays near 90 s
 def test_resume_refuses_other_config(tmp_path):
     distill(DOBNet(TINY), tmp_path, TINY_DISTILL, logger=None, progress=False)
     other = DistillConfig(**{**TINY_DISTILL.__dict__, "lr": 0.5})
@@ -102,6 +103,7 @@ def test_backprop_lowers_the_loss(tmp_path):
     assert list((tmp_path / "logs").rglob("*.csv"))
 
 
+@pytest.mark.slow  # 3-5 s: the quick subset stays near 90 s
 def test_a2c_and_ppo_run(tmp_path):
     for algo in ("a2c", "ppo"):
         net = DOBNet(TINY)
