@@ -73,7 +73,7 @@ def train_gru(transitions, outputs, seed: int = 0, hidden: int = 32, target: flo
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
-        if update % 100 == 0:
+        if update % 100 == 0 or update == max_updates:
             accuracy = policy_accuracy(policy, transitions, outputs, seed=10_000 + update)
             if accuracy >= target:
                 break
@@ -98,6 +98,7 @@ def check(task: str, kind: str, route: str, seed: int) -> dict:
         policy = MooreTaskOracle(transitions, outputs)
     else:
         policy, row["policy_accuracy"], row["policy_updates"] = train_gru(transitions, outputs, seed)
+        row["policy_reached_target"] = row["policy_accuracy"] >= 0.99  # else its machine checks a weaker policy
     row["policy_train_s"] = time.perf_counter() - t
     env = MooreTaskEnv(transitions, outputs, batch_size=16, seed=seed)
     t = time.perf_counter()

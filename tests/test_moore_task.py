@@ -90,9 +90,15 @@ def test_bad_tables_are_refused_by_name():
         MooreTaskEnv([[0, 1], [1, 0]], [0])
     with pytest.raises(ValueError, match=r"transitions must name states in \[0, 2\)"):
         minimal_task_states([[0, 2], [1, 0]], [0, 1])
-    with pytest.raises(ValueError, match="initial must be a state"):
+    with pytest.raises(ValueError, match="initial must be an int state"):
         MooreTaskOracle([[0, 1], [1, 0]], [0, 1], initial=2)
     with pytest.raises(ValueError, match="n_outputs must be >= 2"):
         random_moore_task(3, 2, 1, seed=0)
-    with pytest.raises(ValueError, match="n_actions > max"):
+    with pytest.raises(ValueError, match=r"n_actions must be an int > max\(outputs\) = 1, got 1"):
         MooreTaskEnv([[0, 1], [1, 0]], [0, 1], n_actions=1)
+    with pytest.raises(ValueError, match="n_actions must be an int"):
+        MooreTaskOracle([[0, 1], [1, 0]], [0, 1], n_actions=1)
+    with pytest.raises(ValueError, match="steps must be >= 1, got 0"):
+        MooreTaskEnv([[0, 1], [1, 0]], [0, 1], steps=0)
+    with pytest.raises(ValueError, match=r"initial must be an int state in \[0, 2\), got 1.5"):
+        minimal_task_states([[0, 1], [1, 0]], [0, 1], initial=1.5)

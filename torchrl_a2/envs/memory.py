@@ -84,9 +84,18 @@ def _moore_tables(transitions, outputs, initial: int) -> tuple[np.ndarray, np.nd
         raise ValueError(f"transitions must name states in [0, {t.shape[0]}), got values in [{t.min()}, {t.max()}]")
     if out.min() < 0:
         raise ValueError(f"outputs must be >= 0, got {out.min()}")
-    if not 0 <= int(initial) < t.shape[0]:
-        raise ValueError(f"initial must be a state in [0, {t.shape[0]}), got {initial}")
+    if isinstance(initial, bool) or not isinstance(initial, (int, np.integer)) or not 0 <= initial < t.shape[0]:
+        raise ValueError(f"initial must be an int state in [0, {t.shape[0]}), got {initial!r}")
     return t.astype(np.int64), out.astype(np.int64)
+
+
+def _n_actions(outputs: np.ndarray, n_actions: int | None) -> int:
+    """The number of actions: ``max(outputs) + 1`` unless given, and then more than every output."""
+    if n_actions is None:
+        return int(outputs.max()) + 1
+    if isinstance(n_actions, bool) or not isinstance(n_actions, (int, np.integer)) or n_actions <= outputs.max():
+        raise ValueError(f"n_actions must be an int > max(outputs) = {outputs.max()}, got {n_actions!r}")
+    return int(n_actions)
 
 
 def minimal_task_states(transitions, outputs, initial: int = 0) -> int:
@@ -180,9 +189,9 @@ class MooreTaskEnv(EnvBase):
         t, out = _moore_tables(transitions, outputs, initial)
         if isinstance(batch_size, int):
             batch_size = (batch_size,)
-        n_actions = int(out.max()) + 1 if n_actions is None else n_actions
-        if steps < 1 or n_actions <= out.max():
-            raise ValueError(f"steps must be >= 1 and n_actions > max(outputs) = {out.max()}, got {steps} and {n_actions}")
+        n_actions = _n_actions(out, n_actions)
+        if steps < 1:
+            raise ValueError(f"steps must be >= 1, got {steps}")
         super().__init__(device=device, batch_size=torch.Size(batch_size))
         self.n_symbols, self.n_actions, self.steps, self.initial = t.shape[1], n_actions, steps, int(initial)
         self.transitions = torch.as_tensor(t, device=self.device)
@@ -303,7 +312,7 @@ class MooreTaskOracle(TensorDictModuleBase):
         t, out = _moore_tables(transitions, outputs, initial)
         self.register_buffer("transitions", torch.as_tensor(t))
         self.register_buffer("outputs", torch.as_tensor(out))
-        self.initial, self.n_actions = int(initial), int(out.max()) + 1 if n_actions is None else n_actions
+        self.initial, self.n_actions = int(initial), _n_actions(out, n_actions)
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         state = td.get("task_state").long().squeeze(-1)

@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import LazyStackedTensorDict, TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Categorical, Composite, MultiCategorical, MultiOneHot, OneHot
 from torchrl.envs import Compose, EnvBase, InitTracker, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -169,8 +169,7 @@ def _rollout_until_every_row_ended(env: EnvBase, module, max_steps: int, bar) ->
     the first end, runs on to ``max_steps``, or (``break_when_all_done``) stops stepping ended rows
     without resetting them, which an env such as gymnasium's vector env refuses; so this is its
     loop, stepping and resetting done rows as it does, with that one stop added."""
-    carry, steps = env.reset(), []
-    ended = torch.zeros(env.batch_size, dtype=torch.bool, device=env.device)
+    carry, steps, ended = env.reset(), [], None
     for t in range(max_steps):
         carry.update(module(carry))
         if t == max_steps - 1:  # the last step is not reset, as in TorchRL's rollout
@@ -179,10 +178,12 @@ def _rollout_until_every_row_ended(env: EnvBase, module, max_steps: int, bar) ->
             step, carry = env.step_and_maybe_reset(carry)
         steps.append(step)
         bar(env, step)
-        ended |= step["next", "done"].reshape(env.batch_size)
+        done = step["next", "done"].reshape(env.batch_size)
+        ended = done if ended is None else ended | done.to(ended.device)
         if bool(ended.all()):
             break
-    return torch.stack(steps, len(env.batch_size)).contiguous()
+    # as TorchRL's rollout stacks (lazily where steps hold different keys, e.g. entries only a reset writes)
+    return LazyStackedTensorDict.maybe_dense_stack(steps, len(env.batch_size))
 
 
 def _pad(td: TensorDict, steps: int) -> TensorDict:
