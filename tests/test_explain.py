@@ -4,36 +4,18 @@ import pytest
 import torch
 from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torchrl.data import Composite, Unbounded
-from torchrl.envs import TensorDictPrimer
 
-from torchrl_a2.envs.memory import ModularCountEnv, minimal_moore_states
+from torchrl_a2.envs.memory import ModularCountEnv, MooreTaskOracle, minimal_moore_states
 from torchrl_a2.explain import (ExplainConfig, ExplainInputError, Explanation, ImitationConfig, complete_machine,
                                 explain, minimize_complete)
 from torchrl_a2.explain.envs import policy_env, rollout_episodes
 from torchrl_a2.modules.moore_net import MooreMachineNetConfig
 
 
-class CountTeacher(TensorDictModuleBase):
-    """A recurrent policy that is right on every step: it keeps the running sum in its state."""
-
-    in_keys = ["observation", "is_init", "total"]
-    out_keys = ["action", ("next", "total")]
-
-    def __init__(self, modulus: int):
-        super().__init__()
-        self.modulus = modulus
-
-    def forward(self, td):
-        total = td.get("total")
-        total = torch.where(td["is_init"], torch.zeros_like(total), total)
-        symbol = td["observation"].argmax(-1, keepdim=True).float()
-        total = (total + symbol) % self.modulus
-        td.set(("next", "total"), total)
-        td.set("action", torch.nn.functional.one_hot(total[..., 0].long(), self.modulus).float())
-        return td
-
-    def make_tensordict_primer(self):
-        return TensorDictPrimer(Composite(total=Unbounded(shape=(1,))), reset_key="_reset", expand_specs=True)
+def CountTeacher(modulus: int) -> MooreTaskOracle:
+    """A recurrent policy that is right on every step of the running sum mod ``modulus``."""
+    env = ModularCountEnv(1, modulus=modulus)
+    return MooreTaskOracle(env.transitions, env.outputs)
 
 
 def small_config(**kw) -> ExplainConfig:
