@@ -27,14 +27,13 @@ import time
 from pathlib import Path
 
 import torch
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import set_recurrent_mode
 
 from torchrl_a2.core.artifacts import atomic_write_json
 from torchrl_a2.envs.memory import MooreTaskEnv, MooreTaskOracle, ModularCountEnv, minimal_task_states, random_moore_task
 from torchrl_a2.explain import ExplainConfig, explain
 from torchrl_a2.explain.envs import policy_env, rollout_episodes
-from torchrl_a2.modules.recurrent_policies import make_gru_policy, with_recurrent_transforms
+from torchrl_a2.modules.recurrent_policies import episode_returns, make_gru_policy, with_recurrent_transforms
 
 
 def count_task(n_symbols: int, modulus: int):
@@ -84,9 +83,7 @@ def policy_accuracy(policy, transitions, outputs, seed: int, steps: int = 20, ep
     """Share of right answers of ``policy`` acting alone (deterministic) on fresh episodes."""
     env = with_recurrent_transforms(MooreTaskEnv(transitions, outputs, batch_size=episodes, steps=steps, seed=seed),
                                     policy)
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        td = env.rollout(steps, policy, break_when_any_done=False)
-    return float(td["next", "reward"].mean())
+    return float(episode_returns(policy, env, steps).mean()) / steps  # a reward of 1 per right answer
 
 
 def check(task: str, kind: str, route: str, seed: int) -> dict:
