@@ -10,7 +10,7 @@ import shutil
 
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from torchrl_a2.analysis import (KeyMooreMachine, MooreMachine, ReducedMooreMachine, RecordsWriter, compact_records,
@@ -279,12 +279,15 @@ def test_mutated_values_inside_checkpoint_configs_raise_only_package_errors_many
 @FAST
 @given(st.binary(max_size=256), st.floats(0, 1), st.sampled_from(["dobnet", "qbn", "quantized_dobnet",
                                                                    "axis_moore_net"]))
+@example(b"", 1.0, "qbn")  # the whole file but one byte
 def test_random_and_truncated_checkpoint_bytes(checkpoints, tmp_path_factory, raw, cut, kind):
     root, _ = checkpoints
     loaders = _loaders()
     folder = tmp_path_factory.mktemp("b")
     good = (root / f"{kind}.pt").read_bytes()
-    for name, data in (("random.pt", raw), ("truncated.pt", good[:int(len(good) * cut)])):
+    # at least one byte short: the whole file (cut 1.0, which hypothesis tries) is a good checkpoint
+    truncated = good[:min(int(len(good) * cut), len(good) - 1)]
+    for name, data in (("random.pt", raw), ("truncated.pt", truncated)):
         (folder / name).write_bytes(data)
         for load in (loaders["any"], loaders[kind], loaders["hybrid_controller"]):
             with pytest.raises(A2Error):
