@@ -33,11 +33,11 @@ def _new_axes(ax, figsize):
     return fig, fig.add_subplot()
 
 
-def _save(fig, path) -> Figure:
+def _save(fig, path, tight: bool = True) -> Figure:
     if path is not None:
         path = Path(path)
         atomic_write(path, lambda f: fig.savefig(f, format=path.suffix.lstrip(".") or "png", dpi=110,
-                                                bbox_inches="tight"))
+                                                bbox_inches="tight" if tight else None))
     return fig
 
 
@@ -123,7 +123,12 @@ def synchronisation_figure(episodes: list[dict], path: Path | None = None, dt: f
     that runs on each axis alone); ``bound`` is the action bound [N] drawn dotted.
     """
     n = len(episodes)
-    fig = Figure(figsize=(12, 1.9 * n + 1.0), layout="constrained") if fig is None else fig
+    height = 1.9 * n + 1.0  # inches
+    if fig is None:
+        # margins fixed in inches: a constrained layout of 3 n axes cost 2-3 s a save (8 episodes)
+        fig = Figure(figsize=(12, height))
+        fig.subplots_adjust(left=0.07, right=0.99, bottom=0.45 / height, top=1 - 0.75 / height, hspace=0.38,
+                            wspace=0.18)
     axes = fig.subplots(n, 3, sharex=True, squeeze=False)
     for i, ep in enumerate(episodes):
         d, a = np.asarray(ep["disturbance"]), np.asarray(ep["action"])
@@ -142,8 +147,10 @@ def synchronisation_figure(episodes: list[dict], path: Path | None = None, dt: f
             ax.set_ylabel((f"episode {ep.get('episode', i)}\n" if axis == 0 else "") + "force [N]", fontsize=7)
             ax.set_xlabel("time t [s]", fontsize=7)
             ax.tick_params(labelsize=6)
-    fig.legend(*axes[0, 0].get_legend_handles_labels(), loc="outside upper center", ncol=4, fontsize=7)
-    return _save(fig, path)
+    place = dict(loc="outside upper center") if fig.get_layout_engine() is not None else dict(
+        loc="upper center", bbox_to_anchor=(0.5, 1 - 0.05 / height))
+    fig.legend(*axes[0, 0].get_legend_handles_labels(), ncol=4, fontsize=7, **place)
+    return _save(fig, path, tight=False)
 
 
 def mode_phase_figure(phase, modes, network_modes=None, path: Path | None = None, bins: int = 24, *,
