@@ -31,6 +31,7 @@ from torchrl_a2.explain.envs import read_env
 from torchrl_a2.explain.fidelity import episode_returns, run_episodes
 from torchrl_a2.modules.moore_net import MooreMachineNetConfig
 from torchrl_a2.modules.recurrent_policies import load_recurrent_policy
+from torchrl_a2.pipeline.cli import override_explain_config
 
 #: Per task: the shipped policy, its env's batch, and the explanation's settings.
 TASKS = {
@@ -101,8 +102,9 @@ def box_references(policy, env, config: ExplainConfig) -> dict:
     return out
 
 
-def run(task: str, out_dir: Path | None, route: str = "machine_net") -> dict:
+def run(task: str, out_dir: Path | None, route: str = "machine_net", overrides=()) -> dict:
     name, num_envs, config = (TASKS if route == "machine_net" else QUANTIZE_TASKS)[task]
+    config = override_explain_config(config, overrides)
     policy, make_env = load_recurrent_policy(name)
     env = make_env(num_envs=num_envs, seed=0)
     t = time.perf_counter()
@@ -127,11 +129,14 @@ def main() -> None:
     parser.add_argument("--route", default="machine_net", choices=["machine_net", "quantize"])
     parser.add_argument("--json", type=Path, default=None, help="merge the results into this JSON file")
     parser.add_argument("--out", type=Path, default=None, help="also save each explanation under OUT/<task>")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE",
+                        help="change a field of each task's config, as torchrl-a2 explain --set does "
+                             "(imitation.keep_rounds=24): a variant to print, so leave out --json")
     args = parser.parse_args()
     torch.set_num_threads(1)
     results = json.loads(args.json.read_text()) if args.json is not None and args.json.exists() else {}
     for task in args.task:
-        r = run(task, args.out, args.route)
+        r = run(task, args.out, args.route, args.overrides)
         if args.route == "machine_net":
             results[task] = {**r, "quantize": results.get(task, {}).get("quantize")} if results.get(task, {}).get(
                 "quantize") else r

@@ -294,15 +294,24 @@ def _explain_inputs(args):
 
 def _explain_config(args):
     """ExplainConfig from the flags and every ``--set`` (a field's type is the default value's)."""
+    from torchrl_a2.explain import ExplainConfig
+
+    return override_explain_config(ExplainConfig(), getattr(args, "overrides", None) or [], route=args.route,
+                                   episodes=args.episodes, seed=args.seed, max_steps=args.max_steps)
+
+
+def override_explain_config(config, overrides, **fields):
+    """``config`` (an :class:`~torchrl_a2.explain.ExplainConfig`) with ``fields`` and then each
+    ``PATH=VALUE`` of ``overrides`` applied, as ``torchrl-a2 explain --set`` does (a field's type is
+    its value's); the result is checked once, whole."""
     from dataclasses import replace
 
     from torchrl_a2.explain import ExplainConfig, ImitationConfig, QuantizeConfig
     from torchrl_a2.modules.moore_net import MooreMachineNetConfig
     from torchrl_a2.presets.overrides import parse_override
 
-    d = ExplainConfig().to_dict()
-    d.update(route=args.route, episodes=args.episodes, seed=args.seed, max_steps=args.max_steps)
-    for text in getattr(args, "overrides", None) or []:
+    d = {**config.to_dict(), **fields}
+    for text in overrides:
         keys, value = parse_override(text)
         node = d
         for k in keys[:-1]:
