@@ -203,3 +203,33 @@ def test_an_exploding_step_is_skipped_and_the_weights_stay_finite(monkeypatch):
                                                     batch_episodes=16, anneal_rounds=1))
     net, history = train_machine_net(CountTeacher(2), ModularCountEnv(16, seed=2), config, progress=False)
     assert len(calls) == 6 and all(bool(torch.isfinite(p).all()) for p in net.parameters())
+
+
+@pytest.mark.slow  # 8-15 s of training: the not-slow subset stays under 90 s
+def test_keep_return_keeps_the_round_and_the_restart_whose_own_closed_loop_returned_most():
+    """``imitation.keep="return"``: within a training, among the rounds where the policy acted on at
+    most 1% of the steps (``beta ** round <= 0.01``), the weights of the round whose fresh episodes
+    returned most; across restarts, the net that alone returned most on common validation episodes."""
+    from torchrl_a2.explain import _validation_return, read_env, train_machine_net
+
+    imitation = ImitationConfig(rounds=10, episodes_per_round=16, updates_per_round=4, batch_episodes=16,
+                                anneal_rounds=1, keep="return")
+    config, env = small_config(imitation=imitation, restarts=2, fidelity_episodes=16), ModularCountEnv(16, seed=2)
+    net, history = train_machine_net(CountTeacher(2), env, config, progress=False)
+    validation = []
+    for k in range(2):
+        rounds = [h for h in history if h["restart"] == k and "round" in h]
+        kept = next(h for h in history if h["restart"] == k and "kept_weights_of_round" in h)
+        eligible = [h for h in rounds if h["round"] > 0 and 0.5 ** h["round"] <= 0.01]
+        assert [h["round"] for h in eligible] == [7, 8, 9]
+        best = max(reversed(eligible), key=lambda h: h["return_before"])  # the last of equal returns
+        assert kept["return"] == best["return_before"] and kept["kept_weights_of_round"] == best["round"] - 1
+        assert kept["agreement"] == best["agreement_before"]
+        # parity pays 1 a right step: at most 30 a 30-step episode
+        assert all(0 <= h["return_before"] <= 30 for h in rounds)
+        validation += [h["validation_return"] for h in history if h["restart"] == k and "validation_return" in h]
+    assert len(validation) == 2
+    iface = read_env(env, None, config.action_levels)
+    assert _validation_return(net, CountTeacher(2), env, iface, config) == max(validation)
+    with pytest.raises(ExplainInputError, match="imitation.keep must be one of"):
+        ImitationConfig(keep="loss")

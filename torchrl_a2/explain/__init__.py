@@ -31,7 +31,8 @@ from torchrl_a2.modules import BalancedTernaryQuantizer
 from torchrl_a2.modules.moore_net import MooreMachineNet, MooreMachineNetConfig
 
 from .complete import complete_machine, minimize_complete
-from .envs import EnvInterface, ExplainInputError, check_actions, policy_env, read_env, rollout_episodes
+from .envs import (EnvInterface, ExplainInputError, check_actions, mean_episode_return, policy_env, read_env,
+                   rollout_episodes)
 from .explanation import Explanation
 from .fidelity import machine_fidelity
 from .imitate import ImitationConfig, imitate_policy
@@ -172,11 +173,22 @@ def _fit_observation_code(policy, env, iface: EnvInterface, config: ExplainConfi
     return BalancedTernaryQuantizer.fit(obs, code_width=digits, role="observation")
 
 
+def _validation_return(net, policy, env, iface: EnvInterface, config: ExplainConfig) -> float:
+    """The mean return of ``net`` alone on ``config.fidelity_episodes`` validation episodes."""
+    student = net.policy(iface.observation_key, iface.action_key)
+    td = rollout_episodes(policy_env(env, policy, student), student, config.fidelity_episodes, config.seed + 30_000,
+                          config.max_steps)
+    return mean_episode_return(td)
+
+
 def train_machine_net(policy, env, config: ExplainConfig | None = None, progress: bool = True):
     """A :class:`~torchrl_a2.modules.MooreMachineNet` imitating ``policy`` in ``env`` (DAgger), and the
     rounds' history. Up to ``config.restarts`` trainings from other initial weights (seeds
     ``seed + 1000 k``), stopping at the first that agrees with the policy on ``config.target_agreement``
-    of a round's steps; the best is kept. Deterministic for a seed; the global RNG is left as it was."""
+    of a round's steps; the best is kept: the one that agreed most, or with ``imitation.keep="return"``
+    the one whose net, alone, returned most on the same validation episodes (seed ``seed + 30_000``,
+    disjoint from the recorded and the held-out ones). Deterministic for a seed; the global RNG is
+    left as it was."""
     config = config if config is not None else ExplainConfig()
     iface = read_env(env, config.observation_key, config.action_levels)
     _check_policy(policy, env, iface)
@@ -191,9 +203,12 @@ def train_machine_net(policy, env, config: ExplainConfig | None = None, progress
         imitation = replace(config.imitation, seed=seed, max_steps=config.max_steps)
         history = imitate_policy(net, policy, env, iface.observation_key, iface.action_key, imitation, progress)
         agreement = history[-1].get("agreement", history[-1].get("agreement_before", 0.0))
+        score = agreement if config.imitation.keep == "agreement" else _validation_return(net, policy, env, iface, config)
         history = [{"restart": k, **h} for h in history]
-        if best is None or agreement > best[0]:
-            best = (agreement, net, history if best is None else best[2] + history)
+        if config.imitation.keep == "return":
+            history.append({"restart": k, "validation_return": score})
+        if best is None or score > best[0]:
+            best = (score, net, history if best is None else best[2] + history)
         else:
             best = (best[0], best[1], best[2] + history)
         if agreement >= config.target_agreement:

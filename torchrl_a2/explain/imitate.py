@@ -8,7 +8,9 @@ action choices (straight through its rounding). Round 0 is the policy alone. Ove
 ``anneal_rounds`` rounds the state's rounding is blended in and the episodes' horizon grows (a
 curriculum: a memory is learned on short prefixes first). The weights kept are
 those that agreed best with the policy on a round's fresh episodes (collected before that round's
-training), as straight-through training can undo a round's gains.
+training), as straight-through training can undo a round's gains; or, with ``keep="return"``, those
+whose episodes returned most among the rounds where the policy acted on at most 1% of the steps
+(the network in its own closed loop).
 """
 from __future__ import annotations
 
@@ -24,9 +26,11 @@ from torchrl.modules.utils import get_primers_from_module
 from torchrl_a2.modules.moore_net import MooreMachineNet
 from torchrl_a2.training.loop import LoopSettings, Recipe, train
 
-from .envs import ExplainInputError, policy_env, rollout_episodes
+from .envs import ExplainInputError, mean_episode_return, policy_env, rollout_episodes
 
 __all__ = ["ImitationConfig", "imitate_policy"]
+
+KEEP = ("agreement", "return")
 
 
 @dataclass(frozen=True)
@@ -47,6 +51,10 @@ class ImitationConfig:
             read the policy's own recurrent state (its primers' keys, standardized), with this weight:
             a dense signal of what to remember (0: actions only).
         keep_rounds: rounds of data kept (DAgger's aggregate, bounded).
+        keep: which round's weights are kept: ``"agreement"`` (the round whose fresh episodes agreed
+            most with the policy) or ``"return"`` (the round whose episodes returned most, among
+            those where ``beta ** round <= 0.01``: at about 90% agreement, masked Pendulum's
+            machine returned anywhere from -242 to -593 between configs).
         max_steps: the step cap of an episode.
         seed: seeds the initial weights' draw, the mixture and the env (round ``r`` uses ``seed + r``).
     """
@@ -63,6 +71,7 @@ class ImitationConfig:
     anneal_rounds: int = 4
     memory_weight: float = 0.0
     keep_rounds: int = 5
+    keep: str = "agreement"
     max_steps: int = 1000
     seed: int = 0
 
@@ -80,6 +89,8 @@ class ImitationConfig:
             raise ExplainInputError(f"imitation.memory_weight must be >= 0, got {self.memory_weight!r}")
         if not 0 <= self.beta <= 1:
             raise ExplainInputError(f"imitation.beta must be in [0, 1], got {self.beta!r}")
+        if self.keep not in KEEP:
+            raise ExplainInputError(f"imitation.keep must be one of {KEEP}, got {self.keep!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -173,7 +184,8 @@ class _DAggerRecipe(Recipe):
             self.memory_head = torch.nn.Linear(net.state_units, width) if self.memory_keys else None
         self.params = [*net.parameters(), *(self.memory_head.parameters() if self.memory_head is not None else [])]
         self.memory_scale, self.kept, self.history = None, [], []
-        self.best = (-1.0, None)  # the weights that agreed best with the policy on a round's fresh episodes
+        # the weights that scored best (agreement or return, config.keep) on a round's fresh episodes
+        self.best = (-float("inf"), None, None)
 
     def collect(self, r: int) -> tuple:
         net, config = self.net, self.config
@@ -187,16 +199,18 @@ class _DAggerRecipe(Recipe):
             self.memory_scale = (m.mean(0), m.std(0).clamp_min(1e-3) / config.memory_weight ** 0.5)
         agree = float((data["label"] == td["action_choice"].reshape(data["label"].shape)).all(-1)[data["valid"]]
                       .float().mean())
+        returns = mean_episode_return(td)
+        score = agree if config.keep == "agreement" else returns if config.beta ** r <= 0.01 else None
         finite = all(bool(torch.isfinite(p).all()) for p in net.parameters())
-        if finite and net.rounding == 1.0 and r > 0 and agree >= self.best[0]:
-            self.best = (agree, {k: v.clone() for k, v in net.state_dict().items()})
+        if finite and net.rounding == 1.0 and r > 0 and score is not None and score >= self.best[0]:
+            self.best = (score, {k: v.clone() for k, v in net.state_dict().items()}, r)
         self.kept = (self.kept + [data])[-config.keep_rounds:]
         pool = _stack(self.kept)
         # A curriculum on the horizon while the rounding is blended in: a memory is learned on short
         # prefixes first (parity over 20 steps was learned from scratch in 1 of 6 seeds without it).
         longest = int(pool["valid"].sum(1).max())
         horizon = longest if net.rounding == 1.0 else max(2, round(longest * (r + 1) / (config.anneal_rounds + 1)))
-        return pool, horizon, agree, int(data["valid"].sum())
+        return pool, horizon, agree, int(data["valid"].sum()), returns
 
     def loss(self, data: tuple, r: int, update: int) -> torch.Tensor:
         pool, horizon = data[0], data[1]
@@ -205,7 +219,8 @@ class _DAggerRecipe(Recipe):
                               self.memory_scale)
 
     def record(self, data: tuple, r: int, losses: list[float], metrics: dict) -> dict:
-        self.history.append({"round": r, "loss": losses[-1], "agreement_before": data[2], "steps": data[3]})
+        self.history.append({"round": r, "loss": losses[-1], "agreement_before": data[2], "steps": data[3],
+                             "return_before": data[4]})
         return dict(self.history[-1])
 
     def postfix(self, record: dict, summary: dict) -> dict:
@@ -233,8 +248,9 @@ def imitate_policy(net: MooreMachineNet, policy, env, observation_key: str, acti
     history, best = recipe.history, recipe.best
     if best[1] is not None:  # training can undo a round's gains (straight-through rounding): keep the best
         net.load_state_dict(best[1])
-        history.append({"kept_weights_of_round": max(h["round"] for h in history if h["agreement_before"] == best[0]) - 1,
-                        "agreement": best[0]})
+        kept = best[2]
+        history.append({"kept_weights_of_round": kept - 1, "agreement": history[kept]["agreement_before"],
+                        **({"return": best[0]} if config.keep == "return" else {})})
     return history
 
 
