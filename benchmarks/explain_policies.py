@@ -114,7 +114,7 @@ def run(task: str, out_dir: Path | None, route: str = "machine_net", overrides=(
         ex.save(out_dir / (task if route == "machine_net" else f"{task}_{route}"))
     out = {"policy": name, "wall_s": wall, "timing": ex.summary["timing"], "sizes": ex.summary["sizes"],
            "completion": ex.summary["completion"], "fidelity": ex.fidelity,
-           "imitation_rounds": len(ex.summary["imitation"]), "imitation": ex.summary["imitation"],
+           "imitation_rounds": sum("round" in h for h in ex.summary["imitation"]), "imitation": ex.summary["imitation"],
            "config": ex.summary["config"]}
     if read_env(env, config.observation_key, config.action_levels).actions.kind == "box":
         out["references"] = box_references(policy, env, config)
@@ -133,6 +133,8 @@ def main() -> None:
                         help="change a field of each task's config, as torchrl-a2 explain --set does "
                              "(imitation.keep_rounds=24): a variant to print, so leave out --json")
     args = parser.parse_args()
+    if args.overrides and args.json is not None:
+        parser.error("--set makes a variant of the benchmark's configs: print it, leave out --json")
     torch.set_num_threads(1)
     results = json.loads(args.json.read_text()) if args.json is not None and args.json.exists() else {}
     for task in args.task:

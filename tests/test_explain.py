@@ -231,5 +231,12 @@ def test_keep_return_keeps_the_round_and_the_restart_whose_own_closed_loop_retur
     assert len(validation) == 2
     iface = read_env(env, None, config.action_levels)
     assert _validation_return(net, CountTeacher(2), env, iface, config) == max(validation)
+
+
+def test_keep_return_is_refused_where_no_round_is_the_nets_own_closed_loop():
     with pytest.raises(ExplainInputError, match="imitation.keep must be one of"):
         ImitationConfig(keep="loss")
+    with pytest.raises(ExplainInputError, match=r"beta \*\* r <= 0.01\): none of 6 rounds with beta 0.5"):
+        ImitationConfig(rounds=6, keep="return")  # round 7 is the first at 0.5 ** r <= 1%
+    assert ImitationConfig(rounds=8, keep="return").keep == "return"
+    assert ImitationConfig(rounds=3, beta=0.1, anneal_rounds=2, keep="return")  # 0.1 ** 2: 1% exactly

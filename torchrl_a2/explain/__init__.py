@@ -178,7 +178,8 @@ def _validation_return(net, policy, env, iface: EnvInterface, config: ExplainCon
     student = net.policy(iface.observation_key, iface.action_key)
     td = rollout_episodes(policy_env(env, policy, student), student, config.fidelity_episodes, config.seed + 30_000,
                           config.max_steps)
-    return mean_episode_return(td)
+    value = mean_episode_return(td)
+    return value if value == value else -float("inf")  # a NaN return never wins
 
 
 def train_machine_net(policy, env, config: ExplainConfig | None = None, progress: bool = True):

@@ -33,6 +33,11 @@ __all__ = ["ImitationConfig", "imitate_policy"]
 KEEP = ("agreement", "return")
 
 
+def _own_loop(beta: float, r: int) -> bool:
+    """Whether round ``r``'s episodes are the network's own closed loop (the policy acts on at most 1%)."""
+    return beta ** r <= 0.01 + 1e-12
+
+
 @dataclass(frozen=True)
 class ImitationConfig:
     """DAgger's settings (see the module's docstring).
@@ -91,6 +96,10 @@ class ImitationConfig:
             raise ExplainInputError(f"imitation.beta must be in [0, 1], got {self.beta!r}")
         if self.keep not in KEEP:
             raise ExplainInputError(f"imitation.keep must be one of {KEEP}, got {self.keep!r}")
+        if self.keep == "return" and not any(_own_loop(self.beta, r) for r in range(max(1, self.anneal_rounds), self.rounds)):
+            raise ExplainInputError(f"imitation.keep='return' needs a round r >= max(1, anneal_rounds) where the policy "
+                                    f"acts on at most 1% of the steps (beta ** r <= 0.01): none of {self.rounds} rounds "
+                                    f"with beta {self.beta} has one")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -185,7 +194,7 @@ class _DAggerRecipe(Recipe):
         self.params = [*net.parameters(), *(self.memory_head.parameters() if self.memory_head is not None else [])]
         self.memory_scale, self.kept, self.history = None, [], []
         # the weights that scored best (agreement or return, config.keep) on a round's fresh episodes
-        self.best = (-float("inf"), None, None)
+        self.best = (-float("inf"), None, None, None)
 
     def collect(self, r: int) -> tuple:
         net, config = self.net, self.config
@@ -200,10 +209,10 @@ class _DAggerRecipe(Recipe):
         agree = float((data["label"] == td["action_choice"].reshape(data["label"].shape)).all(-1)[data["valid"]]
                       .float().mean())
         returns = mean_episode_return(td)
-        score = agree if config.keep == "agreement" else returns if config.beta ** r <= 0.01 else None
+        score = agree if config.keep == "agreement" else returns if _own_loop(config.beta, r) else None
         finite = all(bool(torch.isfinite(p).all()) for p in net.parameters())
         if finite and net.rounding == 1.0 and r > 0 and score is not None and score >= self.best[0]:
-            self.best = (score, {k: v.clone() for k, v in net.state_dict().items()}, r)
+            self.best = (score, {k: v.clone() for k, v in net.state_dict().items()}, r, agree)
         self.kept = (self.kept + [data])[-config.keep_rounds:]
         pool = _stack(self.kept)
         # A curriculum on the horizon while the rounding is blended in: a memory is learned on short
@@ -248,8 +257,7 @@ def imitate_policy(net: MooreMachineNet, policy, env, observation_key: str, acti
     history, best = recipe.history, recipe.best
     if best[1] is not None:  # training can undo a round's gains (straight-through rounding): keep the best
         net.load_state_dict(best[1])
-        kept = best[2]
-        history.append({"kept_weights_of_round": kept - 1, "agreement": history[kept]["agreement_before"],
+        history.append({"kept_weights_of_round": best[2] - 1, "agreement": best[3],
                         **({"return": best[0]} if config.keep == "return" else {})})
     return history
 

@@ -123,8 +123,8 @@ def synchronisation_figure(episodes: list[dict], path: Path | None = None, dt: f
     that runs on each axis alone); ``bound`` is the action bound [N] drawn dotted.
     """
     n = len(episodes)
-    height = 1.9 * n + 1.0  # inches
-    if fig is None:
+    height, created = 1.9 * n + 1.0, fig is None  # inches
+    if created:
         # margins fixed in inches: a constrained layout of 3 n axes cost 2-3 s a save (8 episodes)
         fig = Figure(figsize=(12, height))
         fig.subplots_adjust(left=0.07, right=0.99, bottom=0.45 / height, top=1 - 0.75 / height, hspace=0.38,
@@ -148,9 +148,9 @@ def synchronisation_figure(episodes: list[dict], path: Path | None = None, dt: f
             ax.set_xlabel("time t [s]", fontsize=7)
             ax.tick_params(labelsize=6)
     place = dict(loc="outside upper center") if fig.get_layout_engine() is not None else dict(
-        loc="upper center", bbox_to_anchor=(0.5, 1 - 0.05 / height))
+        loc="upper center", bbox_to_anchor=(0.5, 1 - 0.05 / fig.get_figheight()))
     fig.legend(*axes[0, 0].get_legend_handles_labels(), ncol=4, fontsize=7, **place)
-    return _save(fig, path, tight=False)
+    return _save(fig, path, tight=not created)
 
 
 def mode_phase_figure(phase, modes, network_modes=None, path: Path | None = None, bins: int = 24, *,
