@@ -230,7 +230,7 @@ def test_keep_return_keeps_the_round_and_the_restart_whose_own_closed_loop_retur
         validation += [h["validation_return"] for h in history if h["restart"] == k and "validation_return" in h]
     assert len(validation) == 2
     iface = read_env(env, None, config.action_levels)
-    assert _validation_return(net, CountTeacher(2), env, iface, config) == max(validation)
+    assert _validation_return(net, env, iface, config) == max(validation)
 
 
 def test_keep_return_is_refused_where_no_round_is_the_nets_own_closed_loop():

@@ -31,10 +31,9 @@ from torchrl_a2.modules import BalancedTernaryQuantizer
 from torchrl_a2.modules.moore_net import MooreMachineNet, MooreMachineNetConfig
 
 from .complete import complete_machine, minimize_complete
-from .envs import (EnvInterface, ExplainInputError, check_actions, mean_episode_return, policy_env, read_env,
-                   rollout_episodes)
+from .envs import EnvInterface, ExplainInputError, check_actions, policy_env, read_env, rollout_episodes
 from .explanation import Explanation
-from .fidelity import machine_fidelity
+from .fidelity import episode_returns, machine_fidelity, run_episodes
 from .imitate import ImitationConfig, imitate_policy
 from .quantize import QuantizeConfig, QuantizedPolicySource, quantize_source
 from .source import CodeSource, MachineNetSource
@@ -173,12 +172,11 @@ def _fit_observation_code(policy, env, iface: EnvInterface, config: ExplainConfi
     return BalancedTernaryQuantizer.fit(obs, code_width=digits, role="observation")
 
 
-def _validation_return(net, policy, env, iface: EnvInterface, config: ExplainConfig) -> float:
+def _validation_return(net, env, iface: EnvInterface, config: ExplainConfig) -> float:
     """The mean return of ``net`` alone on ``config.fidelity_episodes`` validation episodes."""
-    student = net.policy(iface.observation_key, iface.action_key)
-    td = rollout_episodes(policy_env(env, policy, student), student, config.fidelity_episodes, config.seed + 30_000,
-                          config.max_steps)
-    value = mean_episode_return(td)
+    run, _ = run_episodes(net.policy(iface.observation_key, iface.action_key), env, config.fidelity_episodes,
+                          config.seed + 30_000, config.max_steps)
+    value = float(episode_returns(run).double().mean())
     return value if value == value else -float("inf")  # a NaN return never wins
 
 
@@ -204,7 +202,7 @@ def train_machine_net(policy, env, config: ExplainConfig | None = None, progress
         imitation = replace(config.imitation, seed=seed, max_steps=config.max_steps)
         history = imitate_policy(net, policy, env, iface.observation_key, iface.action_key, imitation, progress)
         agreement = history[-1].get("agreement", history[-1].get("agreement_before", 0.0))
-        score = agreement if config.imitation.keep == "agreement" else _validation_return(net, policy, env, iface, config)
+        score = agreement if config.imitation.keep == "agreement" else _validation_return(net, env, iface, config)
         history = [{"restart": k, **h} for h in history]
         if config.imitation.keep == "return":
             history.append({"restart": k, "validation_return": score})

@@ -135,12 +135,6 @@ def valid_steps(td: TensorDict) -> torch.Tensor:
     return (done.cumsum(1) - done) == 0
 
 
-def mean_episode_return(td: TensorDict) -> float:
-    """The mean episode return of a :func:`rollout_episodes` result (its ``valid`` steps' rewards)."""
-    reward = td["next", "reward"].reshape(*td.shape, -1).sum(-1).to(torch.float64)
-    return float((reward * td["valid"]).sum(1).mean())
-
-
 def rollout_episodes(env: EnvBase, module, episodes: int, seed: int | None, max_steps: int) -> TensorDict:
     """``episodes`` episodes of ``module`` acting deterministically in ``env`` (``env`` already has
     the module's primers), as one ``[E, T]`` TensorDict with ``valid`` (:func:`valid_steps`).

@@ -26,7 +26,8 @@ from torchrl.modules.utils import get_primers_from_module
 from torchrl_a2.modules.moore_net import MooreMachineNet
 from torchrl_a2.training.loop import LoopSettings, Recipe, train
 
-from .envs import ExplainInputError, mean_episode_return, policy_env, rollout_episodes
+from .envs import ExplainInputError, policy_env, rollout_episodes
+from .fidelity import episode_returns
 
 __all__ = ["ImitationConfig", "imitate_policy"]
 
@@ -208,7 +209,7 @@ class _DAggerRecipe(Recipe):
             self.memory_scale = (m.mean(0), m.std(0).clamp_min(1e-3) / config.memory_weight ** 0.5)
         agree = float((data["label"] == td["action_choice"].reshape(data["label"].shape)).all(-1)[data["valid"]]
                       .float().mean())
-        returns = mean_episode_return(td)
+        returns = float(episode_returns(td).double().mean())
         score = agree if config.keep == "agreement" else returns if _own_loop(config.beta, r) else None
         finite = all(bool(torch.isfinite(p).all()) for p in net.parameters())
         if finite and net.rounding == 1.0 and r > 0 and score is not None and score >= self.best[0]:
