@@ -65,6 +65,19 @@ class _Index:
         return np.concatenate(self.rows)
 
 
+#: Rows (state, code pairs) a source is asked at once: a block's activations stay in the cache (a
+#: hidden layer of 128 units over 16,384 rows is 8 MiB), where the 262,144 rows of a BFS chunk took
+#: twice as long through the shipped hybrid machine's transition, with the same bits.
+QUERY_ROWS = 1 << 14
+
+
+def _query(source: CodeSource, states: np.ndarray, codes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``source.query`` over ``states`` a few at a time (each pair's answer is its own)."""
+    per_call = max(1, QUERY_ROWS // max(len(codes), 1))
+    parts = [source.query(states[i:i + per_call], codes) for i in range(0, len(states), per_call)]
+    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+
 def _query_all(mmn: MooreMachine, source: CodeSource, max_states: int, block: int, max_transitions: int, bar):
     """BFS over (state, recorded code): the queried transitions, the grown state and action indexes
     (``bar`` counts the states queried out of those found so far)."""
@@ -79,7 +92,7 @@ def _query_all(mmn: MooreMachine, source: CodeSource, max_states: int, block: in
             break
         chunk = np.arange(done, min(states.size, done + max(1, block // max(m, 1))))
         codes = states.array()[chunk]  # with the initial-state unit
-        nxt, act = source.query(codes, mmn.observation_codes)
+        nxt, act = _query(source, codes, mmn.observation_codes)
         flat = np.concatenate([nxt.reshape(-1, nxt.shape[-1]), np.zeros((nxt.shape[0] * m, 1), np.int8)], 1)
         ids, fresh = states.ids_of(flat)
         action_ids, _ = actions.ids_of(act.reshape(-1, act.shape[-1]))

@@ -35,7 +35,7 @@ from torchrl_a2.modules.hybrid_machine import HybridMooreNet
 from torchrl_a2.modules.quantization import ternary_round
 from torchrl_a2.keys import ACTION_CODE
 
-from .source import CodeSource
+from .source import CodeSource, per_distinct_row
 
 __all__ = ["HybridMachineSource", "MachineHybridController", "hybrid_fidelity", "replay_modes", "share_ci",
            "HybridExtractConfig", "extract_hybrid_machine", "extraction_record", "axis_key_machines", "mode_diagram",
@@ -141,7 +141,7 @@ class HybridMachineSource(CodeSource):
             decoded = self.net.oq.decode(c)
             nxt = ternary_round(torch.tanh(self.net.transition(torch.cat(
                 [decoded.unsqueeze(0).expand(n, m, -1), s.unsqueeze(1).expand(n, m, -1)], -1))))
-            mode = self.net.mode_index(nxt)
+            mode = per_distinct_row(self.net.mode_index, nxt)
         return nxt.numpy().astype(np.int8), (mode - 1).unsqueeze(-1).numpy().astype(np.int8)
 
 

@@ -23,7 +23,7 @@ from torchrl_a2.keys import ACTION_CODE, CODE_KEYS, HIDDEN_CODE, OBSERVATION_COD
 from torchrl_a2.modules.quantization import ternary_round
 
 from .machine_policy import MachinePolicy, check_code_widths
-from .source import CodeSource
+from .source import CodeSource, per_distinct_row
 
 __all__ = ["FactoredMachine", "AxisMachineSource", "QuantizedNetSource", "record_axis_codes", "code_counts",
            "platform_source", "source_of", "AXIS_GROUPS"]
@@ -236,7 +236,7 @@ class AxisMachineSource(CodeSource):
                                 (prev / net.config.bound).reshape(n, 1, 1).expand(n, m, 1),
                                 s.unsqueeze(1).expand(n, m, -1)], -1)
             nxt = ternary_round(torch.tanh(net.transition(inputs)))
-            a = net.config.bound * torch.tanh(net.head(nxt)).squeeze(-1)
+            a = per_distinct_row(lambda x: net.config.bound * torch.tanh(net.head(x)).squeeze(-1), nxt)
             a_index = torch.round((a + net.config.bound) / (2 * net.config.bound) * steps)
         return nxt.numpy().astype(np.int8), net.action_code(a_index).numpy().astype(np.int8)
 

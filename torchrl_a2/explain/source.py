@@ -28,7 +28,7 @@ from torchrl_a2.modules.quantization import ternary_round
 
 from .envs import policy_env, rollout_episodes
 
-__all__ = ["CodeSource", "MachineNetSource", "record_codes"]
+__all__ = ["CodeSource", "MachineNetSource", "per_distinct_row", "record_codes"]
 
 
 def record_codes(module, where, episodes: int, seed: int, max_steps: int, action_key="action") -> tuple[TensorDict, TensorDict]:
@@ -103,6 +103,23 @@ class CodeSource:
         raise NotImplementedError
 
 
+def per_distinct_row(fn, rows: torch.Tensor) -> torch.Tensor:
+    """``fn(rows)`` for ternary ``rows [..., k]``, computed once per distinct row and copied to its
+    repeats: the completion's next states repeat (2.1 million pairs reach 2,700 states of the
+    shipped hybrid machine), and each row's answer is its own."""
+    k = rows.shape[-1]
+    flat = rows.reshape(-1, k)
+    if k > 39 or len(flat) == 0:  # base-3 keys of more units overflow an int64
+        out = fn(flat)
+    else:
+        keys = ((flat.to(torch.int64) + 1) * 3 ** torch.arange(k, dtype=torch.int64)).sum(-1)
+        uniq, inverse = torch.unique(keys, return_inverse=True)
+        first = torch.full((len(uniq),), len(flat), dtype=torch.int64).scatter_reduce(
+            0, inverse, torch.arange(len(flat)), "amin")
+        out = fn(flat[first])[inverse]
+    return out.reshape(*rows.shape[:-1], *out.shape[1:])
+
+
 class MachineNetSource(CodeSource):
     """A :class:`~torchrl_a2.modules.MooreMachineNet` as a code source (its codes are finite).
 
@@ -167,7 +184,7 @@ class MachineNetSource(CodeSource):
             decoded = self.net.oq.decode(c)
             nxt = ternary_round(torch.tanh(self.net.f(torch.cat([decoded.unsqueeze(0).expand(n, m, -1),
                                                                  s.unsqueeze(1).expand(n, m, -1)], -1))))
-            action = self.net.actions.code(self.net.action_index(nxt))
+            action = self.net.actions.code(per_distinct_row(self.net.action_index, nxt))
         return nxt.numpy().astype(np.int8), action.numpy().astype(np.int8)
 
     def save(self, path) -> None:

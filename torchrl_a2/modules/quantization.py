@@ -471,33 +471,45 @@ class BalancedTernaryQuantizer(Quantizer):
         """mean, axes, low, high, place values, steps in float64 (``.float()`` on a parent casts buffers)."""
         return tuple(t.double() for t in (self.mean, self.axes, self.low, self.high, self._place_value, self._steps))
 
-    def encode(self, x: torch.Tensor) -> torch.Tensor:
-        """Balanced-ternary code ``[..., code_width]`` of ``x [..., in_features]``."""
+    def _step_index(self, x: torch.Tensor) -> torch.Tensor:
+        """The grid step of each kept coordinate ``[..., k]`` (float64 integers) of ``x [..., in_features]``."""
         self._check(x, self.in_features, "inputs")
         if not bool(torch.isfinite(x).all()):
             raise ValueError(f"{self.role} quantizer got NaN or infinite inputs")
-        mean, axes, low, high, place_value, steps = self._grid()
+        mean, axes, low, high, _, steps = self._grid()
         z = (x.detach().double() - mean) @ axes
+        return ((z - low) / (high - low)).clamp(0, 1).mul(steps).round()
+
+    def _digits(self, index: torch.Tensor, dtype) -> torch.Tensor:
         # Step indices are integers below 3**15 < 2**24, exact in float32, and so is every digit
         # floor(i / p) - 3 floor(i / 3p) computed in float32 (checked for every index and place value):
         # twice as fast as float64 and no modulo.
-        index = ((z - low) / (high - low)).clamp(0, 1).mul(steps).round().float().index_select(-1, self._coord)
-        place = place_value.float()
-        return (torch.floor(index / place) - 3 * torch.floor(index / (3 * place)) - 1).to(x.dtype)
+        index = index.float().index_select(-1, self._coord)
+        place = self._place_value.float()
+        return (torch.floor(index / place) - 3 * torch.floor(index / (3 * place)) - 1).to(dtype)
+
+    def _value(self, index: torch.Tensor, dtype) -> torch.Tensor:
+        mean, axes, low, high, _, steps = self._grid()
+        z = low + index / steps * (high - low)
+        return (z @ axes.T + mean).to(dtype)
+
+    def encode(self, x: torch.Tensor) -> torch.Tensor:
+        """Balanced-ternary code ``[..., code_width]`` of ``x [..., in_features]``."""
+        return self._digits(self._step_index(x), x.dtype)
 
     def decode(self, code: torch.Tensor) -> torch.Tensor:
         """Reconstruction ``[..., in_features]`` of a code ``[..., code_width]`` (any ternary code is valid)."""
         self._check(code, self.code_width, "codes")
-        mean, axes, low, high, place_value, steps = self._grid()
-        weighted = (code.detach().double() + 1) * place_value
+        weighted = (code.detach().double() + 1) * self._place_value.double()
         index = torch.zeros(*code.shape[:-1], len(self.digits), dtype=torch.float64, device=code.device)
         index.index_add_(-1, self._coord, weighted)
-        z = low + index / steps * (high - low)
-        return (z @ axes.T + mean).to(code.dtype)
+        return self._value(index, code.dtype)
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        code = self.encode(x)
-        return self.decode(code) + (x - x.detach()), code  # decode(code) exactly, identity gradient
+        # decode(encode(x)) exactly: the digits' place values sum back to the same integer steps, so
+        # the value is read off the steps without summing the code (a third of the quantized net's step)
+        index = self._step_index(x)
+        return self._value(index, x.dtype) + (x - x.detach()), self._digits(index, x.dtype)
 
     def to_config(self) -> dict:
         return {"kind": "balanced_ternary", "in_features": self.in_features, "digits": list(self.digits),
