@@ -26,7 +26,7 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 
 from torchrl_a2.core.artifacts import atomic_write_json
-from torchrl_a2.explain import ExplainConfig, ImitationConfig, QuantizeConfig, explain
+from torchrl_a2.explain import ExplainConfig, ImitationConfig, QuantizeConfig, TaskFinetuneConfig, explain
 from torchrl_a2.explain.envs import read_env
 from torchrl_a2.explain.fidelity import episode_returns, run_episodes
 from torchrl_a2.modules.moore_net import MooreMachineNetConfig
@@ -48,11 +48,14 @@ TASKS = {
     # 3 torque levels (-2, 0, 2): the policy rounded to them loses nothing (-202.6 against its own -207.9
     # on the held-out episodes), and its machine net imitates them better than 9 levels (agreement 0.78
     # and a machine return of -729 with 9 levels, 16 rounds of 100 updates).
+    # Then 150 PPO iterations on the task (lr 1e-5; gamma 0.9 and rewards / 10, as the policy's own
+    # PPO): imitation alone left the machine 18.5% below the policy's return at 90.5% agreement.
     "masked_pendulum": ("masked_pendulum_gru", 16, ExplainConfig(
         episodes=192, fidelity_episodes=96, key_episodes=20, max_steps=200, observation_digits=8, action_levels=3,
         net=MooreMachineNetConfig(12, (64, 64), (32,)), restarts=1,
         imitation=ImitationConfig(rounds=24, episodes_per_round=32, updates_per_round=150, batch_episodes=16,
-                                  anneal_rounds=4))),
+                                  anneal_rounds=4),
+        finetune=TaskFinetuneConfig(iterations=150, lr=1e-5, gamma=0.9, reward_scale=0.1))),
 }
 
 

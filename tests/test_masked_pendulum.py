@@ -107,3 +107,32 @@ def test_tiny_explanation_of_continuous_actions():
     assert action.shape == (4, 60, 1) and bool((action.abs() <= 2.0).all())
     assert bool(((action - levels).abs().min(-1).values < 1e-5).all())
     assert torch.isfinite(td["next", "reward"]).all()
+
+
+@pytest.mark.slow  # 3-5 s of PPO: the quick subset stays near 90 s
+def test_a_machine_finetuned_on_pendulum_keeps_the_best_validated_weights_reproducibly():
+    """PPO over the torque levels (a Box action) in the gym env itself: its validations run whole
+    200-step episodes on the env the collector steps (which gymnasium's vector env then holds
+    at their ends), the kept weights are the validated best, and the run is the same for the same seed."""
+    from torchrl_a2.explain import TaskFinetuneConfig, finetune_on_task
+    from torchrl_a2.explain.envs import read_env
+    from torchrl_a2.modules import BalancedTernaryQuantizer
+    from torchrl_a2.modules.moore_net import MooreMachineNet
+
+    _, make_env = load_recurrent_policy("masked_pendulum_gru")
+    env = make_env(num_envs=2, seed=0)
+    actions = read_env(env, None, 3).actions
+    oq = BalancedTernaryQuantizer.fit(torch.randn(64, 2).clamp(-1, 1), code_width=4, role="observation")
+    cfg = TaskFinetuneConfig(iterations=4, window=20, lr=1e-3, critic_warmup=1, validate_every=2,
+                             validation_episodes=2, gamma=0.9, reward_scale=0.1)
+    states = []
+    for _ in range(2):
+        with torch.random.fork_rng():
+            torch.manual_seed(0)
+            net = MooreMachineNet(oq, actions, MooreMachineNetConfig(3, (16,), (16,)))
+        history = finetune_on_task(net, env, "observation", "action", cfg, seed=5, max_steps=200, progress=False)
+        states.append(net.state_dict())
+    assert [h.get("iteration") for h in history[:-1]] == [0, 2, 4]
+    kept = history[-1]
+    assert kept["validation_return"] == max(h["validation_return"] for h in history[:-1]) < 0
+    assert all(torch.equal(a, b) for a, b in zip(states[0].values(), states[1].values()))

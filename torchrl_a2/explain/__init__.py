@@ -33,13 +33,14 @@ from torchrl_a2.modules.moore_net import MooreMachineNet, MooreMachineNetConfig
 from .complete import complete_machine, minimize_complete
 from .envs import EnvInterface, ExplainInputError, check_actions, policy_env, read_env, rollout_episodes
 from .explanation import Explanation
+from .finetune import TaskFinetuneConfig, finetune_on_task
 from .fidelity import episode_returns, machine_fidelity, run_episodes
 from .imitate import ImitationConfig, imitate_policy
 from .quantize import QuantizeConfig, QuantizedPolicySource, quantize_source
 from .source import CodeSource, MachineNetSource
 
 __all__ = ["explain", "ExplainConfig", "Explanation", "ImitationConfig", "imitate_policy", "CodeSource",
-           "MachineNetSource", "QuantizeConfig", "QuantizedPolicySource", "complete_machine", "minimize_complete", "machine_fidelity", "ExplainInputError"]
+           "MachineNetSource", "QuantizeConfig", "TaskFinetuneConfig", "finetune_on_task", "QuantizedPolicySource", "complete_machine", "minimize_complete", "machine_fidelity", "ExplainInputError"]
 
 ROUTES = ("machine_net", "quantize")
 
@@ -63,6 +64,9 @@ class ExplainConfig:
         action_levels: levels per entry of a continuous (Box) action.
         net: the machine network's shape.
         imitation: DAgger's settings (its ``seed`` and ``max_steps`` are this config's).
+        finetune: PPO on the env's reward after imitation (:mod:`~torchrl_a2.explain.finetune`; off
+            by default, ``finetune.iterations > 0`` turns it on): the machine network's weights that
+            return most on validation episodes are kept.
         quantize: the ``quantize`` route's settings (its HQ width and finetuning).
         max_states: the completion stops growing the machine here (then the recorded machine alone
             is minimized, and it falls back on the pairs the recording missed).
@@ -86,6 +90,7 @@ class ExplainConfig:
     action_levels: int = 9
     net: MooreMachineNetConfig = field(default_factory=MooreMachineNetConfig)
     imitation: ImitationConfig = field(default_factory=ImitationConfig)
+    finetune: TaskFinetuneConfig = field(default_factory=TaskFinetuneConfig)
     quantize: QuantizeConfig = field(default_factory=QuantizeConfig)
     max_states: int = 20_000
     observation_key: str | None = None
@@ -186,7 +191,8 @@ def train_machine_net(policy, env, config: ExplainConfig | None = None, progress
     ``seed + 1000 k``), stopping at the first that agrees with the policy on ``config.target_agreement``
     of a round's steps; the best is kept: the one that agreed most, or with ``imitation.keep="return"``
     the one whose net, alone, returned most on the same validation episodes (seed ``seed + 30_000``,
-    disjoint from the recorded and the held-out ones). Deterministic for a seed; the global RNG is
+    disjoint from the recorded and the held-out ones). With ``finetune.iterations > 0`` it is then
+    finetuned on the env's reward (PPO, collecting from ``seed + 40_000``). Deterministic for a seed; the global RNG is
     left as it was."""
     config = config if config is not None else ExplainConfig()
     iface = read_env(env, config.observation_key, config.action_levels)
@@ -212,7 +218,12 @@ def train_machine_net(policy, env, config: ExplainConfig | None = None, progress
             best = (best[0], best[1], best[2] + history)
         if agreement >= config.target_agreement:
             break
-    return best[1].eval(), best[2]
+    net, history = best[1], best[2]
+    if config.finetune.iterations:  # validated on the episodes keep="return" uses (seed + 30_000)
+        tuned = finetune_on_task(net, env, iface.observation_key, iface.action_key, config.finetune,
+                                 config.seed + 40_000, config.max_steps, progress, validation_seed=config.seed + 30_000)
+        history = history + [{"finetune": True, **h} for h in tuned]
+    return net.eval(), history
 
 
 def _minimized(mmn: MooreMachine, source: CodeSource, config: ExplainConfig, timing: dict, progress: bool = False):
@@ -341,8 +352,9 @@ def _summary(config, env, policy, source, path, recurrent, history, timing) -> d
     actions = int(np.unique(reduced.group_action).size)
     warnings = [w for w in (warning, _memoryless_warning(recurrent, int(reduced.n_states), actions)) if w]
     cycles = analyse_cycles(key)
+    tuned = ", then finetuned on the env's reward (PPO)" if any(h.get("finetune") for h in history) else ""
     note = getattr(source, "note", None) or (
-        "a Moore machine network trained by DAgger to imitate the policy; its codes are its own" if history
+        f"a Moore machine network trained by DAgger to imitate the policy{tuned}; its codes are its own" if history
         else "a Moore machine network given to explain the policy; its codes are its own")
     where = "the platform's fixed-seed episodes" if isinstance(env, PlatformConfig) else type(env).__name__
     return {

@@ -306,7 +306,7 @@ def override_explain_config(config, overrides, **fields):
     its value's); the result is checked once, whole."""
     from dataclasses import replace
 
-    from torchrl_a2.explain import ExplainConfig, ImitationConfig, QuantizeConfig
+    from torchrl_a2.explain import ExplainConfig, ImitationConfig, QuantizeConfig, TaskFinetuneConfig
     from torchrl_a2.modules.moore_net import MooreMachineNetConfig
     from torchrl_a2.presets.overrides import parse_override
 
@@ -324,9 +324,10 @@ def override_explain_config(config, overrides, **fields):
         if old is not None and not isinstance(value, type(old)) and not (isinstance(old, float) and isinstance(value, int)):
             raise ValueError(f"--set {text}: {'.'.join(keys)} expects {type(old).__name__}, got {value!r}")
         node[keys[-1]] = value
-    return replace(ExplainConfig(**{k: v for k, v in d.items() if k not in ("net", "imitation", "quantize")}),
+    nested = ("net", "imitation", "finetune", "quantize")
+    return replace(ExplainConfig(**{k: v for k, v in d.items() if k not in nested}),
                    net=MooreMachineNetConfig(**d["net"]), imitation=ImitationConfig(**d["imitation"]),
-                   quantize=QuantizeConfig(**d["quantize"]))
+                   finetune=TaskFinetuneConfig(**d["finetune"]), quantize=QuantizeConfig(**d["quantize"]))
 
 
 def _cmd_explain(args) -> int:
