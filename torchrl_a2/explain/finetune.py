@@ -11,7 +11,8 @@ distribution over each action entry's choices (:class:`ChoiceDistribution`). The
 into each step is stored with the step, so a step's log-probability is a function of that step
 alone and needs no unroll through time; the rounding of the new state passes gradients straight
 through, as in imitation. A small learning rate matters: one flipped ternary unit changes the
-machine's path, and at 1e-4 the first update took masked Pendulum's machine from -237 to -524.
+machine's path, and at 1e-4 the first iteration of actor updates (40 steps) took masked Pendulum's
+machine from -237 to -524 on 96 validation episodes.
 The critic reads the observation and the carried state. The weights kept are those whose
 deterministic machine returned most on validation episodes (seed + 30,000, disjoint from the
 recorded and the held-out ones), the imitated weights included.
