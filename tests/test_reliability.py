@@ -388,7 +388,7 @@ def test_pipeline_killed_during_extraction_resumes_to_the_same_report(tmp_path, 
     assert proc.returncode == -signal.SIGKILL
     assert (killed / "stages" / "evaluate.json").exists() and not (killed / "stages" / "extract.json").exists()
     assert not (killed / "report.md").exists()
-    subprocess.run([*args, str(killed), json.dumps(config)], check=True, timeout=600, capture_output=True)
+    pipeline.run_pipeline(killed, config, progress=False)  # resumed here: the killed run was a process of its own
     whole, resumed = _artifact_digests(tmp_path / "whole"), _artifact_digests(killed)
     assert _same(whole, resumed) and whole["report.md"]
 

@@ -193,7 +193,9 @@ def test_a_stage_killed_or_interrupted_midway_keeps_the_previous_result_and_resu
         assert run.record("evaluate") is not None and run.damaged("evaluate") == []
         assert run.record("extract") is None and not (out / "report.md").exists()
         run.close()
-        subprocess.run(args, check=True, timeout=600, capture_output=True)
+        # the resume runs here (the monkeypatched checkpoints): a process of its own would add only
+        # its start-up, the killed one already was one
+        pipeline.run_pipeline(out, config, progress=False)
         assert _digests(out) == whole, sig.name
 
 
