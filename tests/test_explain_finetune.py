@@ -82,8 +82,17 @@ def test_a_bad_finetuning_config_is_refused_naming_the_field():
         TaskFinetuneConfig(iterations=-1)
     with pytest.raises(ExplainInputError, match="finetune.gamma and lmbda must be in"):
         TaskFinetuneConfig(gamma=1.5)
-    config = override_explain_config(ExplainConfig(), ["finetune.iterations=3", "finetune.lr=2e-5"])
-    assert config.finetune == TaskFinetuneConfig(iterations=3, lr=2e-5)
+    with pytest.raises(ExplainInputError, match="finetune.lr must be a finite number, got '1e-3'"):
+        TaskFinetuneConfig(lr="1e-3")
+    with pytest.raises(ExplainInputError, match="finetune.reward_scale must be a finite number"):
+        TaskFinetuneConfig(reward_scale=float("inf"))
+    with pytest.raises(ExplainInputError, match=r"critic_warmup \(5\) must be below iterations \(3\)"):
+        TaskFinetuneConfig(iterations=3)
+    config = override_explain_config(ExplainConfig(), ["finetune.iterations=9", "finetune.lr=2e-5"])
+    assert config.finetune == TaskFinetuneConfig(iterations=9, lr=2e-5)
+    with pytest.raises(ExplainInputError, match=r"finetune.minibatches \(4\) is more than the 3 steps"):
+        finetune_on_task(_net(), MooreTaskEnv(*REPEAT, batch_size=1, steps=3, seed=0), "observation", "action",
+                         TaskFinetuneConfig(iterations=1, critic_warmup=0, window=3), max_steps=3, progress=False)
 
 
 def test_explain_finetunes_the_imitating_machine_and_says_so():
@@ -92,9 +101,38 @@ def test_explain_finetunes_the_imitating_machine_and_says_so():
                            restarts=1, net=MooreMachineNetConfig(3, (16,), (16,)),
                            imitation=ImitationConfig(rounds=2, episodes_per_round=16, updates_per_round=2,
                                                      batch_episodes=16, anneal_rounds=1),
-                           finetune=TaskFinetuneConfig(iterations=2, validate_every=1, validation_episodes=16))
+                           finetune=TaskFinetuneConfig(iterations=2, critic_warmup=1, validate_every=1,
+                                                           validation_episodes=16))
     ex = explain(oracle, _env(), config, progress=False)
     tuned = [h for h in ex.summary["imitation"] if h.get("finetune")]
     assert tuned[0]["iteration"] == 0 and "kept_weights_of_iteration" in tuned[-1]
     assert "finetuned on the env's reward (PPO)" in ex.summary["route_note"]
     assert ex.summary["config"]["finetune"]["iterations"] == 2
+
+
+def test_episodes_ending_inside_a_window_restart_the_state_and_batches_differ_after_a_validation():
+    """Episodes of 7 steps in windows of 10 (an episode ends mid-window, GAE bootstraps with gamma 0.9):
+    the carried state is zero wherever an episode starts, and each batch after a validation has
+    episodes of its own (the validation reseeds the shared env)."""
+    from torchrl_a2.explain.finetune import _PPORecipe
+
+    net, env = _net(), MooreTaskEnv(*REPEAT, batch_size=4, steps=7, seed=0)
+    cfg = TaskFinetuneConfig(iterations=3, window=10, critic_warmup=1, validate_every=1, validation_episodes=4,
+                             gamma=0.9)
+    from torchrl_a2.explain.fidelity import episode_returns, run_episodes
+
+    def validate() -> float:  # as finetune_on_task's: fixed-seed episodes on the same env
+        return float(episode_returns(run_episodes(net.policy(), env, 4, 99, 10)[0]).double().mean())
+    recipe = _PPORecipe(net, env, "observation", "action", cfg, seed=3, window=10, validate=validate)
+    try:
+        batches = []
+        for i in range(3):
+            batch = recipe.collect(i)
+            assert torch.isfinite(batch["advantage"]).all()
+            state = batch["moore_net", "state"][batch["is_init"].squeeze(-1)]
+            assert len(state) >= 4 and bool((state == 0).all())  # every row starts twice in 10 steps
+            batches.append(batch["observation"])
+            assert 0 <= recipe.evaluate()["validation_return"] <= 7
+    finally:
+        recipe.close()
+    assert not torch.equal(batches[1], batches[2]) and not torch.equal(batches[0], batches[1])

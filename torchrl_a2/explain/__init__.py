@@ -192,7 +192,8 @@ def train_machine_net(policy, env, config: ExplainConfig | None = None, progress
     of a round's steps; the best is kept: the one that agreed most, or with ``imitation.keep="return"``
     the one whose net, alone, returned most on the same validation episodes (seed ``seed + 30_000``,
     disjoint from the recorded and the held-out ones). With ``finetune.iterations > 0`` it is then
-    finetuned on the env's reward (PPO, collecting from ``seed + 40_000``). Deterministic for a seed; the global RNG is
+    finetuned on the env's reward (PPO, collecting from ``seed + 40_000``, and from seeds 1000 apart after
+    each validation). Deterministic for a seed; the global RNG is
     left as it was."""
     config = config if config is not None else ExplainConfig()
     iface = read_env(env, config.observation_key, config.action_levels)

@@ -11,8 +11,8 @@ distribution over each action entry's choices (:class:`ChoiceDistribution`). The
 into each step is stored with the step, so a step's log-probability is a function of that step
 alone and needs no unroll through time; the rounding of the new state passes gradients straight
 through, as in imitation. A small learning rate matters: one flipped ternary unit changes the
-machine's path, and at 1e-4 the first iteration of actor updates (40 steps) took masked Pendulum's
-machine from -237 to -524 on 96 validation episodes.
+machine's path, and at 1e-4 the first iteration of actor updates (10 epochs of 4 minibatches, 40
+steps) took masked Pendulum's machine from -237 to -524 on 96 validation episodes.
 The critic reads the observation and the carried state. The weights kept are those whose
 deterministic machine returned most on validation episodes (seed + 30,000, disjoint from the
 recorded and the held-out ones), the imitated weights included.
@@ -32,6 +32,7 @@ Examples:
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import asdict, dataclass
 
@@ -99,11 +100,18 @@ class TaskFinetuneConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ExplainInputError(f"finetune.{name} must be a positive int, got {v!r}")
+        for name in ("lr", "critic_lr", "clip", "reward_scale", "max_grad_norm", "gamma", "lmbda"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ExplainInputError(f"finetune.{name} must be a finite number, got {v!r}")
         for name in ("lr", "critic_lr", "clip", "reward_scale", "max_grad_norm"):
-            if not float(getattr(self, name)) > 0:
+            if not getattr(self, name) > 0:
                 raise ExplainInputError(f"finetune.{name} must be > 0, got {getattr(self, name)!r}")
         if not (0 <= self.gamma <= 1 and 0 <= self.lmbda <= 1):
             raise ExplainInputError(f"finetune.gamma and lmbda must be in [0, 1], got {self.gamma} and {self.lmbda}")
+        if 0 < self.iterations <= self.critic_warmup:
+            raise ExplainInputError(f"finetune.critic_warmup ({self.critic_warmup}) must be below iterations "
+                                    f"({self.iterations}): the actor would never be trained")
         cells = tuple(self.critic_cells)
         if any(isinstance(c, bool) or not isinstance(c, int) or c < 1 for c in cells):
             raise ExplainInputError(f"finetune.critic_cells must be positive ints, got {cells!r}")
@@ -174,7 +182,7 @@ class _Critic(nn.Module):
                        activation_class=nn.Tanh)
 
     def forward(self, observation, is_init, state):
-        state = torch.where(is_init, torch.zeros_like(state), state)
+        state = torch.where(is_init.reshape(*state.shape[:-1], 1), torch.zeros_like(state), state)
         return self.mlp(torch.cat([observation.to(torch.float32), state], -1))
 
 
@@ -201,26 +209,28 @@ class _PPORecipe(Recipe):
                                        loss_critic_type="smooth_l1", normalize_advantage=True)
         self.loss_module.set_keys(action=action_key, sample_log_prob=log_prob_key)
         self.gae = GAE(gamma=config.gamma, lmbda=config.lmbda, value_network=self.critic, deactivate_vmap=True)
-        run_env = policy_env(env, net.policy(observation_key, action_key))
-        run_env.set_seed(seed)
         per_batch = max(int(env.batch_size.numel()), 1) * window
-        self.collector = Collector(run_env, self.actor, frames_per_batch=per_batch,
+        if config.minibatches > per_batch:
+            raise ExplainInputError(f"finetune.minibatches ({config.minibatches}) is more than the {per_batch} steps "
+                                    "of a batch (envs x window)")
+        self.run_env, self.seed, self.validations = policy_env(env, net.policy(observation_key, action_key)), seed, 0
+        self.run_env.set_seed(seed)
+        self.collector = Collector(self.run_env, self.actor, frames_per_batch=per_batch,
                                    total_frames=per_batch * config.iterations)
         self.batches, self.generator, self.frames = iter(self.collector), torch.Generator().manual_seed(seed), 0
-        self.order = None
+        self.order, self.mean_reward = None, float("nan")
 
     def collect(self, iteration: int) -> TensorDictBase:
         batch = next(self.batches)
         self.frames += batch.numel()
         batch = batch.exclude("state_value")
-        episode_reward = float(batch["next", "reward"].sum()) / max(float(batch["next", "done"].sum()), 1.0)
+        self.mean_reward = float(batch["next", "reward"].mean())  # a step's, as the env pays it
         batch["next", "reward"] = batch["next", "reward"] * self.config.reward_scale
         with torch.no_grad():
             self.gae(batch)
         batch = batch.reshape(-1)
-        self.order = [torch.randperm(batch.shape[0], generator=self.generator).chunk(self.config.minibatches)
+        self.order = [torch.randperm(batch.shape[0], generator=self.generator).tensor_split(self.config.minibatches)
                       for _ in range(self.config.epochs)]
-        self.episode_reward = episode_reward
         return batch
 
     def loss(self, batch, iteration: int, update: int):
@@ -233,12 +243,16 @@ class _PPORecipe(Recipe):
         self.collector.update_policy_weights_()
 
     def record(self, batch, iteration, losses, metrics) -> dict:
-        return {"frames": self.frames, "loss": losses[-1], "reward_per_episode": self.episode_reward, **metrics}
+        return {"frames": self.frames, "loss": losses[-1], "mean_reward": self.mean_reward, **metrics}
 
     def evaluate(self) -> dict:
         value = self.validate()
-        # the validation ran the same env: the collector starts its envs' episodes again (a gym
-        # vector env would otherwise be stepped past the ends the validation left it at)
+        # The validation ran (and reseeded) the same env: the collector starts its envs' episodes
+        # again (a gym vector env would otherwise be stepped past the ends the validation left it
+        # at), from seeds of their own (else every stretch after a validation would replay the
+        # validation seed's draws); 1000 apart, so the envs of a batch never share a seed.
+        self.validations += 1
+        self.run_env.set_seed(self.seed + 1000 * self.validations)
         self.collector.reset()
         return {"validation_return": value}
 
@@ -284,7 +298,7 @@ def finetune_on_task(net: MooreMachineNet, env, observation_key, action_key, con
                                 eval_every=config.validate_every, best=("validation_return", "max"),
                                 skip_nonfinite=True)
         result = train(recipe, net, optimizer, settings, progress=progress)
-    history = [before] + [{k: r[k] for k in ("iteration", "validation_return", "reward_per_episode", "frames")}
+    history = [before] + [{k: r[k] for k in ("iteration", "validation_return", "mean_reward", "frames")}
                           for r in result.history]
     kept = result.best["iteration"] if result.best is not None else 0
     if result.best is None or not result.best["validation_return"] > before["validation_return"]:
