@@ -34,7 +34,7 @@ from .complete import complete_machine, minimize_complete
 from .envs import EnvInterface, ExplainInputError, check_actions, policy_env, read_env, rollout_episodes
 from .explanation import Explanation
 from .finetune import TaskFinetuneConfig, finetune_on_task
-from .fidelity import episode_returns, machine_fidelity, run_episodes
+from .fidelity import machine_fidelity, mean_return
 from .imitate import ImitationConfig, imitate_policy
 from .quantize import QuantizeConfig, QuantizedPolicySource, quantize_source
 from .source import CodeSource, MachineNetSource
@@ -179,10 +179,8 @@ def _fit_observation_code(policy, env, iface: EnvInterface, config: ExplainConfi
 
 def _validation_return(net, env, iface: EnvInterface, config: ExplainConfig) -> float:
     """The mean return of ``net`` alone on ``config.fidelity_episodes`` validation episodes."""
-    run, _ = run_episodes(net.policy(iface.observation_key, iface.action_key), env, config.fidelity_episodes,
-                          config.seed + 30_000, config.max_steps)
-    value = float(episode_returns(run).double().mean())
-    return value if value == value else -float("inf")  # a NaN return never wins
+    return mean_return(net.policy(iface.observation_key, iface.action_key), env, config.fidelity_episodes,
+                       config.seed + 30_000, config.max_steps)
 
 
 def train_machine_net(policy, env, config: ExplainConfig | None = None, progress: bool = True):

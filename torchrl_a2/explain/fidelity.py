@@ -24,7 +24,7 @@ from torchrl_a2.modules.moore_net import ActionLevels
 
 from .envs import policy_env, rollout_episodes
 
-__all__ = ["machine_fidelity", "episode_returns", "run_episodes", "same_level"]
+__all__ = ["machine_fidelity", "episode_returns", "mean_return", "run_episodes", "same_level"]
 
 
 class _Beside(TensorDictModuleBase):
@@ -68,6 +68,14 @@ def episode_returns(td) -> torch.Tensor:
     """The return of each row of a rollout ``[E, T]`` over its valid steps."""
     reward = td["next", "reward"].reshape(*td.shape, -1).sum(-1)
     return (reward * td["valid"]).sum(1)
+
+
+def mean_return(module, env, episodes: int, seed: int, max_steps: int) -> float:
+    """The mean return of ``module`` acting alone on ``episodes`` episodes of ``seed`` in ``env``; a
+    NaN return is ``-inf``, so that it never wins a comparison of validation returns."""
+    run, _ = run_episodes(module, env, episodes, seed, max_steps)
+    value = float(episode_returns(run).double().mean())
+    return value if value == value else -float("inf")
 
 
 def _mean_ci(x: torch.Tensor) -> tuple[float, float, float]:

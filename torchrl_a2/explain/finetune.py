@@ -47,10 +47,11 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from torchrl_a2.modules.moore_net import ActionLevels, MooreMachineNet, MooreMachineNetPolicy
+from torchrl_a2.training.common import shutdown_collector
 from torchrl_a2.training.loop import LoopSettings, Recipe, train
 
 from .envs import ExplainInputError, policy_env
-from .fidelity import episode_returns, run_episodes
+from .fidelity import mean_return
 
 __all__ = ["TaskFinetuneConfig", "ChoiceDistribution", "finetune_on_task"]
 
@@ -169,8 +170,7 @@ class _MachineStep(nn.Module):
         batch, k = observation.shape[:-1], self.net.state_units
         s = state.reshape(-1, k)
         s = torch.where(is_init.reshape(-1, 1), torch.zeros_like(s), s)  # a new episode starts from zero
-        decoded, _ = self.net.oq(observation.reshape(-1, observation.shape[-1]).to(torch.float32))
-        new = self.net.next_state(decoded, s)
+        new, _ = self.net.advance(observation.reshape(-1, observation.shape[-1]).to(torch.float32), s)
         logits = self.net.logits(new)
         return logits.reshape(*batch, *logits.shape[1:]), new.reshape(*batch, k)
 
@@ -260,9 +260,7 @@ class _PPORecipe(Recipe):
         return {"val": f"{summary.get('validation_return', float('nan')):.1f}"}
 
     def close(self) -> None:
-        threads = torch.get_num_threads()
-        self.collector.shutdown()
-        torch.set_num_threads(threads)  # closing a collector can reset the thread count
+        shutdown_collector(self.collector)
 
 
 def finetune_on_task(net: MooreMachineNet, env, observation_key, action_key, config: TaskFinetuneConfig,
@@ -281,10 +279,7 @@ def finetune_on_task(net: MooreMachineNet, env, observation_key, action_key, con
     val_seed = seed + 30_000 if validation_seed is None else validation_seed
 
     def validate() -> float:
-        with torch.no_grad():
-            run, _ = run_episodes(policy, env, episodes, val_seed, max_steps)
-        value = float(episode_returns(run).double().mean())
-        return value if value == value else -float("inf")  # a NaN return never wins
+        return mean_return(policy, env, episodes, val_seed, max_steps)
 
     t = time.perf_counter()
     with torch.random.fork_rng():

@@ -216,8 +216,8 @@ class MooreMachineNet(nn.Module):
         """The choices ``[..., entries]`` a state emits."""
         return self.logits(state).argmax(-1)
 
-    def step(self, observation: torch.Tensor, state: torch.Tensor | None):
-        """One step of a batch: ``(action choices [B, entries], new state [B, k], observation code [B, w])``;
+    def advance(self, observation: torch.Tensor, state: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(new state [B, k], observation code [B, w])`` after a batch reads ``observation [B, n]``;
         ``state`` None is the all-zero initial state."""
         if observation.dim() != 2 or observation.shape[-1] != self.observation_size:
             raise ValueError(f"MooreMachineNet.step reads observations [B, {self.observation_size}], "
@@ -227,7 +227,12 @@ class MooreMachineNet(nn.Module):
         if state is None:
             state = observation.new_zeros(observation.shape[0], self.state_units)
         decoded, code = self.oq(observation)
-        new_state = self.next_state(decoded, state)
+        return self.next_state(decoded, state), code
+
+    def step(self, observation: torch.Tensor, state: torch.Tensor | None):
+        """One step of a batch: ``(action choices [B, entries], new state [B, k], observation code [B, w])``;
+        ``state`` None is the all-zero initial state."""
+        new_state, code = self.advance(observation, state)
         return self.action_index(new_state), new_state, code
 
     def policy(self, observation_key="observation", action_key="action") -> "MooreMachineNetPolicy":

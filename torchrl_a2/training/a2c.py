@@ -22,7 +22,8 @@ from torchrl.objectives.value import GAE
 
 from torchrl_a2.core.devices import resolve_device
 from torchrl_a2.envs import DisturbedPlatformEnv, PlatformConfig
-from torchrl_a2.training.common import ResumableState, evaluation_metrics, isolated_rng, make_logger, require_positive
+from torchrl_a2.training.common import (ResumableState, evaluation_metrics, isolated_rng, make_logger, require_positive,
+                                        shutdown_collector)
 from torchrl_a2.training.loop import LoopSettings, Recipe, train
 
 __all__ = ["ActorCriticConfig", "train_actor_critic"]
@@ -169,9 +170,7 @@ class _ActorCriticRecipe(Recipe):
 
     def close(self) -> None:
         if self.collector is not None:
-            threads = torch.get_num_threads()
-            self.collector.shutdown()
-            torch.set_num_threads(threads)  # closing a multi-process env can reset the thread count
+            shutdown_collector(self.collector)
 
 
 @isolated_rng

@@ -15,7 +15,7 @@ from torchrl_a2.core.devices import resolve_device
 from torchrl_a2.evaluation import evaluate
 
 __all__ = ["isolated_rng", "make_logger", "check_logger", "log_record", "evaluation_metrics", "cosine_lr",
-           "require_positive", "ResumableState"]
+           "require_positive", "ResumableState", "shutdown_collector"]
 
 
 def isolated_rng(recipe):
@@ -40,6 +40,14 @@ def isolated_rng(recipe):
 
 #: Logger kinds and the package each needs (``None``: nothing beyond torchrl).
 LOGGER_EXTRAS = {"csv": None, "tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}
+
+
+def shutdown_collector(collector) -> None:
+    """``collector.shutdown()``, keeping this process's torch thread count (closing a collector, or
+    the multi-process env it steps, can reset it)."""
+    threads = torch.get_num_threads()
+    collector.shutdown()
+    torch.set_num_threads(threads)
 
 
 def make_logger(kind, log_dir, name: str) -> Logger | None:
