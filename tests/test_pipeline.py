@@ -211,3 +211,57 @@ def test_a_preset_run_explains_the_machine_network_it_trains(tmp_path):
     assert summary["per_axis"] is True and summary["machine_policy"]["action_agreement"] > 0.9
     assert "axis_machine" in json.loads((root / "evaluation" / "metrics.json").read_text())["policies"]
     assert report.is_file()
+
+
+def _assert_same_but_times(one, two, where: str) -> None:
+    """Equal JSON values or checkpoints, but for their wall-clock fields (``*_s``, ``elapsed``,
+    ``*seconds*``), which differ run to run."""
+    import torch
+
+    if isinstance(one, dict):
+        keys = [k for k in one if not (isinstance(k, str) and (k.endswith("_s") or k == "elapsed" or "seconds" in k))]
+        assert sorted(keys) == sorted(k for k in two if k in keys) and all(k in two for k in keys), where
+        for k in keys:
+            _assert_same_but_times(one[k], two[k], f"{where}/{k}")
+    elif isinstance(one, (list, tuple)):
+        assert len(one) == len(two), where
+        for i, (a, b) in enumerate(zip(one, two)):
+            _assert_same_but_times(a, b, f"{where}[{i}]")
+    elif isinstance(one, torch.Tensor):
+        assert torch.equal(one, two), where
+    elif isinstance(one, str):  # paths inside the run directory differ by its name only
+        assert one.replace("jobs1", "jobs2") == two, where
+    else:
+        assert one == two, where
+
+
+@pytest.mark.slow
+def test_stages_side_by_side_write_what_one_after_the_other_writes(tmp_path):
+    """``jobs=2`` runs quantize beside machine_net and evaluate beside extract, in a child process:
+    every artifact is the one ``jobs=1`` writes, bit for bit but for wall-clock times."""
+    import torch
+    from test_reliability import _tiny_run_config
+
+    config = {**_tiny_run_config(), "machine_net": {
+        "iterations": 2, "episodes": 4, "eval_every": 1, "eval_episodes": 2, "checkpoint_every": 1,
+        "state_units": 3, "observation_digits": 4, "action_digits": 2}}
+    roots = {jobs: tmp_path / f"jobs{jobs}" for jobs in (1, 2)}
+    for jobs, root in roots.items():
+        run_pipeline(root, config, logger=None, progress=False, jobs=jobs)
+    records = {jobs: {p.name: json.loads(p.read_text()) for p in (root / "stages").glob("*.json")}
+               for jobs, root in roots.items()}
+    assert sorted(records[1]) == sorted(records[2])
+    assert {name: r["beside"] for name, r in records[2].items() if "beside" in r} == {
+        "quantize.json": "machine_net", "machine_net.json": "quantize", "evaluate.json": "extract",
+        "extract.json": "evaluate"}
+    assert not any("beside" in r for r in records[1].values())
+    assert {"quantize", "machine_net", "evaluate", "extract"} <= {p.removesuffix(".json") for p in records[1]}
+    for name, record in records[1].items():
+        assert sorted(record["outputs"]) == sorted(records[2][name]["outputs"]), name
+        for rel, digest in record["outputs"].items():
+            if digest == records[2][name]["outputs"][rel]:
+                continue
+            assert rel.endswith((".json", ".pt")), f"{rel} differs between jobs=1 and jobs=2"
+            read = ((lambda p: json.loads(p.read_text())) if rel.endswith(".json")
+                    else (lambda p: torch.load(p, weights_only=True)))
+            _assert_same_but_times(read(roots[1] / rel), read(roots[2] / rel), rel)

@@ -386,7 +386,7 @@ def test_pipeline_killed_during_extraction_resumes_to_the_same_report(tmp_path, 
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     assert proc.returncode == -signal.SIGKILL
-    assert (killed / "stages" / "evaluate.json").exists() and not (killed / "stages" / "extract.json").exists()
+    assert not (killed / "stages" / "extract.json").exists()  # evaluate, run beside it, may have ended
     assert not (killed / "report.md").exists()
     pipeline.run_pipeline(killed, config, progress=False)  # resumed here: the killed run was a process of its own
     whole, resumed = _artifact_digests(tmp_path / "whole"), _artifact_digests(killed)

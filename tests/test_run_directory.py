@@ -129,7 +129,9 @@ _PIPELINE = textwrap.dedent("""
     import torchrl_a2.pipeline.stages as pipeline
     dobnet, quantized, out, config = sys.argv[1:5]
     pipeline._shipped = lambda name: Path(dobnet if name == "dobnet" else quantized)
-    pipeline.run_pipeline(out, json.loads(config), progress=False)
+    # one stage after the other (jobs=1): killed in extract, evaluate is done (test_reliability kills
+    # a run whose extract runs beside evaluate)
+    pipeline.run_pipeline(out, json.loads(config), progress=False, jobs=1)
 """)
 
 

@@ -266,6 +266,16 @@ class DirectoryLock:
         os.pwrite(fd, info, 0)
         return fd
 
+    @classmethod
+    def drop_inherited(cls) -> None:
+        """In a forked child: closes its copies of the parent's lock files, so that each lock ends
+        with the parent alone (a closed copy leaves the parent's ``flock`` in place)."""
+        with cls._guard:
+            for fd, _ in cls._held.values():
+                if fd is not None:
+                    os.close(fd)
+            cls._held.clear()
+
     def release(self) -> "DirectoryLock":
         """Drops this holder's share of the lock (the lock itself with the process's last holder)."""
         if not self.held:

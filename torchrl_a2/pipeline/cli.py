@@ -170,6 +170,15 @@ def _stage_config(args, stage: str) -> dict:
     return _resolved(args, config)
 
 
+def _jobs(text: str) -> int:
+    """``--jobs``: 1 or 2 (more stages than two never run at once)."""
+    import argparse
+
+    if text not in ("1", "2"):
+        raise argparse.ArgumentTypeError(f"must be 1 or 2, got {text!r}")
+    return int(text)
+
+
 def _cmd_stage(stage: str):
     def run(args) -> int:
         import json
@@ -188,7 +197,7 @@ def _cmd_stage(stage: str):
         device = _device(args)
         if stage == "pipeline":
             pipeline.run_pipeline(args.out, config, force=args.force, logger=logger, progress=not args.no_progress,
-                                  device=device)
+                                  device=device, jobs=args.jobs)
             _print_warnings(Path(args.out) / "machine" / "summary.json")
             return 0
         out = pipeline.run_stage(stage, config, args.out, args.checkpoint, force=args.force, logger=logger,
@@ -517,6 +526,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--logger", default="csv", choices=LOGGERS, help="TorchRL logger of the training stages")
     p.add_argument("--force", action="store_true", help="redo stages whose artifacts exist")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--jobs", type=_jobs, default=None,
+                   help="stages run at once (default: 2 on 2 cores or more, else 1): quantize beside machine_net "
+                        "and evaluate beside extract, with the same outputs as one after the other")
     seed_option(p)
     device_option(p)
     config_options(p)

@@ -17,6 +17,7 @@ import json
 import os
 import shutil
 import time
+from functools import partial
 from pathlib import Path
 
 
@@ -355,7 +356,8 @@ class Run:
     holds the directory's lock (:class:`~torchrl_a2.core.artifacts.DirectoryLock`, a non-blocking
     ``flock``) from its start, or from its first write for a new directory, until :meth:`close`
     (a ``with`` block) or its process ends; a second process's ``Run`` is refused at once
-    (:class:`~torchrl_a2.errors.RunLocked`, naming the holder).
+    (:class:`~torchrl_a2.errors.RunLocked`, naming the holder). A stage the pipeline runs beside
+    another works in a child process that shares the lock and dies with its parent.
 
     Examples:
         >>> import tempfile
@@ -369,6 +371,7 @@ class Run:
             raise RunDirectoryError(f"a run config must be a JSON object, got a {type(config).__name__}")
         self.root, self.config, self.force = Path(root), config, force
         self._claimed = False
+        self.beside = None  # the stage running at once in another process, noted in the records
         self._lock = DirectoryLock(self.root, "stages/.lock")  # beside the records, no stage's output
         self._check()  # before the lock: a refused run writes nothing, not even a lock file
         if self.root.is_dir():
@@ -497,7 +500,7 @@ class Run:
         atomic_write_json(self._record_path(stage), {"schema_version": SCHEMA_VERSION, "stage": stage,
                                                      "fingerprint": _fingerprint(inputs),
                                                      "inputs": inputs, "seconds": seconds, "outputs": outputs,
-                                                     **info})
+                                                     **({"beside": self.beside} if self.beside else {}), **info})
 
     def require(self, stage: str, path: Path) -> Path:
         if not path.exists():
@@ -703,9 +706,14 @@ def _shipped(name: str) -> Path:
 
 
 def run_pipeline(out, config: dict | None = None, force: bool = False, logger="csv", progress=True,
-                 device=None) -> Path:
+                 device=None, jobs: int | None = None) -> Path:
     """Runs every stage the config asks for, on ``device`` (``cpu``, ``auto``, ``cuda[:N]``; each
     stage's record names the device it ran on); returns the path of ``report.md``.
+
+    ``jobs`` (default 2 on 2 cores or more, else 1) is how many stages run at once: two stages that
+    need only what earlier stages wrote (``quantize`` and ``machine_net``, ``evaluate`` and
+    ``extract``) run side by side, one in a child process (:mod:`~torchrl_a2.pipeline.beside`);
+    their outputs are the same bit for bit as one after the other.
 
     ``config["source"] == "shipped"`` (the default) starts from the shipped checkpoints, and explains
     the shipped net that ``config["explain"]`` names (:func:`default_config`'s ``axis_machine``, the
@@ -717,10 +725,36 @@ def run_pipeline(out, config: dict | None = None, force: bool = False, logger="c
     validate_config(config)
     device = resolve_device(device)
     with Run(out, config, force=force) as run:
-        return _run_stages(run, config, logger, progress, device)
+        return _run_stages(run, config, logger, progress, device, jobs)
 
 
-def _run_stages(run: Run, config: dict, logger, progress, device) -> Path:
+def _beside(run: Run, here, there, jobs, device, names: tuple[str, str]):
+    """``(here(), there())``, the stages ``names``, side by side where ``jobs`` allows
+    (:func:`~torchrl_a2.pipeline.beside.run_beside`); each one's record names the other ("beside"),
+    since its seconds were shared with it."""
+    from torchrl_a2.pipeline.beside import run_beside, runs_beside
+
+    run._claim()  # config.json written once, here, before the child exists
+    if not runs_beside(jobs, device):
+        return here(), there()
+
+    def noting(other, call):
+        run.beside = other
+        try:
+            return call()
+        finally:
+            run.beside = None
+
+    def in_child():
+        # the lock ends with the parent alone; the child dies with it, so it cannot write into a
+        # directory that another run has taken since
+        DirectoryLock.drop_inherited()
+        return noting(names[0], there)
+    return run_beside(partial(noting, names[1], here), in_child, jobs=jobs, device=device,
+                      name=f"the {names[1]!r} stage")
+
+
+def _run_stages(run: Run, config: dict, logger, progress, device, jobs=None) -> Path:
     """:func:`run_pipeline`'s stages over the (locked) ``run``; the path of ``report.md``."""
     t0 = time.perf_counter()
     axis_machine = None
@@ -731,11 +765,15 @@ def _run_stages(run: Run, config: dict, logger, progress, device) -> Path:
             axis_machine, quantized = explained, _shipped("quantized")
     else:
         dobnet = stage_train(run, logger, progress, device)
-        quantized = explained = stage_quantize(run, dobnet, logger, progress, device)
+        quantize = partial(stage_quantize, run, dobnet, logger, progress, device)
         if config.get("machine_net"):  # a machine network imitating the DOB-net is what the run explains
-            axis_machine = explained = stage_machine_net(run, dobnet, logger, progress, device)
-    stage_evaluate(run, dobnet, quantized, progress, device, axis_machine=axis_machine)
-    stage_extract(run, explained, progress, device)
+            quantized, axis_machine = _beside(run, quantize, partial(stage_machine_net, run, dobnet, logger, progress,
+                                                                     device), jobs, device, ("quantize", "machine_net"))
+            explained = axis_machine
+        else:
+            quantized = explained = quantize()
+    _beside(run, partial(stage_evaluate, run, dobnet, quantized, progress, device, axis_machine=axis_machine),
+            partial(stage_extract, run, explained, progress, device), jobs, device, ("evaluate", "extract"))
     from torchrl_a2.explain.fitted_hybrid import HybridConfig
     if HybridConfig.from_dict(config.get("hybrid")).enabled:
         stage_hybrid(run, dobnet, progress, device, machine_net=axis_machine)
