@@ -520,9 +520,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="retrain from scratch with this preset; without one: start from the shipped nets")
     p.add_argument("--config", help="a JSON config file")
     p.add_argument("--explain", default=None, choices=EXPLAINABLE_PRETRAINED,
-                   help="the shipped net a run from the shipped nets explains: axis_machine (the default: the "
-                        "per-axis Moore machine network, a machine that can be checked), quantized (the near-lossless "
-                        "quantized DOB-net) or coarse (a quantized DOB-net whose codes repeat)")
+                   help="the shipped net a run from the shipped nets explains: hybrid_machine (the default: the "
+                        "per-axis hybrid Moore machine network, whose machine switches the hybrid controller's modes), "
+                        "axis_machine (the per-axis Moore machine network of 27 action levels), quantized (the "
+                        "near-lossless quantized DOB-net) or coarse (a quantized DOB-net whose codes repeat)")
     p.add_argument("--logger", default="csv", choices=LOGGERS, help="TorchRL logger of the training stages")
     p.add_argument("--force", action="store_true", help="redo stages whose artifacts exist")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
