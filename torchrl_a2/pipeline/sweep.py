@@ -185,14 +185,16 @@ def expand_sweep(sweep: dict) -> list[tuple[dict, dict]]:
 
 
 def run_configuration(config: dict, run_dir: str) -> dict:
-    """One configuration's pipeline (one thread), and the numbers the sweep's table shows."""
+    """One configuration's pipeline (one thread, one stage at a time), and the numbers the sweep's table shows."""
     import torch
 
     from torchrl_a2.pipeline import run_pipeline
 
     torch.set_num_threads(1)
     t = time.perf_counter()
-    run_pipeline(run_dir, config, logger=None, progress=False)
+    # jobs=1: each CPU already runs a configuration of its own, and a Ray worker's threads make
+    # forking it unsafe
+    run_pipeline(run_dir, config, logger=None, progress=False, jobs=1)
     root = Path(run_dir)
     metrics = _versioned(root / "evaluation" / "metrics.json", "evaluation metrics")
     row = {"seconds": time.perf_counter() - t,
