@@ -91,3 +91,28 @@ def test_the_child_dies_with_a_killed_parent(tmp_path):
             pytest.fail("the child outlived its killed parent")
     finally:
         parent.kill()
+
+
+def test_not_forked_while_another_thread_holds_tqdms_lock():
+    """tqdm's monitor thread takes its lock now and then: a child forked meanwhile would hang at its
+    first bar. The fork waits for the lock instead."""
+    script = textwrap.dedent(f"""
+        import importlib.util, threading, time
+        from tqdm import tqdm
+
+        spec = importlib.util.spec_from_file_location("beside", {str(Path(beside.__file__))!r})
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        tqdm(total=1).close()  # tqdm's lock made, as a finished bar leaves it
+        held = threading.Event()
+
+        def hold():
+            with tqdm.get_lock():
+                held.set()
+                time.sleep(0.5)
+        threading.Thread(target=hold).start()
+        held.wait()
+        print(module.run_beside(lambda: 1, lambda: sum(tqdm(range(3), disable=False)), jobs=2))
+    """)
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=20)
+    assert done.returncode == 0 and done.stdout.strip() == "(1, 3)", done.stderr

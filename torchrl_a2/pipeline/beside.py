@@ -115,7 +115,10 @@ def run_beside(here, there, jobs: int | None = None, device=None, name: str = "t
     sys.stdout.flush()
     sys.stderr.flush()
     child = ctx.Process(target=_child, args=(there, send, os.getpid(), out_w, err_w, (out_r, err_r)), daemon=True)
-    child.start()
+    from tqdm import tqdm
+
+    with tqdm.get_lock():  # not forked while tqdm's monitor thread holds it (the child's bars would hang)
+        child.start()
     for fd in (out_w, err_w):
         os.close(fd)
     send.close()
