@@ -79,6 +79,11 @@ def _child(there, pipe, parent: int, out: int, err: int, unused: tuple) -> None:
     for fd in unused:
         os.close(fd)
     sys.stdout, sys.stderr = _write_to(out), _write_to(err)
+    from tqdm import tqdm
+
+    # a lock of its own: tqdm's monitor thread may have held the inherited one at the fork, and no
+    # thread of this process would ever release it (its first bar would hang)
+    tqdm.set_lock(threading.RLock())
     try:
         message = ("ok", there())
     except BaseException as err:  # noqa: BLE001 - handed to the parent, which raises it
@@ -115,10 +120,7 @@ def run_beside(here, there, jobs: int | None = None, device=None, name: str = "t
     sys.stdout.flush()
     sys.stderr.flush()
     child = ctx.Process(target=_child, args=(there, send, os.getpid(), out_w, err_w, (out_r, err_r)), daemon=True)
-    from tqdm import tqdm
-
-    with tqdm.get_lock():  # not forked while tqdm's monitor thread holds it (the child's bars would hang)
-        child.start()
+    child.start()
     for fd in (out_w, err_w):
         os.close(fd)
     send.close()
