@@ -105,7 +105,27 @@ def box_references(policy, env, config: ExplainConfig) -> dict:
     return out
 
 
-def run(task: str, out_dir: Path | None, route: str = "machine_net", overrides=()) -> dict:
+#: The seed of the larger held-out check (``--check-episodes``): far from every seed an explanation
+#: fits or selects on (imitation ``seed + r``, recording +10,000, fidelity +20,000, the finetuning's
+#: validation +30,000 and collection from +40,000 on, 1,000 apart per validation).
+CHECK_SEED = 900_000
+
+
+def held_out_check(ex, policy, env, config: ExplainConfig, episodes: int) -> dict:
+    """The machine alone beside the policy on ``episodes`` more held-out episodes (seed
+    :data:`CHECK_SEED`; rounded up to a multiple of the env's batch)."""
+    batch = max(int(env.batch_size.numel()), 1)
+    episodes = -(-episodes // batch) * batch
+    t = time.perf_counter()
+    check = ex.source.fidelity(ex.reduced, policy, env, episodes, CHECK_SEED, config.max_steps)
+    check.pop("rollout", None)
+    check.update(seed=CHECK_SEED, wall_s=time.perf_counter() - t)
+    if check["policy_return"] < 0:  # Pendulum: the gap relative to the policy's own return
+        check["return_gap"] = abs(check["machine_return"] - check["policy_return"]) / abs(check["policy_return"])
+    return check
+
+
+def run(task: str, out_dir: Path | None, route: str = "machine_net", overrides=(), check_episodes: int = 0) -> dict:
     name, num_envs, config = (TASKS if route == "machine_net" else QUANTIZE_TASKS)[task]
     config = override_explain_config(config, overrides)
     policy, make_env = load_recurrent_policy(name)
@@ -123,7 +143,23 @@ def run(task: str, out_dir: Path | None, route: str = "machine_net", overrides=(
         out["references"] = box_references(policy, env, config)
         f = ex.fidelity  # returns are negative on Pendulum: the gap relative to the policy's own return
         out["references"]["return_gap"] = abs(f["machine_return"] - f["policy_return"]) / abs(f["policy_return"])
+    if check_episodes:
+        out["check"] = held_out_check(ex, policy, env, config, check_episodes)
     return out
+
+
+def check_saved(task: str, directory: Path, episodes: int, results: dict) -> dict:
+    """:func:`held_out_check` of the explanation a run saved (``--out``) under ``directory/task``;
+    refused unless its held-out fidelity is the benchmark row's (the row's own machine)."""
+    from torchrl_a2.explain import Explanation
+
+    name, num_envs, config = TASKS[task]
+    ex = Explanation.load(directory / task)
+    if results.get(task, {}).get("fidelity") != ex.fidelity:
+        raise SystemExit(f"{directory / task}: its held-out fidelity is not the {task!r} row's; rerun the task "
+                         f"with --out to save the row's own explanation")
+    policy, make_env = load_recurrent_policy(name)
+    return held_out_check(ex, policy, make_env(num_envs=num_envs, seed=0), config, episodes)
 
 
 def main() -> None:
@@ -135,13 +171,27 @@ def main() -> None:
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE",
                         help="change a field of each task's config, as torchrl-a2 explain --set does "
                              "(imitation.keep_rounds=24): a variant to print, so leave out --json")
+    parser.add_argument("--check-episodes", type=int, default=0, metavar="N",
+                        help=f"also run the machine beside the policy on N more held-out episodes (seed {CHECK_SEED})")
+    parser.add_argument("--check-saved", type=Path, default=None, metavar="DIR",
+                        help="instead of explaining: the --check-episodes check of the explanations a run saved "
+                             "under DIR/<task> with --out (each must be its --json row's)")
     args = parser.parse_args()
+    if args.check_saved is not None:
+        if args.json is None or not args.json.exists() or not args.check_episodes:
+            parser.error("--check-saved needs --check-episodes N and the --json file holding the rows")
+        results = json.loads(args.json.read_text())
+        for task in args.task:
+            c = results[task]["check"] = check_saved(task, args.check_saved, args.check_episodes, results)
+            atomic_write_json(args.json, results)
+            print(f"{task}: {c}")
+        return
     if args.overrides and args.json is not None:
         parser.error("--set makes a variant of the benchmark's configs: print it, leave out --json")
     torch.set_num_threads(1)
     results = json.loads(args.json.read_text()) if args.json is not None and args.json.exists() else {}
     for task in args.task:
-        r = run(task, args.out, args.route, args.overrides)
+        r = run(task, args.out, args.route, args.overrides, args.check_episodes)
         if args.route == "machine_net":
             results[task] = {**r, "quantize": results.get(task, {}).get("quantize")} if results.get(task, {}).get(
                 "quantize") else r
@@ -152,6 +202,12 @@ def main() -> None:
               f"(95% {f['agreement_ci95'][0]:.4f}-{f['agreement_ci95'][1]:.4f}), fallback {f['fallback']:.4f}, "
               f"return {f['machine_return']:.1f} vs {f['policy_return']:.1f}; {r['wall_s']:.0f} s {r['timing']}"
               f"{' ' + str(r['references']) if 'references' in r else ''}")
+        if "check" in r:
+            c = r["check"]
+            gap = f" (gap {c['return_gap']:.1%})" if "return_gap" in c else ""
+            print(f"{task}, {c['episodes']} more held-out episodes (seed {c['seed']}): agreement {c['agreement']:.4f} "
+                  f"(95% {c['agreement_ci95'][0]:.4f}-{c['agreement_ci95'][1]:.4f}), fallback {c['fallback']:.4f}, "
+                  f"return {c['machine_return']:.1f} vs {c['policy_return']:.1f}{gap}; {c['wall_s']:.0f} s")
         if args.json is not None:
             atomic_write_json(args.json, results)
 
