@@ -194,25 +194,6 @@ def test_a_machine_net_section_is_checked_before_anything_is_written(tmp_path):
         run_pipeline(tmp_path / "bad", {**default_config(), "machine_net": {"iterations": 2}}, progress=False)
 
 
-@pytest.mark.slow
-def test_a_preset_run_explains_the_machine_network_it_trains(tmp_path):
-    """A run that trains its own DOB-net and a ``machine_net`` section: the per-axis Moore machine
-    network imitating it is trained, evaluated beside it, and its machine is the one explained."""
-    from test_reliability import _tiny_run_config
-
-    config = {**_tiny_run_config(), "machine_net": {
-        "iterations": 2, "episodes": 4, "eval_every": 1, "eval_episodes": 2, "checkpoint_every": 1,
-        "state_units": 3, "observation_digits": 4, "action_digits": 2}}
-    report = run_pipeline(tmp_path / "run", config, logger=None, progress=False)
-    root = tmp_path / "run"
-    from torchrl_a2.core.checkpoint import checkpoint_kind
-    assert checkpoint_kind(root / "machine_net" / "axis_machine.pt") == "axis_moore_net"
-    summary = json.loads((root / "machine" / "summary.json").read_text())
-    assert summary["per_axis"] is True and summary["machine_policy"]["action_agreement"] > 0.9
-    assert "axis_machine" in json.loads((root / "evaluation" / "metrics.json").read_text())["policies"]
-    assert report.is_file()
-
-
 def _assert_same_but_times(one, two, where: str) -> None:
     """Equal JSON values or checkpoints, but for their wall-clock fields (``*_s``, ``elapsed``,
     ``*seconds*``), which differ run to run."""
@@ -236,8 +217,10 @@ def _assert_same_but_times(one, two, where: str) -> None:
 
 
 @pytest.mark.slow
-def test_stages_side_by_side_write_what_one_after_the_other_writes(tmp_path):
-    """``jobs=2`` runs quantize beside machine_net and evaluate beside extract, in a child process:
+def test_a_preset_run_explains_the_machine_network_it_trains_side_by_side_or_not(tmp_path):
+    """A run that trains its own DOB-net and a ``machine_net`` section: the per-axis Moore machine
+    network imitating it is trained, evaluated beside it, and its machine is the one explained.
+    ``jobs=2`` runs quantize beside machine_net and evaluate beside extract, in a child process:
     every artifact is the one ``jobs=1`` writes, bit for bit but for wall-clock times."""
     import torch
     from test_reliability import _tiny_run_config
@@ -247,7 +230,14 @@ def test_stages_side_by_side_write_what_one_after_the_other_writes(tmp_path):
         "state_units": 3, "observation_digits": 4, "action_digits": 2}}
     roots = {jobs: tmp_path / f"jobs{jobs}" for jobs in (1, 2)}
     for jobs, root in roots.items():
-        run_pipeline(root, config, logger=None, progress=False, jobs=jobs)
+        report = run_pipeline(root, config, logger=None, progress=False, jobs=jobs)
+    root = roots[2]
+    from torchrl_a2.core.checkpoint import checkpoint_kind
+    assert checkpoint_kind(root / "machine_net" / "axis_machine.pt") == "axis_moore_net"
+    summary = json.loads((root / "machine" / "summary.json").read_text())
+    assert summary["per_axis"] is True and summary["machine_policy"]["action_agreement"] > 0.9
+    assert "axis_machine" in json.loads((root / "evaluation" / "metrics.json").read_text())["policies"]
+    assert report.is_file()
     records = {jobs: {p.name: json.loads(p.read_text()) for p in (root / "stages").glob("*.json")}
                for jobs, root in roots.items()}
     assert sorted(records[1]) == sorted(records[2])
