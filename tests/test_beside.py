@@ -98,12 +98,13 @@ def test_not_forked_while_another_thread_holds_tqdms_lock():
     first bar. The fork waits for the lock instead."""
     script = textwrap.dedent(f"""
         import importlib.util, threading, time
-        from tqdm import tqdm
+        from tqdm.auto import tqdm  # the package's bars: a subclass holding a lock of its own
 
         spec = importlib.util.spec_from_file_location("beside", {str(Path(beside.__file__))!r})
         module = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(module)
-        tqdm(total=1).close()  # tqdm's lock made, as a finished bar leaves it
+        for _ in tqdm(range(2)):  # tqdm's lock made and its monitor thread started, as a stage's bars leave them
+            pass
         held = threading.Event()
 
         def hold():

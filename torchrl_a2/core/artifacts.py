@@ -270,6 +270,7 @@ class DirectoryLock:
     def drop_inherited(cls) -> None:
         """In a forked child: closes its copies of the parent's lock files, so that each lock ends
         with the parent alone (a closed copy leaves the parent's ``flock`` in place)."""
+        cls._guard = threading.Lock()  # another of the parent's threads may have held it at the fork
         with cls._guard:
             for fd, _ in cls._held.values():
                 if fd is not None:

@@ -22,6 +22,7 @@ import signal
 import sys
 import threading
 import traceback
+import warnings
 
 __all__ = ["can_run_beside", "default_jobs", "run_beside", "runs_beside"]
 
@@ -74,16 +75,27 @@ def _relay(fd: int, stream) -> None:
                 pass
 
 
+def _own_tqdm_locks() -> None:
+    """Fresh tqdm locks in the child, for tqdm's class and each subclass holding its own
+    (``tqdm.auto``'s): tqdm's monitor thread may have held one at the fork, and no thread of the
+    child would ever release it (its first bar would hang); nor does the child share tqdm's
+    cross-process lock, which a child killed mid-refresh would leave taken for the parent."""
+    from tqdm import std
+
+    classes = [std.tqdm]
+    while classes:
+        cls = classes.pop()
+        classes += cls.__subclasses__()
+        if cls is std.tqdm or "_lock" in vars(cls):
+            cls.set_lock(threading.RLock())
+
+
 def _child(there, pipe, parent: int, out: int, err: int, unused: tuple) -> None:
     _die_with_parent(parent)
     for fd in unused:
         os.close(fd)
     sys.stdout, sys.stderr = _write_to(out), _write_to(err)
-    from tqdm import tqdm
-
-    # a lock of its own: tqdm's monitor thread may have held the inherited one at the fork, and no
-    # thread of this process would ever release it (its first bar would hang)
-    tqdm.set_lock(threading.RLock())
+    _own_tqdm_locks()
     try:
         message = ("ok", there())
     except BaseException as err:  # noqa: BLE001 - handed to the parent, which raises it
@@ -117,19 +129,22 @@ def run_beside(here, there, jobs: int | None = None, device=None, name: str = "t
     ctx = multiprocessing.get_context("fork")
     receive, send = ctx.Pipe(duplex=False)
     (out_r, out_w), (err_r, err_w) = os.pipe(), os.pipe()
-    sys.stdout.flush()
-    sys.stderr.flush()
-    child = ctx.Process(target=_child, args=(there, send, os.getpid(), out_w, err_w, (out_r, err_r)), daemon=True)
-    child.start()
-    for fd in (out_w, err_w):
-        os.close(fd)
-    send.close()
-    relays = [threading.Thread(target=_relay, args=(fd, stream), daemon=True)
-              for fd, stream in ((out_r, sys.stdout), (err_r, sys.stderr))]
-    for relay in relays:
-        relay.start()
-    answered = False
+    child, relays, answered = None, [], False
     try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        child = ctx.Process(target=_child, args=(there, send, os.getpid(), out_w, err_w, (out_r, err_r)), daemon=True)
+        with warnings.catch_warnings():  # 3.12+ warns of forking with threads: tqdm's monitor is handled
+            warnings.simplefilter("ignore", DeprecationWarning)
+            child.start()
+        for fd in (out_w, err_w):
+            os.close(fd)
+        out_w = err_w = None
+        send.close()
+        relays = [threading.Thread(target=_relay, args=(fd, stream), daemon=True)
+                  for fd, stream in ((out_r, sys.stdout), (err_r, sys.stderr))]
+        for relay in relays:
+            relay.start()
         first = here()
         try:
             message = pickle.loads(receive.recv_bytes())
@@ -139,9 +154,15 @@ def run_beside(here, there, jobs: int | None = None, device=None, name: str = "t
             raise RuntimeError(f"{name} ran in a process of its own that ended without a result "
                                f"(exit code {child.exitcode}); run the pipeline again to redo it") from None
     finally:
-        if not answered:  # an error or interrupt here: the child's work is not wanted
-            child.kill()
-        child.join()
+        if child is not None and child.pid is not None:
+            if not answered:  # an error or interrupt here: the child's work is not wanted
+                child.kill()
+            child.join()
+            child.close()
+        for fd in (out_w, err_w, *(() if relays else (out_r, err_r))):  # the relays close their own
+            if fd is not None:
+                os.close(fd)
+        send.close()
         receive.close()
         for relay in relays:
             relay.join(timeout=5)  # the pipes end with the child (a grandchild holding one is not waited for)
