@@ -110,6 +110,23 @@ def _child(there, pipe, parent: int, out: int, err: int, unused: tuple) -> None:
     pipe.close()
 
 
+def _end(child, answered: bool, fds, connections, relays) -> None:
+    """Reaps ``child`` (killed first unless it ``answered``: an error or interrupt here means its
+    work is not wanted) and closes what is left open; the relays close their own pipes."""
+    if child is not None and child.pid is not None:
+        if not answered:
+            child.kill()
+        child.join()
+        child.close()
+    for fd in fds:
+        if fd is not None:
+            os.close(fd)
+    for connection in connections:
+        connection.close()
+    for relay in relays:
+        relay.join(timeout=5)  # the pipes end with the child (a grandchild holding one is not waited for)
+
+
 def run_beside(here, there, jobs: int | None = None, device=None, name: str = "the stage"):
     """``(here(), there())``, ``there`` run in a forked child while ``here`` runs in this process.
 
@@ -154,18 +171,7 @@ def run_beside(here, there, jobs: int | None = None, device=None, name: str = "t
             raise RuntimeError(f"{name} ran in a process of its own that ended without a result "
                                f"(exit code {child.exitcode}); run the pipeline again to redo it") from None
     finally:
-        if child is not None and child.pid is not None:
-            if not answered:  # an error or interrupt here: the child's work is not wanted
-                child.kill()
-            child.join()
-            child.close()
-        for fd in (out_w, err_w, *(() if relays else (out_r, err_r))):  # the relays close their own
-            if fd is not None:
-                os.close(fd)
-        send.close()
-        receive.close()
-        for relay in relays:
-            relay.join(timeout=5)  # the pipes end with the child (a grandchild holding one is not waited for)
+        _end(child, answered, (out_w, err_w, *(() if relays else (out_r, err_r))), (send, receive), relays)
     if message[0] == "error":
         err = message[1]
         if isinstance(err, BaseException):
