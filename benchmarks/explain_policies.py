@@ -111,6 +111,12 @@ def box_references(policy, env, config: ExplainConfig) -> dict:
 CHECK_SEED = 900_000
 
 
+def return_gap(fidelity: dict) -> float:
+    """How far the machine's return is from the policy's, relative to the policy's own (returns are
+    negative on Pendulum, so the ratio alone reads the wrong way)."""
+    return abs(fidelity["machine_return"] - fidelity["policy_return"]) / abs(fidelity["policy_return"])
+
+
 def held_out_check(ex, policy, env, config: ExplainConfig, episodes: int) -> dict:
     """The machine alone beside the policy on ``episodes`` more held-out episodes (seed
     :data:`CHECK_SEED`; rounded up to a multiple of the env's batch)."""
@@ -120,8 +126,8 @@ def held_out_check(ex, policy, env, config: ExplainConfig, episodes: int) -> dic
     check = ex.source.fidelity(ex.reduced, policy, env, episodes, CHECK_SEED, config.max_steps)
     check.pop("rollout", None)
     check.update(seed=CHECK_SEED, wall_s=time.perf_counter() - t)
-    if check["policy_return"] < 0:  # Pendulum: the gap relative to the policy's own return
-        check["return_gap"] = abs(check["machine_return"] - check["policy_return"]) / abs(check["policy_return"])
+    if check["policy_return"] < 0:  # Pendulum
+        check["return_gap"] = return_gap(check)
     return check
 
 
@@ -141,8 +147,7 @@ def run(task: str, out_dir: Path | None, route: str = "machine_net", overrides=(
            "config": ex.summary["config"]}
     if read_env(env, config.observation_key, config.action_levels).actions.kind == "box":
         out["references"] = box_references(policy, env, config)
-        f = ex.fidelity  # returns are negative on Pendulum: the gap relative to the policy's own return
-        out["references"]["return_gap"] = abs(f["machine_return"] - f["policy_return"]) / abs(f["policy_return"])
+        out["references"]["return_gap"] = return_gap(ex.fidelity)
     if check_episodes:
         out["check"] = held_out_check(ex, policy, env, config, check_episodes)
     return out

@@ -2,10 +2,10 @@
 
 The pipeline's stages that read only what earlier stages wrote (``quantize`` and ``machine_net``,
 ``evaluate`` and ``extract``) need not wait for each other: on two cores they run side by side.
-The child is forked (it inherits the loaded modules, so nothing is imported again, and the run's
-lock, so no other run can take the directory while it works) and asks the kernel to kill it when
-its parent ends, however the parent ends (``prctl(PR_SET_PDEATHSIG)``, Linux only): a killed run
-leaves no orphan writing into its directory. Each stage seeds its own generators, so its outputs
+The child is forked (it inherits the loaded modules, so nothing is imported again) and asks the
+kernel to kill it when its parent ends, however the parent ends (``prctl(PR_SET_PDEATHSIG)``,
+Linux only): a killed run leaves no orphan writing into its directory, so the run's lock can end
+with the parent alone (the pipeline's child closes its copy). Each stage seeds its own generators, so its outputs
 are the same bit for bit whichever process runs it.
 
 Examples:

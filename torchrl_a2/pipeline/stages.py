@@ -357,7 +357,8 @@ class Run:
     ``flock``) from its start, or from its first write for a new directory, until :meth:`close`
     (a ``with`` block) or its process ends; a second process's ``Run`` is refused at once
     (:class:`~torchrl_a2.errors.RunLocked`, naming the holder). A stage the pipeline runs beside
-    another works in a child process that shares the lock and dies with its parent.
+    another works in a child process that closes its copy of the lock (it ends with the parent
+    alone) and dies with its parent.
 
     Examples:
         >>> import tempfile
