@@ -137,6 +137,9 @@ def test_the_default_pipeline_explains_the_hybrid_machine_and_its_report_opens_w
     # 8 recorded episodes leave many codes unseen (the pipeline records 400: 0.5% fallback)
     assert h["fidelity"]["net_agreement"]["share"] >= 0.9 and h["fidelity"]["fallback"]["share"] <= 0.5
     assert 1 <= h["mode_diagram"]["nodes"] <= 3 and h["mode_diagram"]["coverage"] == 1.0
+    # guards in the env's units: the law's output, the position and the velocity, as the report says
+    assert h["mode_diagram"]["guards_read"] == ["u_lin", "q", "v"]
+    assert "its guards read the linear law's output u_lin [N], the position q [m] and the velocity v [m/s]" in report
     assert summary["sizes"]["verified"] and summary["sizes"]["proven_minimal"]
     hybrid = json.loads((tmp_path / "run" / "hybrid" / "summary.json").read_text())
     assert hybrid["kind"] == "machine_hybrid" and hybrid["episodes"] == 16

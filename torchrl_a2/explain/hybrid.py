@@ -391,9 +391,11 @@ def extract_hybrid_machine(net: HybridMooreNet, dobnet, config: HybridExtractCon
     return extraction_record(explanation, cfg.episodes, cfg.key_episodes, cfg.threshold)
 
 
-#: What the mode diagram's guards read: the linear mode's law, in N (see ``ModeDiagram``: an
-#: axis-aligned guard on the raw features draws the oblique switching surface badly).
-GUARD_FEATURES, GUARD_UNITS = ("u_lin",), ("N",)
+#: What the mode diagram's guards read: the linear mode's law in N (one threshold on it draws the
+#: oblique switching surface that axis-aligned guards on the raw features draw badly), and the
+#: position and velocity, with which the diagram run alone follows the machine's mode sequence on
+#: 83% of held-out steps instead of 57% with the law alone (see CHANGELOG.md).
+GUARD_FEATURES, GUARD_UNITS = ("u_lin", "q", "v"), ("N", "m", "m/s")
 
 
 def _axis_rows(x: torch.Tensor) -> np.ndarray:
@@ -402,11 +404,12 @@ def _axis_rows(x: torch.Tensor) -> np.ndarray:
 
 
 def guard_features(net: HybridMooreNet, rollout) -> np.ndarray:
-    """``u_lin`` ``[3E, T, 1]`` of a rollout ``[E, T]``: the linear law's output at each step and axis
-    (what the mode diagram's guards read), from the observations and applied actions."""
+    """``[u_lin, q, v]`` ``[3E, T, 3]`` of a rollout ``[E, T]`` (:data:`GUARD_FEATURES`, what the mode
+    diagram's guards read): the linear law's output, the position and the velocity at each step and
+    axis, from the observations and applied actions."""
     z = replay_features(net, rollout["observation"], rollout["prev_action"])
     with torch.no_grad():
-        return _axis_rows(net.linear_action(z).unsqueeze(-1))
+        return _axis_rows(torch.cat([net.linear_action(z).unsqueeze(-1), z[..., :2]], -1))
 
 
 def replay_features(net: HybridMooreNet, observation: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
@@ -464,7 +467,7 @@ def _key_of_steps(reduced: ReducedMooreMachine, key, shape) -> np.ndarray:
 
 def mode_diagram(net: HybridMooreNet, ext: dict, dt: float):
     """The readable diagram of ``extract_hybrid_machine``'s machine: fitted on its recorded
-    axis-episodes (the machine's modes, guards on ``u_lin``), checked on the held-out fidelity
+    axis-episodes (the machine's modes, guards on :data:`GUARD_FEATURES`), checked on the held-out fidelity
     episodes. Returns ``(diagram, cycle in modes, check)``."""
     from torchrl_a2.analysis.modes import ModeDiagram
 

@@ -33,6 +33,15 @@ def _fidelity_table(f: dict) -> list[str]:
     ]
 
 
+_GUARD_NAMES = {"u_lin": "the linear law's output u_lin [N]", "q": "the position q [m]", "v": "the velocity v [m/s]"}
+
+
+def _guards_read(names) -> str:
+    """``"the linear law's output u_lin [N], the position q [m] and the velocity v [m/s]"``."""
+    words = [_GUARD_NAMES.get(str(n), f"`{n}`") for n in names]
+    return words[0] if len(words) == 1 else ", ".join(words[:-1]) + " and " + words[-1]
+
+
 def _diagram_lines(h: dict, machine_dir: Path, figs: Path) -> list[str]:
     d = h["mode_diagram"]
     figs.mkdir(parents=True, exist_ok=True)
@@ -45,8 +54,8 @@ def _diagram_lines(h: dict, machine_dir: Path, figs: Path) -> list[str]:
         f"![the machine's modes]({'figures/' + d['figure']})", "",
         d["caption"], "",
         f"The diagram merges every state of the key machine that emits the same mode into one node "
-        f"({d['nodes']} nodes covering {d['coverage']:.1%} of the recorded steps); its guards read the "
-        f"linear law's output u_lin [N]. Run as a predictor on the held-out episodes, it gives the machine's next "
+        f"({d['nodes']} nodes covering {d['coverage']:.1%} of the recorded steps); its guards read "
+        f"{_guards_read(d.get('guards_read', ['u_lin']))}. Run as a predictor on the held-out episodes, it gives the machine's next "
         f"mode on {held['one_step']:.1%} of the steps from the machine's current mode, and running on its own "
         f"from the first mode it matches the machine's whole mode sequence on {held['free_running']:.1%} of the "
         f"steps (never switching would match {held['persistence']:.1%} one step ahead). "
