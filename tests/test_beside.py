@@ -117,3 +117,12 @@ def test_not_forked_while_another_thread_holds_tqdms_lock():
     """)
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=20)
     assert done.returncode == 0 and done.stdout.strip() == "(1, 3)", done.stderr
+
+
+@pytest.mark.parametrize("jobs", [0, -1, 1.5, True, "2"])
+def test_run_pipeline_refuses_a_bad_jobs_before_writing_anything(tmp_path, jobs):
+    from torchrl_a2.pipeline import run_pipeline
+
+    with pytest.raises(ValueError, match=r"jobs must be None .* or an int >= 1, got"):
+        run_pipeline(tmp_path / "run", jobs=jobs)
+    assert not (tmp_path / "run").exists()

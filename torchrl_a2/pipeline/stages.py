@@ -717,11 +717,14 @@ def run_pipeline(out, config: dict | None = None, force: bool = False, logger="c
     their outputs are the same bit for bit as one after the other.
 
     ``config["source"] == "shipped"`` (the default) starts from the shipped checkpoints, and explains
-    the shipped net that ``config["explain"]`` names (:func:`default_config`'s ``axis_machine``, the
-    per-axis Moore machine network, evaluated beside the quantized DOB-net; ``quantized``, also when
-    the key is absent; or ``coarse``); any other config trains the DOB-net (``train``) and quantizes
-    it (``quantize``) first. The config is checked whole before anything is written.
+    the shipped net that ``config["explain"]`` names (:func:`default_config`'s ``hybrid_machine``, the
+    hybrid Moore machine network whose machine switches the hybrid controller; ``axis_machine``;
+    ``quantized``, also when the key is absent; or ``coarse``); any other config trains the DOB-net
+    (``train``) and quantizes it (``quantize``) first. The config and ``jobs`` are checked before
+    anything is written.
     """
+    if jobs is not None and (isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1):
+        raise ValueError(f"jobs must be None (as many as the cores allow, up to 2) or an int >= 1, got {jobs!r}")
     config = config if config is not None else default_config()
     validate_config(config)
     device = resolve_device(device)
