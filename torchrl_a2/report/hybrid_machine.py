@@ -63,7 +63,7 @@ def _diagram_lines(h: dict, machine_dir: Path, figs: Path) -> list[str]:
            "axis-episodes end on (the last two repetitions of their switchings alike). " if d.get("cycle") else
            "No studied axis-episode ends on a repeated cycle of modes. ")
         + "The full machine is "
-        f"`machine/reduced.json`; the key machine of each axis `machine/kmmn.json` (x), `kmmn_y.json`, `kmmn_z.json`.",
+        "`machine/reduced.json`; the key machine of each axis `machine/kmmn.json` (x), `kmmn_y.json`, `kmmn_z.json`.",
         "",
     ]
 
