@@ -94,18 +94,36 @@ def _nice_threshold(lo: float, hi: float) -> float:
 
 # --- the guard trees -------------------------------------------------------------------------------
 
-def _split_scores(xs: np.ndarray, onehot: np.ndarray, min_leaf: int):
-    """Errors and Gini of every split of sorted values ``xs`` (labels ``onehot``, same order) after
-    position ``i``; invalid splits (ties, leaves under ``min_leaf``) score infinite errors."""
+def _split_scores(xs: np.ndarray, labels: np.ndarray, n_classes: int, min_leaf: int):
+    """Errors and Gini of every split of sorted values ``xs`` (class indices ``labels``, same order)
+    after position ``i``; invalid splits (ties, leaves under ``min_leaf``) score infinite errors.
+
+    Column by column (one cumulative count per class): a reduction over a short last axis is several
+    times slower in numpy. The counts are whole numbers, so every sum is exact."""
     n = len(xs)
-    left = np.cumsum(onehot, 0)[:-1]
-    right = left[-1:] + onehot[-1:] - left if n > 1 else left
+    left = [np.cumsum(labels == k, dtype=np.float64)[:-1] for k in range(n_classes)]
+    right = [lk[-1] + float(labels[-1] == k) - lk for k, lk in enumerate(left)] if n > 1 else left
     n_l = np.arange(1, n, dtype=np.float64)
     n_r = n - n_l
-    errors = (n_l - left.max(1)) + (n_r - right.max(1))
-    gini = n_l - (left ** 2).sum(1) / n_l + n_r - (right ** 2).sum(1) / n_r
+    errors = (n_l - _columnwise(np.maximum, left)) + (n_r - _columnwise(np.maximum, right))
+    gini = (n_l - _columnwise(np.add, [lk * lk for lk in left]) / n_l + n_r
+            - _columnwise(np.add, [rk * rk for rk in right]) / n_r)
     valid = (xs[:-1] < xs[1:]) & (n_l >= min_leaf) & (n_r >= min_leaf)
     return np.where(valid, errors, np.inf), gini
+
+
+def _columnwise(op, columns: list) -> np.ndarray:
+    out = columns[0].copy()
+    for c in columns[1:]:
+        op(out, c, out=out)
+    return out
+
+
+def _first_best(errors: np.ndarray, gini: np.ndarray) -> int:
+    """The first position of least ``errors``, ties broken by least ``gini`` (``np.lexsort((gini, errors))[0]``
+    without sorting)."""
+    tied = np.flatnonzero(errors == errors.min())
+    return int(tied[np.argmin(gini[tied])])
 
 
 class _Grower:
@@ -114,12 +132,13 @@ class _Grower:
     def __init__(self, x: np.ndarray, y: np.ndarray, default: int, min_leaf: int, n_quantiles: int, columns):
         self.x, self.default, self.min_leaf = x, default, min_leaf
         self.classes = np.unique(np.append(y, default))
-        self.onehot = (y[:, None] == self.classes[None]).astype(np.float64)
-        self.orders = {j: np.argsort(x[:, j], kind="stable") for j in columns}
+        self.labels = np.searchsorted(self.classes, y)  # each step's class index
+        self.columns = {j: np.ascontiguousarray(x[:, j]) for j in columns}
+        self.orders = {j: np.argsort(self.columns[j], kind="stable") for j in columns}
         self.quantiles = np.linspace(0, 1, n_quantiles + 2)[1:-1]
 
     def leaf(self, mask: np.ndarray) -> tuple[dict, float]:
-        counts = self.onehot[mask].sum(0)
+        counts = np.bincount(self.labels[mask], minlength=len(self.classes)).astype(np.float64)
         best = self.classes[int(np.argmax(counts))]
         if counts[self.classes == self.default].max(initial=-1) == counts.max():
             best = self.default  # ties stay
@@ -134,11 +153,11 @@ class _Grower:
             o = order[mask[order]]
             if len(o) < 2 * self.min_leaf:
                 continue
-            xs = self.x[o, j]
-            errors, gini = _split_scores(xs, self.onehot[o], self.min_leaf)
+            xs = self.columns[j][o]
+            errors, gini = _split_scores(xs, self.labels[o], len(self.classes), self.min_leaf)
             if not np.isfinite(errors).any():
                 continue
-            positions = {int(np.lexsort((gini, errors))[0])}
+            positions = {_first_best(errors, gini)}
             if lookahead:
                 q = np.searchsorted(xs, np.quantile(xs, self.quantiles), side="right") - 1
                 positions |= {int(p) for p in q if 0 <= p < len(xs) - 1 and np.isfinite(errors[p])}
