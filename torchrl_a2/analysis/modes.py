@@ -19,8 +19,8 @@ The features are the caller's: axis-aligned splits draw a switching surface that
 raw features badly, and a derived feature in physical units can draw it in one threshold (on the
 DOB-net, the linear mode's affine law ``u_lin`` in N: 80% free-running agreement on held-out
 episodes against 52% with position, velocity and the observer's estimate; for the machine that
-drives the shipped hybrid controller, ``u_lin`` with the position and the velocity: 83% against 57%
-with ``u_lin`` alone; see CHANGELOG.md).
+drives the shipped hybrid controller, ``u_lin`` with the position and the velocity: 82% against 57%
+with ``u_lin`` alone (the pipeline's 100 held-out episodes); see CHANGELOG.md).
 
 Imports numpy, networkx, pydot and matplotlib only.
 

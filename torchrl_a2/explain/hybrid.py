@@ -394,7 +394,7 @@ def extract_hybrid_machine(net: HybridMooreNet, dobnet, config: HybridExtractCon
 #: What the mode diagram's guards read: the linear mode's law in N (one threshold on it draws the
 #: oblique switching surface that axis-aligned guards on the raw features draw badly), and the
 #: position and velocity, with which the diagram run alone follows the machine's mode sequence on
-#: 83% of held-out steps instead of 57% with the law alone (see CHANGELOG.md).
+#: 82% of the pipeline's held-out steps instead of 57% with the law alone (see CHANGELOG.md).
 GUARD_FEATURES, GUARD_UNITS = ("u_lin", "q", "v"), ("N", "m", "m/s")
 
 
