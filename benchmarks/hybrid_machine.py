@@ -7,7 +7,7 @@ used nowhere in fitting or selection), the machine-driven hybrid controller, the
 DOB-net, DOB+PD and DOB+PD with lead. Fidelity (agreement with the net, fallback, the DOB-net's
 regime) is measured on the 1000 episodes of each seed too.
 
-    python benchmarks/hybrid_machine.py --checkpoint runs/hybrid8t/hybrid_machine.pt --json benchmarks/results/hybrid_machine.json
+    python benchmarks/hybrid_machine.py --checkpoint runs/hybrid8m3t/hybrid_machine.pt --json benchmarks/results/hybrid_machine.json
 """
 import argparse
 import json

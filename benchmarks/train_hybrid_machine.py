@@ -8,9 +8,10 @@ differentiable closed loop (`torchrl_a2.training.imitate_axis_machine`), then, w
 ``--task-weight``, finetuned with the task loss through the dynamics. The best of the evaluations
 every ``--eval-every`` iterations (``--eval-episodes`` episodes of seed 10000) is saved:
 
-    python benchmarks/train_hybrid_machine.py --out runs/hybrid8                 # stage 1, imitation
-    python benchmarks/train_hybrid_machine.py --out runs/hybrid8t --init runs/hybrid8/hybrid_machine.pt \\
-        --task-weight 1 --lr 1e-4 --lr-min 1e-5 --iterations 400 --eval-every 50 --eval-episodes 500 --seed 21
+    python benchmarks/train_hybrid_machine.py --out runs/hybrid8m3 --mode-weight 3   # stage 1, imitation
+    python benchmarks/train_hybrid_machine.py --out runs/hybrid8m3t --init runs/hybrid8m3/hybrid_machine.pt \\
+        --task-weight 0.3 --mode-weight 3 --lr 1e-4 --lr-min 1e-5 --iterations 400 --eval-every 50 \\
+        --eval-episodes 500 --seed 21                                                # stage 2: the shipped net
 """
 import argparse
 import json

@@ -20,9 +20,10 @@
 * ``"hybrid_machine"``: a hybrid Moore machine network shared by the three axes
   (:class:`~torchrl_a2.modules.HybridMooreNet`: a 9-digit code of each axis's position, velocity and
   disturbance-observer estimate, 8 ternary state units, 3 modes, an affine law in the linear mode),
-  trained to imitate the DOB-net, then with the task loss added; the net the default pipeline
-  explains. Its extracted machine, run alone as a hybrid controller's switching, regulates at R 0.855
-  (DOB+PD with lead 1.024) and agrees with the net on 99.98% of held-out steps
+  trained to imitate the DOB-net (its mode weighted 3 times), then with the task loss added; the net
+  the default pipeline explains. Its extracted machine, run alone as a hybrid controller's switching,
+  regulates at R 0.866 (DOB+PD with lead 1.024), agrees with the net on 99.95% of held-out steps and
+  with the DOB-net's regime on 95.1%
   (docs/reproduction.md, "A hybrid controller whose switching is the extracted machine").
 
 Examples:
