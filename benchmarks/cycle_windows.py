@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from torchrl_a2.analysis import KeyMooreMachine, analyse_cycles, load_machine
+from torchrl_a2.analysis import analyse_cycles, load_machine
+from torchrl_a2.explain.hybrid import axis_key_machines
 
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 parser.add_argument("machine", help="a hybrid machine network run's machine/reduced.json (three axes)")
@@ -30,11 +31,12 @@ reduced = load_machine(args.machine)
 if reduced.n_episodes % 3:
     raise SystemExit(f"{args.machine}: {reduced.n_episodes} axis-episodes is not three axes' worth")
 episodes = reduced.n_episodes // 3
+windows = [[analyse_cycles(k).n_recurrent for k in
+            axis_key_machines(reduced, episodes, args.key_episodes, args.threshold, first=w)]
+           for w in range(0, episodes - args.key_episodes + 1, args.key_episodes)]
 rows = {}
 for a, axis in enumerate("xyz"):
-    counts = [analyse_cycles(KeyMooreMachine.from_machine(
-        reduced, episodes=[a * episodes + e for e in range(w, w + args.key_episodes)], threshold=args.threshold)).n_recurrent
-        for w in range(0, episodes - args.key_episodes + 1, args.key_episodes)]
+    counts = [w[a] for w in windows]
     rows[axis] = {"per_window": counts, "mean": float(np.mean(counts)), "min": min(counts), "max": max(counts),
                   "windows_reaching_goal": sum(c >= args.goal for c in counts), "windows": len(counts)}
     print(f"{axis}: cyclic episodes of {args.key_episodes} per window {counts}; mean {np.mean(counts):.2f} "

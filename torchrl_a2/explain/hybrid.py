@@ -346,13 +346,15 @@ class HybridExtractConfig:
             raise ValueError(f"key_episodes ({self.key_episodes}) must be at most episodes ({self.episodes})")
 
 
-def axis_key_machines(reduced: ReducedMooreMachine, episodes: int, key_episodes: int, threshold: float) -> list:
-    """The key machine of each axis (x, y, z): of the first ``key_episodes`` episodes' axis-episodes
-    (axis-episode ``a * episodes + e`` is episode ``e``'s axis ``a``)."""
+def axis_key_machines(reduced: ReducedMooreMachine, episodes: int, key_episodes: int, threshold: float,
+                      first: int = 0) -> list:
+    """The key machine of each axis (x, y, z): of the axis-episodes of the ``key_episodes`` episodes
+    from episode ``first`` on (axis-episode ``a * episodes + e`` is episode ``e``'s axis ``a``)."""
     from torchrl_a2.analysis import KeyMooreMachine
 
-    return [KeyMooreMachine.from_machine(reduced, episodes=[a * episodes + e for e in range(key_episodes)],
-                                         threshold=threshold) for a in range(3)]
+    studied = range(first, first + key_episodes)
+    return [KeyMooreMachine.from_machine(reduced, episodes=[a * episodes + e for e in studied], threshold=threshold)
+            for a in range(3)]
 
 
 def extraction_record(explanation, episodes: int, key_episodes: int, threshold: float) -> dict:
