@@ -31,6 +31,8 @@ reduced = load_machine(args.machine)
 if reduced.n_episodes % 3:
     raise SystemExit(f"{args.machine}: {reduced.n_episodes} axis-episodes is not three axes' worth")
 episodes = reduced.n_episodes // 3
+if not 1 <= args.key_episodes <= episodes:
+    raise SystemExit(f"--key-episodes must be in 1..{episodes} (the machine's episodes per axis), got {args.key_episodes}")
 windows = [[analyse_cycles(k).n_recurrent for k in
             axis_key_machines(reduced, episodes, args.key_episodes, args.threshold, first=w)]
            for w in range(0, episodes - args.key_episodes + 1, args.key_episodes)]
